@@ -1,0 +1,220 @@
+"""Table-1-style quality grid: BC, CQL and RCQL (plus two ablations) on the shared Minari datasets.
+
+One protocol for every run: the same gradient-step budget, evaluation every budget/10 steps with 10
+episodes, the same networks, hyperparameters from ``zoo_configs/``. Each (algorithm, dataset, seed)
+run writes ``<results>/<algo>__<task>__s<seed>.json`` as soon as it finishes; finished runs are
+skipped, so the grid fills over several sessions:
+
+    nohup python benchmarks/run_quality.py --minari-path ../shared/minari --budget 20000 &
+
+``python benchmarks/make_results.py`` turns the result files into ``benchmarks/RESULTS.md``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import time
+import traceback
+from pathlib import Path
+
+import numpy as np
+import torch as th
+
+TASKS = [
+    "bench/hopper/random-v0",
+    "bench/hopper/medium-v0",
+    "bench/hopper/medium-expert-v0",
+    "bench/hopper/expert-v0",
+    "bench/halfcheetah/random-v0",
+    "bench/halfcheetah/medium-v0",
+    "bench/halfcheetah/medium-expert-v0",
+    "bench/halfcheetah/expert-v0",
+]
+ABLATION_TASKS = ["bench/hopper/random-v0", "bench/hopper/medium-v0"]
+# name -> (zoo_configs algorithm, hyperparameter overrides)
+ALGOS = {
+    "bc": ("bc", {}),
+    "cql": ("cql", {}),
+    "rcql": ("rcql", {}),
+    "rcql-relax-only": ("rcql", {"optimality_weighting": False}),
+    "rcql-weight-only": ("rcql", {"relaxation": False}),
+}
+MAIN_ALGOS = ["cql", "rcql", "bc"]
+
+
+def task_slug(task: str) -> str:
+    return task.split("/", 1)[-1].replace("/", "-")
+
+
+def grid(seeds: list[int], tasks: list[str], algos: list[str]) -> list[tuple[str, str, int]]:
+    """Runs in the order they are worth having: seed-major, hopper first, the main algorithms first."""
+    runs = []
+    for seed in seeds:
+        for task in tasks:
+            for algo in algos:
+                if algo in ("rcql-relax-only", "rcql-weight-only") and task not in ABLATION_TASKS:
+                    continue
+                runs.append((algo, task, seed))
+    return runs
+
+
+def monte_carlo_returns(
+    rewards: np.ndarray, terminations: np.ndarray, next_indices: np.ndarray, gamma: float
+):
+    """Discounted return-to-go of every transition within its episode (truncated ends not bootstrapped)."""
+    returns = np.zeros(len(rewards), dtype=np.float64)
+    for i in range(len(rewards) - 1, -1, -1):
+        nxt = next_indices[i]
+        future = returns[nxt] if (nxt >= 0 and not terminations[i]) else 0.0
+        returns[i] = rewards[i] + gamma * future
+    return returns
+
+
+def diagnostics(model_path: str, algo: str, task: str, n_samples: int = 20_000) -> dict:
+    """Q on data vs Monte-Carlo returns of the dataset, and RCQL's k and weights at the end."""
+    from rcql_sb3.data import load_dataset
+
+    from rcql_sb3 import RCQL
+
+    if algo == "bc":
+        return {}
+    data = load_dataset(task)
+    model = RCQL.load(model_path, device="cpu", dataset=data)
+    buffer = model.replay_buffer
+    rng = np.random.default_rng(0)
+    idx = th.as_tensor(rng.choice(buffer.size(), size=min(n_samples, buffer.size()), replace=False))
+    batch = buffer.get_samples(idx)
+    with th.no_grad():
+        q = model.critic.q_all(batch.observations, batch.actions).min(dim=0).values.squeeze(-1).numpy()
+        k = model.relaxation_factor(batch.observations, batch.actions.unsqueeze(1)).squeeze(-1).numpy()
+        mean, log_std, _ = model.actor.get_action_dist_params(batch.observations)
+        pi_actions = th.tanh(mean).unsqueeze(1)
+        k_pi = model.relaxation_factor(batch.observations, pi_actions).squeeze(-1).numpy()
+        q_pi = (
+            model.critic.q_all(batch.observations, pi_actions.squeeze(1))
+            .min(dim=0)
+            .values.squeeze(-1)
+            .numpy()
+        )
+    mc = monte_carlo_returns(data.rewards, data.terminations, data.next_indices, model.gamma)[idx.numpy()]
+    out = {
+        "q_data_mean": float(q.mean()),
+        "q_policy_mean": float(q_pi.mean()),
+        "mc_return_mean": float(mc.mean()),
+        "q_minus_mc_mean": float((q - mc).mean()),
+        "k_data_mean": float(k.mean()),
+        "k_policy_mean": float(k_pi.mean()),
+    }
+    if model.optimality_weighting:
+        model._on_offline_training_start()  # stored Q from the final critics
+        w = buffer.weights if isinstance(buffer.weights, np.ndarray) else buffer.weights.cpu().numpy()
+        w = np.asarray(w).reshape(-1)
+        out.update(weight_mean=float(w.mean()), weight_max=float(w.max()), weight_std=float(w.std()))
+    return out
+
+
+def run_one(algo: str, task: str, seed: int, budget: int, out_dir: Path, log_dir: Path, device: str) -> dict:
+    from rcql_sb3.cli.train import run_training
+
+    conf_algo, overrides = ALGOS[algo]
+    start = time.time()
+    result = run_training(
+        algo=conf_algo,
+        dataset=task,
+        n_timesteps=budget,
+        seed=seed,
+        log_folder=str(log_dir / algo),
+        hyperparams=dict(overrides),
+        eval_freq=max(1, budget // 10),
+        eval_episodes=10,
+        device=device,
+        verbose=0,
+    )
+    evaluations = np.load(result["evaluations_path"])
+    scores = evaluations["normalized_scores"].mean(axis=1) if "normalized_scores" in evaluations else None
+    record = {
+        "algo": algo,
+        "config": conf_algo,
+        "overrides": overrides,
+        "task": task,
+        "seed": seed,
+        "budget": budget,
+        "timesteps": evaluations["timesteps"].tolist(),
+        "mean_returns": evaluations["results"].mean(axis=1).tolist(),
+        "normalized_scores": scores.tolist() if scores is not None else None,
+        "final_score": float(scores[-1]) if scores is not None else None,
+        "last3_score": float(np.mean(scores[-3:])) if scores is not None else None,
+        "hyperparams": {
+            k: (v if isinstance(v, (int, float, str, bool, type(None))) else str(v))
+            for k, v in result["hyperparams"].items()
+        },
+        "train_time_s": result["train_time_s"],
+        "wall_time_s": time.time() - start,
+        "steps_per_second": result["steps_per_second"],
+        "run_path": str(result["run_path"]),
+    }
+    try:
+        record["diagnostics"] = diagnostics(result["model_path"], conf_algo, task)
+    except Exception as exc:  # diagnostics must never lose a finished run
+        record["diagnostics_error"] = repr(exc)
+    return record
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument(
+        "--minari-path", default=None, help="folder holding bench/... (e.g. ../shared/minari)"
+    )
+    parser.add_argument("--budget", type=int, default=20_000, help="gradient steps per run")
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
+    parser.add_argument("--tasks", nargs="+", default=TASKS)
+    parser.add_argument("--algos", nargs="+", default=[*MAIN_ALGOS, "rcql-relax-only", "rcql-weight-only"])
+    parser.add_argument("--results", default="benchmarks/results/quality")
+    parser.add_argument("--logs", default="logs/benchmarks")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--max-runs", type=int, default=None, help="stop after this many new runs")
+    args = parser.parse_args()
+    if args.minari_path:
+        os.environ["MINARI_DATASETS_PATH"] = str(Path(args.minari_path).resolve())
+    out_dir = Path(args.results)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    machine = {"platform": platform.platform(), "cpus": os.cpu_count(), "torch": th.__version__}
+    commit = subprocess.run(
+        ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True
+    ).stdout.strip()
+    done = 0
+    for algo, task, seed in grid(args.seeds, args.tasks, args.algos):
+        path = out_dir / f"{algo}__{task_slug(task)}__s{seed}.json"
+        if path.exists():
+            continue
+        if args.max_runs is not None and done >= args.max_runs:
+            break
+        print(f"[{time.strftime('%H:%M:%S')}] {algo} {task} seed {seed} budget {args.budget}", flush=True)
+        try:
+            record = run_one(algo, task, seed, args.budget, out_dir, Path(args.logs), args.device)
+        except Exception:
+            # a failed run is reported and retried next time; the others go on
+            (out_dir / f"{path.stem}.failed.txt").write_text(traceback.format_exc())
+            print(traceback.format_exc(), flush=True)
+            continue
+        record.update(machine=machine, commit=commit)
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(record, indent=2))
+        tmp.replace(path)
+        (out_dir / f"{path.stem}.failed.txt").unlink(missing_ok=True)
+        done += 1
+        print(
+            f"    final {record['final_score']:.1f}  last3 {record['last3_score']:.1f}  "
+            f"{record['steps_per_second']:.1f} steps/s",
+            flush=True,
+        )
+
+
+if __name__ == "__main__":
+    main()

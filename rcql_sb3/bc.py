@@ -1,0 +1,150 @@
+"""Behavior cloning (BC): the maximum-likelihood baseline of the benchmark table."""
+
+from __future__ import annotations
+
+from typing import Any, ClassVar, TypeVar
+
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.common.utils import update_learning_rate
+
+from rcql_sb3.buffers import StaticReplayBuffer
+from rcql_sb3.offline import (
+    NoBuffer,
+    OfflineAlgorithmMixin,
+    TrainStats,
+    build_static_buffer,
+    check_finite,
+    dataset_info_dict,
+)
+from rcql_sb3.policies import BCPolicy, squashed_gaussian_log_prob
+
+SelfBC = TypeVar("SelfBC", bound="BC")
+
+
+class BC(OfflineAlgorithmMixin, OffPolicyAlgorithm):
+    """
+    Behavior cloning: maximise E_D[log π(a|s)] of a tanh-Gaussian policy on normalised states.
+
+    The same ``learn``/``save``/``load``/``predict`` as :class:`rcql_sb3.RCQL`; ``predict`` with
+    ``deterministic=True`` returns tanh of the Gaussian mean.
+
+    :param policy: The policy model (``"MlpPolicy"`` = :class:`rcql_sb3.policies.BCPolicy`).
+    :param env: The environment of the dataset (spaces and evaluation only; never stepped).
+    :param dataset: The offline dataset (same forms as RCQL's ``dataset``), or None to only predict.
+    :param learning_rate: Learning rate (may be a schedule).
+    :param batch_size: Minibatch size.
+    :param dataset_kwargs: Extra arguments of ``StaticReplayBuffer.from_dataset``.
+    :param stats_window_size: Window size for the rollout logging (SB3).
+    :param tensorboard_log: The log location for tensorboard (if None, no logging).
+    :param policy_kwargs: Additional arguments passed to the policy on creation.
+    :param verbose: Verbosity level.
+    :param seed: Seed for the pseudo random generators.
+    :param device: Device on which the code should be run.
+    :param _init_setup_model: Whether or not to build the network at the creation of the instance.
+    """
+
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": BCPolicy}
+    policy: BCPolicy
+
+    def __init__(
+        self,
+        policy: str | type[BCPolicy],
+        env: GymEnv | str,
+        dataset: Any = None,
+        learning_rate: float | Schedule = 1e-4,
+        batch_size: int = 256,
+        dataset_kwargs: dict[str, Any] | None = None,
+        stats_window_size: int = 100,
+        tensorboard_log: str | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "auto",
+        _init_setup_model: bool = True,
+    ) -> None:
+        self.dataset = dataset
+        self.dataset_kwargs = dataset_kwargs
+        self.dataset_info: dict[str, Any] = {}
+        super().__init__(
+            policy,
+            env,
+            learning_rate,
+            buffer_size=1,
+            learning_starts=0,
+            batch_size=batch_size,
+            policy_kwargs=policy_kwargs,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            verbose=verbose,
+            device=device,
+            seed=seed,
+            sde_support=False,
+            supported_action_spaces=(spaces.Box,),
+        )
+        if _init_setup_model:
+            self._setup_model()
+
+    def _setup_model(self) -> None:
+        buffer = None
+        if self.dataset is not None:
+            buffer = build_static_buffer(
+                self.dataset, self.observation_space, self.action_space, self.device, 50, self.dataset_kwargs
+            )
+        self.replay_buffer = buffer if buffer is not None else NoBuffer()  # type: ignore[assignment]
+        super()._setup_model()
+        self.replay_buffer = buffer  # type: ignore[assignment]
+        self.dataset = None
+        if buffer is not None:
+            self.policy.set_obs_normalization(buffer.obs_mean, buffer.obs_std)
+            self.dataset_info = dataset_info_dict(buffer.dataset_info)
+        self.train_stats = TrainStats()
+
+    def train(self, gradient_steps: int, batch_size: int = 256) -> None:
+        """
+        ``gradient_steps`` maximum-likelihood updates.
+
+        :param gradient_steps: Number of updates.
+        :param batch_size: Transitions per update.
+        """
+        assert isinstance(self.replay_buffer, StaticReplayBuffer)
+        self.policy.set_training_mode(True)
+        update_learning_rate(self.policy.optimizer, self.lr_schedule(self._current_progress_remaining))
+        for _ in range(gradient_steps):
+            data = self.replay_buffer.sample(batch_size)
+            mean, log_std, _ = self.policy.actor.get_action_dist_params(data.observations)
+            nll = -squashed_gaussian_log_prob(mean, log_std, data.actions).mean()
+            check_finite({"bc_loss": nll}, self.num_timesteps + 1, "BC")
+            self.policy.optimizer.zero_grad()
+            nll.backward()
+            self.policy.optimizer.step()
+            self._n_updates += 1
+            mse = (th.tanh(mean.detach()) - data.actions).pow(2).mean()
+            self.train_stats.add({"bc_loss": nll, "action_mse": mse})
+
+    def learn(
+        self: SelfBC,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 1000,
+        tb_log_name: str = "BC",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfBC:
+        return super().learn(
+            total_timesteps=total_timesteps,
+            callback=callback,
+            log_interval=log_interval,
+            tb_log_name=tb_log_name,
+            reset_num_timesteps=reset_num_timesteps,
+            progress_bar=progress_bar,
+        )
+
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), "dataset", "train_stats"]
+
+    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
+        return ["policy", "policy.optimizer"], []

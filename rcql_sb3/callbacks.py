@@ -1,0 +1,72 @@
+"""Callbacks of RCQL: the periodic behavior-policy refit and stored-Q refresh (Alg. 1 lines 2, 8–9)."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch as th
+from stable_baselines3.common.callbacks import BaseCallback
+
+
+@th.no_grad()
+def compute_stored_q(critic_target: Any, replay_buffer: Any, batch_size: int = 65536) -> np.ndarray:
+    """
+    min_j Q̄_j(s_i, a_i) for every transition of the dataset, in large no-grad batches.
+
+    :param critic_target: An ensemble critic with ``q_all(obs, actions) -> (n_critics, B, 1)``.
+    :param replay_buffer: A :class:`rcql_sb3.buffers.StaticReplayBuffer`.
+    :param batch_size: Transitions per forward pass.
+    :return: (N,) float32 array.
+    """
+    q = np.empty(replay_buffer.size(), dtype=np.float32)
+    for index, obs, actions in replay_buffer.iter_batches(batch_size):
+        q[index] = critic_target.q_all(obs, actions).min(dim=0).values.squeeze(-1).float().cpu().numpy()
+    return q
+
+
+class BehaviorRefitCallback(BaseCallback):
+    """
+    Every ``refit_freq`` gradient steps: copy π_ψ into the frozen π_β' and refresh the stored Q.
+
+    RCQL attaches this callback itself at the start of ``learn``; users never add it. It expects the
+    model to provide ``policy.sync_behavior_target()``, ``critic_target``, ``replay_buffer``,
+    ``weight_temperature``, ``weight_clip`` and the switches ``relaxation``/``optimality_weighting``.
+
+    The stored Q is ``min_j Q̄_j(s, a)`` of the target critics on every dataset sample (the thesis's
+    "target Q values stored in the replay buffer in batches"); the optimality weights are recomputed
+    from it by the buffer (cluster-normalised, see ``StaticReplayBuffer.set_stored_q``).
+
+    :param refit_freq: Gradient steps between refits (``behavior_refit_freq``, 1000 in the thesis).
+    :param batch_size: Batch size of the stored-Q pass over the dataset.
+    :param verbose: Verbosity level.
+    """
+
+    def __init__(self, refit_freq: int = 1000, batch_size: int = 65536, verbose: int = 0) -> None:
+        super().__init__(verbose)
+        if refit_freq < 1:
+            raise ValueError(f"refit_freq must be >= 1, got {refit_freq}")
+        self.refit_freq = refit_freq
+        self.batch_size = batch_size
+        self.n_refits = 0
+
+    def refit(self) -> None:
+        """Do one refit now (also called by RCQL after pre-training)."""
+        model = self.model
+        if model.relaxation or model.optimality_weighting:
+            model.policy.sync_behavior_target()
+        if model.optimality_weighting:
+            was_training = model.policy.training
+            model.policy.set_training_mode(False)
+            q = compute_stored_q(model.critic_target, model.replay_buffer, self.batch_size)
+            model.policy.set_training_mode(was_training)
+            model.replay_buffer.set_stored_q(q, temperature=model.weight_temperature, clip=model.weight_clip)
+            self.logger.record("train/stored_q_mean", float(q.mean()))
+        self.n_refits += 1
+
+    def _on_step(self) -> bool:
+        # Count model steps, not callback calls, so a continued run (reset_num_timesteps=False) keeps
+        # the same refit schedule.
+        if self.model.num_timesteps % self.refit_freq == 0:
+            self.refit()
+        return True

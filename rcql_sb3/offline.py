@@ -1,0 +1,190 @@
+"""The offline ``learn`` loop shared by RCQL and BC.
+
+SB3's ``OffPolicyAlgorithm.learn`` alternates env steps and gradient steps. Offline, one timestep is
+one gradient step and the env is never stepped: it only supplies the spaces and is what evaluation
+callbacks run on. Callbacks see one ``on_step`` per gradient step, so ``eval_freq``, ``save_freq``
+and progress bars count gradient steps.
+"""
+
+from __future__ import annotations
+
+from typing import Any, TypeVar
+
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.type_aliases import MaybeCallback
+
+from rcql_sb3.buffers import StaticReplayBuffer
+
+SelfOffline = TypeVar("SelfOffline", bound="OfflineAlgorithmMixin")
+
+# How each logged training statistic is reduced over a logging interval.
+_REDUCE_MAX = {"weight_max"}
+
+
+class TrainStats:
+    """
+    Per-step training statistics kept as detached tensors until the logging interval.
+
+    Reading a tensor's value (``.item()``) synchronises a GPU stream; collecting tensors and reducing
+    them once per interval keeps that to one synchronisation per interval.
+    """
+
+    def __init__(self) -> None:
+        self._values: dict[str, list[th.Tensor]] = {}
+
+    def add(self, stats: dict[str, th.Tensor]) -> None:
+        """:param stats: name -> scalar tensor of one gradient step."""
+        for key, value in stats.items():
+            self._values.setdefault(key, []).append(value.detach())
+
+    def reduce(self) -> dict[str, float]:
+        """:return: name -> mean (max for ``*_max``) over the steps since the last call; then clears."""
+        out = {}
+        for key, values in self._values.items():
+            stacked = th.stack([v.float().reshape(()) for v in values])
+            out[key] = float(stacked.max() if key in _REDUCE_MAX else stacked.mean())
+        self._values.clear()
+        return out
+
+
+def check_finite(terms: dict[str, th.Tensor], step: int, algo: str) -> None:
+    """
+    Stop training on the first NaN/inf loss term, naming the step and the term.
+
+    :param terms: name -> scalar loss tensor.
+    :param step: Current gradient step (``num_timesteps``).
+    :param algo: Algorithm name for the message.
+    :raises FloatingPointError: when a term is not finite.
+    """
+    stacked = th.stack([t.detach().float().reshape(()) for t in terms.values()])
+    if bool(th.isfinite(stacked).all()):
+        return
+    bad = [name for name, t in terms.items() if not bool(th.isfinite(t.detach()).all())]
+    raise FloatingPointError(
+        f"{algo}: non-finite value in {', '.join(bad)} at gradient step {step}. "
+        "Check the dataset for extreme rewards/observations, lower the learning rates, "
+        "or use precision='fp32' if bf16 was on."
+    )
+
+
+class NoBuffer:
+    """Placeholder that keeps SB3's ``_setup_model`` from allocating a 1M-transition online buffer."""
+
+
+def dataset_info_dict(info: Any) -> dict[str, Any]:
+    """The small, picklable description of a dataset that is saved with a model."""
+    keys = ("dataset_id", "env_id", "ref_min_score", "ref_max_score")
+    if info is None:
+        return {}
+    if isinstance(info, dict):
+        return {k: info.get(k) for k in keys}
+    return {k: getattr(info, k, None) for k in keys}
+
+
+def build_static_buffer(
+    dataset: Any,
+    observation_space: spaces.Space,
+    action_space: spaces.Space,
+    device: th.device,
+    cluster_size: int,
+    dataset_kwargs: dict[str, Any] | None,
+) -> StaticReplayBuffer:
+    """
+    A :class:`StaticReplayBuffer` from any accepted dataset form, on ``device``.
+
+    :param dataset: Minari id, ``MinariDataset``, D4RL-style mapping, ``TransitionData`` or a buffer.
+    :param observation_space: The env's observation space (the dataset must match it).
+    :param action_space: The env's action space (the dataset must match it).
+    :param device: Torch device of the sampled tensors.
+    :param cluster_size: Maximum members per state cluster.
+    :param dataset_kwargs: Extra arguments of ``StaticReplayBuffer.from_dataset`` (``download``, ...).
+    """
+    if isinstance(dataset, StaticReplayBuffer):
+        return dataset
+    return StaticReplayBuffer.from_dataset(
+        dataset,
+        observation_space=observation_space,
+        action_space=action_space,
+        device=device,
+        cluster_size=cluster_size,
+        **(dataset_kwargs or {}),
+    )
+
+
+class OfflineAlgorithmMixin:
+    """
+    ``learn`` for offline algorithms built on SB3's ``OffPolicyAlgorithm``.
+
+    The class using it provides ``replay_buffer`` (a static buffer), ``train(gradient_steps,
+    batch_size)`` and, optionally, ``_on_offline_training_start()`` for work done once before the
+    first gradient step (pre-training), returning internal callbacks that run before the user's
+    callbacks at every step (already initialised, never shown to the user).
+    """
+
+    train_stats: TrainStats
+
+    def _on_offline_training_start(self) -> list[BaseCallback]:
+        """Work done once before the first gradient step; returns the algorithm's own callbacks."""
+        return []
+
+    def learn(
+        self: SelfOffline,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 1000,
+        tb_log_name: str = "run",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfOffline:
+        """
+        Train on the offline dataset for ``total_timesteps`` gradient steps.
+
+        :param total_timesteps: Number of gradient steps.
+        :param callback: SB3 callback(s) called after every gradient step.
+        :param log_interval: Dump the logger every this many gradient steps (not episodes, as online).
+        :param tb_log_name: Name of the TensorBoard run.
+        :param reset_num_timesteps: Reset the step counter (False continues a previous run).
+        :param progress_bar: Show a progress bar (tqdm + rich).
+        :return: the trained model.
+        """
+        if self.replay_buffer is None:
+            raise ValueError(
+                f"{type(self).__name__} has no dataset to learn from: pass dataset=... to the constructor, "
+                f"or to {type(self).__name__}.load(path, env=env, dataset=...) to continue training."
+            )
+        total_timesteps, callback = self._setup_learn(
+            total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
+        )
+        callback.on_training_start(locals(), globals())
+        internal_callbacks = self._on_offline_training_start()
+        self.policy.set_training_mode(True)
+        while self.num_timesteps < total_timesteps:
+            self._update_current_progress_remaining(self.num_timesteps, total_timesteps)
+            self.train(gradient_steps=1, batch_size=self.batch_size)
+            self.num_timesteps += 1
+            for internal in internal_callbacks:
+                internal.on_step()
+            callback.update_locals(locals())
+            if not callback.on_step():
+                break
+            if log_interval is not None and log_interval > 0 and self.num_timesteps % log_interval == 0:
+                self.dump_logs()
+        if log_interval is not None and log_interval > 0 and self.num_timesteps % log_interval != 0:
+            self.dump_logs()
+        callback.on_training_end()
+        return self
+
+    def dump_logs(self) -> None:
+        """Record the reduced training statistics under ``train/`` and write the logger."""
+        for key, value in self.train_stats.reduce().items():
+            self.logger.record(f"train/{key}", value)
+        self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        super().dump_logs()  # type: ignore[misc]
+
+
+def as_numpy(x: th.Tensor) -> np.ndarray:
+    """Detach, move to CPU, float32 numpy."""
+    return x.detach().float().cpu().numpy()

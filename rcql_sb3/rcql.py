@@ -1,0 +1,605 @@
+"""Relaxed Conservative Q-Learning (RCQL), as a subclass of SB3's SAC.
+
+Equation numbers refer to the thesis "Penalty Relaxation Techniques for Efficient Offline
+Reinforcement Learning"; the readings chosen where it is ambiguous are marked [reading] and listed in
+the README's algorithm section.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+from typing import Any, ClassVar, TypeVar
+
+import numpy as np
+import torch as th
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
+from stable_baselines3.common.utils import polyak_update, update_learning_rate
+from stable_baselines3.sac import SAC
+
+from rcql_sb3.buffers import StaticReplayBuffer
+from rcql_sb3.callbacks import BehaviorRefitCallback, compute_stored_q
+from rcql_sb3.offline import (
+    NoBuffer,
+    OfflineAlgorithmMixin,
+    TrainStats,
+    build_static_buffer,
+    check_finite,
+    dataset_info_dict,
+)
+from rcql_sb3.policies import RCQLPolicy, sample_squashed_gaussian, squashed_gaussian_log_prob
+
+SelfRCQL = TypeVar("SelfRCQL", bound="RCQL")
+
+PRECISIONS = ("fp32", "bf16")
+
+
+class RCQL(OfflineAlgorithmMixin, SAC):
+    """
+    Relaxed Conservative Q-Learning: offline SAC with a relaxed CQL(H) penalty, a compensation term
+    and optimality-weighted critic and behavior updates (thesis Alg. 1, Eq. 16–18).
+
+    With ``relaxation=False, optimality_weighting=False`` this is CQL(H) (the thesis's "CQL reprod."):
+    the critic loss is then exactly η·(logsumexp − Q_data) + ½·Bellman error per critic.
+
+    One ``learn`` timestep is one gradient step; the env is never stepped (it supplies the spaces and
+    is what evaluation callbacks run on).
+
+    :param policy: The policy model to use (``"MlpPolicy"`` = :class:`rcql_sb3.policies.RCQLPolicy`).
+    :param env: The environment of the dataset (used for its spaces and for evaluation only).
+    :param dataset: D, the offline dataset: a Minari id (``"mujoco/hopper/medium-v0"``), a
+        ``minari.MinariDataset``, a D4RL-style mapping of arrays, a ``TransitionData`` or a
+        ``StaticReplayBuffer``. May be None only to load a model for ``predict``.
+    :param learning_rate: η_Q, the critic learning rate (CORL: 3e-4); may be a schedule.
+    :param actor_learning_rate: η_π, the actor (and entropy coefficient) learning rate (CORL: 3e-5).
+    :param behavior_lr: η_πβ, learning rate of the behavior policy π_ψ.
+    :param batch_size: Minibatch size N of dataset transitions per gradient step.
+    :param tau: Polyak coefficient of the target critics.
+    :param gamma: Discount factor γ.
+    :param ent_coef: SAC entropy coefficient α_ent (``"auto"`` learns it, as in SAC).
+    :param target_update_interval: Update the target critics every this many gradient steps.
+    :param target_entropy: Target entropy of the automatic α_ent tuning (``"auto"``: -|A|).
+    :param cql_alpha: η, weight of the CQL penalty and the compensation term relative to
+        ½·Bellman error (η = 5 here equals CORL's cql_alpha = 10, which weights a full MSE).
+    :param n_action_samples: Actions sampled per state from each of the three CQL(H) proposals
+        (uniform, π_φ(·|s), π_φ(·|s')).
+    :param relaxation: Use the relaxation factor k(s,a) = (1 − π_β'(a|s)/C)_+^α_r; False ⇒ k ≡ 1.
+    :param relax_alpha: α_r, exponent of the relaxation factor.
+    :param relax_log_c: log C, the relaxation constant in log space; None ⇒ log ρ = −|A|·log 2, the
+        uniform density on [-1, 1]^|A|. Larger C (stronger penalty) suits expert data.
+    :param optimality_weighting: Weight critic and behavior updates by w; False ⇒ w ≡ 1.
+    :param weight_temperature: τ of w_i = exp(q_i/τ) / mean_{j∈C(i)} exp(q_j/τ), in units of Q.
+    :param weight_clip: Upper clip of w (None: no clip).
+    :param cluster_size: Maximum members of a state cluster C(i).
+    :param behavior_refit_freq: Gradient steps between π_β' ← π_ψ and stored-Q refreshes (1000).
+    :param behavior_pretrain_steps: Steps of plain BC of π_ψ (and SARSA fit of Q^{π_β}) before training.
+    :param init_from_behavior: Alg. 1 line 1: start the actor from π_ψ and the critics from Q^{π_β}.
+    :param backup_entropy: Subtract α_ent·log π in the Bellman target (SAC: yes; CORL's CQL: no).
+    :param precision: ``"fp32"``, or ``"bf16"`` (autocast on CPU with AMX/AVX-512-bf16 and on CUDA;
+        fp32 master weights, fp32 last critic layer and losses).
+    :param dataset_kwargs: Extra arguments of ``StaticReplayBuffer.from_dataset``
+        (e.g. ``download=True``, ``cache_dir=...``).
+    :param stats_window_size: Window size for the rollout logging (SB3).
+    :param tensorboard_log: The log location for tensorboard (if None, no logging).
+    :param policy_kwargs: Additional arguments passed to the policy on creation.
+    :param verbose: Verbosity level: 0 no output, 1 info messages, 2 debug messages.
+    :param seed: Seed for the pseudo random generators.
+    :param device: Device (cpu, cuda, ...) on which the code should be run.
+    :param _init_setup_model: Whether or not to build the network at the creation of the instance.
+    """
+
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": RCQLPolicy}
+    policy: RCQLPolicy
+    replay_buffer: StaticReplayBuffer | None
+
+    def __init__(
+        self,
+        policy: str | type[RCQLPolicy],
+        env: GymEnv | str,
+        dataset: Any = None,
+        learning_rate: float | Any = 3e-4,
+        actor_learning_rate: float = 3e-5,
+        behavior_lr: float = 1e-4,
+        batch_size: int = 256,
+        tau: float = 0.005,
+        gamma: float = 0.99,
+        ent_coef: str | float = "auto",
+        target_update_interval: int = 1,
+        target_entropy: str | float = "auto",
+        cql_alpha: float = 5.0,
+        n_action_samples: int = 10,
+        relaxation: bool = True,
+        relax_alpha: float = 1.0,
+        relax_log_c: float | None = None,
+        optimality_weighting: bool = True,
+        weight_temperature: float = 10.0,
+        weight_clip: float | None = 20.0,
+        cluster_size: int = 50,
+        behavior_refit_freq: int = 1000,
+        behavior_pretrain_steps: int = 10_000,
+        init_from_behavior: bool = False,
+        backup_entropy: bool = False,
+        precision: str = "fp32",
+        dataset_kwargs: dict[str, Any] | None = None,
+        stats_window_size: int = 100,
+        tensorboard_log: str | None = None,
+        policy_kwargs: dict[str, Any] | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "auto",
+        _init_setup_model: bool = True,
+    ) -> None:
+        if precision not in PRECISIONS:
+            raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+        if n_action_samples < 1:
+            raise ValueError(f"n_action_samples must be >= 1, got {n_action_samples}")
+        if weight_temperature <= 0:
+            raise ValueError(f"weight_temperature (τ) must be > 0, got {weight_temperature}")
+        self.dataset = dataset
+        self.dataset_kwargs = dataset_kwargs
+        self.dataset_info: dict[str, Any] = {}
+        self.actor_learning_rate = actor_learning_rate
+        self.behavior_lr = behavior_lr
+        self.cql_alpha = cql_alpha
+        self.n_action_samples = n_action_samples
+        self.relaxation = relaxation
+        self.relax_alpha = relax_alpha
+        self.relax_log_c = relax_log_c
+        self.optimality_weighting = optimality_weighting
+        self.weight_temperature = weight_temperature
+        self.weight_clip = weight_clip
+        self.cluster_size = cluster_size
+        self.behavior_refit_freq = behavior_refit_freq
+        self.behavior_pretrain_steps = behavior_pretrain_steps
+        self.init_from_behavior = init_from_behavior
+        self.backup_entropy = backup_entropy
+        self.precision = precision
+        self._behavior_pretrained = False
+        super().__init__(
+            policy,
+            env,
+            learning_rate=learning_rate,
+            buffer_size=1,
+            learning_starts=0,
+            batch_size=batch_size,
+            tau=tau,
+            gamma=gamma,
+            train_freq=1,
+            gradient_steps=1,
+            ent_coef=ent_coef,
+            target_update_interval=target_update_interval,
+            target_entropy=target_entropy,
+            stats_window_size=stats_window_size,
+            tensorboard_log=tensorboard_log,
+            policy_kwargs=policy_kwargs,
+            verbose=verbose,
+            seed=seed,
+            device=device,
+            _init_setup_model=False,
+        )
+        if _init_setup_model:
+            self._setup_model()
+
+    # ------------------------------------------------------------------ setup
+
+    @property
+    def uses_behavior(self) -> bool:
+        """Whether π_ψ / π_β' take part (CQL mode, both switches off, needs neither)."""
+        return self.relaxation or self.optimality_weighting
+
+    def _setup_model(self) -> None:
+        if issubclass(self.policy_class, RCQLPolicy):
+            self.policy_kwargs["behavior_lr"] = self.behavior_lr
+        buffer = None
+        if self.dataset is not None:
+            buffer = build_static_buffer(
+                self.dataset,
+                self.observation_space,
+                self.action_space,
+                self.device,
+                self.cluster_size,
+                self.dataset_kwargs,
+            )
+        self.replay_buffer = buffer if buffer is not None else NoBuffer()  # type: ignore[assignment]
+        super()._setup_model()
+        self.replay_buffer = buffer
+        self.dataset = None  # the buffer holds it; a model never saves its dataset
+        if buffer is not None:
+            self.policy.set_obs_normalization(buffer.obs_mean, buffer.obs_std)
+            self.dataset_info = dataset_info_dict(buffer.dataset_info)
+        # The entropy coefficient learns at the actor's rate, as in CORL.
+        if self.ent_coef_optimizer is not None:
+            update_learning_rate(self.ent_coef_optimizer, self.actor_learning_rate)
+        action_dim = int(np.prod(self.action_space.shape))
+        # log ρ of the uniform density on [-1, 1]^|A|: the importance weight of uniform proposals
+        self._log_uniform_density = -action_dim * math.log(2.0)
+        self._log_c = self._log_uniform_density if self.relax_log_c is None else float(self.relax_log_c)
+        self.train_stats = TrainStats()
+        self._refit_callback: BehaviorRefitCallback | None = None
+
+    def set_dataset(self, dataset: Any) -> None:
+        """
+        Attach a dataset (e.g. after ``load`` without one) so that ``learn`` can continue.
+
+        :param dataset: Any form accepted by the constructor's ``dataset``.
+        """
+        self.replay_buffer = build_static_buffer(
+            dataset,
+            self.observation_space,
+            self.action_space,
+            self.device,
+            self.cluster_size,
+            self.dataset_kwargs,
+        )
+        self.dataset_info = dataset_info_dict(self.replay_buffer.dataset_info)
+
+    def _autocast(self) -> contextlib.AbstractContextManager:
+        if self.precision == "bf16":
+            return th.autocast(device_type=self.device.type, dtype=th.bfloat16)
+        return contextlib.nullcontext()
+
+    def _on_offline_training_start(self) -> list[BaseCallback]:
+        self._refit_callback = BehaviorRefitCallback(self.behavior_refit_freq)
+        self._refit_callback.init_callback(self)
+        if self.uses_behavior and not self._behavior_pretrained:
+            self.pretrain_behavior()
+        elif self.optimality_weighting and not self.replay_buffer.has_stored_q:
+            # Continuing from a saved model on a freshly built buffer: stored Q from the current critics.
+            self._refit_callback.refit()
+        return [self._refit_callback] if self.uses_behavior else []
+
+    # ------------------------------------------------------------ pre-training
+
+    def pretrain_behavior(self, n_steps: int | None = None) -> None:
+        """
+        Alg. 1 "Require" and lines 1–2: BC pre-training of π_ψ and the initial stored Q.
+
+        π_ψ is trained by plain BC (w ≡ 1). [reading] Q^{π_β} is fitted in the same phase by SARSA on
+        the dataset's own next actions (π_ψ's action where the episode has no next step), so no
+        out-of-distribution action is ever evaluated; the stored Q of every sample starts from it.
+
+        :param n_steps: Gradient steps (default ``behavior_pretrain_steps``).
+        """
+        assert self.replay_buffer is not None
+        n_steps = self.behavior_pretrain_steps if n_steps is None else n_steps
+        behavior = self.policy.behavior
+        sarsa = sarsa_target = None
+        if self.optimality_weighting:
+            sarsa = self.policy.make_critic()
+            sarsa_target = self.policy.make_critic()
+            for critic in (sarsa, sarsa_target):
+                critic.features_extractor.set_statistics(
+                    self.replay_buffer.obs_mean, self.replay_buffer.obs_std
+                )
+            sarsa_target.load_state_dict(sarsa.state_dict())
+            sarsa_target.set_training_mode(False)
+            sarsa_optimizer = self.policy.optimizer_class(sarsa.parameters(), lr=self.lr_schedule(1))
+        stats = TrainStats()
+        for _ in range(n_steps):
+            data = self.replay_buffer.sample(self.batch_size)
+            with self._autocast():
+                mean, log_std, _ = behavior.get_action_dist_params(data.observations)
+            nll = -squashed_gaussian_log_prob(mean, log_std, data.actions).mean()
+            behavior.optimizer.zero_grad()
+            nll.backward()
+            behavior.optimizer.step()
+            step_stats = {"behavior_nll": nll}
+            if sarsa is not None:
+                with th.no_grad(), self._autocast():
+                    next_mean, next_log_std, _ = behavior.get_action_dist_params(data.next_observations)
+                    pi_next, _ = sample_squashed_gaussian(next_mean, next_log_std)
+                    next_actions = th.where(data.next_action_mask > 0, data.next_actions, pi_next)
+                    next_q = sarsa_target.q_all(data.next_observations, next_actions).min(dim=0).values
+                    target = data.rewards + (1.0 - data.dones) * self.gamma * next_q
+                with self._autocast():
+                    q = sarsa.q_all(data.observations, data.actions)
+                sarsa_loss = 0.5 * (q - target).pow(2).mean(dim=(1, 2)).sum()
+                sarsa_optimizer.zero_grad()
+                sarsa_loss.backward()
+                sarsa_optimizer.step()
+                polyak_update(sarsa.parameters(), sarsa_target.parameters(), self.tau)
+                step_stats["sarsa_loss"] = sarsa_loss
+            check_finite(step_stats, 0, "RCQL pre-training")
+            stats.add(step_stats)
+        for key, value in stats.reduce().items():
+            self.logger.record(f"pretrain/{key}", value)
+        self.policy.sync_behavior_target()
+        if sarsa_target is not None:
+            q = compute_stored_q(sarsa_target, self.replay_buffer)
+            self.replay_buffer.set_stored_q(q, temperature=self.weight_temperature, clip=self.weight_clip)
+            self.logger.record("pretrain/stored_q_mean", float(q.mean()))
+        if self.init_from_behavior:
+            self.actor.load_state_dict(behavior.state_dict())
+            if sarsa is not None:
+                self.critic.load_state_dict(sarsa.state_dict())
+                self.critic_target.load_state_dict(sarsa_target.state_dict())
+        self._behavior_pretrained = True
+
+    # ------------------------------------------------------------------ losses
+
+    def relaxation_factor(self, observations: th.Tensor, actions: th.Tensor) -> th.Tensor:
+        """
+        k(s, a) = (1 − π_β'(a|s)/C)_+^α_r (Sec. 3.1), computed in log space; no gradient.
+
+        :param observations: (B, obs_dim) states.
+        :param actions: (B, M, A) actions in [-1, 1].
+        :return: (B, M) factors in [0, 1]; 0 where π_β' density ≥ C. All ones when relaxation is off.
+        """
+        if not self.relaxation:
+            return th.ones(actions.shape[:-1], device=actions.device)
+        with th.no_grad():
+            mean, log_std, _ = self.policy.behavior_target.get_action_dist_params(observations)
+            log_density = squashed_gaussian_log_prob(
+                mean.float().unsqueeze(1), log_std.float().unsqueeze(1), actions
+            )
+            ratio = th.exp(th.clamp(log_density - self._log_c, max=0.0))
+            return (1.0 - ratio).clamp(min=0.0).pow(self.relax_alpha)
+
+    def critic_loss_terms(
+        self,
+        q_data: th.Tensor,
+        q_ood: th.Tensor,
+        log_proposal: th.Tensor,
+        k_ood: th.Tensor,
+        k_data: th.Tensor,
+        target_q: th.Tensor,
+        weights: th.Tensor,
+    ) -> dict[str, th.Tensor]:
+        """
+        Eq. 17 for every critic, summed over critics, averaged over the batch.
+
+            η·w·( LSE_a[k·Q(s,a) − log μ(a)] − k_D·Q(s,a_D) )      relaxed CQL(H) penalty
+          − η·w·( E_μ[k] − k_D )·Q(s,a_D)                          compensation (Eq. 13)
+          + ½·w·( Q(s,a_D) − y )²                                  weighted Bellman error
+
+        [reading] The pushed-down term is CQL(H)'s importance-sampled log-sum-exp with k applied to
+        each sampled action's Q. E_μ[k] is taken under the distribution that log-sum-exp implies,
+        softmax_a(k·Q − log μ) (detached): the penalty then pushes Q down with total mass E_μ[k] and
+        the data term plus compensation push Q(s, a_D) up with the same mass, the balance Eq. 13's
+        compensation exists for (a uniform mean over the proposals would leave the push-down about
+        three times stronger than the push-up once k ≈ 0 near the data). With k ≡ 1 it is exactly 1,
+        so the compensation is exactly 0 and the loss is CQL(H)'s.
+
+        :param q_data: (n_critics, B, 1) Q(s, a_D).
+        :param q_ood: (n_critics, B, M) Q(s, a) of the sampled actions.
+        :param log_proposal: (B, M) log μ(a) of each sampled action under its proposal.
+        :param k_ood: (B, M) relaxation factors of the sampled actions.
+        :param k_data: (B, 1) relaxation factor of the data action.
+        :param target_q: (B, 1) Bellman target y.
+        :param weights: (B, 1) optimality weights w.
+        :return: named loss terms (``critic_loss`` is the one to minimise).
+        """
+        logits = k_ood * q_ood - log_proposal
+        lse = th.logsumexp(logits, dim=-1, keepdim=True)
+        penalty = lse - k_data * q_data
+        with th.no_grad():
+            soft = th.softmax(logits, dim=-1)
+            # ratio of identical sums when k ≡ 1, hence exactly 1.0 there
+            k_mu = (soft * k_ood).sum(dim=-1, keepdim=True) / soft.sum(dim=-1, keepdim=True)
+        compensation = -(k_mu - k_data) * q_data
+        bellman = 0.5 * (q_data - target_q).pow(2)
+        per_sample = self.cql_alpha * weights * (penalty + compensation) + weights * bellman
+        return {
+            "critic_loss": per_sample.mean(dim=(1, 2)).sum(),
+            "cql_penalty": penalty.mean(),
+            "compensation": compensation.mean(),
+            "bellman_error": (2.0 * bellman).mean(),
+            "q_data": q_data.mean(),
+            "q_ood_lse": lse.mean(),
+            "k_softmax": k_mu.mean(),
+        }
+
+    def compute_critic_loss(
+        self,
+        observations: th.Tensor,
+        actions: th.Tensor,
+        sampled_actions: th.Tensor,
+        log_proposal: th.Tensor,
+        target_q: th.Tensor,
+        weights: th.Tensor,
+    ) -> tuple[dict[str, th.Tensor], th.Tensor, th.Tensor]:
+        """
+        The critic loss of Eq. 17 for given sampled actions (deterministic given its inputs).
+
+        :param observations: (B, obs_dim) dataset states s.
+        :param actions: (B, A) dataset actions a_D (scaled to [-1, 1]).
+        :param sampled_actions: (B, M, A) proposals a for the penalty, all evaluated at s.
+        :param log_proposal: (B, M) log μ(a) of each proposal.
+        :param target_q: (B, 1) Bellman target y.
+        :param weights: (B, 1) optimality weights w (ones when weighting is off).
+        :return: (named loss terms, k of the sampled actions (B, M), k of the data actions (B, 1)).
+        """
+        all_actions = th.cat([sampled_actions, actions.unsqueeze(1)], dim=1)
+        k = self.relaxation_factor(observations, all_actions)
+        k_ood, k_data = k[:, :-1], k[:, -1:]
+        # One batched call: every critic on the M sampled actions and the data action of each state.
+        with self._autocast():
+            q = self.critic.q_repeated(observations, all_actions)
+        terms = self.critic_loss_terms(
+            q_data=q[:, :, -1:],
+            q_ood=q[:, :, :-1],
+            log_proposal=log_proposal,
+            k_ood=k_ood,
+            k_data=k_data,
+            target_q=target_q,
+            weights=weights,
+        )
+        return terms, k_ood, k_data
+
+    # ------------------------------------------------------------------- train
+
+    def train(self, gradient_steps: int, batch_size: int = 256) -> None:
+        """
+        ``gradient_steps`` RCQL updates (Alg. 1 lines 4–7), all losses from the same networks.
+
+        :param gradient_steps: Number of updates.
+        :param batch_size: Transitions per update.
+        """
+        assert self.replay_buffer is not None
+        self.policy.set_training_mode(True)
+        update_learning_rate(self.critic.optimizer, self.lr_schedule(self._current_progress_remaining))
+        update_learning_rate(self.actor.optimizer, self.actor_learning_rate)
+        for _ in range(gradient_steps):
+            self._train_step(self.replay_buffer.sample(batch_size))
+
+    def _train_step(self, data: Any) -> dict[str, th.Tensor]:
+        # One autocast region for every forward pass of the step: weights are cast to bf16 once per
+        # step, not once per call. Q values and losses stay fp32 (see EnsembleCritic).
+        with self._autocast():
+            losses, stats, k_ood, k_data, weights, nll = self._losses(data)
+        return self._optimize(losses, stats, k_ood, k_data, weights, nll)
+
+    def _losses(self, data: Any) -> tuple:
+        obs, actions, next_obs = data.observations, data.actions, data.next_observations
+        batch, n = obs.shape[0], self.n_action_samples
+        # Alg. 1 line 4: w from the stored Q of the batch vs. its cluster (computed by the buffer)
+        weights = data.weights if self.optimality_weighting else self._ones(batch)
+
+        mean, log_std, _ = self.actor.get_action_dist_params(obs)
+        mean, log_std = mean.float(), log_std.float()
+
+        # --- entropy coefficient (SAC)
+        actions_pi, log_prob = sample_squashed_gaussian(mean, log_std)
+        log_prob = log_prob.unsqueeze(-1)
+        if self.ent_coef_optimizer is not None:
+            ent_coef = th.exp(self.log_ent_coef.detach())
+            ent_coef_loss = -(self.log_ent_coef * (log_prob + self.target_entropy).detach()).mean()
+        else:
+            ent_coef = self.ent_coef_tensor
+            ent_coef_loss = None
+
+        # --- actor, Eq. 16: E_s[α_ent·log π_φ(a|s) − min_j Q_θj(s, a)], a ~ π_φ(·|s)
+        q_pi = self.critic.q_all(obs, actions_pi).min(dim=0).values
+        actor_loss = (ent_coef * log_prob - q_pi).mean()
+
+        # --- critic, Eq. 17
+        with th.no_grad():
+            next_mean, next_log_std, _ = self.actor.get_action_dist_params(next_obs)
+            next_mean, next_log_std = next_mean.float(), next_log_std.float()
+            next_action, next_log_prob = sample_squashed_gaussian(next_mean, next_log_std)
+            next_q = self.critic_target.q_all(next_obs, next_action).min(dim=0).values
+            if self.backup_entropy:
+                next_q = next_q - ent_coef * next_log_prob.unsqueeze(-1)
+            target_q = data.rewards + (1.0 - data.dones) * self.gamma * next_q
+
+            # CQL(H) proposals: uniform, π_φ(·|s'), π_φ(·|s); all evaluated at s
+            random_actions = th.rand(batch, n, actions.shape[-1], device=self.device) * 2.0 - 1.0
+            next_pi_actions, next_pi_log_prob = sample_squashed_gaussian(next_mean, next_log_std, n)
+            pi_actions, pi_log_prob = sample_squashed_gaussian(mean.detach(), log_std.detach(), n)
+            sampled = th.cat([random_actions, next_pi_actions, pi_actions], dim=1)
+            log_proposal = th.cat([self._log_uniform_block(batch), next_pi_log_prob, pi_log_prob], dim=1)
+
+        critic_terms, k_ood, k_data = self.compute_critic_loss(
+            obs, actions, sampled, log_proposal, target_q, weights
+        )
+
+        # --- behavior policy, Eq. 18: E_D[−w·log π_ψ(a|s)] (plain BC when weighting is off)
+        losses = {"actor_loss": actor_loss, "critic_loss": critic_terms["critic_loss"]}
+        if ent_coef_loss is not None:
+            losses["ent_coef_loss"] = ent_coef_loss
+        nll = None
+        if self.uses_behavior:
+            b_mean, b_log_std, _ = self.policy.behavior.get_action_dist_params(obs)
+            nll = -squashed_gaussian_log_prob(b_mean.float(), b_log_std.float(), actions)
+            losses["behavior_loss"] = (weights.squeeze(-1) * nll).mean()
+        stats = {
+            **critic_terms,
+            "actor_loss": actor_loss,
+            "ent_coef": ent_coef.reshape(()),
+            "entropy": -log_prob.mean(),
+        }
+        return losses, stats, k_ood, k_data, weights, nll
+
+    def _ones(self, batch: int) -> th.Tensor:
+        if getattr(self, "_ones_cache", None) is None or self._ones_cache.shape[0] != batch:
+            self._ones_cache = th.ones(batch, 1, device=self.device)
+        return self._ones_cache
+
+    def _log_uniform_block(self, batch: int) -> th.Tensor:
+        """(B, n) constant log ρ of the uniform proposals, allocated once."""
+        shape = (batch, self.n_action_samples)
+        if getattr(self, "_log_uniform_cache", None) is None or self._log_uniform_cache.shape != shape:
+            self._log_uniform_cache = th.full(shape, self._log_uniform_density, device=self.device)
+        return self._log_uniform_cache
+
+    def _optimize(
+        self,
+        losses: dict[str, th.Tensor],
+        stats: dict[str, th.Tensor],
+        k_ood: th.Tensor,
+        k_data: th.Tensor,
+        weights: th.Tensor,
+        nll: th.Tensor | None,
+    ) -> dict[str, th.Tensor]:
+        check_finite(losses, self.num_timesteps + 1, "RCQL")
+        # The actor loss also reaches the critic's weights: those gradients are cleared before the
+        # critic's own backward, so every network steps on the losses of the same (pre-step) networks.
+        if "ent_coef_loss" in losses:
+            self.ent_coef_optimizer.zero_grad()
+            losses["ent_coef_loss"].backward()
+            self.ent_coef_optimizer.step()
+        self.actor.optimizer.zero_grad()
+        losses["actor_loss"].backward()
+        self.critic.optimizer.zero_grad()
+        losses["critic_loss"].backward()
+        self.actor.optimizer.step()
+        self.critic.optimizer.step()
+        if "behavior_loss" in losses:
+            self.policy.behavior.optimizer.zero_grad()
+            losses["behavior_loss"].backward()
+            self.policy.behavior.optimizer.step()
+
+        self._n_updates += 1
+        if self._n_updates % self.target_update_interval == 0:
+            polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
+
+        if "ent_coef_loss" in losses:
+            stats["ent_coef_loss"] = losses["ent_coef_loss"]
+        if self.relaxation:
+            stats["k_policy"] = k_ood.mean()
+            stats["k_data"] = k_data.mean()
+        else:
+            stats.pop("k_softmax", None)
+        if nll is not None:
+            stats["behavior_nll"] = nll.mean()
+        if self.optimality_weighting:
+            stats["weight_mean"] = weights.mean()
+            stats["weight_max"] = weights.max()
+        self.train_stats.add(stats)
+        return stats
+
+    # --------------------------------------------------------------- save/load
+
+    def learn(
+        self: SelfRCQL,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 1000,
+        tb_log_name: str = "RCQL",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfRCQL:
+        return super().learn(
+            total_timesteps=total_timesteps,
+            callback=callback,
+            log_interval=log_interval,
+            tb_log_name=tb_log_name,
+            reset_num_timesteps=reset_num_timesteps,
+            progress_bar=progress_bar,
+        )
+
+    def _excluded_save_params(self) -> list[str]:
+        return [
+            *super()._excluded_save_params(),
+            "dataset",
+            "train_stats",
+            "_refit_callback",
+            "_ones_cache",
+            "_log_uniform_cache",
+        ]
+
+    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
+        state_dicts, variables = super()._get_torch_save_params()
+        return [*state_dicts, "policy.behavior.optimizer"], variables

@@ -1,0 +1,380 @@
+"""RCQL: losses against independent formulas, switches, callbacks, save/load, failure modes."""
+
+from __future__ import annotations
+
+import math
+import zipfile
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+from stable_baselines3.common.callbacks import (
+    BaseCallback,
+    CallbackList,
+    CheckpointCallback,
+    EvalCallback,
+    StopTrainingOnNoModelImprovement,
+)
+from stable_baselines3.common.logger import configure
+from torch import nn
+
+from rcql_sb3 import BC, RCQL
+from rcql_sb3.policies import EnsembleCritic
+
+SMALL = dict(
+    batch_size=32,
+    n_action_samples=4,
+    behavior_pretrain_steps=20,
+    behavior_refit_freq=50,
+    policy_kwargs=dict(net_arch=dict(pi=[32, 32], qf=[32, 32])),
+    seed=0,
+    device="cpu",
+)
+
+
+@pytest.fixture(scope="module")
+def env():
+    return gym.make("Hopper-v5")
+
+
+def make(env, dataset, **kwargs):
+    return RCQL("MlpPolicy", env, dataset=dataset, **{**SMALL, **kwargs})
+
+
+def linear_stacks(critic: EnsembleCritic) -> list[list[nn.Linear]]:
+    """Separate nn.Linear stacks holding the same weights as the ensemble (an independent network)."""
+    stacks = []
+    for j in range(critic.n_critics):
+        layers = []
+        for weight, bias in zip(critic.weights, critic.biases, strict=True):
+            linear = nn.Linear(weight.shape[1], weight.shape[2])
+            with th.no_grad():
+                linear.weight.copy_(weight[j].T)
+                linear.bias.copy_(bias[j, 0])
+            layers.append(linear)
+        stacks.append(layers)
+    return stacks
+
+
+def plain_q(layers: list[nn.Linear], obs_norm: th.Tensor, actions: th.Tensor) -> th.Tensor:
+    x = th.cat([obs_norm, actions], dim=-1)
+    for layer in layers[:-1]:
+        x = th.relu(layer(x))
+    return layers[-1](x).squeeze(-1)
+
+
+def test_fused_critic_matches_two_separate_critics(env):
+    critic = EnsembleCritic(
+        env.observation_space,
+        env.action_space,
+        net_arch=[16, 16],
+        features_extractor=nn.Flatten(),
+        features_dim=11,
+        n_critics=2,
+    )
+    stacks = linear_stacks(critic)
+    obs = th.randn(7, 11)
+    actions = th.rand(7, 5, 3) * 2 - 1
+    fused = critic.q_repeated(obs, actions)  # (2, 7, 5)
+    for j, layers in enumerate(stacks):
+        plain = plain_q(layers, obs.unsqueeze(1).expand(-1, 5, -1), actions)
+        assert th.allclose(fused[j], plain, atol=1e-5)
+    # gradients of the same scalar agree too
+    fused.pow(2).sum().backward()
+    plain_total = sum(
+        plain_q(layers, obs.unsqueeze(1).expand(-1, 5, -1), actions).pow(2).sum() for layers in stacks
+    )
+    plain_total.backward()
+    for layer_idx in range(3):
+        for j in range(2):
+            assert th.allclose(
+                critic.weights[layer_idx].grad[j], stacks[j][layer_idx].weight.grad.T, atol=1e-4
+            )
+            assert th.allclose(critic.biases[layer_idx].grad[j, 0], stacks[j][layer_idx].bias.grad, atol=1e-4)
+    # the SB3 interface: a tuple of (B, 1)
+    single = critic(obs, actions[:, 0])
+    assert len(single) == 2 and single[0].shape == (7, 1)
+    assert th.allclose(single[1].squeeze(-1), fused[1, :, 0], atol=1e-6)
+
+
+def test_cql_mode_matches_independent_cqlh_loss(env, tiny_dataset_id):
+    """Both switches off: the critic loss is CQL(H)'s, written here from scratch."""
+    model = make(env, tiny_dataset_id, relaxation=False, optimality_weighting=False, cql_alpha=3.0)
+    data = model.replay_buffer.sample(16)
+    g = th.Generator().manual_seed(1)
+    n, a_dim = 4, 3
+    sampled = th.rand(16, 3 * n, a_dim, generator=g) * 2 - 1
+    log_proposal = th.randn(16, 3 * n, generator=g)
+    target = th.randn(16, 1, generator=g) * 10
+    terms, k_ood, k_data = model.compute_critic_loss(
+        data.observations, data.actions, sampled, log_proposal, target, th.ones(16, 1)
+    )
+    assert th.all(k_ood == 1) and th.all(k_data == 1)
+    assert terms["compensation"].item() == 0.0
+
+    extractor = model.critic.features_extractor
+    obs_norm = (data.observations - extractor.obs_mean) / extractor.obs_std
+    expected = 0.0
+    for layers in linear_stacks(model.critic):
+        q_data = plain_q(layers, obs_norm, data.actions)
+        q_sampled = plain_q(layers, obs_norm.unsqueeze(1).expand(-1, 3 * n, -1), sampled)
+        lse = th.logsumexp(q_sampled - log_proposal, dim=1)
+        expected = expected + 3.0 * (lse - q_data).mean() + 0.5 * ((q_data - target.squeeze(-1)) ** 2).mean()
+    assert th.allclose(terms["critic_loss"], expected, rtol=1e-5, atol=1e-5)
+
+
+def test_relaxation_factor_range_and_zero_inside_support(env, tiny_dataset_id):
+    model = make(env, tiny_dataset_id, relaxation=True)
+    behavior = model.policy.behavior_target
+    with th.no_grad():
+        # A very narrow behavior policy around action 0: density far above C near 0, ~0 far away.
+        behavior.mu.weight.zero_()
+        behavior.mu.bias.zero_()
+        behavior.log_std.weight.zero_()
+        behavior.log_std.bias.fill_(-5.0)
+    obs = model.replay_buffer.sample(8).observations
+    near = th.zeros(8, 1, 3)
+    far = th.full((8, 1, 3), 0.9)
+    random = th.rand(8, 20, 3) * 2 - 1
+    k = model.relaxation_factor(obs, th.cat([near, far, random], dim=1))
+    assert th.all(k >= 0) and th.all(k <= 1)
+    assert th.all(k[:, 0] == 0)  # π_β' density ≥ C ⇒ k = 0
+    assert th.all(k[:, 1] > 0.99)
+    # a larger C raises k (stronger penalty), never above 1
+    strong = make(env, tiny_dataset_id, relaxation=True, relax_log_c=5.0)
+    strong.policy.behavior_target.load_state_dict(behavior.state_dict())
+    k_strong = strong.relaxation_factor(obs, th.cat([near, far, random], dim=1))
+    assert th.all(k_strong >= k - 1e-6) and th.all(k_strong <= 1)
+
+
+def test_compensation_is_zero_without_relaxation_and_not_with_it(env, tiny_dataset_id):
+    off = make(env, tiny_dataset_id, relaxation=False, optimality_weighting=True)
+    off.learn(30)
+    assert all(v == 0.0 for v in [off._train_step(off.replay_buffer.sample(32))["compensation"].item()])
+    on = make(env, tiny_dataset_id, relaxation=True, relax_log_c=3.0)
+    on.learn(5)
+    values = [on._train_step(on.replay_buffer.sample(32))["compensation"].item() for _ in range(3)]
+    assert any(v != 0.0 for v in values)
+
+
+def test_weights_change_the_critic_loss(env, tiny_dataset_id):
+    model = make(env, tiny_dataset_id)
+    data = model.replay_buffer.sample(16)
+    sampled = th.rand(16, 12, 3) * 2 - 1
+    log_proposal = th.zeros(16, 12)
+    target = th.zeros(16, 1)
+    w = th.linspace(0.1, 3.0, 16).unsqueeze(-1)
+    uniform, _, _ = model.compute_critic_loss(
+        data.observations, data.actions, sampled, log_proposal, target, th.ones(16, 1)
+    )
+    weighted, _, _ = model.compute_critic_loss(
+        data.observations, data.actions, sampled, log_proposal, target, w
+    )
+    assert not th.isclose(uniform["critic_loss"], weighted["critic_loss"])
+    # and the sampled weights are those of the buffer once stored Q is set
+    model.learn(1)
+    assert model.replay_buffer.has_stored_q
+    batch = model.replay_buffer.sample(64)
+    assert th.allclose(
+        batch.weights.squeeze(-1), th.as_tensor(model.replay_buffer.weights)[batch.indices].float()
+    )
+
+
+def test_learn_changes_parameters_and_logs_every_key(env, tiny_dataset_id, tmp_path):
+    model = make(env, tiny_dataset_id)
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    before = {k: v.clone() for k, v in model.policy.state_dict().items()}
+    model.learn(200, log_interval=100)
+    after = model.policy.state_dict()
+    for prefix in ("actor.", "critic.", "critic_target.", "behavior.", "behavior_target."):
+        changed = [k for k in after if k.startswith(prefix) and not th.equal(before[k], after[k])]
+        assert changed, f"no parameter of {prefix} changed"
+    header = (tmp_path / "progress.csv").read_text().splitlines()[0].split(",")
+    for key in (
+        "critic_loss",
+        "bellman_error",
+        "cql_penalty",
+        "compensation",
+        "k_policy",
+        "k_data",
+        "weight_mean",
+        "weight_max",
+        "behavior_nll",
+        "q_data",
+        "actor_loss",
+        "ent_coef",
+        "ent_coef_loss",
+        "entropy",
+    ):
+        assert f"train/{key}" in header, key
+    assert model.num_timesteps == 200
+
+
+def test_refit_callback_fires_every_refit_freq(env, tiny_dataset_id, monkeypatch):
+    model = make(env, tiny_dataset_id, behavior_refit_freq=40)
+    calls = []
+    original = model.policy.sync_behavior_target
+
+    def spy():
+        calls.append(model.num_timesteps)
+        original()
+
+    monkeypatch.setattr(model.policy, "sync_behavior_target", spy)
+    model.learn(130)
+    # once after pre-training (step 0), then at 40, 80, 120
+    assert calls == [0, 40, 80, 120]
+    # continuing keeps the schedule on the model's step count
+    model.learn(50, reset_num_timesteps=False)
+    assert calls[-1] == 160
+
+
+def test_refit_refreshes_stored_q_and_behavior_copy(env, tiny_dataset_id):
+    model = make(env, tiny_dataset_id, behavior_refit_freq=25)
+    model.learn(24)
+    q_before = model.replay_buffer.stored_q.copy()
+    assert not all(
+        th.equal(a, b)
+        for a, b in zip(
+            model.policy.behavior.parameters(), model.policy.behavior_target.parameters(), strict=True
+        )
+    )
+    model.learn(1, reset_num_timesteps=False)
+    assert not np.allclose(q_before, model.replay_buffer.stored_q)
+    assert all(
+        th.equal(a, b)
+        for a, b in zip(
+            model.policy.behavior.parameters(), model.policy.behavior_target.parameters(), strict=True
+        )
+    )
+
+
+def test_save_load_round_trip(env, tiny_dataset_id, tmp_path):
+    model = make(env, tiny_dataset_id)
+    model.learn(60)
+    obs = np.stack([env.observation_space.sample() for _ in range(5)])
+    actions, _ = model.predict(obs, deterministic=True)
+    path = tmp_path / "rcql.zip"
+    model.save(path)
+    with zipfile.ZipFile(path) as archive:
+        names = archive.namelist()
+        assert "policy.pth" in names and "policy.behavior.optimizer.pth" in names
+        assert sum(info.file_size for info in archive.infolist()) < 2_000_000
+    loaded = RCQL.load(path, env=env, device="cpu")
+    assert loaded.replay_buffer is None
+    loaded_actions, _ = loaded.predict(obs, deterministic=True)
+    np.testing.assert_allclose(actions, loaded_actions, atol=1e-6)
+    for key, value in model.policy.state_dict().items():
+        assert th.equal(value, loaded.policy.state_dict()[key]), key
+    assert loaded.cql_alpha == model.cql_alpha and loaded.weight_temperature == model.weight_temperature
+    assert loaded.dataset_info == model.dataset_info
+    opt_a = model.policy.behavior.optimizer.state_dict()["state"]
+    opt_b = loaded.policy.behavior.optimizer.state_dict()["state"]
+    assert th.equal(opt_a[0]["exp_avg"], opt_b[0]["exp_avg"])
+    with pytest.raises(ValueError, match="dataset"):
+        loaded.learn(5)
+    # continue training with the dataset
+    resumed = RCQL.load(path, env=env, device="cpu", dataset=tiny_dataset_id)
+    resumed.learn(10, reset_num_timesteps=False)
+    assert resumed.num_timesteps == 70
+
+
+def test_sb3_callbacks_fire_at_gradient_step_counts(env, tiny_dataset_id, tmp_path):
+    model = make(env, tiny_dataset_id)
+    eval_env = gym.wrappers.TimeLimit(gym.make("Hopper-v5"), max_episode_steps=20)
+
+    class Counter(BaseCallback):
+        def __init__(self):
+            super().__init__()
+            self.steps = []
+
+        def _on_step(self):
+            self.steps.append(self.num_timesteps)
+            return True
+
+    counter = Counter()
+    stop = StopTrainingOnNoModelImprovement(max_no_improvement_evals=100, min_evals=100)
+    evaluation = EvalCallback(
+        eval_env, eval_freq=25, n_eval_episodes=1, log_path=str(tmp_path), callback_after_eval=stop
+    )
+    checkpoint = CheckpointCallback(save_freq=40, save_path=str(tmp_path / "ckpt"), name_prefix="rcql")
+    model.learn(100, callback=CallbackList([counter, evaluation, checkpoint]), progress_bar=True)
+    assert counter.steps == list(range(1, 101))
+    assert list(np.load(tmp_path / "evaluations.npz")["timesteps"]) == [25, 50, 75, 100]
+    assert sorted(p.name for p in (tmp_path / "ckpt").iterdir()) == ["rcql_40_steps.zip", "rcql_80_steps.zip"]
+
+
+def test_callback_returning_false_stops_training(env, tiny_dataset_id):
+    class StopAt(BaseCallback):
+        def _on_step(self):
+            return self.num_timesteps < 7
+
+    model = make(env, tiny_dataset_id)
+    model.learn(100, callback=StopAt())
+    assert model.num_timesteps == 7
+
+
+def test_non_finite_loss_names_step_and_term(env, tiny_dataset_id):
+    model = make(env, tiny_dataset_id, relaxation=False, optimality_weighting=False)
+    model.learn(3)
+    with th.no_grad():
+        model.critic.weights[-1].fill_(float("nan"))
+    with pytest.raises(FloatingPointError, match=r"critic_loss.*step 4"):
+        model.learn(5, reset_num_timesteps=False)
+
+
+def test_dataset_env_mismatch_is_a_clear_error(tiny_dataset_id):
+    with pytest.raises(ValueError, match="(?i)observation|shape|space"):
+        RCQL("MlpPolicy", gym.make("HalfCheetah-v5"), dataset=tiny_dataset_id, **SMALL)
+
+
+def test_bad_hyperparameters_are_rejected(env, tiny_dataset_id):
+    with pytest.raises(ValueError, match="precision"):
+        make(env, tiny_dataset_id, precision="fp16")
+    with pytest.raises(ValueError, match="weight_temperature"):
+        make(env, tiny_dataset_id, weight_temperature=0.0)
+
+
+def test_cql_mode_has_no_behavior_work(env, tiny_dataset_id, monkeypatch):
+    model = make(env, tiny_dataset_id, relaxation=False, optimality_weighting=False)
+    monkeypatch.setattr(model, "pretrain_behavior", lambda *a, **k: pytest.fail("CQL must not pretrain π_ψ"))
+    model.learn(10)
+    stats = model._train_step(model.replay_buffer.sample(32))
+    assert "behavior_nll" not in stats and "k_policy" not in stats
+
+
+def test_bf16_model_saves_loads_and_predicts(env, tiny_dataset_id, tmp_path):
+    model = make(env, tiny_dataset_id, precision="bf16")
+    model.learn(20)
+    obs = np.stack([env.observation_space.sample() for _ in range(3)])
+    actions, _ = model.predict(obs, deterministic=True)
+    assert np.all(np.isfinite(actions))
+    model.save(tmp_path / "bf16.zip")
+    loaded = RCQL.load(tmp_path / "bf16.zip", env=env, device="cpu")
+    assert loaded.precision == "bf16"
+    np.testing.assert_allclose(actions, loaded.predict(obs, deterministic=True)[0], atol=1e-6)
+    for p in loaded.policy.parameters():
+        assert p.dtype == th.float32  # fp32 master weights
+
+
+def test_bc_learns_saves_and_predicts(env, tiny_dataset_id, tmp_path):
+    model = BC("MlpPolicy", env, dataset=tiny_dataset_id, batch_size=32, seed=0, device="cpu")
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    first = model.replay_buffer.sample(256)
+    mean, log_std, _ = model.policy.actor.get_action_dist_params(first.observations)
+    model.learn(300, log_interval=100)
+    mean2, _, _ = model.policy.actor.get_action_dist_params(first.observations)
+    before = (th.tanh(mean) - first.actions).pow(2).mean()
+    after = (th.tanh(mean2) - first.actions).pow(2).mean()
+    assert after < before
+    assert "train/bc_loss" in (tmp_path / "progress.csv").read_text().splitlines()[0]
+    obs = first.observations[:4].numpy()
+    actions, _ = model.predict(obs, deterministic=True)
+    model.save(tmp_path / "bc.zip")
+    loaded = BC.load(tmp_path / "bc.zip", env=env, device="cpu")
+    np.testing.assert_allclose(actions, loaded.predict(obs, deterministic=True)[0], atol=1e-6)
+
+
+def test_uniform_density_default_for_c(env, tiny_dataset_id):
+    model = make(env, tiny_dataset_id)
+    assert math.isclose(model._log_c, -3 * math.log(2.0))
