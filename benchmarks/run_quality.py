@@ -76,9 +76,8 @@ def monte_carlo_returns(
 
 def diagnostics(model_path: str, algo: str, task: str, n_samples: int = 20_000) -> dict:
     """Q on data vs Monte-Carlo returns of the dataset, and RCQL's k and weights at the end."""
-    from rcql_sb3.data import load_dataset
-
     from rcql_sb3 import RCQL
+    from rcql_sb3.data import load_dataset
 
     if algo == "bc":
         return {}
@@ -179,6 +178,15 @@ def main() -> None:
     parser.add_argument("--logs", default="logs/benchmarks")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--max-runs", type=int, default=None, help="stop after this many new runs")
+    parser.add_argument(
+        "--ray", action="store_true", help='run the grid as Ray tasks (pip install "rcql-sb3[ray]")'
+    )
+    parser.add_argument(
+        "--ray-address",
+        default=None,
+        help="join this Ray cluster (implies --ray; default: RAY_ADDRESS, else local)",
+    )
+    parser.add_argument("--cpus-per-run", type=float, default=1.0, help="with --ray: CPUs reserved per run")
     args = parser.parse_args()
     if args.minari_path:
         os.environ["MINARI_DATASETS_PATH"] = str(Path(args.minari_path).resolve())
@@ -188,6 +196,35 @@ def main() -> None:
     commit = subprocess.run(
         ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True
     ).stdout.strip()
+    if args.ray or args.ray_address:
+        from rcql_sb3.cli.sweep import RayRun, print_report, run_on_ray
+
+        runs = []
+        for algo, task, seed in grid(args.seeds, args.tasks, args.algos):
+            name = f"{algo}__{task_slug(task)}__s{seed}"
+            # absolute paths (workers may run elsewhere); one log folder per run, so that concurrent
+            # seeds of one task never race for the same <task>_<N> run folder
+            kwargs = dict(
+                algo=algo,
+                task=task,
+                seed=seed,
+                budget=args.budget,
+                out_dir=out_dir.resolve(),
+                log_dir=(Path(args.logs) / name).resolve(),
+                device=args.device,
+            )
+            runs.append(RayRun(name, kwargs))
+        report = run_on_ray(
+            run_one,
+            runs,
+            out_dir,
+            ray_address=args.ray_address,
+            cpus_per_run=args.cpus_per_run,
+            extra={"commit": commit},
+            max_runs=args.max_runs,
+        )
+        print_report(report, len(runs))
+        raise SystemExit(1 if report.failed else 0)
     done = 0
     for algo, task, seed in grid(args.seeds, args.tasks, args.algos):
         path = out_dir / f"{algo}__{task_slug(task)}__s{seed}.json"

@@ -103,8 +103,7 @@ class EnsembleCritic(BaseModel):
 
     Drop-in for SB3's ``ContinuousCritic`` (same constructor and ``forward(obs, actions)`` returning a
     tuple of ``(B, 1)`` tensors), plus :meth:`q_all` and :meth:`q_repeated` for the CQL penalty, which
-    evaluates every critic on many sampled actions per state. The first layer is split into a state
-    part and an action part so that the state part is computed once per state, not once per action.
+    evaluates every critic on many sampled actions per state.
 
     The last layer always runs in float32 (outside any autocast region) so that Q values and the
     losses built on them keep full precision under ``precision="bf16"``.
@@ -190,7 +189,13 @@ class EnsembleCritic(BaseModel):
 
     def q_repeated(self, obs: PyTorchObs, actions: th.Tensor) -> th.Tensor:
         """
-        Q values of M actions per state, the state part of the first layer computed once per state.
+        Q values of M actions per state: every critic on all B·M pairs in one batched matmul per layer.
+
+        The state features are repeated per action and concatenated with the actions before the
+        first layer. Splitting that layer instead (state part once per state, action part per pair,
+        then a broadcast add) was measured slower on CPU in fp32 and bf16 (``benchmarks/
+        bench_throughput.py``, ``critic_first_layer``): the broadcast add and its reduction in the
+        backward pass cost more than the K = |S| + |A| columns of the GEMM they save.
 
         :param obs: (B, ...) observations.
         :param actions: (B, M, A) actions in [-1, 1].
@@ -199,10 +204,17 @@ class EnsembleCritic(BaseModel):
         with th.set_grad_enabled(not self.share_features_extractor and th.is_grad_enabled()):
             features = self.extract_features(obs, self.features_extractor)
         batch, n_actions, _ = actions.shape
+        pairs = th.cat([features.unsqueeze(1).expand(-1, n_actions, -1), actions], dim=-1)
+        pairs = pairs.reshape(1, batch * n_actions, -1).expand(self.n_critics, -1, -1)
+        hidden = th.baddbmm(self.biases[0], pairs, self.weights[0])
+        return self._tail(hidden).view(self.n_critics, batch, n_actions)
+
+    def q_repeated_split(self, obs: PyTorchObs, actions: th.Tensor) -> th.Tensor:
+        """:meth:`q_repeated` with the first layer split into state and action parts (for benchmarks)."""
+        features = self.extract_features(obs, self.features_extractor)
+        batch, n_actions, _ = actions.shape
         w0, b0 = self.weights[0], self.biases[0]
-        # (n, B, h): the state part of layer 1, once per state
         state_part = th.matmul(features, w0[:, : self.features_dim])
-        # (n, B*M, h): the action part, once per (state, action)
         action_part = th.matmul(actions.reshape(batch * n_actions, -1), w0[:, self.features_dim :])
         hidden = action_part.view(self.n_critics, batch, n_actions, -1) + (state_part + b0).unsqueeze(2)
         q = self._tail(hidden.view(self.n_critics, batch * n_actions, -1))

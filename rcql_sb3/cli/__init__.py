@@ -1,0 +1,1 @@
+"""Command-line tools: ``rcql-train``, ``rcql-evaluate``, ``rcql-plot``, ``rcql-collect``."""

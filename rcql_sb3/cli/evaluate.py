@@ -1,0 +1,245 @@
+"""``python -m rcql_sb3.evaluate`` / ``rcql-evaluate``: run a saved model and print its normalized score.
+
+The model is given by path (``--model PATH.zip``) or, as in rl-zoo's ``enjoy.py``, by
+``-f LOG_FOLDER --algo ALGO --dataset ID [--exp-id N] [--load-best | --load-checkpoint STEPS]``.
+The D4RL-normalized score uses the reference scores saved with the model (from the dataset's
+Minari metadata) unless ``--ref-min-score/--ref-max-score`` are given, and is printed next to the
+score of the dataset's own episodes (the behavior policy) when the dataset is available locally.
+
+``--video`` records episodes with gymnasium's ``RecordVideo``: MuJoCo renders offscreen with
+``MUJOCO_GL=egl`` (GPU/EGL) or ``MUJOCO_GL=osmesa`` (CPU); without a working renderer it says so
+and evaluates without video.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from rcql_sb3.cli.common import CLIError, OneLineArgumentParser, detect_algo, get_algo_class, run_cli
+from rcql_sb3.cli.train import ALGOS, get_latest_run_id, task_name
+
+
+def find_model(
+    log_folder: str | Path,
+    algo: str,
+    dataset: str,
+    exp_id: int = 0,
+    load_best: bool = False,
+    load_checkpoint: int | None = None,
+) -> Path:
+    """
+    The model zip of an rl-zoo-style run folder ``<log_folder>/<algo>/<task>_<exp_id>``.
+
+    :param log_folder: root log folder
+    :param algo: ``rcql``, ``cql`` or ``bc``
+    :param dataset: dataset id of the run
+    :param exp_id: run number (0: the latest)
+    :param load_best: the best model of the evaluations instead of the final one
+    :param load_checkpoint: the checkpoint saved at this many gradient steps
+    :return: the zip's path
+    """
+    task = task_name(dataset)
+    log_path = Path(log_folder) / algo
+    exp_id = exp_id if exp_id > 0 else get_latest_run_id(log_path, task)
+    run_path = log_path / f"{task}_{exp_id}"
+    if exp_id == 0 or not run_path.is_dir():
+        raise CLIError(f"no run of {algo} on {dataset} in {log_path}: train one, or pass --model PATH.zip")
+    if load_best:
+        path = run_path / "best_model.zip"
+    elif load_checkpoint is not None:
+        path = run_path / f"rl_model_{load_checkpoint}_steps.zip"
+    else:
+        path = run_path / f"{task}.zip"
+    if not path.is_file():
+        raise CLIError(f"{path} not found (runs save best_model.zip only with evaluation on)")
+    return path
+
+
+def load_model(path: str | Path, algo: str | None = None, device: str = "auto") -> Any:
+    """
+    :param path: a model zip saved by RCQL or BC
+    :param algo: ``rcql``, ``cql`` or ``bc`` (default: read from the zip)
+    :param device: torch device
+    :return: the model, without its dataset (enough for ``predict``)
+    """
+    if not Path(path).is_file():
+        raise CLIError(f"no model at {path}")
+    name = ALGOS[algo][0] if algo in ALGOS else (algo or detect_algo(path))
+    return get_algo_class(name).load(path, device=device)
+
+
+def behavior_returns(dataset_id: str) -> np.ndarray | None:
+    """
+    Returns of the dataset's own episodes, or None when the dataset is not available locally.
+
+    :param dataset_id: Minari dataset id
+    """
+    from minari.storage import get_dataset_path
+
+    from rcql_sb3.data import load_dataset
+    from rcql_sb3.datasets import ensure_dataset
+    from rcql_sb3.evaluation import dataset_episode_returns
+
+    ensure_dataset(dataset_id)
+    if not (get_dataset_path(dataset_id) / "data").is_dir():
+        return None
+    return dataset_episode_returns(load_dataset(dataset_id))
+
+
+def make_video_env(env_id: str, video_folder: str | Path, name_prefix: str, n_videos: int) -> Any:
+    """
+    The env wrapped in ``RecordVideo`` for the first ``n_videos`` episodes, or None (with the reason
+    printed) when rendering or video writing does not work here.
+    """
+    import gymnasium as gym
+
+    try:
+        env = gym.make(env_id, render_mode="rgb_array")
+        env.reset(seed=0)
+        frame = env.render()
+        if frame is None:
+            raise RuntimeError("render() returned no frame")
+    except Exception as e:  # MuJoCo raises different errors for each missing GL backend
+        gl = os.environ.get("MUJOCO_GL", "unset")
+        print(
+            f"--video: no renderer available (MUJOCO_GL={gl}: {type(e).__name__}: {str(e).splitlines()[0]}). "
+            "Set MUJOCO_GL=egl (needs libEGL) or MUJOCO_GL=osmesa (needs libosmesa6); "
+            "evaluating without video."
+        )
+        return None
+    try:
+        return gym.wrappers.RecordVideo(
+            env, str(video_folder), episode_trigger=lambda i: i < n_videos, name_prefix=name_prefix
+        )
+    except gym.error.DependencyNotInstalled as e:
+        print(f"--video: {e}; evaluating without video.")
+        env.close()
+        return None
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = OneLineArgumentParser(
+        prog="rcql-evaluate", description="Evaluate a saved RCQL / CQL / BC model: return, normalized score."
+    )
+    parser.add_argument("--model", default=None, help="model .zip (else found from -f/--algo/--dataset)")
+    parser.add_argument("--algo", default=None, choices=list(ALGOS), help="algorithm of the run / model")
+    parser.add_argument("-f", "--log-folder", default="logs", help="log folder of the runs (default: logs)")
+    parser.add_argument("--dataset", default=None, help="dataset id of the run (default: the model's)")
+    parser.add_argument("--env", default=None, help="env id (default: the model's dataset env)")
+    parser.add_argument("--exp-id", type=int, default=0, help="run number (default: 0, the latest)")
+    parser.add_argument("--load-best", action="store_true", help="load best_model.zip of the run")
+    parser.add_argument("--load-checkpoint", type=int, default=None, help="load the checkpoint of this step")
+    parser.add_argument("-n", "--n-episodes", type=int, default=10, help="episodes (default: 10)")
+    parser.add_argument("--stochastic", action="store_true", help="sample actions (default: deterministic)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--ref-min-score", type=float, default=None, help="random return (default: the model's)"
+    )
+    parser.add_argument(
+        "--ref-max-score", type=float, default=None, help="expert return (default: the model's)"
+    )
+    parser.add_argument(
+        "--no-behavior", action="store_true", help="do not load the dataset for its own score"
+    )
+    parser.add_argument("--video", action="store_true", help="record videos with gymnasium's RecordVideo")
+    parser.add_argument("--video-folder", default=None, help="video folder (default: <model folder>/videos)")
+    parser.add_argument("--n-videos", type=int, default=1, help="episodes to record (default: 1)")
+    parser.add_argument("--device", default="auto")
+    return parser
+
+
+def run_evaluation(args: argparse.Namespace) -> dict[str, Any]:
+    """
+    Evaluate as the command line says and print the summary.
+
+    :param args: parsed ``rcql-evaluate`` arguments
+    :return: ``evaluate_model``'s dict plus ``behavior_returns`` (None when the dataset is unavailable)
+    """
+    import gymnasium as gym
+
+    from rcql_sb3.evaluation import evaluate_model, normalized_score
+
+    if args.n_episodes <= 0:
+        raise CLIError("-n/--n-episodes must be positive")
+    if args.model is not None:
+        model_path = Path(args.model)
+    else:
+        if args.algo is None or args.dataset is None:
+            raise CLIError("give --model PATH.zip, or --algo and --dataset (with -f LOG_FOLDER) of a run")
+        model_path = find_model(
+            args.log_folder, args.algo, args.dataset, args.exp_id, args.load_best, args.load_checkpoint
+        )
+    model = load_model(model_path, args.algo, args.device)
+    info = dict(getattr(model, "dataset_info", None) or {})
+    dataset_id = args.dataset or info.get("dataset_id")
+    env_id = args.env or info.get("env_id")
+    if env_id is None:
+        raise CLIError(f"{model_path} does not record its env: pass --env ENV_ID")
+
+    env = None
+    if args.video:
+        if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
+            os.environ["MUJOCO_GL"] = "egl"  # headless: GLFW cannot open a window
+        video_folder = args.video_folder or str(model_path.parent / "videos")
+        env = make_video_env(env_id, video_folder, model_path.stem, args.n_videos)
+    if env is None:
+        try:
+            env = gym.make(env_id)
+        except gym.error.Error as e:
+            raise CLIError(f"unknown env '{env_id}': {e}") from e
+    env.reset(seed=args.seed)
+    result = evaluate_model(
+        model,
+        env,
+        n_eval_episodes=args.n_episodes,
+        deterministic=not args.stochastic,
+        ref_min_score=args.ref_min_score,
+        ref_max_score=args.ref_max_score,
+    )
+    env.close()
+
+    behavior = None
+    if dataset_id is not None and not args.no_behavior:
+        behavior = behavior_returns(dataset_id)
+    result["behavior_returns"] = behavior
+
+    print(f"model:   {model_path}")
+    mode = "stochastic" if args.stochastic else "deterministic"
+    print(f"env:     {env_id}, {args.n_episodes} episodes, {mode} actions")
+    line = f"return:  {result['mean_return']:.1f} +/- {result['std_return']:.1f}"
+    refs = (result["ref_min_score"], result["ref_max_score"])
+    if "mean_normalized_score" in result:
+        mean, std = result["mean_normalized_score"], result["std_normalized_score"]
+        line += f"   normalized score: {mean:.1f} +/- {std:.1f}"
+    print(line)
+    if behavior is not None:
+        text = f"dataset: {dataset_id}, {len(behavior)} behavior episodes: return {np.mean(behavior):.1f}"
+        if None not in refs:
+            text += f"   normalized score: {normalized_score(float(np.mean(behavior)), *refs):.1f}"
+        print(text)
+    if None in refs:
+        print("no reference scores for a normalized score: pass --ref-min-score and --ref-max-score")
+    if args.video and isinstance(env, gym.wrappers.RecordVideo):
+        print(f"videos:  {env.video_folder}")
+    return result
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``rcql-evaluate`` / ``python -m rcql_sb3.evaluate``."""
+
+    def run(args: argparse.Namespace) -> int:
+        run_evaluation(args)
+        return 0
+
+    return run_cli(build_parser(), run, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,468 @@
+"""``python -m rcql_sb3.train`` / ``rcql-train``: train RCQL, CQL or BC on a Minari dataset, rl-zoo style.
+
+Flags follow rl_zoo3's ``train.py``; hyperparameters come from ``zoo_configs/<algo>.yml`` (an entry
+per task: the dataset id, else the env id, else ``default``) with ``-params key:value`` overrides.
+Each run writes ``<log-folder>/<algo>/<task>_<N>/``::
+
+    <task>.zip            the final model            best_model.zip   best evaluation so far
+    evaluations.npz       SB3's keys + normalized_scores
+    progress.csv          training statistics        rl_model_<steps>_steps.zip  checkpoints
+    <task>/config.yml     resolved hyperparameters   <task>/args.yml  the command-line arguments
+
+where ``<task>`` is the dataset id with ``/`` replaced by ``-``. Offline, a timestep is one gradient step.
+"""
+
+from __future__ import annotations
+
+import argparse
+import ast
+import os
+import sys
+import time
+from collections.abc import Sequence
+from pathlib import Path
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+import yaml
+
+from rcql_sb3.cli.common import CLIError, OneLineArgumentParser, get_algo_class, run_cli
+from rcql_sb3.datasets import DEFAULT_DATASET_ID, ensure_dataset
+
+# --algo name -> (class name for get_algo_class, kwargs that define the algorithm, applied under the config)
+ALGOS: dict[str, tuple[str, dict[str, Any]]] = {
+    "rcql": ("rcql", {}),
+    "cql": ("rcql", {"relaxation": False, "optimality_weighting": False}),
+    "bc": ("bc", {}),
+}
+# Keys of a config entry that are not constructor arguments of the algorithm.
+NON_ALGO_KEYS = ("n_timesteps", "policy", "dataset", "env")
+CONFIG_DIR = Path(__file__).resolve().parents[2] / "zoo_configs"
+
+
+def task_name(dataset_id: str) -> str:
+    """:return: the folder name of a dataset id: ``bench/hopper/medium-v0`` -> ``bench-hopper-medium-v0``."""
+    return dataset_id.replace("/", "-")
+
+
+def parse_value(text: str) -> Any:
+    """
+    A ``-params`` value, as rl-zoo reads them: a Python literal (``1e-4``, ``True``, ``[256, 256]``,
+    ``None``), ``dict(...)`` / ``nn.ReLU`` expressions for ``policy_kwargs``, else the plain string.
+
+    :param text: the text after ``key:``
+    :return: the value
+    """
+    try:
+        return ast.literal_eval(text)
+    except (ValueError, SyntaxError):
+        pass
+    if text.startswith("dict(") or text.startswith("nn."):
+        return text  # evaluated with the policy_kwargs rules in resolve_hyperparams
+    return text
+
+
+def parse_params(items: Sequence[str] | None) -> dict[str, Any]:
+    """
+    :param items: ``key:value`` strings (rl-zoo's ``-params``)
+    :return: the overrides
+    """
+    params: dict[str, Any] = {}
+    for item in items or []:
+        key, sep, value = item.partition(":")
+        if not sep or not key:
+            raise CLIError(f"-params takes key:value pairs (e.g. cql_alpha:10), got '{item}'")
+        params[key] = parse_value(value)
+    return params
+
+
+def eval_policy_kwargs(value: Any) -> dict[str, Any]:
+    """
+    ``policy_kwargs`` from a config: a mapping, or rl-zoo's string form ``"dict(net_arch=[256, 256])"``
+    (evaluated with only ``dict`` and ``torch.nn`` in scope, as rl-zoo does with its configs).
+
+    :param value: dict, string or None
+    :return: the keyword arguments
+    """
+    if value is None:
+        return {}
+    if isinstance(value, dict):
+        return dict(value)
+    from torch import nn
+
+    try:
+        result = eval(str(value), {"__builtins__": {}}, {"dict": dict, "nn": nn})  # noqa: S307
+    except Exception as e:
+        raise CLIError(f"cannot read policy_kwargs {value!r}: {e}") from e
+    if not isinstance(result, dict):
+        raise CLIError(f"policy_kwargs must be a dict, got {value!r}")
+    return result
+
+
+def default_conf_file(algo: str) -> Path:
+    """:return: ``zoo_configs/<algo>.yml`` of the source tree (editable install / checkout)."""
+    return CONFIG_DIR / f"{algo}.yml"
+
+
+def resolve_hyperparams(
+    algo: str,
+    dataset_id: str,
+    env_id: str | None = None,
+    conf_file: str | Path | None = None,
+    overrides: dict[str, Any] | None = None,
+) -> tuple[str, dict[str, Any]]:
+    """
+    The hyperparameters of one run: the config entry of the task (dataset id, else env id, else
+    ``default``), then ``overrides`` on top.
+
+    :param algo: ``rcql``, ``cql`` or ``bc``
+    :param dataset_id: the dataset's Minari id
+    :param env_id: the env id (second lookup key)
+    :param conf_file: YAML file (default: ``zoo_configs/<algo>.yml``)
+    :param overrides: ``-params`` values
+    :return: (the config key used, hyperparameters including ``n_timesteps`` and ``policy``)
+    """
+    path = Path(conf_file) if conf_file is not None else default_conf_file(algo)
+    if not path.is_file():
+        raise CLIError(f"config file {path} not found: pass -conf/--conf-file PATH.yml")
+    try:
+        with open(path) as f:
+            config = yaml.safe_load(f) or {}
+    except yaml.YAMLError as e:
+        raise CLIError(f"cannot parse {path}: {str(e).splitlines()[0]}") from e
+    for key in (dataset_id, env_id, "default"):
+        if key is not None and key in config:
+            break
+    else:
+        raise CLIError(
+            f"no hyperparameters for '{dataset_id}'{f' or {env_id}' if env_id else ''} in {path}: "
+            "add an entry for it (or a 'default' entry), or pass -conf with another file"
+        )
+    hyperparams = dict(config[key] or {})
+    hyperparams.update(overrides or {})
+    return key, hyperparams
+
+
+def get_latest_run_id(log_path: Path, task: str) -> int:
+    """:return: the largest ``N`` of the ``<task>_<N>`` folders in ``log_path`` (0 when none), as rl-zoo."""
+    run_ids = [0]
+    for path in log_path.glob(f"{task}_*"):
+        suffix = path.name[len(task) + 1 :]
+        if suffix.isdigit():
+            run_ids.append(int(suffix))
+    return max(run_ids)
+
+
+def check_dataset(dataset_id: str) -> None:
+    """Fail with what to do when a Minari dataset is not available locally."""
+    from minari.storage import get_dataset_path
+
+    ensure_dataset(dataset_id)  # the datasets shipped with the package are copied in on first use
+    if not (get_dataset_path(dataset_id) / "data").is_dir():
+        raise CLIError(
+            f"dataset {dataset_id} not found in {get_dataset_path()}: download it with "
+            f"`minari download {dataset_id}`, or set MINARI_DATASETS_PATH to the folder that holds it"
+        )
+
+
+def make_env(dataset_id: str, env_id: str | None) -> gym.Env:
+    """The dataset's env (from its Minari metadata), or ``env_id`` when given."""
+    if env_id is not None:
+        try:
+            return gym.make(env_id)
+        except gym.error.Error as e:
+            raise CLIError(f"unknown env '{env_id}': {e}") from e
+    from rcql_sb3.data import recover_env
+
+    return recover_env(dataset_id)
+
+
+def _make_logger(run_path: Path, tensorboard_log: str | None, tb_name: str, verbose: int) -> Any:
+    from stable_baselines3.common.logger import Logger, make_output_format
+
+    formats = [make_output_format("csv", str(run_path))]
+    if verbose >= 1:
+        formats.append(make_output_format("stdout", str(run_path)))
+    if tensorboard_log is not None:
+        try:
+            import tensorboard  # noqa: F401
+        except ImportError as e:
+            raise CLIError("--tensorboard-log needs tensorboard: pip install tensorboard") from e
+        tb_path = Path(tensorboard_log) / tb_name
+        formats.append(make_output_format("tensorboard", str(tb_path)))
+    return Logger(str(run_path), formats)
+
+
+def run_training(
+    algo: str = "rcql",
+    dataset: str | None = None,
+    n_timesteps: int | None = None,
+    seed: int | None = 0,
+    log_folder: str | Path = "logs",
+    hyperparams: dict[str, Any] | None = None,
+    env: str | None = None,
+    conf_file: str | Path | None = None,
+    eval_freq: int = 5000,
+    eval_episodes: int = 10,
+    save_freq: int = -1,
+    tensorboard_log: str | None = None,
+    device: str = "auto",
+    progress: bool = False,
+    trained_agent: str | Path | None = None,
+    log_interval: int = 1000,
+    callbacks: Sequence[Any] = (),
+    verbose: int = 1,
+    cli_args: dict[str, Any] | None = None,
+) -> dict[str, Any]:
+    """
+    Train one model and write an rl-zoo-style run folder; callable in-process (benchmarks, sweeps).
+
+    :param algo: ``rcql``, ``cql`` (RCQL with relaxation and optimality weighting off) or ``bc``
+    :param dataset: Minari dataset id (default: the dataset shipped with the package)
+    :param n_timesteps: gradient steps (default: the config's ``n_timesteps``)
+    :param seed: random seed (None: random)
+    :param log_folder: root of the run folders (``<log_folder>/<algo>/<task>_<N>``)
+    :param hyperparams: overrides of the config entry (like ``-params``)
+    :param env: evaluation env id (default: the dataset's env)
+    :param conf_file: hyperparameter YAML (default: ``zoo_configs/<algo>.yml``)
+    :param eval_freq: evaluate every this many gradient steps (<= 0: no evaluation)
+    :param eval_episodes: episodes per evaluation
+    :param save_freq: save a checkpoint every this many gradient steps (<= 0: none)
+    :param tensorboard_log: TensorBoard root folder (None: off)
+    :param device: torch device
+    :param progress: show a progress bar
+    :param trained_agent: model zip to continue training from
+    :param log_interval: dump training statistics every this many gradient steps
+    :param callbacks: further SB3 callbacks (e.g. a Ray Tune reporter)
+    :param verbose: 0 silent, 1 info
+    :param cli_args: the command-line arguments, saved as ``args.yml``
+    :return: ``algo``, ``dataset``, ``env_id``, ``seed``, ``run_path``, ``model_path``,
+        ``best_model_path`` (or None), ``evaluations_path`` (or None), ``config_path``, ``hyperparams``,
+        ``n_timesteps``, ``train_time_s``, ``steps_per_second``, ``ref_min_score``, ``ref_max_score``,
+        ``last_mean_return``, ``last_normalized_score``, ``best_mean_return``, ``best_normalized_score``
+        (the evaluation values are None without evaluation or reference scores)
+    """
+    from stable_baselines3.common.callbacks import CheckpointCallback
+    from stable_baselines3.common.monitor import Monitor
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from rcql_sb3.evaluation import NormalizedEvalCallback
+
+    if algo not in ALGOS:
+        raise CLIError(f"unknown algorithm '{algo}': use one of {', '.join(ALGOS)}")
+    dataset = dataset or DEFAULT_DATASET_ID
+    check_dataset(dataset)
+    train_env = make_env(dataset, env)
+    env_id = train_env.spec.id if train_env.spec is not None else env
+    config_key, params = resolve_hyperparams(algo, dataset, env_id, conf_file, hyperparams)
+    n_timesteps = int(
+        n_timesteps if n_timesteps is not None and n_timesteps > 0 else params.get("n_timesteps", 0)
+    )
+    if n_timesteps <= 0:
+        raise CLIError("give the number of gradient steps: -n/--n-timesteps N, or n_timesteps in the config")
+    params["n_timesteps"] = n_timesteps
+    if trained_agent is not None and not (
+        str(trained_agent).endswith(".zip") and os.path.isfile(trained_agent)
+    ):
+        raise CLIError(f"--trained-agent {trained_agent} is not a saved model .zip")
+
+    class_name, fixed = ALGOS[algo]
+    algo_class = get_algo_class(class_name)
+    kwargs = {**fixed, **{k: v for k, v in params.items() if k not in NON_ALGO_KEYS}}
+    if "policy_kwargs" in kwargs:
+        kwargs["policy_kwargs"] = eval_policy_kwargs(kwargs["policy_kwargs"])
+
+    task = task_name(dataset)
+    log_path = Path(log_folder) / algo
+    run_path = log_path / f"{task}_{get_latest_run_id(log_path, task) + 1}"
+    (run_path / task).mkdir(parents=True, exist_ok=False)
+    config_path = run_path / task / "config.yml"
+    saved_config = {"algo": algo, "dataset": dataset, "env": env_id, "seed": seed, "config_key": config_key}
+    saved_config.update(params)
+    with open(config_path, "w") as f:
+        yaml.safe_dump(saved_config, f, sort_keys=False)
+    if cli_args is not None:
+        with open(run_path / task / "args.yml", "w") as f:
+            yaml.safe_dump(cli_args, f, sort_keys=False)
+    if verbose >= 1:
+        print(
+            f"{algo} on {dataset} ({env_id}), {n_timesteps} gradient steps, config '{config_key}': {run_path}"
+        )
+
+    try:
+        if trained_agent is not None:
+            # as rl-zoo: the saved network architecture wins over the config's policy_kwargs
+            kwargs.pop("policy_kwargs", None)
+            model = algo_class.load(trained_agent, env=train_env, dataset=dataset, device=device, **kwargs)
+        else:
+            model = algo_class(
+                params.get("policy", "MlpPolicy"),
+                train_env,
+                dataset=dataset,
+                seed=seed,
+                device=device,
+                **kwargs,
+            )
+    except TypeError as e:
+        # an unknown key in the config or -params: name it instead of a traceback
+        raise CLIError(f"bad hyperparameter for {algo}: {e}") from e
+    model.set_logger(
+        _make_logger(run_path, tensorboard_log, f"{task}_{run_path.name.rsplit('_', 1)[1]}", verbose)
+    )
+
+    callback_list = list(callbacks)
+    eval_callback = None
+    if eval_freq > 0:
+        eval_env = DummyVecEnv([lambda: Monitor(make_env(dataset, env))])
+        if seed is not None:
+            eval_env.seed(seed)
+        eval_callback = NormalizedEvalCallback(
+            eval_env,
+            n_eval_episodes=eval_episodes,
+            eval_freq=eval_freq,
+            log_path=str(run_path),
+            best_model_save_path=str(run_path),
+            verbose=verbose,
+            evaluate_at_end=True,
+        )
+        callback_list.append(eval_callback)
+    if save_freq > 0:
+        callback_list.append(
+            CheckpointCallback(save_freq, str(run_path), name_prefix="rl_model", verbose=verbose)
+        )
+
+    start = time.perf_counter()
+    model.learn(
+        n_timesteps,
+        callback=callback_list,
+        log_interval=log_interval,
+        reset_num_timesteps=trained_agent is None,
+        progress_bar=progress,
+    )
+    train_time = time.perf_counter() - start
+    model_path = run_path / f"{task}.zip"
+    model.save(model_path)
+
+    ref_min, ref_max = model.dataset_info.get("ref_min_score"), model.dataset_info.get("ref_max_score")
+    result: dict[str, Any] = {
+        "algo": algo,
+        "dataset": dataset,
+        "env_id": env_id,
+        "seed": seed,
+        "run_path": str(run_path),
+        "model_path": str(model_path),
+        "best_model_path": None,
+        "evaluations_path": None,
+        "config_path": str(config_path),
+        "hyperparams": params,
+        "n_timesteps": n_timesteps,
+        "train_time_s": train_time,
+        "steps_per_second": n_timesteps / train_time if train_time > 0 else float("nan"),
+        "ref_min_score": ref_min,
+        "ref_max_score": ref_max,
+        "last_mean_return": None,
+        "last_normalized_score": None,
+        "best_mean_return": None,
+        "best_normalized_score": None,
+    }
+    if eval_callback is not None and eval_callback.evaluations_timesteps:
+        result.update(
+            best_model_path=str(run_path / "best_model.zip"),
+            evaluations_path=str(run_path / "evaluations.npz"),
+            last_mean_return=eval_callback.last_mean_reward,
+            best_mean_return=eval_callback.best_mean_reward,
+        )
+        if eval_callback.has_reference_scores:
+            result.update(
+                last_normalized_score=eval_callback.last_normalized_score,
+                best_normalized_score=float(np.max(np.mean(eval_callback.evaluations_normalized, axis=1))),
+            )
+    if verbose >= 1:
+        print(
+            f"Trained {n_timesteps} gradient steps in {train_time:.0f} s "
+            f"({result['steps_per_second']:.1f} steps/s). Saved model to {model_path}"
+        )
+        if result["evaluations_path"]:
+            print(f"Evaluations: {result['evaluations_path']}, best model: {result['best_model_path']}")
+    train_env.close()
+    return result
+
+
+def build_parser() -> argparse.ArgumentParser:
+    parser = OneLineArgumentParser(
+        prog="rcql-train", description="Train RCQL / CQL / BC on a Minari dataset (rl-zoo style)."
+    )
+    parser.add_argument("--algo", default="rcql", choices=list(ALGOS), help="algorithm (default: rcql)")
+    parser.add_argument(
+        "--dataset",
+        default=None,
+        help=f"Minari dataset id, e.g. mujoco/hopper/medium-v0 (default: the shipped {DEFAULT_DATASET_ID})",
+    )
+    parser.add_argument("--env", default=None, help="evaluation env id (default: the dataset's env)")
+    parser.add_argument(
+        "-n", "--n-timesteps", type=int, default=-1, help="gradient steps (default: from config)"
+    )
+    parser.add_argument("--seed", type=int, default=0, help="random seed (default: 0; -1: random)")
+    parser.add_argument("-f", "--log-folder", default="logs", help="log folder (default: logs)")
+    parser.add_argument(
+        "-conf", "--conf-file", default=None, help="hyperparameter YAML (default: zoo_configs/<algo>.yml)"
+    )
+    parser.add_argument(
+        "-params",
+        "--hyperparams",
+        nargs="+",
+        default=None,
+        metavar="KEY:VALUE",
+        help='override hyperparameters, e.g. -params cql_alpha:10 policy_kwargs:"dict(net_arch=[64, 64])"',
+    )
+    parser.add_argument(
+        "--eval-freq", type=int, default=5000, help="evaluate every N gradient steps (<= 0: never)"
+    )
+    parser.add_argument("--eval-episodes", type=int, default=10, help="episodes per evaluation (default: 10)")
+    parser.add_argument(
+        "--save-freq", type=int, default=-1, help="checkpoint every N gradient steps (<= 0: never)"
+    )
+    parser.add_argument("-tb", "--tensorboard-log", default=None, help="TensorBoard log folder")
+    parser.add_argument("--device", default="auto", help="torch device: auto, cpu, cuda (default: auto)")
+    parser.add_argument("-P", "--progress", action="store_true", help="show a progress bar")
+    parser.add_argument("-i", "--trained-agent", default=None, help="model .zip to continue training from")
+    parser.add_argument(
+        "--log-interval", type=int, default=1000, help="log training stats every N gradient steps"
+    )
+    parser.add_argument("--verbose", type=int, default=1, help="0: quiet, 1: info (default: 1)")
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``rcql-train`` / ``python -m rcql_sb3.train``."""
+    parser = build_parser()
+
+    def run(args: argparse.Namespace) -> int:
+        run_training(
+            algo=args.algo,
+            dataset=args.dataset,
+            n_timesteps=args.n_timesteps,
+            seed=None if args.seed < 0 else args.seed,
+            log_folder=args.log_folder,
+            hyperparams=parse_params(args.hyperparams),
+            env=args.env,
+            conf_file=args.conf_file,
+            eval_freq=args.eval_freq,
+            eval_episodes=args.eval_episodes,
+            save_freq=args.save_freq,
+            tensorboard_log=args.tensorboard_log,
+            device=args.device,
+            progress=args.progress,
+            trained_agent=args.trained_agent,
+            log_interval=args.log_interval,
+            verbose=args.verbose,
+            cli_args=vars(args),
+        )
+        return 0
+
+    return run_cli(parser, run, argv)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

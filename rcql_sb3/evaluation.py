@@ -1,0 +1,328 @@
+"""D4RL-normalized scores and an ``EvalCallback`` that logs them.
+
+The normalized score of a return ``R`` is D4RL's ``100 * (R - ref_min) / (ref_max - ref_min)``, where
+``ref_min``/``ref_max`` are the returns of a random and an expert policy. Minari datasets record them in
+their metadata (``ref_min_score``, ``ref_max_score``); the data layer carries them in
+``TransitionData.ref_min_score``/``ref_max_score`` and a trained model in ``model.dataset_info``.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
+from stable_baselines3.common.evaluation import evaluate_policy
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.vec_env import VecEnv, sync_envs_normalization
+
+# D4RL's random / expert returns (d4rl/infos.py REF_MIN_SCORE / REF_MAX_SCORE), by lower-case env name.
+# Used when a dataset is collected here and the user gives no reference scores, so that scores stay on
+# D4RL's scale across v2 (D4RL) and v5 (Minari) versions of the same task.
+D4RL_REF_SCORES: dict[str, tuple[float, float]] = {
+    "hopper": (-20.272305, 3234.3),
+    "halfcheetah": (-280.178953, 12135.0),
+    "walker2d": (1.629008, 4592.3),
+    "ant": (-325.6, 3879.7),
+}
+
+
+def d4rl_reference_scores(env_id: str | None) -> tuple[float, float] | None:
+    """
+    D4RL's (random, expert) reference returns for a MuJoCo env id such as ``"Hopper-v5"``.
+
+    :param env_id: a gymnasium env id, or None
+    :return: ``(ref_min_score, ref_max_score)``, or None when D4RL has no reference for this env
+    """
+    if env_id is None:
+        return None
+    name = env_id.split("/")[-1].split("-v")[0].lower()
+    return D4RL_REF_SCORES.get(name)
+
+
+def normalized_score(returns: Any, ref_min: float, ref_max: float) -> Any:
+    """
+    D4RL-normalized score: ``100 * (returns - ref_min) / (ref_max - ref_min)``.
+
+    :param returns: one return or an array of returns
+    :param ref_min: return of the random policy (score 0)
+    :param ref_max: return of the expert policy (score 100)
+    :return: a float for a scalar input, else an array of the input's shape
+    """
+    if ref_max == ref_min:
+        raise ValueError(f"ref_max_score ({ref_max}) must differ from ref_min_score ({ref_min})")
+    scores = 100.0 * (np.asarray(returns, dtype=np.float64) - ref_min) / (ref_max - ref_min)
+    return float(scores) if scores.ndim == 0 else scores
+
+
+def get_reference_scores(source: Any) -> tuple[float | None, float | None]:
+    """
+    Reference scores of a dataset, read from a model (``model.dataset_info``), a ``TransitionData``,
+    its ``dataset_info`` stand-in, a ``minari.MinariDataset`` or a mapping.
+
+    :param source: where to look
+    :return: ``(ref_min_score, ref_max_score)``; ``(None, None)`` when unknown
+    """
+    info = getattr(source, "dataset_info", None)
+    if info is not None and not isinstance(source, dict):
+        source = info
+    if isinstance(source, dict):
+        return source.get("ref_min_score"), source.get("ref_max_score")
+    storage = getattr(source, "storage", None)  # minari.MinariDataset keeps metadata on its storage
+    if storage is not None and hasattr(storage, "metadata"):
+        meta = storage.metadata
+        return meta.get("ref_min_score"), meta.get("ref_max_score")
+    return getattr(source, "ref_min_score", None), getattr(source, "ref_max_score", None)
+
+
+def episode_returns(rewards: np.ndarray, episode_ends: np.ndarray) -> np.ndarray:
+    """
+    Undiscounted return of every episode in a flat transition array.
+
+    :param rewards: (N,) rewards in dataset order
+    :param episode_ends: (N,) bool, True at the last transition of an episode (terminated or
+        truncated); a final episode without an end marker counts as one episode too
+    :return: (n_episodes,) returns
+    """
+    rewards = np.asarray(rewards, dtype=np.float64).reshape(-1)
+    ends = np.flatnonzero(np.asarray(episode_ends, dtype=bool).reshape(-1))
+    if len(ends) == 0 or ends[-1] != len(rewards) - 1:
+        ends = np.append(ends, len(rewards) - 1)
+    cumulative = np.concatenate([[0.0], np.cumsum(rewards)])
+    starts = np.concatenate([[0], ends[:-1] + 1])
+    return cumulative[ends + 1] - cumulative[starts]
+
+
+def dataset_episode_returns(data: Any) -> np.ndarray:
+    """
+    Returns of the behavior policy's episodes in a dataset (``TransitionData``-like: ``rewards``,
+    ``terminations``, ``truncations``), i.e. what the data itself scores.
+
+    :param data: a ``rcql_sb3.data.TransitionData``
+    :return: (n_episodes,) returns
+    """
+    ends = np.asarray(data.terminations, dtype=bool) | np.asarray(data.truncations, dtype=bool)
+    return episode_returns(data.rewards, ends)
+
+
+def evaluate_model(
+    model: BaseAlgorithm,
+    env: gym.Env | VecEnv,
+    n_eval_episodes: int = 10,
+    deterministic: bool = True,
+    ref_min_score: float | None = None,
+    ref_max_score: float | None = None,
+) -> dict[str, Any]:
+    """
+    Run ``n_eval_episodes`` episodes and summarise returns and normalized scores.
+
+    :param model: a trained model (anything with SB3's ``predict``)
+    :param env: the evaluation env (wrapped in a ``Monitor`` here if it is a plain env)
+    :param n_eval_episodes: number of episodes
+    :param deterministic: use the policy's mean action (D4RL's protocol) instead of sampling
+    :param ref_min_score: random-policy return; default from ``model.dataset_info``
+    :param ref_max_score: expert-policy return; default from ``model.dataset_info``
+    :return: dict with ``returns``, ``lengths``, ``mean_return``, ``std_return`` and, when reference
+        scores are known, ``normalized_scores``, ``mean_normalized_score``, ``std_normalized_score``
+    """
+    if ref_min_score is None or ref_max_score is None:
+        model_min, model_max = get_reference_scores(model)
+        ref_min_score = model_min if ref_min_score is None else ref_min_score
+        ref_max_score = model_max if ref_max_score is None else ref_max_score
+    if not isinstance(env, VecEnv) and not _has_monitor(env):
+        env = Monitor(env)
+    returns, lengths = evaluate_policy(
+        model, env, n_eval_episodes=n_eval_episodes, deterministic=deterministic, return_episode_rewards=True
+    )
+    result: dict[str, Any] = {
+        "returns": np.asarray(returns, dtype=np.float64),
+        "lengths": np.asarray(lengths, dtype=np.int64),
+        "mean_return": float(np.mean(returns)),
+        "std_return": float(np.std(returns)),
+        "ref_min_score": ref_min_score,
+        "ref_max_score": ref_max_score,
+    }
+    if ref_min_score is not None and ref_max_score is not None:
+        scores = normalized_score(result["returns"], ref_min_score, ref_max_score)
+        result.update(
+            normalized_scores=scores,
+            mean_normalized_score=float(np.mean(scores)),
+            std_normalized_score=float(np.std(scores)),
+        )
+    return result
+
+
+def _has_monitor(env: gym.Env) -> bool:
+    while isinstance(env, gym.Wrapper):
+        if isinstance(env, Monitor):
+            return True
+        env = env.env
+    return False
+
+
+class NormalizedEvalCallback(EvalCallback):
+    """
+    SB3's ``EvalCallback`` that also reports the D4RL-normalized score.
+
+    Same semantics as ``EvalCallback`` (``eval_freq`` counts callback calls, i.e. gradient steps for
+    offline algorithms; ``best_model.zip`` is kept by mean return; ``evaluations.npz`` holds
+    ``timesteps``, ``results``, ``ep_lengths`` and ``successes`` when present), plus:
+
+    - ``eval/normalized_score`` in the logger (and TensorBoard),
+    - ``normalized_scores`` in ``evaluations.npz``, shaped like ``results``, when reference scores are known.
+
+    :param eval_env: the environment used for evaluation
+    :param ref_min_score: random-policy return; default: ``model.dataset_info.ref_min_score``
+    :param ref_max_score: expert-policy return; default: ``model.dataset_info.ref_max_score``
+    :param callback_on_new_best: callback to trigger when there is a new best model (by mean return)
+    :param callback_after_eval: callback to trigger after every evaluation
+    :param n_eval_episodes: number of episodes per evaluation
+    :param eval_freq: evaluate every ``eval_freq`` calls of the callback
+    :param log_path: folder for ``evaluations.npz``
+    :param best_model_save_path: folder for ``best_model.zip``
+    :param deterministic: evaluate with deterministic actions
+    :param render: render the env during evaluation
+    :param verbose: 0 silent, 1 print each evaluation
+    :param warn: passed to ``evaluate_policy``
+    :param evaluate_at_end: also evaluate when training ends, unless the last evaluation was at
+        that step (so the learning curve and ``last_normalized_score`` reach the final model)
+    """
+
+    def __init__(
+        self,
+        eval_env: gym.Env | VecEnv,
+        ref_min_score: float | None = None,
+        ref_max_score: float | None = None,
+        callback_on_new_best: BaseCallback | None = None,
+        callback_after_eval: BaseCallback | None = None,
+        n_eval_episodes: int = 10,
+        eval_freq: int = 5000,
+        log_path: str | None = None,
+        best_model_save_path: str | None = None,
+        deterministic: bool = True,
+        render: bool = False,
+        verbose: int = 1,
+        warn: bool = True,
+        evaluate_at_end: bool = False,
+    ):
+        if not isinstance(eval_env, VecEnv) and not _has_monitor(eval_env):
+            # Monitor keeps true episode returns even if other wrappers (time limits, ...) are added
+            eval_env = Monitor(eval_env)
+        super().__init__(
+            eval_env,
+            callback_on_new_best=callback_on_new_best,
+            callback_after_eval=callback_after_eval,
+            n_eval_episodes=n_eval_episodes,
+            eval_freq=eval_freq,
+            log_path=log_path,
+            best_model_save_path=best_model_save_path,
+            deterministic=deterministic,
+            render=render,
+            verbose=verbose,
+            warn=warn,
+        )
+        self.ref_min_score = ref_min_score
+        self.ref_max_score = ref_max_score
+        self.evaluate_at_end = evaluate_at_end
+        self._last_eval_timestep: int | None = None
+        self.evaluations_normalized: list[list[float]] = []
+        self.last_normalized_score = float("nan")
+        self.best_normalized_score = -np.inf
+
+    @property
+    def has_reference_scores(self) -> bool:
+        return self.ref_min_score is not None and self.ref_max_score is not None
+
+    def _init_callback(self) -> None:
+        super()._init_callback()
+        if not self.has_reference_scores:
+            model_min, model_max = get_reference_scores(self.model)
+            self.ref_min_score = model_min if self.ref_min_score is None else self.ref_min_score
+            self.ref_max_score = model_max if self.ref_max_score is None else self.ref_max_score
+
+    def _on_step(self) -> bool:
+        if self.eval_freq > 0 and self.n_calls % self.eval_freq == 0:
+            return self._evaluate()
+        return True
+
+    def _on_training_end(self) -> None:
+        if self.evaluate_at_end and self._last_eval_timestep != self.num_timesteps:
+            self._evaluate()
+
+    def _evaluate(self) -> bool:
+        # Mirrors EvalCallback._on_step: the normalized score must be recorded before its logger.dump.
+        continue_training = True
+        self._last_eval_timestep = self.num_timesteps
+        if self.model.get_vec_normalize_env() is not None:
+            sync_envs_normalization(self.training_env, self.eval_env)
+        self._is_success_buffer = []
+        episode_rewards, episode_lengths = evaluate_policy(
+            self.model,
+            self.eval_env,
+            n_eval_episodes=self.n_eval_episodes,
+            render=self.render,
+            deterministic=self.deterministic,
+            return_episode_rewards=True,
+            warn=self.warn,
+            callback=self._log_success_callback,
+        )
+        assert isinstance(episode_rewards, list) and isinstance(episode_lengths, list)
+        mean_reward, std_reward = float(np.mean(episode_rewards)), float(np.std(episode_rewards))
+        mean_ep_length = float(np.mean(episode_lengths))
+        self.last_mean_reward = mean_reward
+        scores = None
+        if self.has_reference_scores:
+            scores = normalized_score(episode_rewards, self.ref_min_score, self.ref_max_score)
+            self.last_normalized_score = float(np.mean(scores))
+
+        if self.log_path is not None:
+            self.evaluations_timesteps.append(self.num_timesteps)
+            self.evaluations_results.append(episode_rewards)
+            self.evaluations_length.append(episode_lengths)
+            kwargs: dict[str, Any] = {}
+            if len(self._is_success_buffer) > 0:
+                self.evaluations_successes.append(self._is_success_buffer)
+                kwargs["successes"] = self.evaluations_successes
+            if scores is not None:
+                self.evaluations_normalized.append(list(map(float, scores)))
+                kwargs["normalized_scores"] = self.evaluations_normalized
+            np.savez(
+                self.log_path,
+                timesteps=self.evaluations_timesteps,
+                results=self.evaluations_results,
+                ep_lengths=self.evaluations_length,
+                **kwargs,
+            )
+
+        if self.verbose >= 1:
+            line = f"Eval num_timesteps={self.num_timesteps}, "
+            line += f"episode_reward={mean_reward:.2f} +/- {std_reward:.2f}"
+            if scores is not None:
+                line += f", normalized_score={self.last_normalized_score:.1f} +/- {np.std(scores):.1f}"
+            print(line)
+            print(f"Episode length: {mean_ep_length:.2f} +/- {np.std(episode_lengths):.2f}")
+        self.logger.record("eval/mean_reward", mean_reward)
+        self.logger.record("eval/mean_ep_length", mean_ep_length)
+        if scores is not None:
+            self.logger.record("eval/normalized_score", self.last_normalized_score)
+        if len(self._is_success_buffer) > 0:
+            self.logger.record("eval/success_rate", float(np.mean(self._is_success_buffer)))
+        self.logger.record("time/total_timesteps", self.num_timesteps, exclude="tensorboard")
+        self.logger.dump(self.num_timesteps)
+
+        if mean_reward > self.best_mean_reward:
+            if self.verbose >= 1:
+                print("New best mean reward!")
+            if self.best_model_save_path is not None:
+                self.model.save(os.path.join(self.best_model_save_path, "best_model"))
+            self.best_mean_reward = mean_reward
+            if scores is not None:
+                self.best_normalized_score = self.last_normalized_score
+            if self.callback_on_new_best is not None:
+                continue_training = self.callback_on_new_best.on_step()
+        if self.callback is not None:
+            continue_training = continue_training and self._on_event()
+        return continue_training

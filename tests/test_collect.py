@@ -1,0 +1,131 @@
+"""rcql-collect: D4RL-style datasets from random actions and saved agents, with the right metadata."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+import gymnasium as gym
+import minari
+import numpy as np
+import pytest
+
+from rcql_sb3.cli import collect
+from rcql_sb3.cli.common import CLIError, detect_algo
+from rcql_sb3.data import load_dataset
+from rcql_sb3.evaluation import D4RL_REF_SCORES
+
+ZOO = Path(__file__).resolve().parents[2] / "shared" / "zoo"
+needs_zoo = pytest.mark.skipif(not ZOO.is_dir(), reason="../shared/zoo (rl-zoo agents) not present")
+
+
+@pytest.fixture
+def collect_root(tmp_path, monkeypatch):
+    root = tmp_path / "minari"
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(root))
+    return root
+
+
+def test_random_policy_dataset_has_right_sizes_and_metadata(collect_root, capsys):
+    code = collect.main(
+        [
+            "--env",
+            "Hopper-v5",
+            "--policy",
+            "random",
+            "-n",
+            "300",
+            "--seed",
+            "3",
+            "--dataset-id",
+            "test/hopper/random-v0",
+        ]
+    )
+    assert code == 0
+    out = capsys.readouterr().out
+    assert "wrote test/hopper/random-v0" in out and "300 steps" in out
+
+    dataset = minari.load_dataset("test/hopper/random-v0")
+    assert dataset.total_steps == 300
+    assert dataset.spec.env_spec.id == "Hopper-v5"
+    meta = dataset.storage.metadata
+    assert (meta["ref_min_score"], meta["ref_max_score"]) == D4RL_REF_SCORES["hopper"]
+    episodes = list(dataset.iterate_episodes())
+    assert sum(len(ep.actions) for ep in episodes) == 300
+    for ep in episodes:
+        assert ep.observations.shape == (len(ep.actions) + 1, 11)
+        # every episode ends exactly once: terminated, time limit, or cut at the end of collection
+        assert (ep.terminations | ep.truncations).sum() == 1 and (ep.terminations[-1] or ep.truncations[-1])
+    assert np.all(np.abs(np.concatenate([ep.actions for ep in episodes])) <= 1.0)
+
+    data = load_dataset("test/hopper/random-v0")
+    assert data.observations.shape == (300, 11) and data.actions.shape == (300, 3)
+    assert data.env_id == "Hopper-v5" and data.ref_min_score == D4RL_REF_SCORES["hopper"][0]
+    assert data.terminations.sum() + data.truncations.sum() == len(episodes)
+
+    # same id again: refused without --overwrite, with a one-line error
+    code = collect.main(["--env", "Hopper-v5", "-n", "10", "--dataset-id", "test/hopper/random-v0"])
+    assert code == 2 and "--overwrite" in capsys.readouterr().err
+
+
+def test_collect_is_reproducible_and_refs_can_be_given(collect_root):
+    kwargs = dict(env_id="Hopper-v5", policies=["random"], n_steps=[50], seed=7, verbose=0)
+    first = collect.collect_dataset("test/hopper/a-v0", ref_min_score=0.0, ref_max_score=10.0, **kwargs)
+    second = collect.collect_dataset("test/hopper/b-v0", **kwargs)
+    a, b = load_dataset("test/hopper/a-v0"), load_dataset("test/hopper/b-v0")
+    np.testing.assert_array_equal(a.actions, b.actions)
+    np.testing.assert_array_equal(a.observations, b.observations)
+    assert (a.ref_min_score, a.ref_max_score) == (0.0, 10.0)
+    assert first["mean_return"] == pytest.approx(second["mean_return"])
+    assert first["normalized_score"] == pytest.approx(10.0 * first["mean_return"])
+
+
+def test_bad_collect_input(collect_root, capsys):
+    assert (
+        collect.main(["--env", "Hopper-v5", "--policy", "nothing.zip", "-n", "5", "--dataset-id", "t/x-v0"])
+        == 2
+    )
+    assert "no model at nothing.zip" in capsys.readouterr().err
+    assert collect.main(["--env", "Hopper-v5", "--policy", "random", "random", "-n", "1", "2", "3",
+                         "--dataset-id", "t/x-v0"]) == 2  # fmt: skip
+    assert "one per policy" in capsys.readouterr().err
+    assert collect.main(["--env", "NoSuchEnv-v0", "-n", "5", "--dataset-id", "t/x-v0"]) == 2
+    assert "NoSuchEnv-v0" in capsys.readouterr().err
+
+
+def test_episode_cut_at_policy_switch_is_truncated():
+    env = gym.make("Pendulum-v1")  # never terminates, 200-step time limit
+    policies = [collect.make_behavior_policy("random", n, env, seed=0) for n in (250, 30)]
+    episodes = collect.collect_episodes(env, policies, verbose=0)
+    assert [len(ep["actions"]) for ep in episodes] == [200, 50, 30]
+    assert all(ep["truncations"][-1] and not ep["terminations"].any() for ep in episodes)
+
+
+@needs_zoo
+def test_rl_zoo_agents_load_and_are_detected():
+    assert detect_algo(ZOO / "sac-Hopper.zip") == "sac"
+    assert detect_algo(ZOO / "tqc-Hopper.zip") == "tqc"
+    assert detect_algo(ZOO / "ppo-Hopper.zip") == "ppo"
+    assert collect.find_vecnormalize(ZOO / "ppo-Hopper.zip") == ZOO / "ppo-Hopper.vecnorm.pkl"
+    assert collect.find_vecnormalize(ZOO / "sac-Hopper.zip") is None
+    vec_normalize = collect.load_vecnormalize(ZOO / "ppo-Hopper.vecnorm.pkl")
+    assert vec_normalize.obs_rms.mean.shape == (11,)
+    assert sys.modules.get("gym") is not gym  # the unpickling alias is removed again
+    with pytest.raises(CLIError):
+        detect_algo(ZOO / "ppo-Hopper.vecnorm.pkl")
+
+
+@needs_zoo
+def test_mixture_of_zoo_agents_and_random(collect_root):
+    summary = collect.collect_dataset(
+        "test/hopper/mix-v0",
+        "Hopper-v5",
+        policies=[str(ZOO / "sac-Hopper.zip"), str(ZOO / "ppo-Hopper.zip"), "random"],
+        n_steps=[200],
+        verbose=0,
+    )
+    data = load_dataset("test/hopper/mix-v0")
+    assert summary["n_steps"] == len(data.rewards) == 198  # 200 split over three policies: 66 each
+    meta = minari.load_dataset("test/hopper/mix-v0").storage.metadata
+    assert "sac" in meta["algorithm_name"] and "ppo" in meta["algorithm_name"]
+    assert "sac-Hopper.zip: 66" in meta["description"]

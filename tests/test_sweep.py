@@ -1,0 +1,258 @@
+"""Sweeps: grid files, runs as Ray tasks (finished, failed, killed, retried), Optuna studies.
+
+The Ray tests share one local instance (``num_cpus=2``, the CI machine's cores) started once for the
+module: starting Ray costs seconds. Every training run is tiny (20-30 gradient steps, 16-unit nets,
+one short evaluation episode), so the whole file takes well under a minute on 2 cores.
+"""
+
+from __future__ import annotations
+
+import importlib
+import json
+import sys
+from pathlib import Path
+
+import pytest
+import yaml
+
+from rcql_sb3.cli import sweep
+from rcql_sb3.cli.sweep import RayRun, read_grid, run_name, run_on_ray
+
+# Small networks and phases, as in test_cli.py: a run takes a few seconds.
+TINY = {
+    "policy_kwargs": "dict(net_arch=[16, 16])",
+    "batch_size": 16,
+    "n_action_samples": 2,
+    "behavior_pretrain_steps": 5,
+    "behavior_refit_freq": 10,
+}
+
+
+def write_grid(path: Path, **content) -> Path:
+    path.write_text(yaml.safe_dump(content, sort_keys=False))
+    return path
+
+
+@pytest.fixture(scope="module")
+def local_ray():
+    """One local Ray instance for the module (the sweep joins it instead of starting its own)."""
+    ray = pytest.importorskip("ray")
+    ray.init(
+        num_cpus=2,
+        include_dashboard=False,
+        log_to_driver=False,
+        object_store_memory=100 * 1024**2,  # the records are tiny: keep /dev/shm free for others
+    )
+    yield ray
+    ray.shutdown()
+
+
+def test_grid_file_is_the_cartesian_product(tmp_path, capsys):
+    grid_file = write_grid(
+        tmp_path / "g.yml",
+        datasets=["a/hopper/x-v0", "a/walker/y-v0"],
+        algos={
+            "cql": {"grid": {"cql_alpha": [1.0, 5.0]}},
+            "rcql-relax-only": {
+                "algo": "rcql",
+                "hyperparams": {"optimality_weighting": False},
+                "datasets": ["a/hopper/x-v0"],
+            },
+        },
+        seeds=[0, 1],
+        n_timesteps=100,
+        n_evaluations=4,
+        hyperparams={"batch_size": 16},
+    )
+    grid = read_grid(grid_file)
+    runs = grid.runs(tmp_path / "logs")
+    # (2 datasets x 2 cql_alpha + 1 dataset x 1) x 2 seeds
+    assert len(runs) == 10 and len({r.name for r in runs}) == 10
+    first = runs[0]
+    assert (
+        first.name
+        == "cql__a-hopper-x-v0__cql_alpha=1.0__s0"
+        == run_name("cql", "a/hopper/x-v0", 0, {"cql_alpha": 1.0})
+    )
+    assert first.kwargs["hyperparams"] == {"batch_size": 16, "cql_alpha": 1.0}
+    assert first.kwargs["eval_freq"] == 25 and first.kwargs["algo"] == "cql"
+    assert Path(first.kwargs["log_folder"]) == (tmp_path / "logs" / first.name).resolve()
+    relax = [r for r in runs if r.kwargs["label"] == "rcql-relax-only"]
+    assert [r.kwargs["dataset"] for r in relax] == ["a/hopper/x-v0"] * 2
+    assert (
+        relax[0].kwargs["algo"] == "rcql" and relax[0].kwargs["hyperparams"]["optimality_weighting"] is False
+    )
+
+    grid.cli_params = {"batch_size": 32}  # -params: over the file's hyperparams, under the grid point
+    assert grid.runs(tmp_path / "logs")[0].kwargs["hyperparams"] == {"batch_size": 32, "cql_alpha": 1.0}
+
+    # --dry-run lists them (and needs neither Ray nor the datasets)
+    assert sweep.main([str(grid_file), "--dry-run", "--results", str(tmp_path / "res"), "--seeds", "3"]) == 0
+    out = capsys.readouterr().out
+    assert "5 run(s)" in out and "cql__a-walker-y-v0__cql_alpha=5.0__s3" in out
+
+    assert sweep.main([str(grid_file), "--dry-run", "-params", "cql_alpha:2"]) == 2
+    assert "-params cql_alpha: swept by the grid of cql" in capsys.readouterr().err
+    write_grid(tmp_path / "bad.yml", datasets=["a/b-v0"], algos=["rcql"], seed=[0])
+    assert sweep.main([str(tmp_path / "bad.yml"), "--dry-run"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "unknown key(s) seed" in err
+    write_grid(tmp_path / "bad.yml", datasets=["a/b-v0"], algos=["sac"], n_timesteps=5)
+    assert sweep.main([str(tmp_path / "bad.yml"), "--dry-run"]) == 2
+    assert "unknown algorithm 'sac'" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("name", ["example", "table1", "optimize-hopper"])
+def test_shipped_grid_files_are_valid(name, tmp_path, capsys):
+    path = Path(__file__).resolve().parents[1] / "sweeps" / f"{name}.yml"
+    runs = read_grid(path).runs(tmp_path)
+    assert runs and len({r.name for r in runs}) == len(runs)
+    argv = [str(path), "--dry-run", "--results", str(tmp_path / "res")]
+    assert sweep.main(argv + (["--optimize"] if name.startswith("optimize") else [])) == 0
+    if name == "table1":  # the thesis protocol: 8 datasets x 3 algorithms x 3 seeds + ablations
+        assert len(runs) == 84 and {r.kwargs["n_timesteps"] for r in runs} == {1_000_000}
+    if name.startswith("optimize"):
+        assert "sampled: relax_log_c ('categorical', [None, 0.0, 2.0])" in capsys.readouterr().out
+
+
+def test_module_shim():
+    assert importlib.import_module("rcql_sb3.sweep").main is sweep.main
+
+
+def test_without_ray_or_optuna_the_error_names_the_extra(tmp_path, capsys, monkeypatch):
+    grid_file = write_grid(tmp_path / "g.yml", datasets=["a/b-v0"], algos=["rcql"], n_timesteps=5)
+    monkeypatch.setitem(sys.modules, "ray", None)  # import ray -> ImportError, as when not installed
+    monkeypatch.setitem(sys.modules, "optuna", None)
+    assert sweep.main([str(grid_file), "--results", str(tmp_path / "res")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and 'pip install "rcql-sb3[ray]"' in err
+    assert not (tmp_path / "res").exists()
+    assert sweep.main([str(grid_file), "--optimize", "-n", "5"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and 'pip install "rcql-sb3[optuna]"' in err
+
+
+def test_grid_of_four_runs_on_local_ray(local_ray, tiny_dataset_id, tmp_path, capsys):
+    grid_file = write_grid(
+        tmp_path / "grid.yml",
+        datasets=[tiny_dataset_id],
+        algos=["rcql", "cql"],
+        seeds=[0, 1],
+        n_timesteps=20,
+        eval_freq=10,
+        eval_episodes=1,
+        hyperparams=TINY,
+    )
+    results, logs = tmp_path / "results", tmp_path / "logs"
+    argv = [str(grid_file), "--results", str(results), "-f", str(logs)]
+    assert sweep.main(argv) == 0
+    out = capsys.readouterr().out
+    assert "4 finished, 0 skipped (already done), 0 failed, of 4 run(s)" in out
+    task = tiny_dataset_id.replace("/", "-")
+    names = sorted(f"{a}__{task}__s{s}" for a in ("rcql", "cql") for s in (0, 1))
+    assert sorted(p.stem for p in results.glob("*.json")) == names
+    record = json.loads((results / f"rcql__{task}__s1.json").read_text())
+    assert record["algo"] == "rcql" and record["task"] == tiny_dataset_id and record["seed"] == 1
+    assert record["budget"] == 20 and record["timesteps"] == [10, 20]
+    assert record["final_score"] == record["normalized_scores"][-1]
+    assert record["hyperparams"]["batch_size"] == 16 and record["machine"]["cpus"] >= 1
+    assert Path(record["model_path"]).is_file()
+    cql = json.loads((results / f"cql__{task}__s0.json").read_text())
+    assert cql["hyperparams"]["relaxation"] is False
+
+    assert sweep.main(argv) == 0  # everything finished: nothing is run again
+    assert "0 finished, 4 skipped (already done), 0 failed" in capsys.readouterr().out
+
+
+def test_a_failing_run_is_reported_the_others_finish_and_a_rerun_retries_it(
+    local_ray, tiny_dataset_id, tmp_path, capsys
+):
+    grid = {
+        "datasets": [tiny_dataset_id],
+        "algos": {"cql": {}, "broken": {"algo": "cql", "hyperparams": {"no_such_argument": 1}}},
+        "seeds": [0],
+        "n_timesteps": 20,
+        "eval_freq": 10,
+        "eval_episodes": 1,
+        "hyperparams": TINY,
+    }
+    grid_file = write_grid(tmp_path / "grid.yml", **grid)
+    results = tmp_path / "results"
+    argv = [str(grid_file), "--results", str(results), "-f", str(tmp_path / "logs")]
+    assert sweep.main(argv) == 1
+    out = capsys.readouterr().out
+    task = tiny_dataset_id.replace("/", "-")
+    assert "1 finished, 0 skipped (already done), 1 failed" in out
+    assert (
+        f"failed: broken__{task}__s0: CLIError: bad hyperparameter for cql" in out
+        and "no_such_argument" in out
+    )
+    assert (results / f"cql__{task}__s0.json").is_file()
+    assert "no_such_argument" in (results / f"broken__{task}__s0.failed.txt").read_text()
+
+    grid["algos"]["broken"]["hyperparams"] = {}  # fixed: the rerun runs only the failed cell
+    write_grid(grid_file, **grid)
+    assert sweep.main(argv) == 0
+    assert "1 finished, 1 skipped (already done), 0 failed" in capsys.readouterr().out
+    assert (results / f"broken__{task}__s0.json").is_file()
+    assert not (results / f"broken__{task}__s0.failed.txt").exists()
+
+
+def test_a_killed_worker_is_reported_and_the_others_finish(local_ray, tmp_path):
+    def job(die: bool) -> dict:
+        import os
+
+        if die:
+            os._exit(1)  # the worker process dies, as under the OOM killer or a lost node
+        return {"ok": True}
+
+    runs = [RayRun("killed", {"die": True}), RayRun("fine", {"die": False})]
+    report = run_on_ray(job, runs, tmp_path / "res", max_retries=0, extra={"commit": "abc"}, verbose=0)
+    assert report.finished == ["fine"] and list(report.failed) == ["killed"]
+    assert "died" in report.failed["killed"].lower() or "crash" in report.failed["killed"].lower()
+    record = json.loads((tmp_path / "res" / "fine.json").read_text())
+    assert record["ok"] is True and record["commit"] == "abc" and record["name"] == "fine"
+    assert (tmp_path / "res" / "killed.failed.txt").is_file()
+    # the driver alone writes the record when the workers share no disk with it
+    report = run_on_ray(
+        job, [RayRun("again", {"die": False})], tmp_path / "res2", worker_writes=False, verbose=0
+    )
+    assert report.finished == ["again"] and (tmp_path / "res2" / "again.json").is_file()
+
+
+def _optimize_argv(dataset: str, tmp_path: Path, n_trials: int, *extra: str) -> list[str]:
+    params = [f"{k}:{v}" for k, v in TINY.items()]
+    return [
+        "--optimize", "--algo", "rcql", "--dataset", dataset, "-n", "20", "--eval-freq", "10",
+        "--eval-episodes", "1", "--n-trials", str(n_trials),
+        "--storage", f"sqlite:///{tmp_path / 'study.db'}", "--study-name", "tiny",
+        "--n-startup-trials", "1", "-f", str(tmp_path / "optimize"),
+        "-params", *params, *extra,
+    ]  # fmt: skip
+
+
+def test_optuna_study_in_sqlite_prints_a_zoo_config_block(tiny_dataset_id, tmp_path, capsys):
+    optuna = pytest.importorskip("optuna")
+    assert sweep.main(_optimize_argv(tiny_dataset_id, tmp_path, 2)) == 0
+    out = capsys.readouterr().out
+    block = out[out.index("# zoo_configs/rcql.yml entry") :]
+    entry = yaml.safe_load(block)[tiny_dataset_id]
+    study = optuna.load_study(study_name="tiny", storage=f"sqlite:///{tmp_path / 'study.db'}")
+    assert len(study.trials) == 2
+    best = study.best_trial
+    assert entry["cql_alpha"] == best.params["cql_alpha"] and entry["n_timesteps"] == 20
+    assert entry["batch_size"] == 16 and entry["relaxation"] is True  # fixed and config values kept
+    assert "batch_size" not in best.params  # -params are not sampled
+    assert sorted(best.intermediate_values) == [10, 20]  # one report per evaluation (for the pruner)
+    assert (tmp_path / "optimize" / "tiny_best.yml").read_text() == block
+
+
+def test_optuna_trials_in_ray_workers_join_one_study(local_ray, tiny_dataset_id, tmp_path, capsys):
+    optuna = pytest.importorskip("optuna")
+    assert sweep.main(_optimize_argv(tiny_dataset_id, tmp_path, 1)) == 0
+    assert sweep.main(_optimize_argv(tiny_dataset_id, tmp_path, 2, "--n-jobs", "2")) == 0
+    assert "# zoo_configs/rcql.yml entry" in capsys.readouterr().out
+    study = optuna.load_study(study_name="tiny", storage=f"sqlite:///{tmp_path / 'study.db'}")
+    assert len(study.trials) == 3  # 1 from this process, then 1 from each of the two workers
+    states = {t.state for t in study.trials}
+    assert states <= {optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED}

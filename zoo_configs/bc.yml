@@ -1,0 +1,30 @@
+# Behavior cloning hyperparameters in rl-zoo's format (see rcql.yml for the layout): maximum
+# likelihood of a tanh-Gaussian policy on normalised states, the BC column of the thesis's table.
+
+default: &bc-default
+  n_timesteps: !!float 1e6
+  policy: MlpPolicy
+  policy_kwargs: "dict(net_arch=[256, 256])"
+  learning_rate: !!float 1e-4
+  batch_size: 256
+
+rcql/hopper/medium-v0:
+  <<: *bc-default
+  n_timesteps: 6000
+
+bench/hopper/random-v0:
+  <<: *bc-default
+bench/hopper/medium-v0:
+  <<: *bc-default
+bench/hopper/medium-expert-v0:
+  <<: *bc-default
+bench/hopper/expert-v0:
+  <<: *bc-default
+bench/halfcheetah/random-v0:
+  <<: *bc-default
+bench/halfcheetah/medium-v0:
+  <<: *bc-default
+bench/halfcheetah/medium-expert-v0:
+  <<: *bc-default
+bench/halfcheetah/expert-v0:
+  <<: *bc-default

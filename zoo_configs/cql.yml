@@ -1,0 +1,44 @@
+# CQL(H) hyperparameters in rl-zoo's format (see rcql.yml for the layout). CQL is the RCQL class with
+# both of the thesis's additions switched off (relaxation: false, optimality_weighting: false), with
+# CORL's CQL defaults: two critics, critic lr 3e-4, actor lr 1e-4 (CORL: 3e-5 to 1e-4), 10 sampled
+# actions per proposal, state normalisation (always on in this package's policies), no entropy
+# in the Bellman backup, 3x256 networks. cql_alpha = 5 here equals CORL's cql_alpha = 10, which
+# weights a full (not halved) Bellman MSE.
+
+default: &cql-default
+  n_timesteps: !!float 1e6
+  policy: MlpPolicy
+  policy_kwargs: "dict(net_arch=[256, 256, 256])"
+  learning_rate: !!float 3e-4
+  actor_learning_rate: !!float 1e-4
+  batch_size: 256
+  gamma: 0.99
+  tau: 0.005
+  ent_coef: auto
+  backup_entropy: false
+  cql_alpha: 5.0
+  n_action_samples: 10
+  relaxation: false
+  optimality_weighting: false
+  precision: fp32
+
+rcql/hopper/medium-v0:
+  <<: *cql-default
+  n_timesteps: 6000
+
+bench/hopper/random-v0:
+  <<: *cql-default
+bench/hopper/medium-v0:
+  <<: *cql-default
+bench/hopper/medium-expert-v0:
+  <<: *cql-default
+bench/hopper/expert-v0:
+  <<: *cql-default
+bench/halfcheetah/random-v0:
+  <<: *cql-default
+bench/halfcheetah/medium-v0:
+  <<: *cql-default
+bench/halfcheetah/medium-expert-v0:
+  <<: *cql-default
+bench/halfcheetah/expert-v0:
+  <<: *cql-default
