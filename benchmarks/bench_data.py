@@ -179,18 +179,21 @@ def worker_library(args) -> dict:
 
         tree = KDTree(x)
         t_build = time.perf_counter() - t0
-        # Exact tree search is too slow to run on every point here: time a random 2% of the
-        # queries (2 threads) and extrapolate linearly; query cost does not depend on the others.
+        # Exact tree search is too slow to run on every point here: time 2% of the queries (2 threads)
+        # and extrapolate linearly. The sample is 20 contiguous blocks, not scattered points, so it
+        # keeps the locality a full in-order pass has (consecutive states of a trajectory are close).
         from joblib import Parallel, delayed
 
-        q = np.sort(rng.choice(n, size=max(2000, n // 50), replace=False))
+        block = max(100, n // 1000)
+        starts = np.sort(rng.choice(n // block, size=20, replace=False)) * block
+        q = np.concatenate([np.arange(st, st + block) for st in starts])
         t1 = time.perf_counter()
         chunks = np.array_split(q, 2 * N_THREADS)
         Parallel(n_jobs=N_THREADS, prefer="threads")(delayed(tree.query)(x[c], k=K) for c in chunks)
         t_query = (time.perf_counter() - t1) * n / len(q)
         total = t_build + t_query
         found = tree.query(x[sample], k=K)[1]
-        note = f"query time extrapolated from {len(q)} queries"
+        note = f"query time extrapolated from {len(q)} queries in 20 contiguous blocks"
     elif method == "pynndescent":
         import pynndescent
 
@@ -312,12 +315,17 @@ def main() -> None:
     parser.add_argument(
         "--compare",
         default="faiss-ivf-np8,faiss-ivf-np16,faiss-hnsw,pynndescent,sklearn-kdtree",
-        help="neighbour libraries to compare on 1M x 17 ('none' to skip)",
+        help="neighbour libraries to compare on 1M x 17 ('none': skip, 'keep': keep the rows in --out)",
     )
     parser.add_argument(
         "--compare-real", default="halfcheetah", help="shared env whose tiers are also compared"
     )
     parser.add_argument("--no-synthetic", action="store_true")
+    parser.add_argument(
+        "--compare-only",
+        action="store_true",
+        help="rerun only the --compare libraries and replace their rows in the existing --out JSON",
+    )
     # worker arguments
     parser.add_argument("--worker", default=None, help=argparse.SUPPRESS)
     parser.add_argument("--dataset", default=None, help=argparse.SUPPRESS)
@@ -332,6 +340,22 @@ def main() -> None:
             args.worker
         ](args)
         print(json.dumps(result))
+        return
+
+    if args.compare_only:
+        out = Path(args.out)
+        results = json.loads(out.read_text())
+        state_sets = ["synthetic"] + ([args.compare_real] if args.minari_path and args.compare_real else [])
+        for states in state_sets:
+            for lib in args.compare.split(","):
+                row = run_worker("library", library=lib, states=states, minari_path=args.minari_path)
+                rows = results["library_comparison"]
+                rows[:] = [r for r in rows if not (r.get("library") == lib and r.get("states") == states)] + [
+                    row
+                ]
+                print(json.dumps(row), flush=True)
+        out.write_text(json.dumps(results, indent=2) + "\n")
+        print(f"updated {out}")
         return
 
     import platform
@@ -371,7 +395,11 @@ def main() -> None:
         ],
     )
 
-    libraries = [] if args.compare == "none" else args.compare.split(",")
+    if args.compare == "keep":
+        previous = json.loads(Path(args.out).read_text())
+        results["library_comparison"] = previous.get("library_comparison", [])
+        results["cluster_quality"] = previous.get("cluster_quality")
+    libraries = [] if args.compare in ("none", "keep") else args.compare.split(",")
     state_sets = ["synthetic"]
     if args.minari_path and args.compare_real and libraries:
         state_sets.append(args.compare_real)
@@ -387,7 +415,7 @@ def main() -> None:
             ["library", "states", "n", "seconds", "recall_at_50", "peak_rss_mb", "note"],
         )
 
-    if args.minari_path and f"bench/{args.compare_real}/medium-v0" in cases:
+    if args.compare != "keep" and args.minari_path and f"bench/{args.compare_real}/medium-v0" in cases:
         results["cluster_quality"] = run_worker(
             "quality", dataset=f"bench/{args.compare_real}/medium-v0", minari_path=args.minari_path
         )

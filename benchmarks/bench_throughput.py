@@ -228,6 +228,32 @@ def bench_model(name: str, obs_dim: int, act_dim: int, dataset, steps: int, **kw
     return result
 
 
+def first_layer_comparison(obs_dim: int, act_dim: int, repeats: int = 10) -> dict:
+    """Fused critic fwd+bwd on B·(3n+1) pairs: concatenated first layer vs split (state part once)."""
+    from rcql_sb3.policies import EnsembleCritic
+
+    critic = EnsembleCritic(
+        gym.spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32),
+        gym.spaces.Box(-1.0, 1.0, (act_dim,), np.float32),
+        net_arch=HIDDEN,
+        features_extractor=nn.Flatten(),
+        features_dim=obs_dim,
+    )
+    obs = th.randn(BATCH, obs_dim)
+    actions = th.rand(BATCH, 3 * N_SAMPLES + 1, act_dim) * 2 - 1
+    out = {}
+    for precision in ("fp32", "bf16"):
+        for name, fn in (("concat", critic.q_repeated), ("split", critic.q_repeated_split)):
+
+            def step(fn=fn, precision=precision):
+                with th.autocast("cpu", dtype=th.bfloat16, enabled=precision == "bf16"):
+                    q = fn(obs, actions)
+                q.sum().backward()
+
+            out[f"{name}-{precision}-ms"] = 1e3 / time_steps(step, 3, repeats)
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -235,9 +261,13 @@ def main() -> None:
     parser.add_argument("--out", default="benchmarks/results/throughput.json")
     parser.add_argument("--steps", type=int, default=30, help="timed gradient steps per configuration")
     parser.add_argument("--tasks", nargs="+", default=list(DIMS))
+    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
     args = parser.parse_args()
+    if args.threads:
+        th.set_num_threads(args.threads)
     th.manual_seed(0)
     rows = []
+    first_layers = {}
     for task in args.tasks:
         obs_dim, act_dim = DIMS[task]
         data = synthetic_dataset(obs_dim, act_dim)
@@ -258,6 +288,12 @@ def main() -> None:
                     "flops": step_matmul_flops(obs_dim, act_dim, rcql),
                     "gflops_per_s": step_matmul_flops(obs_dim, act_dim, rcql) / secs / 1e9,
                 }
+        layer = first_layer_comparison(obs_dim, act_dim)
+        print(
+            f"{task:12s} critic first layer fwd+bwd (ms): "
+            + ", ".join(f"{k} {v:.1f}" for k, v in layer.items())
+        )
+        first_layers[task] = layer
         configs = [
             ("cql-fp32", dict(relaxation=False, optimality_weighting=False, precision="fp32"), False, "fp32"),
             ("cql-bf16", dict(relaxation=False, optimality_weighting=False, precision="bf16"), False, "bf16"),
@@ -303,6 +339,7 @@ def main() -> None:
         "n_action_samples": N_SAMPLES,
         "hidden": HIDDEN,
         "results": rows,
+        "critic_first_layer_ms": first_layers,
     }
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(out, indent=2))

@@ -177,6 +177,12 @@ def main() -> None:
     parser.add_argument("--results", default="benchmarks/results/quality")
     parser.add_argument("--logs", default="logs/benchmarks")
     parser.add_argument("--device", default="cpu")
+    parser.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch threads per run (one run per core beats two threads per run)",
+    )
     parser.add_argument("--max-runs", type=int, default=None, help="stop after this many new runs")
     parser.add_argument(
         "--ray", action="store_true", help='run the grid as Ray tasks (pip install "rcql-sb3[ray]")'
@@ -190,6 +196,7 @@ def main() -> None:
     args = parser.parse_args()
     if args.minari_path:
         os.environ["MINARI_DATASETS_PATH"] = str(Path(args.minari_path).resolve())
+    th.set_num_threads(args.threads)
     out_dir = Path(args.results)
     out_dir.mkdir(parents=True, exist_ok=True)
     machine = {"platform": platform.platform(), "cpus": os.cpu_count(), "torch": th.__version__}

@@ -11,7 +11,12 @@ numpy arrays, on CUDA the tensors are device copies):
   marks truncated episode ends, which bootstrap (done = 0);
 - ``next_indices`` (N,) int64: the next transition of the same episode, -1 at episode ends (gives
   the dataset's next action for SARSA-style targets);
-- ``cluster_ids`` (N,) int64, ``stored_q`` (N,) float32, ``weights`` (N,) float32.
+- ``cluster_ids`` (N,) int64, ``stored_q`` (N,) float32, ``weights`` (N,) float32 (and
+  ``weights_tensor``, the same values on the device).
+
+Memory (``benchmarks/bench_data.py``): 1M HalfCheetah-shaped transitions (17-d states, 6-d
+actions) hold 184.6 MiB against 160.2 MiB of raw float32 (obs, next_obs, action, reward, done),
+a ratio of 1.15. The float32 observation arrays of the loaded dataset are used in place.
 """
 
 from __future__ import annotations

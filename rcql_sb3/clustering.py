@@ -51,29 +51,33 @@ for 1M states.
 
 Neighbour search
 ----------------
-Measured on this project's 2-core CPU machine (``benchmarks/bench_data.py``, results in
-``benchmarks/results/data_load.json``), k = 50 neighbours of every point, 1M x 17 float32
-synthetic trajectories (a 6-d latent oscillator mapped to 17-d plus noise) and 400k real
-HalfCheetah states (all four shared tiers), recall against exact neighbours:
+Measured with ``benchmarks/bench_data.py`` (results in ``benchmarks/results/data_load.json``) on
+this project's 2-core CPU machine, shared with other jobs (1-minute load average 3-4 during
+these runs), k = 50 neighbours of every point, 2 threads; recall@50 against exact brute force on
+2000 sampled queries. "Synthetic" is 1M x 17 smooth trajectories (6-d latent oscillators mapped
+to 17-d, plus noise); "HalfCheetah" is the 400k states of the four shared HalfCheetah tiers.
 
-========================================  ==========  ==========  ==================
-library / index                           1M synth    recall      400k HalfCheetah
-========================================  ==========  ==========  ==================
-scikit-learn KDTree (exact, 2 threads)    268 s       1.0         864 s
-pynndescent NNDescent (numba, cached jit) (~130 s)    1.0 @100k   49 s, 0.9997
-faiss IndexHNSWFlat M=32 efSearch=96      134 s       1.0         --
-faiss IndexIVFFlat nlist=4*sqrt(N), np=16 60 s        0.995       14 s, 0.86
-faiss IndexIVFFlat nlist=4*sqrt(N), np=8  31 s        0.958       7 s, 0.71
-========================================  ==========  ==========  ==================
+=============================================  ==============  ================
+library / index                                1M synthetic    400k HalfCheetah
+=============================================  ==============  ================
+faiss IndexIVFFlat nlist=4 sqrt(N), nprobe=8   41.5 s, 0.956   15.3 s, 0.892
+faiss IndexIVFFlat nlist=4 sqrt(N), nprobe=16  52.6 s, 0.994   20.2 s, 0.955
+faiss IndexHNSWFlat M=32, efSearch=96          161.7 s, 1.000  81.6 s, 0.998
+pynndescent NNDescent (numba JIT warm)         99.4 s, 1.000   67.9 s, 0.999
+scikit-learn KDTree, exact (extrapolated)      ~366 s, 1.000   ~1003 s, 1.000
+=============================================  ==============  ================
 
-(pynndescent's first call in a fresh environment also compiles for ~60 s.) Exact tree search is
-far too slow in 17 dimensions and pynndescent/HNSW miss the 60 s budget at 1M, so the index is
-**faiss IVF-Flat** (inverted lists over a k-means coarse quantizer, exact float32 distances in
-the probed lists), with exact brute force (``faiss.IndexFlatL2``) below ``exact_below`` points.
-Approximate neighbours only make a cluster slightly looser; the filter and the cluster-size cap
-still hold exactly, and the benchmark reports the mean within-cluster distance against exact
-neighbours. Without faiss installed the search falls back to scikit-learn (exact, slow for
-large N).
+(On a quiet machine the IVF nprobe=8 search of 1M points takes about 18 s; pynndescent's first
+call in a fresh environment also compiles for about 60 s; the KDTree times extrapolate a timed
+2% of the queries.) Exact trees are far too slow in 17 dimensions and pynndescent / HNSW miss
+the 60 s budget at 1M, so the index is **faiss IVF-Flat** (inverted lists over a k-means coarse
+quantizer, exact float32 distances inside the probed lists, nprobe = 8), with exact brute force
+(``faiss.IndexFlatL2``) below ``exact_below`` = 50k points. Approximate neighbours barely change
+the clusters: on the 100k states of ``bench/halfcheetah/medium-v0``, exact vs IVF neighbours give
+10934 vs 10849 clusters, mean size 9.15 vs 9.22, mean distance to the cluster centroid 0.2608 vs
+0.2618 (+0.4%); the filter and the cap hold exactly either way. Without faiss installed the
+search falls back to scikit-learn (exact, slow for large N). faiss-cpu must therefore be a
+dependency of the package.
 
 Caching
 -------
@@ -99,7 +103,7 @@ import numpy as np
 __all__ = ["cluster_states", "default_cache_dir", "knn_search", "ALGORITHM_VERSION"]
 
 # Bump when the algorithm changes, so stale cache files are not reused.
-ALGORITHM_VERSION = 1
+ALGORITHM_VERSION = 2
 
 _CHUNK = 65536
 _ORPHAN_ROUNDS = 3

@@ -29,11 +29,14 @@ import warnings
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
+
+if TYPE_CHECKING:
+    import minari
 
 __all__ = [
     "DatasetError",
@@ -663,7 +666,7 @@ def write_minari_dataset(
     author: str | None = None,
     description: str | None = None,
     data_path: str | os.PathLike | None = None,
-):
+) -> minari.MinariDataset:
     """
     Write episodes as a Minari dataset (``minari.create_dataset_from_buffers``; no jax needed).
 

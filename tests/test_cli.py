@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib
 import inspect
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -166,6 +167,15 @@ def test_train_evaluate_plot_end_to_end(tiny_dataset_id, tmp_path, capsys):
     )
     assert code == 0, err
     assert "normalized score" in out and "behavior episodes" in out
+
+    # --video where rendering fails (osmesa is not installed on CI machines): a clear note, no crash
+    proc = subprocess.run(
+        [sys.executable, "-m", "rcql_sb3.evaluate", "--model", str(run / f"{task}.zip"), "-n", "1", "--video",
+         "--no-behavior", "--video-folder", str(tmp_path / "videos")],
+        capture_output=True, text=True, timeout=300, env={**os.environ, "MUJOCO_GL": "osmesa"},
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr
+    assert "--video: " in proc.stdout or "videos:" in proc.stdout, proc.stdout
 
     code, out, err = run_main(plot, [str(logs), "-o", str(tmp_path / "curves.png")], capsys)
     assert code == 0, err

@@ -8,9 +8,10 @@ default: &bc-default
   learning_rate: !!float 1e-4
   batch_size: 256
 
+# the shipped dataset, with the same budget as rcql.yml's entry
 rcql/hopper/medium-v0:
   <<: *bc-default
-  n_timesteps: 6000
+  n_timesteps: 3000
 
 bench/hopper/random-v0:
   <<: *bc-default

@@ -8,7 +8,9 @@
 default: &cql-default
   n_timesteps: !!float 1e6
   policy: MlpPolicy
-  policy_kwargs: "dict(net_arch=[256, 256, 256])"
+  # two hidden layers of 256 for actor and critics: CORL uses three for Q; two halve the cost of
+  # the step on CPU (benchmarks/bench_throughput.py) and are what every benchmark run uses
+  policy_kwargs: "dict(net_arch=[256, 256])"
   learning_rate: !!float 3e-4
   actor_learning_rate: !!float 1e-4
   batch_size: 256
@@ -22,9 +24,12 @@ default: &cql-default
   optimality_weighting: false
   precision: fp32
 
+# the shipped dataset, with the same budget as rcql.yml's entry
 rcql/hopper/medium-v0:
   <<: *cql-default
-  n_timesteps: 6000
+  n_timesteps: 3000
+  policy_kwargs: "dict(net_arch=[256, 256])"
+  n_action_samples: 4
 
 bench/hopper/random-v0:
   <<: *cql-default

@@ -9,7 +9,9 @@
 default: &rcql-default
   n_timesteps: !!float 1e6
   policy: MlpPolicy
-  policy_kwargs: "dict(net_arch=[256, 256, 256])"
+  # two hidden layers of 256 for actor and critics: CORL uses three for Q; two halve the cost of
+  # the step on CPU (benchmarks/bench_throughput.py) and are what every benchmark run uses
+  policy_kwargs: "dict(net_arch=[256, 256])"
   learning_rate: !!float 3e-4
   actor_learning_rate: !!float 1e-4
   behavior_lr: !!float 1e-4
@@ -31,12 +33,17 @@ default: &rcql-default
   behavior_pretrain_steps: 10000
   precision: fp32
 
-# The dataset shipped with the package (30k SAC transitions): the README's main job. Sized to
-# finish within minutes on 2 CPU cores; the algorithm's settings are the defaults above.
+# The dataset shipped with the package (30k SAC transitions): the README's main job (`make demo`),
+# sized to train in about 4 minutes on one CPU core: 2x256 networks, 4 sampled actions per proposal,
+# a short behavior pre-training. C = 1 (log C = 0, a stronger penalty than rho) kept the critics
+# steadier than C = rho in this short run.
 rcql/hopper/medium-v0:
   <<: *rcql-default
-  n_timesteps: 6000
+  n_timesteps: 3000
+  policy_kwargs: "dict(net_arch=[256, 256])"
+  n_action_samples: 4
   behavior_pretrain_steps: 1000
+  relax_log_c: 0.0
 
 # ../shared benchmark datasets (100k transitions each, D4RL-style tiers, see benchmarks/)
 bench/hopper/random-v0:

@@ -211,6 +211,7 @@ def run_training(
     progress: bool = False,
     trained_agent: str | Path | None = None,
     log_interval: int = 1000,
+    num_threads: int = -1,
     callbacks: Sequence[Any] = (),
     verbose: int = 1,
     cli_args: dict[str, Any] | None = None,
@@ -234,6 +235,8 @@ def run_training(
     :param progress: show a progress bar
     :param trained_agent: model zip to continue training from
     :param log_interval: dump training statistics every this many gradient steps
+    :param num_threads: torch CPU threads (-1: torch's default). On a busy machine one thread can be
+        several times faster than two that compete with other processes for the cores
     :param callbacks: further SB3 callbacks (e.g. a Ray Tune reporter)
     :param verbose: 0 silent, 1 info
     :param cli_args: the command-line arguments, saved as ``args.yml``
@@ -251,6 +254,10 @@ def run_training(
 
     if algo not in ALGOS:
         raise CLIError(f"unknown algorithm '{algo}': use one of {', '.join(ALGOS)}")
+    if num_threads > 0:
+        import torch as th
+
+        th.set_num_threads(num_threads)
     dataset = dataset or DEFAULT_DATASET_ID
     check_dataset(dataset)
     train_env = make_env(dataset, env)
@@ -430,6 +437,9 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--log-interval", type=int, default=1000, help="log training stats every N gradient steps"
     )
+    parser.add_argument(
+        "--num-threads", type=int, default=-1, help="torch CPU threads (default: -1, torch's choice)"
+    )
     parser.add_argument("--verbose", type=int, default=1, help="0: quiet, 1: info (default: 1)")
     return parser
 
@@ -456,6 +466,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             progress=args.progress,
             trained_agent=args.trained_agent,
             log_interval=args.log_interval,
+            num_threads=args.num_threads,
             verbose=args.verbose,
             cli_args=vars(args),
         )
