@@ -14,7 +14,7 @@ PYTEST_ARGS ?= -q
 # Reinstall whenever pyproject.toml changes; `make install` forces it.
 $(STAMP): pyproject.toml
 	$(PIP) install $(TORCH)
-	$(PIP) install -e ".[test]"
+	$(PIP) install -e ".[test,ray,optuna]"
 	@mkdir -p $(dir $(STAMP)) && touch $(STAMP)
 
 install:

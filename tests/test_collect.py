@@ -6,6 +6,7 @@ import sys
 from pathlib import Path
 
 import gymnasium as gym
+import h5py
 import minari
 import numpy as np
 import pytest
@@ -71,10 +72,13 @@ def test_random_policy_dataset_has_right_sizes_and_metadata(collect_root, capsys
 def test_collect_is_reproducible_and_refs_can_be_given(collect_root):
     kwargs = dict(env_id="Hopper-v5", policies=["random"], n_steps=[50], seed=7, verbose=0)
     first = collect.collect_dataset("test/hopper/a-v0", ref_min_score=0.0, ref_max_score=10.0, **kwargs)
-    second = collect.collect_dataset("test/hopper/b-v0", **kwargs)
+    second = collect.collect_dataset("test/hopper/b-v0", compress=True, **kwargs)  # gzip changes no value
     a, b = load_dataset("test/hopper/a-v0"), load_dataset("test/hopper/b-v0")
     np.testing.assert_array_equal(a.actions, b.actions)
     np.testing.assert_array_equal(a.observations, b.observations)
+    np.testing.assert_array_equal(a.next_observations, b.next_observations)
+    with h5py.File(collect_root / "test/hopper/b-v0/data/main_data.hdf5") as f:
+        assert f["episode_0/observations"].compression == "gzip"
     assert (a.ref_min_score, a.ref_max_score) == (0.0, 10.0)
     assert first["mean_return"] == pytest.approx(second["mean_return"])
     assert first["normalized_score"] == pytest.approx(10.0 * first["mean_return"])

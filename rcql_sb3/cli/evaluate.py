@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import subprocess
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -93,27 +94,48 @@ def behavior_returns(dataset_id: str) -> np.ndarray | None:
     return dataset_episode_returns(load_dataset(dataset_id))
 
 
+def probe_renderer(env_id: str) -> str | None:
+    """
+    Try offscreen rendering of ``env_id`` in a child process: a missing GL backend can make even
+    ``import mujoco`` fail, which must not take this process down with it.
+
+    :param env_id: gymnasium env id
+    :return: None when a frame could be rendered, else the last line of the error
+    """
+    code = (
+        "import gymnasium as gym\n"
+        f"env = gym.make({env_id!r}, render_mode='rgb_array')\n"
+        "env.reset(seed=0)\n"
+        "assert env.render() is not None, 'render() returned no frame'\n"
+    )
+    try:
+        proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    except subprocess.TimeoutExpired:
+        return "rendering timed out"
+    if proc.returncode == 0:
+        return None
+    lines = [line for line in proc.stderr.strip().splitlines() if line.strip()]
+    return lines[-1] if lines else f"exit code {proc.returncode}"
+
+
 def make_video_env(env_id: str, video_folder: str | Path, name_prefix: str, n_videos: int) -> Any:
     """
     The env wrapped in ``RecordVideo`` for the first ``n_videos`` episodes, or None (with the reason
     printed) when rendering or video writing does not work here.
     """
-    import gymnasium as gym
-
-    try:
-        env = gym.make(env_id, render_mode="rgb_array")
-        env.reset(seed=0)
-        frame = env.render()
-        if frame is None:
-            raise RuntimeError("render() returned no frame")
-    except Exception as e:  # MuJoCo raises different errors for each missing GL backend
-        gl = os.environ.get("MUJOCO_GL", "unset")
+    if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
+        os.environ["MUJOCO_GL"] = "egl"  # headless: GLFW cannot open a window
+    error = probe_renderer(env_id)
+    if error is not None:
+        gl = os.environ.pop("MUJOCO_GL", "unset")  # a broken backend would also break `import mujoco` here
         print(
-            f"--video: no renderer available (MUJOCO_GL={gl}: {type(e).__name__}: {str(e).splitlines()[0]}). "
-            "Set MUJOCO_GL=egl (needs libEGL) or MUJOCO_GL=osmesa (needs libosmesa6); "
-            "evaluating without video."
+            f"--video: no renderer available (MUJOCO_GL={gl}: {error}). Set MUJOCO_GL=egl (needs libEGL) "
+            "or MUJOCO_GL=osmesa (needs libosmesa6); evaluating without video."
         )
         return None
+    import gymnasium as gym
+
+    env = gym.make(env_id, render_mode="rgb_array")
     try:
         return gym.wrappers.RecordVideo(
             env, str(video_folder), episode_trigger=lambda i: i < n_videos, name_prefix=name_prefix
@@ -185,8 +207,6 @@ def run_evaluation(args: argparse.Namespace) -> dict[str, Any]:
 
     env = None
     if args.video:
-        if "MUJOCO_GL" not in os.environ and not os.environ.get("DISPLAY"):
-            os.environ["MUJOCO_GL"] = "egl"  # headless: GLFW cannot open a window
         video_folder = args.video_folder or str(model_path.parent / "videos")
         env = make_video_env(env_id, video_folder, model_path.stem, args.n_videos)
     if env is None:

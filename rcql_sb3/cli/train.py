@@ -250,6 +250,7 @@ def run_training(
     from stable_baselines3.common.monitor import Monitor
     from stable_baselines3.common.vec_env import DummyVecEnv
 
+    from rcql_sb3.data import DatasetError
     from rcql_sb3.evaluation import NormalizedEvalCallback
 
     if algo not in ALGOS:
@@ -280,23 +281,6 @@ def run_training(
     if "policy_kwargs" in kwargs:
         kwargs["policy_kwargs"] = eval_policy_kwargs(kwargs["policy_kwargs"])
 
-    task = task_name(dataset)
-    log_path = Path(log_folder) / algo
-    run_path = log_path / f"{task}_{get_latest_run_id(log_path, task) + 1}"
-    (run_path / task).mkdir(parents=True, exist_ok=False)
-    config_path = run_path / task / "config.yml"
-    saved_config = {"algo": algo, "dataset": dataset, "env": env_id, "seed": seed, "config_key": config_key}
-    saved_config.update(params)
-    with open(config_path, "w") as f:
-        yaml.safe_dump(saved_config, f, sort_keys=False)
-    if cli_args is not None:
-        with open(run_path / task / "args.yml", "w") as f:
-            yaml.safe_dump(cli_args, f, sort_keys=False)
-    if verbose >= 1:
-        print(
-            f"{algo} on {dataset} ({env_id}), {n_timesteps} gradient steps, config '{config_key}': {run_path}"
-        )
-
     try:
         if trained_agent is not None:
             # as rl-zoo: the saved network architecture wins over the config's policy_kwargs
@@ -314,6 +298,26 @@ def run_training(
     except TypeError as e:
         # an unknown key in the config or -params: name it instead of a traceback
         raise CLIError(f"bad hyperparameter for {algo}: {e}") from e
+    except DatasetError as e:  # e.g. --env with other spaces than the dataset's
+        raise CLIError(f"dataset {dataset}: {e}") from e
+
+    task = task_name(dataset)
+    log_path = Path(log_folder) / algo
+    run_path = log_path / f"{task}_{get_latest_run_id(log_path, task) + 1}"
+    (run_path / task).mkdir(parents=True, exist_ok=False)
+    config_path = run_path / task / "config.yml"
+    saved_config = {"algo": algo, "dataset": dataset, "env": env_id, "seed": seed, "config_key": config_key}
+    saved_config.update(params)
+    with open(config_path, "w") as f:
+        yaml.safe_dump(saved_config, f, sort_keys=False)
+    if cli_args is not None:
+        with open(run_path / task / "args.yml", "w") as f:
+            yaml.safe_dump(cli_args, f, sort_keys=False)
+    if verbose >= 1:
+        print(
+            f"{algo} on {dataset} ({env_id}), {n_timesteps} gradient steps, config '{config_key}': {run_path}"
+        )
+
     model.set_logger(
         _make_logger(run_path, tensorboard_log, f"{task}_{run_path.name.rsplit('_', 1)[1]}", verbose)
     )
