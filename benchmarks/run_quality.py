@@ -239,6 +239,13 @@ def main() -> None:
             continue
         if args.max_runs is not None and done >= args.max_runs:
             break
+        lock = path.with_suffix(".lock")
+        try:
+            # several runner processes can share one results folder: each run is claimed once
+            lock.open("x").write(f"{os.getpid()}\n")
+        except FileExistsError:
+            print(f"skipping {path.stem}: claimed by {lock} (delete it if no runner is alive)", flush=True)
+            continue
         print(f"[{time.strftime('%H:%M:%S')}] {algo} {task} seed {seed} budget {args.budget}", flush=True)
         try:
             record = run_one(algo, task, seed, args.budget, out_dir, Path(args.logs), args.device)
@@ -246,12 +253,14 @@ def main() -> None:
             # a failed run is reported and retried next time; the others go on
             (out_dir / f"{path.stem}.failed.txt").write_text(traceback.format_exc())
             print(traceback.format_exc(), flush=True)
+            lock.unlink(missing_ok=True)
             continue
         record.update(machine=machine, commit=commit)
         tmp = path.with_suffix(".tmp")
         tmp.write_text(json.dumps(record, indent=2))
         tmp.replace(path)
         (out_dir / f"{path.stem}.failed.txt").unlink(missing_ok=True)
+        lock.unlink(missing_ok=True)
         done += 1
         print(
             f"    final {record['final_score']:.1f}  last3 {record['last3_score']:.1f}  "

@@ -2,8 +2,8 @@
 # both of the thesis's additions switched off (relaxation: false, optimality_weighting: false), with
 # CORL's CQL defaults: two critics, critic lr 3e-4, actor lr 1e-4 (CORL: 3e-5 to 1e-4), 10 sampled
 # actions per proposal, state normalisation (always on in this package's policies), no entropy
-# in the Bellman backup, 3x256 networks. cql_alpha = 5 here equals CORL's cql_alpha = 10, which
-# weights a full (not halved) Bellman MSE.
+# in the Bellman backup (CORL's 3x256 Q networks are 2x256 here, see below). cql_alpha = 5 here
+# equals CORL's cql_alpha = 10, which weights a full (not halved) Bellman MSE.
 
 default: &cql-default
   n_timesteps: !!float 1e6
