@@ -69,6 +69,10 @@ class RCQL(OfflineAlgorithmMixin, SAC):
     :param relax_alpha: α_r, exponent of the relaxation factor.
     :param relax_log_c: log C, the relaxation constant in log space; None ⇒ log ρ = −|A|·log 2, the
         uniform density on [-1, 1]^|A|. Larger C (stronger penalty) suits expert data.
+    :param compensation_expectation: How E_{a~μ}[k] of the compensation term is estimated from the
+        sampled actions: ``"mean"`` (SPEC reading: the plain mean over the proposals) or ``"softmax"``
+        (under the soft-max distribution the log-sum-exp implies, which balances push-down and
+        push-up masses exactly; measured less stable, see ``critic_loss_terms``).
     :param optimality_weighting: Weight critic and behavior updates by w; False ⇒ w ≡ 1.
     :param weight_temperature: τ of w_i = exp(q_i/τ) / mean_{j∈C(i)} exp(q_j/τ), in units of Q.
     :param weight_clip: Upper clip of w (None: no clip).
@@ -113,6 +117,7 @@ class RCQL(OfflineAlgorithmMixin, SAC):
         relaxation: bool = True,
         relax_alpha: float = 1.0,
         relax_log_c: float | None = None,
+        compensation_expectation: str = "mean",
         optimality_weighting: bool = True,
         weight_temperature: float = 10.0,
         weight_clip: float | None = 20.0,
@@ -135,6 +140,10 @@ class RCQL(OfflineAlgorithmMixin, SAC):
             raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
         if n_action_samples < 1:
             raise ValueError(f"n_action_samples must be >= 1, got {n_action_samples}")
+        if compensation_expectation not in ("mean", "softmax"):
+            raise ValueError(
+                f"compensation_expectation must be 'mean' or 'softmax', got {compensation_expectation!r}"
+            )
         if weight_temperature <= 0:
             raise ValueError(f"weight_temperature (τ) must be > 0, got {weight_temperature}")
         self.dataset = dataset
@@ -147,6 +156,7 @@ class RCQL(OfflineAlgorithmMixin, SAC):
         self.relaxation = relaxation
         self.relax_alpha = relax_alpha
         self.relax_log_c = relax_log_c
+        self.compensation_expectation = compensation_expectation
         self.optimality_weighting = optimality_weighting
         self.weight_temperature = weight_temperature
         self.weight_clip = weight_clip
@@ -355,12 +365,14 @@ class RCQL(OfflineAlgorithmMixin, SAC):
           + ½·w·( Q(s,a_D) − y )²                                  weighted Bellman error
 
         [reading] The pushed-down term is CQL(H)'s importance-sampled log-sum-exp with k applied to
-        each sampled action's Q. E_μ[k] is taken under the distribution that log-sum-exp implies,
-        softmax_a(k·Q − log μ) (detached): the penalty then pushes Q down with total mass E_μ[k] and
-        the data term plus compensation push Q(s, a_D) up with the same mass, the balance Eq. 13's
-        compensation exists for (a uniform mean over the proposals would leave the push-down about
-        three times stronger than the push-up once k ≈ 0 near the data). With k ≡ 1 it is exactly 1,
-        so the compensation is exactly 0 and the loss is CQL(H)'s.
+        each sampled action's Q. E_μ[k] is, by default (``compensation_expectation="mean"``, the SPEC's
+        reading), the plain mean of k over the sampled proposals. The alternative ``"softmax"`` takes it
+        under the distribution the log-sum-exp implies, softmax_a(k·Q − log μ) (detached), so that the
+        penalty's push-down mass E_μ[k] equals the push-up mass on Q(s, a_D) exactly; on the shipped
+        Hopper data it let Q on data and the Bellman error grow without bound (the policy's own
+        actions, where k ≈ 0, carry no penalty), while the mean, whose push-up (≈ 1/3 once k ≈ 0 near
+        the data) is weaker than its push-down, kept a net conservative pressure. With k ≡ 1 either
+        estimate is exactly 1, so the compensation is exactly 0 and the loss is CQL(H)'s.
 
         :param q_data: (n_critics, B, 1) Q(s, a_D).
         :param q_ood: (n_critics, B, M) Q(s, a) of the sampled actions.
@@ -375,9 +387,12 @@ class RCQL(OfflineAlgorithmMixin, SAC):
         lse = th.logsumexp(logits, dim=-1, keepdim=True)
         penalty = lse - k_data * q_data
         with th.no_grad():
-            soft = th.softmax(logits, dim=-1)
-            # ratio of identical sums when k ≡ 1, hence exactly 1.0 there
-            k_mu = (soft * k_ood).sum(dim=-1, keepdim=True) / soft.sum(dim=-1, keepdim=True)
+            if self.compensation_expectation == "softmax":
+                soft = th.softmax(logits, dim=-1)
+                # ratio of identical sums when k ≡ 1, hence exactly 1.0 there
+                k_mu = (soft * k_ood).sum(dim=-1, keepdim=True) / soft.sum(dim=-1, keepdim=True)
+            else:
+                k_mu = k_ood.mean(dim=-1, keepdim=True).expand_as(q_data)
         compensation = -(k_mu - k_data) * q_data
         bellman = 0.5 * (q_data - target_q).pow(2)
         per_sample = self.cql_alpha * weights * (penalty + compensation) + weights * bellman

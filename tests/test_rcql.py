@@ -98,9 +98,17 @@ def test_fused_critic_matches_two_separate_critics(env):
     assert th.allclose(single[1].squeeze(-1), fused[1, :, 0], atol=1e-6)
 
 
-def test_cql_mode_matches_independent_cqlh_loss(env, tiny_dataset_id):
+@pytest.mark.parametrize("expectation", ["mean", "softmax"])
+def test_cql_mode_matches_independent_cqlh_loss(env, tiny_dataset_id, expectation):
     """Both switches off: the critic loss is CQL(H)'s, written here from scratch."""
-    model = make(env, tiny_dataset_id, relaxation=False, optimality_weighting=False, cql_alpha=3.0)
+    model = make(
+        env,
+        tiny_dataset_id,
+        relaxation=False,
+        optimality_weighting=False,
+        cql_alpha=3.0,
+        compensation_expectation=expectation,
+    )
     data = model.replay_buffer.sample(16)
     g = th.Generator().manual_seed(1)
     n, a_dim = 4, 3
@@ -333,6 +341,8 @@ def test_bad_hyperparameters_are_rejected(env, tiny_dataset_id):
         make(env, tiny_dataset_id, precision="fp16")
     with pytest.raises(ValueError, match="weight_temperature"):
         make(env, tiny_dataset_id, weight_temperature=0.0)
+    with pytest.raises(ValueError, match="compensation_expectation"):
+        make(env, tiny_dataset_id, compensation_expectation="median")
 
 
 def test_cql_mode_has_no_behavior_work(env, tiny_dataset_id, monkeypatch):
