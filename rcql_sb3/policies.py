@@ -54,6 +54,19 @@ class NormalizedFlattenExtractor(BaseFeaturesExtractor):
         return (self.flatten(observations) - self.obs_mean) / self.obs_std
 
 
+def set_obs_normalization(module: nn.Module, mean: np.ndarray, std: np.ndarray) -> None:
+    """
+    Set the statistics of every :class:`NormalizedFlattenExtractor` inside ``module``.
+
+    :param module: A policy (or any module holding normalising extractors).
+    :param mean: Dataset observation mean.
+    :param std: Dataset observation standard deviation (floored).
+    """
+    for sub in module.modules():
+        if isinstance(sub, NormalizedFlattenExtractor):
+            sub.set_statistics(mean, std)
+
+
 def squashed_gaussian_log_prob(mean: th.Tensor, log_std: th.Tensor, actions: th.Tensor) -> th.Tensor:
     """
     Log density of ``actions`` (in [-1, 1]) under tanh(N(mean, exp(log_std))).
@@ -329,9 +342,7 @@ class RCQLPolicy(SACPolicy):
         :param mean: Dataset observation mean.
         :param std: Dataset observation standard deviation (floored).
         """
-        for module in self.modules():
-            if isinstance(module, NormalizedFlattenExtractor):
-                module.set_statistics(mean, std)
+        set_obs_normalization(self, mean, std)
 
     def sync_behavior_target(self) -> None:
         """π_β' ← π_ψ (Alg. 1 lines 8–9)."""
@@ -403,9 +414,7 @@ class BCPolicy(BasePolicy):
 
     def set_obs_normalization(self, mean: np.ndarray, std: np.ndarray) -> None:
         """Set the dataset observation statistics (see :class:`NormalizedFlattenExtractor`)."""
-        for module in self.modules():
-            if isinstance(module, NormalizedFlattenExtractor):
-                module.set_statistics(mean, std)
+        set_obs_normalization(self, mean, std)
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
