@@ -2,13 +2,13 @@
 
 from __future__ import annotations
 
-from typing import Any, ClassVar, TypeVar
+from typing import Any, ClassVar
 
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, Schedule
+from stable_baselines3.common.type_aliases import GymEnv, Schedule
 from stable_baselines3.common.utils import update_learning_rate
 
 from rcql_sb3.buffers import StaticReplayBuffer
@@ -21,8 +21,6 @@ from rcql_sb3.offline import (
     dataset_info_dict,
 )
 from rcql_sb3.policies import BCPolicy, squashed_gaussian_log_prob
-
-SelfBC = TypeVar("SelfBC", bound="BC")
 
 
 class BC(OfflineAlgorithmMixin, OffPolicyAlgorithm):
@@ -124,24 +122,6 @@ class BC(OfflineAlgorithmMixin, OffPolicyAlgorithm):
             self._n_updates += 1
             mse = (th.tanh(mean.detach()) - data.actions).pow(2).mean()
             self.train_stats.add({"bc_loss": nll, "action_mse": mse})
-
-    def learn(
-        self: SelfBC,
-        total_timesteps: int,
-        callback: MaybeCallback = None,
-        log_interval: int = 1000,
-        tb_log_name: str = "BC",
-        reset_num_timesteps: bool = True,
-        progress_bar: bool = False,
-    ) -> SelfBC:
-        return super().learn(
-            total_timesteps=total_timesteps,
-            callback=callback,
-            log_interval=log_interval,
-            tb_log_name=tb_log_name,
-            reset_num_timesteps=reset_num_timesteps,
-            progress_bar=progress_bar,
-        )
 
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "dataset", "train_stats"]

@@ -135,7 +135,7 @@ class OfflineAlgorithmMixin:
         total_timesteps: int,
         callback: MaybeCallback = None,
         log_interval: int = 1000,
-        tb_log_name: str = "run",
+        tb_log_name: str | None = None,
         reset_num_timesteps: bool = True,
         progress_bar: bool = False,
     ) -> SelfOffline:
@@ -145,7 +145,7 @@ class OfflineAlgorithmMixin:
         :param total_timesteps: Number of gradient steps.
         :param callback: SB3 callback(s) called after every gradient step.
         :param log_interval: Dump the logger every this many gradient steps (not episodes, as online).
-        :param tb_log_name: Name of the TensorBoard run.
+        :param tb_log_name: Name of the TensorBoard run (default: the algorithm's class name).
         :param reset_num_timesteps: Reset the step counter (False continues a previous run).
         :param progress_bar: Show a progress bar (tqdm + rich).
         :return: the trained model.
@@ -156,7 +156,7 @@ class OfflineAlgorithmMixin:
                 f"or to {type(self).__name__}.load(path, env=env, dataset=...) to continue training."
             )
         total_timesteps, callback = self._setup_learn(
-            total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
+            total_timesteps, callback, reset_num_timesteps, tb_log_name or type(self).__name__, progress_bar
         )
         callback.on_training_start(locals(), globals())
         internal_callbacks = self._on_offline_training_start()

@@ -9,13 +9,13 @@ from __future__ import annotations
 
 import contextlib
 import math
-from typing import Any, ClassVar, TypeVar
+from typing import Any, ClassVar
 
 import numpy as np
 import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.policies import BasePolicy
-from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
+from stable_baselines3.common.type_aliases import GymEnv
 from stable_baselines3.common.utils import polyak_update, update_learning_rate
 from stable_baselines3.sac import SAC
 
@@ -30,8 +30,6 @@ from rcql_sb3.offline import (
     dataset_info_dict,
 )
 from rcql_sb3.policies import RCQLPolicy, sample_squashed_gaussian, squashed_gaussian_log_prob
-
-SelfRCQL = TypeVar("SelfRCQL", bound="RCQL")
 
 PRECISIONS = ("fp32", "bf16")
 
@@ -586,24 +584,6 @@ class RCQL(OfflineAlgorithmMixin, SAC):
         return stats
 
     # --------------------------------------------------------------- save/load
-
-    def learn(
-        self: SelfRCQL,
-        total_timesteps: int,
-        callback: MaybeCallback = None,
-        log_interval: int = 1000,
-        tb_log_name: str = "RCQL",
-        reset_num_timesteps: bool = True,
-        progress_bar: bool = False,
-    ) -> SelfRCQL:
-        return super().learn(
-            total_timesteps=total_timesteps,
-            callback=callback,
-            log_interval=log_interval,
-            tb_log_name=tb_log_name,
-            reset_num_timesteps=reset_num_timesteps,
-            progress_bar=progress_bar,
-        )
 
     def _excluded_save_params(self) -> list[str]:
         return [
