@@ -25,7 +25,8 @@ from rcql_sb3.policies import BCPolicy, squashed_gaussian_log_prob
 
 class BC(OfflineAlgorithmMixin, OffPolicyAlgorithm):
     """
-    Behavior cloning: maximise E_D[log π(a|s)] of a tanh-Gaussian policy on normalised states.
+    Behavior cloning: minimise E_D[(tanh(μ(s)) − a)²] of a tanh-Gaussian actor on normalised states
+    (deterministic BC, as CORL's; the log-std head is kept for SB3's interface but not trained).
 
     The same ``learn``/``save``/``load``/``predict`` as :class:`rcql_sb3.RCQL`; ``predict`` with
     ``deterministic=True`` returns tanh of the Gaussian mean.
@@ -114,14 +115,17 @@ class BC(OfflineAlgorithmMixin, OffPolicyAlgorithm):
         for _ in range(gradient_steps):
             data = self.replay_buffer.sample(batch_size)
             mean, log_std, _ = self.policy.actor.get_action_dist_params(data.observations)
-            nll = -squashed_gaussian_log_prob(mean, log_std, data.actions).mean()
-            check_finite({"bc_loss": nll}, self.num_timesteps + 1, "BC")
+            # Deterministic BC as in CORL: regress tanh(mean) on the data actions. The tanh-Gaussian
+            # NLL regresses atanh(a), which saturated data (PPO's clipped actions, TQC's near ±1)
+            # blows up to ±5: its mean then sits between modes, and tanh of it acts badly.
+            mse = (th.tanh(mean) - data.actions).pow(2).mean()
+            check_finite({"bc_loss": mse}, self.num_timesteps + 1, "BC")
             self.policy.optimizer.zero_grad()
-            nll.backward()
+            mse.backward()
             self.policy.optimizer.step()
             self._n_updates += 1
-            mse = (th.tanh(mean.detach()) - data.actions).pow(2).mean()
-            self.train_stats.add({"bc_loss": nll, "action_mse": mse})
+            nll = -squashed_gaussian_log_prob(mean.detach(), log_std.detach(), data.actions).mean()
+            self.train_stats.add({"bc_loss": mse, "nll": nll})
 
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "dataset", "train_stats"]
