@@ -13,12 +13,9 @@ from stable_baselines3.common.utils import update_learning_rate
 
 from rcql_sb3.buffers import StaticReplayBuffer
 from rcql_sb3.offline import (
-    NoBuffer,
     OfflineAlgorithmMixin,
     TrainStats,
-    build_static_buffer,
     check_finite,
-    dataset_info_dict,
 )
 from rcql_sb3.policies import BCPolicy, squashed_gaussian_log_prob
 
@@ -88,18 +85,7 @@ class BC(OfflineAlgorithmMixin, OffPolicyAlgorithm):
             self._setup_model()
 
     def _setup_model(self) -> None:
-        buffer = None
-        if self.dataset is not None:
-            buffer = build_static_buffer(
-                self.dataset, self.observation_space, self.action_space, self.device, 50, self.dataset_kwargs
-            )
-        self.replay_buffer = buffer if buffer is not None else NoBuffer()  # type: ignore[assignment]
         super()._setup_model()
-        self.replay_buffer = buffer  # type: ignore[assignment]
-        self.dataset = None
-        if buffer is not None:
-            self.policy.set_obs_normalization(buffer.obs_mean, buffer.obs_std)
-            self.dataset_info = dataset_info_dict(buffer.dataset_info)
         self.train_stats = TrainStats()
 
     def train(self, gradient_steps: int, batch_size: int = 256) -> None:

@@ -126,6 +126,26 @@ class OfflineAlgorithmMixin:
 
     train_stats: TrainStats
 
+    def _setup_model(self) -> None:
+        """SB3's setup with the static buffer built from ``self.dataset`` (kept out of the saved model)."""
+        buffer = None
+        if self.dataset is not None:
+            buffer = build_static_buffer(
+                self.dataset,
+                self.observation_space,
+                self.action_space,
+                self.device,
+                getattr(self, "cluster_size", 50),
+                self.dataset_kwargs,
+            )
+        self.replay_buffer = buffer if buffer is not None else NoBuffer()  # type: ignore[assignment]
+        super()._setup_model()  # type: ignore[misc]
+        self.replay_buffer = buffer
+        self.dataset = None  # the buffer holds it; a model never saves its dataset
+        if buffer is not None:
+            self.policy.set_obs_normalization(buffer.obs_mean, buffer.obs_std)
+            self.dataset_info = dataset_info_dict(buffer.dataset_info)
+
     def _on_offline_training_start(self) -> list[BaseCallback]:
         """Work done once before the first gradient step; returns the algorithm's own callbacks."""
         return []

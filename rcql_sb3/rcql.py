@@ -22,7 +22,6 @@ from stable_baselines3.sac import SAC
 from rcql_sb3.buffers import StaticReplayBuffer
 from rcql_sb3.callbacks import BehaviorRefitCallback, compute_stored_q
 from rcql_sb3.offline import (
-    NoBuffer,
     OfflineAlgorithmMixin,
     TrainStats,
     build_static_buffer,
@@ -200,23 +199,7 @@ class RCQL(OfflineAlgorithmMixin, SAC):
     def _setup_model(self) -> None:
         if issubclass(self.policy_class, RCQLPolicy):
             self.policy_kwargs["behavior_lr"] = self.behavior_lr
-        buffer = None
-        if self.dataset is not None:
-            buffer = build_static_buffer(
-                self.dataset,
-                self.observation_space,
-                self.action_space,
-                self.device,
-                self.cluster_size,
-                self.dataset_kwargs,
-            )
-        self.replay_buffer = buffer if buffer is not None else NoBuffer()  # type: ignore[assignment]
         super()._setup_model()
-        self.replay_buffer = buffer
-        self.dataset = None  # the buffer holds it; a model never saves its dataset
-        if buffer is not None:
-            self.policy.set_obs_normalization(buffer.obs_mean, buffer.obs_std)
-            self.dataset_info = dataset_info_dict(buffer.dataset_info)
         # The entropy coefficient learns at the actor's rate, as in CORL.
         if self.ent_coef_optimizer is not None:
             update_learning_rate(self.ent_coef_optimizer, self.actor_learning_rate)
