@@ -31,6 +31,7 @@ from rcql_sb3.offline import (
 from rcql_sb3.policies import RCQLPolicy, sample_squashed_gaussian, squashed_gaussian_log_prob
 
 PRECISIONS = ("fp32", "bf16")
+PENALTY_FORMS = ("weighted", "logits_mean")
 
 
 class RCQL(OfflineAlgorithmMixin, SAC):
@@ -66,10 +67,12 @@ class RCQL(OfflineAlgorithmMixin, SAC):
     :param relax_alpha: α_r, exponent of the relaxation factor.
     :param relax_log_c: log C, the relaxation constant in log space; None ⇒ log ρ = −|A|·log 2, the
         uniform density on [-1, 1]^|A|. Larger C (stronger penalty) suits expert data.
-    :param compensation_expectation: How E_{a~μ}[k] of the compensation term is estimated from the
-        sampled actions: ``"mean"`` (SPEC reading: the plain mean over the proposals) or ``"softmax"``
-        (under the soft-max distribution the log-sum-exp implies, which balances push-down and
-        push-up masses exactly; measured less stable, see ``critic_loss_terms``).
+    :param penalty_form: How k enters the CQL(H) penalty and which E_π[k] the compensation uses:
+        ``"weighted"`` (default): k weights each sampled action's share of CQL(H)'s soft-max push-down,
+        and the compensation takes E_π[k] under that same soft-max, so push-down and push-up masses
+        are equal; ``"logits_mean"``: k multiplies Q inside the log-sum-exp and E_π[k] is the plain
+        mean over the proposals (the SPEC's first reading; measured to let Q and the Bellman error
+        grow, see ``critic_loss_terms``). Both are exactly CQL(H) when k ≡ 1.
     :param optimality_weighting: Weight critic and behavior updates by w; False ⇒ w ≡ 1.
     :param weight_temperature: τ of w_i = exp(q_i/τ) / mean_{j∈C(i)} exp(q_j/τ), in units of Q.
     :param weight_clip: Upper clip of w (None: no clip).
@@ -114,7 +117,7 @@ class RCQL(OfflineAlgorithmMixin, SAC):
         relaxation: bool = True,
         relax_alpha: float = 1.0,
         relax_log_c: float | None = None,
-        compensation_expectation: str = "mean",
+        penalty_form: str = "weighted",
         optimality_weighting: bool = True,
         weight_temperature: float = 10.0,
         weight_clip: float | None = 20.0,
@@ -137,10 +140,8 @@ class RCQL(OfflineAlgorithmMixin, SAC):
             raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
         if n_action_samples < 1:
             raise ValueError(f"n_action_samples must be >= 1, got {n_action_samples}")
-        if compensation_expectation not in ("mean", "softmax"):
-            raise ValueError(
-                f"compensation_expectation must be 'mean' or 'softmax', got {compensation_expectation!r}"
-            )
+        if penalty_form not in PENALTY_FORMS:
+            raise ValueError(f"penalty_form must be one of {PENALTY_FORMS}, got {penalty_form!r}")
         if weight_temperature <= 0:
             raise ValueError(f"weight_temperature (τ) must be > 0, got {weight_temperature}")
         self.dataset = dataset
@@ -153,7 +154,7 @@ class RCQL(OfflineAlgorithmMixin, SAC):
         self.relaxation = relaxation
         self.relax_alpha = relax_alpha
         self.relax_log_c = relax_log_c
-        self.compensation_expectation = compensation_expectation
+        self.penalty_form = penalty_form
         self.optimality_weighting = optimality_weighting
         self.weight_temperature = weight_temperature
         self.weight_clip = weight_clip
@@ -341,19 +342,27 @@ class RCQL(OfflineAlgorithmMixin, SAC):
         """
         Eq. 17 for every critic, summed over critics, averaged over the batch.
 
-            η·w·( LSE_a[k·Q(s,a) − log μ(a)] − k_D·Q(s,a_D) )      relaxed CQL(H) penalty
-          − η·w·( E_μ[k] − k_D )·Q(s,a_D)                          compensation (Eq. 13)
-          + ½·w·( Q(s,a_D) − y )²                                  weighted Bellman error
+            η·w·( E_p[k·Q(s,a)] + H_p − k_D·Q(s,a_D) )       relaxed CQL(H) penalty
+          − η·w·( E_p[k] − k_D )·Q(s,a_D)                     compensation (Eq. 13)
+          + ½·w·( Q(s,a_D) − y )²                             weighted Bellman error
 
-        [reading] The pushed-down term is CQL(H)'s importance-sampled log-sum-exp with k applied to
-        each sampled action's Q. E_μ[k] is, by default (``compensation_expectation="mean"``, the SPEC's
-        reading), the plain mean of k over the sampled proposals. The alternative ``"softmax"`` takes it
-        under the distribution the log-sum-exp implies, softmax_a(k·Q − log μ) (detached), so that the
-        penalty's push-down mass E_μ[k] equals the push-up mass on Q(s, a_D) exactly; on the shipped
-        Hopper data it let Q on data and the Bellman error grow without bound (the policy's own
-        actions, where k ≈ 0, carry no penalty), while the mean, whose push-up (≈ 1/3 once k ≈ 0 near
-        the data) is weaker than its push-down, kept a net conservative pressure. With k ≡ 1 either
-        estimate is exactly 1, so the compensation is exactly 0 and the loss is CQL(H)'s.
+        [reading] ``penalty_form="weighted"`` (default). CQL(H) pushes Q down under p =
+        softmax_a(Q(s,a) − log μ(a)) over the importance-sampled proposals, the maximiser of
+        E_p[Q] + H(p); Eq. 17's E_{a~π}[k·Q] is taken with π := p, so each sampled action's share p_a of
+        the push-down is scaled by k_a, and its value is written as LSE + E_p[(k − 1)·Q] (H_p above:
+        LSE − E_p[Q], detached p) so that k ≡ 1 gives CQL(H)'s value exactly. The compensation's E_π[k]
+        is taken under the same p, so the mass pushed down, E_p[k], equals the mass pushed up on
+        Q(s, a_D), k_D + (E_p[k] − k_D), for every state: Eq. 13's balance. Where the policy's own
+        actions dominate p and lie where π_β' is dense (k ≈ 0), neither push acts, which is the
+        relaxation the thesis intends.
+
+        ``penalty_form="logits_mean"`` (the SPEC's first reading) puts k inside the log-sum-exp,
+        LSE_a[k·Q − log μ], and takes E_μ[k] as the plain mean over the proposals. k then also removes
+        Q from the logits of dense actions, so the soft-max mass moves to the uniform proposals far
+        from the data while Q(s, a_D) is pushed up by η·E_μ[k] with nothing pushed down near it; on
+        bench/hopper/medium-v0 (w ≡ 1) its Bellman error grew 2.6 → 10 → 18 over 1,500 steps where
+        CQL's stayed ≈ 2–5 (benchmarks/RESULTS.md, "RCQL diagnosis"). With k ≡ 1 both forms have
+        E[k] = 1 exactly, zero compensation and CQL(H)'s loss.
 
         :param q_data: (n_critics, B, 1) Q(s, a_D).
         :param q_ood: (n_critics, B, M) Q(s, a) of the sampled actions.
@@ -364,16 +373,23 @@ class RCQL(OfflineAlgorithmMixin, SAC):
         :param weights: (B, 1) optimality weights w.
         :return: named loss terms (``critic_loss`` is the one to minimise).
         """
-        logits = k_ood * q_ood - log_proposal
-        lse = th.logsumexp(logits, dim=-1, keepdim=True)
-        penalty = lse - k_data * q_data
-        with th.no_grad():
-            if self.compensation_expectation == "softmax":
+        if self.penalty_form == "weighted":
+            # p: CQL(H)'s soft-max over the importance-sampled proposals (the maximiser of E_p[Q] + H(p)),
+            # the π of Eq. 17's E_{a~π}[k·Q]. The value is CQL(H)'s log-sum-exp plus E_p[(k − 1)·Q],
+            # whose gradient is p·k per action: exactly CQL(H)'s when k ≡ 1.
+            logits = q_ood - log_proposal
+            lse = th.logsumexp(logits, dim=-1, keepdim=True)
+            with th.no_grad():
                 soft = th.softmax(logits, dim=-1)
-                # ratio of identical sums when k ≡ 1, hence exactly 1.0 there
+                # E_p[k]; a ratio of identical sums when k ≡ 1, hence exactly 1.0 there
                 k_mu = (soft * k_ood).sum(dim=-1, keepdim=True) / soft.sum(dim=-1, keepdim=True)
-            else:
-                k_mu = k_ood.mean(dim=-1, keepdim=True).expand_as(q_data)
+            pushed_down = lse + (soft * (k_ood - 1.0) * q_ood).sum(dim=-1, keepdim=True)
+        else:  # "logits_mean": k inside the log-sum-exp, E_μ[k] as the plain mean over the proposals
+            logits = k_ood * q_ood - log_proposal
+            lse = th.logsumexp(logits, dim=-1, keepdim=True)
+            pushed_down = lse
+            k_mu = k_ood.detach().mean(dim=-1, keepdim=True).expand_as(q_data)
+        penalty = pushed_down - k_data * q_data
         compensation = -(k_mu - k_data) * q_data
         bellman = 0.5 * (q_data - target_q).pow(2)
         per_sample = self.cql_alpha * weights * (penalty + compensation) + weights * bellman
@@ -384,7 +400,7 @@ class RCQL(OfflineAlgorithmMixin, SAC):
             "bellman_error": (2.0 * bellman).mean(),
             "q_data": q_data.mean(),
             "q_ood_lse": lse.mean(),
-            "k_softmax": k_mu.mean(),
+            "k_mu": k_mu.mean(),
         }
 
     def compute_critic_loss(
@@ -557,7 +573,7 @@ class RCQL(OfflineAlgorithmMixin, SAC):
             stats["k_policy"] = k_ood.mean()
             stats["k_data"] = k_data.mean()
         else:
-            stats.pop("k_softmax", None)
+            stats.pop("k_mu", None)
         if nll is not None:
             stats["behavior_nll"] = nll.mean()
         if self.optimality_weighting:

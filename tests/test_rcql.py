@@ -98,8 +98,8 @@ def test_fused_critic_matches_two_separate_critics(env):
     assert th.allclose(single[1].squeeze(-1), fused[1, :, 0], atol=1e-6)
 
 
-@pytest.mark.parametrize("expectation", ["mean", "softmax"])
-def test_cql_mode_matches_independent_cqlh_loss(env, tiny_dataset_id, expectation):
+@pytest.mark.parametrize("penalty_form", ["weighted", "logits_mean"])
+def test_cql_mode_matches_independent_cqlh_loss(env, tiny_dataset_id, penalty_form):
     """Both switches off: the critic loss is CQL(H)'s, written here from scratch."""
     model = make(
         env,
@@ -107,7 +107,7 @@ def test_cql_mode_matches_independent_cqlh_loss(env, tiny_dataset_id, expectatio
         relaxation=False,
         optimality_weighting=False,
         cql_alpha=3.0,
-        compensation_expectation=expectation,
+        penalty_form=penalty_form,
     )
     data = model.replay_buffer.sample(16)
     g = th.Generator().manual_seed(1)
@@ -154,6 +154,33 @@ def test_relaxation_factor_range_and_zero_inside_support(env, tiny_dataset_id):
     strong.policy.behavior_target.load_state_dict(behavior.state_dict())
     k_strong = strong.relaxation_factor(obs, th.cat([near, far, random], dim=1))
     assert th.all(k_strong >= k - 1e-6) and th.all(k_strong <= 1)
+
+
+def test_weighted_penalty_gradient_is_k_times_softmax_and_masses_balance(env, tiny_dataset_id):
+    """The default form: ∂/∂Q(a_j) = η·w·p_j·k_j with p CQL(H)'s soft-max, and the compensation pushes
+    Q(s, a_D) up by exactly the mass pushed down, so the penalty's gradients sum to zero per state."""
+    model = make(env, tiny_dataset_id, relaxation=True, optimality_weighting=False, cql_alpha=2.0)
+    g = th.Generator().manual_seed(3)
+    batch, m = 6, 9
+    q_ood = (th.randn(2, batch, m, generator=g) * 3).requires_grad_(True)
+    q_data = (th.randn(2, batch, 1, generator=g) * 3).requires_grad_(True)
+    log_proposal = th.randn(batch, m, generator=g)
+    k_ood = th.rand(batch, m, generator=g)
+    k_data = th.rand(batch, 1, generator=g)
+    target = q_data.detach().clone()  # Bellman term has zero gradient here
+    terms = model.critic_loss_terms(q_data, q_ood, log_proposal, k_ood, k_data, target, th.ones(batch, 1))
+    terms["critic_loss"].backward()
+    soft = th.softmax(q_ood.detach() - log_proposal, dim=-1)
+    assert th.allclose(q_ood.grad, 2.0 * soft * k_ood / batch, atol=1e-6)
+    pushed_down = q_ood.grad.sum(dim=-1, keepdim=True)
+    assert th.allclose(q_data.grad, -pushed_down, atol=1e-6)
+    # k = 0 everywhere: no penalty gradient at all, only Bellman (zero here)
+    q_ood.grad = q_data.grad = None
+    zeros = th.zeros_like(k_ood)
+    model.critic_loss_terms(
+        q_data, q_ood, log_proposal, zeros, th.zeros_like(k_data), target, th.ones(batch, 1)
+    )["critic_loss"].backward()
+    assert q_ood.grad.abs().max() < 1e-6 and q_data.grad.abs().max() < 1e-6
 
 
 def test_compensation_is_zero_without_relaxation_and_not_with_it(env, tiny_dataset_id):
@@ -341,8 +368,8 @@ def test_bad_hyperparameters_are_rejected(env, tiny_dataset_id):
         make(env, tiny_dataset_id, precision="fp16")
     with pytest.raises(ValueError, match="weight_temperature"):
         make(env, tiny_dataset_id, weight_temperature=0.0)
-    with pytest.raises(ValueError, match="compensation_expectation"):
-        make(env, tiny_dataset_id, compensation_expectation="median")
+    with pytest.raises(ValueError, match="penalty_form"):
+        make(env, tiny_dataset_id, penalty_form="median")
 
 
 def test_cql_mode_has_no_behavior_work(env, tiny_dataset_id, monkeypatch):
