@@ -23,7 +23,7 @@ BEHAVIOR_SCORE = {
     "bench/halfcheetah/expert-v0": 93.8,
     "bench/halfcheetah/medium-expert-v0": 69.8,
 }
-ALGO_ORDER = ["bc", "cql", "rcql", "rcql-relax-only", "rcql-weight-only"]
+ALGO_ORDER = ["bc", "cql", "rcql", "rcql-relax-only", "rcql-weight-only", "rcql-bf16"]
 THESIS = {  # Table 1 of the thesis (D4RL v2, 1M steps): CQL reprod. and RCQL
     "hopper/random": (5.3, 31.3),
     "hopper/medium": (61.9, 100.3),
@@ -75,10 +75,86 @@ def plot_curves(task: str, runs: list[dict], out: Path) -> None:
     plt.close(fig)
 
 
+def training_statistics(runs: list[dict]) -> list[str]:
+    """Bellman error and Q on data over each run (from its logged train/ statistics)."""
+    rows = [r for r in runs if r.get("train_curves", {}).get("bellman_error")]
+    if not rows:
+        return []
+    lines = [
+        "",
+        "## Critic statistics during training (per run)",
+        "",
+        "train/bellman_error (mean squared TD error on the batch, unweighted) and train/q_data at the first,",
+        "middle and last log interval; k_mu is E_p[k] of the compensation term, w max the largest weight.",
+        "",
+        "| dataset | algo | seed | Bellman error | Q data | k_mu (last) | w max (last) |",
+        "|---|---|---|---|---|---|---|",
+    ]
+
+    def three(values: list[float]) -> str:
+        picks = [values[0], values[len(values) // 2], values[-1]]
+        return " → ".join(f"{v:.1f}" for v in picks)
+
+    for r in sorted(rows, key=lambda r: (r["task"], r["algo"], r["seed"])):
+        c = r["train_curves"]
+        k_mu = f"{c['k_mu'][-1]:.2f}" if c.get("k_mu") else "–"
+        w_max = f"{c['weight_max'][-1]:.1f}" if c.get("weight_max") else "–"
+        lines.append(
+            f"| {r['task']} | {r['algo']} | {r['seed']} | {three(c['bellman_error'])} | "
+            f"{three(c['q_data'])} | {k_mu} | {w_max} |"
+        )
+    return lines
+
+
+def precision_comparison(table: dict) -> list[str]:
+    """bf16 autocast vs fp32 RCQL on the same datasets and budget (issue #6)."""
+    tasks = [t for t in table if "rcql-bf16" in table[t]]
+    if not tasks:
+        return []
+    lines = [
+        "",
+        "## bf16 vs fp32 (RCQL, same protocol)",
+        "",
+        "| dataset | rcql fp32 final | rcql bf16 final | fp32 last-3 | bf16 last-3 |",
+        "|---|---|---|---|---|",
+    ]
+    for task in sorted(tasks):
+        fp32, bf16 = table[task].get("rcql", {}), table[task]["rcql-bf16"]
+        lines.append(
+            f"| {task} | {fmt(fp32.get('final', []))} | {fmt(bf16['final'])} | "
+            f"{fmt(fp32.get('last3', []))} | {fmt(bf16['last3'])} |"
+        )
+    return lines
+
+
+def penalty_diagnosis(path: Path) -> list[str]:
+    """The short runs of benchmarks/penalty_diagnosis.py, if present."""
+    if not path.exists():
+        return []
+    record = json.loads(path.read_text())
+    keys = ["bellman_error", "q_data", "q_ood_lse", "k_mu", "k_policy", "k_data"]
+    lines = [
+        "",
+        "## RCQL diagnosis: the two penalty forms (w ≡ 1) against CQL",
+        "",
+        f"`python benchmarks/penalty_diagnosis.py` on {record['dataset']}, seed {record['seed']}, "
+        f"{record['steps']} steps, logged every 500 (commit {record['commit']}).",
+        "",
+        "| variant | step | " + " | ".join(keys) + " |",
+        "|---|---|" + "---|" * len(keys),
+    ]
+    for variant, res in record["variants"].items():
+        for row in res["rows"]:
+            cells = [f"{row[k]:.2f}" if k in row else "–" for k in keys]
+            lines.append(f"| {variant} | {row['step']} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--results", default="benchmarks/results/quality")
     parser.add_argument("--out", default="benchmarks/RESULTS.md")
+    parser.add_argument("--penalty-diagnosis", default="benchmarks/results/penalty_diagnosis.json")
     args = parser.parse_args()
     runs = [r for r in load(Path(args.results)) if r.get("normalized_scores")]
     out = Path(args.out)
@@ -155,6 +231,9 @@ def main() -> None:
                 f"{g('q_minus_mc_mean')} | {g('q_policy_mean')} | {g('k_data_mean')} | {g('k_policy_mean')} | "
                 f"{g('weight_mean')} | {g('weight_max')} |"
             )
+    lines += training_statistics(runs)
+    lines += precision_comparison(table)
+    lines += penalty_diagnosis(Path(args.penalty_diagnosis))
     lines += ["", "## Learning curves", ""]
     for task, task_runs in sorted(by_task.items()):
         png = plots / f"{task.split('/', 1)[-1].replace('/', '-')}.png"

@@ -1,11 +1,11 @@
-"""Table-1-style quality grid: BC, CQL and RCQL (plus two ablations) on the shared Minari datasets.
+"""Table-1-style quality grid: BC, CQL and RCQL (plus two ablations and RCQL in bf16) on the shared datasets.
 
 One protocol for every run: the same gradient-step budget, evaluation every budget/10 steps with 10
 episodes, the same networks, hyperparameters from ``zoo_configs/``. Each (algorithm, dataset, seed)
 run writes ``<results>/<algo>__<task>__s<seed>.json`` as soon as it finishes; finished runs are
 skipped, so the grid fills over several sessions:
 
-    nohup python benchmarks/run_quality.py --minari-path ../shared/minari --budget 20000 &
+    nohup python benchmarks/run_quality.py --minari-path ../shared/minari &
 
 ``python benchmarks/make_results.py`` turns the result files into ``benchmarks/RESULTS.md``.
 """
@@ -35,6 +35,8 @@ TASKS = [
     "bench/halfcheetah/expert-v0",
 ]
 ABLATION_TASKS = ["bench/hopper/random-v0", "bench/hopper/medium-v0"]
+# issue #6: bf16 autocast is compared with fp32 RCQL on these two
+PRECISION_TASKS = ["bench/hopper/medium-v0", "bench/halfcheetah/medium-v0"]
 # name -> (zoo_configs algorithm, hyperparameter overrides)
 ALGOS = {
     "bc": ("bc", {}),
@@ -42,6 +44,12 @@ ALGOS = {
     "rcql": ("rcql", {}),
     "rcql-relax-only": ("rcql", {"optimality_weighting": False}),
     "rcql-weight-only": ("rcql", {"relaxation": False}),
+    "rcql-bf16": ("rcql", {"precision": "bf16"}),
+}
+RESTRICTED = {
+    "rcql-relax-only": ABLATION_TASKS,
+    "rcql-weight-only": ABLATION_TASKS,
+    "rcql-bf16": PRECISION_TASKS,
 }
 MAIN_ALGOS = ["cql", "rcql", "bc"]
 
@@ -56,7 +64,7 @@ def grid(seeds: list[int], tasks: list[str], algos: list[str]) -> list[tuple[str
     for seed in seeds:
         for task in tasks:
             for algo in algos:
-                if algo in ("rcql-relax-only", "rcql-weight-only") and task not in ABLATION_TASKS:
+                if algo in RESTRICTED and task not in RESTRICTED[algo]:
                     continue
                 runs.append((algo, task, seed))
     return runs
@@ -116,6 +124,27 @@ def diagnostics(model_path: str, algo: str, task: str, n_samples: int = 20_000) 
     return out
 
 
+TRAIN_CURVE_KEYS = ["bellman_error", "q_data", "k_mu", "k_policy", "k_data", "weight_max", "behavior_nll"]
+
+
+def train_curves(run_path: str | Path) -> dict[str, list[float]]:
+    """The logged train/ statistics of a run (one value per log interval), from its progress.csv."""
+    import csv
+
+    files = sorted(Path(run_path).glob("**/progress.csv"))
+    if not files:
+        return {}
+    curves: dict[str, list[float]] = {"step": []}
+    for row in csv.DictReader(files[-1].open()):
+        if not row.get("train/critic_loss"):
+            continue
+        curves["step"].append(int(float(row["time/total_timesteps"])))
+        for key in TRAIN_CURVE_KEYS:
+            if row.get(f"train/{key}"):
+                curves.setdefault(key, []).append(float(row[f"train/{key}"]))
+    return curves if curves["step"] else {}
+
+
 def run_one(algo: str, task: str, seed: int, budget: int, out_dir: Path, log_dir: Path, device: str) -> dict:
     from rcql_sb3.cli.train import run_training
 
@@ -156,6 +185,7 @@ def run_one(algo: str, task: str, seed: int, budget: int, out_dir: Path, log_dir
         "steps_per_second": result["steps_per_second"],
         "run_path": str(result["run_path"]),
     }
+    record["train_curves"] = train_curves(result["run_path"])
     try:
         record["diagnostics"] = diagnostics(result["model_path"], conf_algo, task)
     except Exception as exc:  # diagnostics must never lose a finished run
@@ -170,10 +200,12 @@ def main() -> None:
     parser.add_argument(
         "--minari-path", default=None, help="folder holding bench/... (e.g. ../shared/minari)"
     )
-    parser.add_argument("--budget", type=int, default=20_000, help="gradient steps per run")
+    parser.add_argument(
+        "--budget", type=int, default=10_000, help="gradient steps per run (the protocol: 10,000)"
+    )
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
     parser.add_argument("--tasks", nargs="+", default=TASKS)
-    parser.add_argument("--algos", nargs="+", default=[*MAIN_ALGOS, "rcql-relax-only", "rcql-weight-only"])
+    parser.add_argument("--algos", nargs="+", default=[*MAIN_ALGOS, *RESTRICTED])
     parser.add_argument("--results", default="benchmarks/results/quality")
     parser.add_argument("--logs", default="logs/benchmarks")
     parser.add_argument("--device", default="cpu")
@@ -193,7 +225,20 @@ def main() -> None:
         help="join this Ray cluster (implies --ray; default: RAY_ADDRESS, else local)",
     )
     parser.add_argument("--cpus-per-run", type=float, default=1.0, help="with --ray: CPUs reserved per run")
+    parser.add_argument(
+        "--backfill-curves",
+        action="store_true",
+        help="add train_curves to finished result files that lack them (from their run folders), then exit",
+    )
     args = parser.parse_args()
+    if args.backfill_curves:
+        for path in sorted(Path(args.results).glob("*.json")):
+            record = json.loads(path.read_text())
+            if not record.get("train_curves") and Path(record.get("run_path", "")).exists():
+                record["train_curves"] = train_curves(record["run_path"])
+                path.write_text(json.dumps(record, indent=2))
+                print(f"backfilled {path.name}")
+        return
     if args.minari_path:
         os.environ["MINARI_DATASETS_PATH"] = str(Path(args.minari_path).resolve())
     th.set_num_threads(args.threads)

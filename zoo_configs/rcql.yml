@@ -25,6 +25,8 @@ default: &rcql-default
   relaxation: true
   relax_alpha: 1.0
   relax_log_c: null
+  # how k enters the penalty (README "Algorithm"): weighted | logits_mean
+  penalty_form: weighted
   optimality_weighting: true
   weight_temperature: 10.0
   weight_clip: 20.0
