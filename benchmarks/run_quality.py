@@ -117,7 +117,12 @@ def diagnostics(model_path: str, algo: str, task: str, n_samples: int = 20_000) 
         "k_policy_mean": float(k_pi.mean()),
     }
     if model.optimality_weighting:
-        model._on_offline_training_start()  # stored Q from the final critics
+        from rcql_sb3.callbacks import compute_stored_q
+
+        # stored Q (and so w) from the final target critics, as the next refit would set it
+        model.policy.set_training_mode(False)
+        q_stored = compute_stored_q(model.critic_target, buffer)
+        buffer.set_stored_q(q_stored, temperature=model.weight_temperature, clip=model.weight_clip)
         w = buffer.weights if isinstance(buffer.weights, np.ndarray) else buffer.weights.cpu().numpy()
         w = np.asarray(w).reshape(-1)
         out.update(weight_mean=float(w.mean()), weight_max=float(w.max()), weight_std=float(w.std()))
@@ -226,18 +231,35 @@ def main() -> None:
     )
     parser.add_argument("--cpus-per-run", type=float, default=1.0, help="with --ray: CPUs reserved per run")
     parser.add_argument(
-        "--backfill-curves",
+        "--backfill",
         action="store_true",
-        help="add train_curves to finished result files that lack them (from their run folders), then exit",
+        help="add train_curves and diagnostics to finished result files that lack them "
+        "(from their run folders), then exit",
     )
     args = parser.parse_args()
-    if args.backfill_curves:
+    if args.backfill:
+        if args.minari_path:
+            os.environ["MINARI_DATASETS_PATH"] = str(Path(args.minari_path).resolve())
         for path in sorted(Path(args.results).glob("*.json")):
             record = json.loads(path.read_text())
-            if not record.get("train_curves") and Path(record.get("run_path", "")).exists():
-                record["train_curves"] = train_curves(record["run_path"])
+            run_path = Path(record.get("run_path", ""))
+            if not run_path.exists():
+                continue
+            changed = []
+            if "train_curves" not in record:
+                record["train_curves"] = train_curves(run_path)
+                changed.append("train_curves")
+            models = [p for p in run_path.glob("*.zip") if p.name != "best_model.zip"]
+            if record["algo"] != "bc" and not record.get("diagnostics") and models:
+                try:
+                    record["diagnostics"] = diagnostics(str(models[0]), record["config"], record["task"])
+                    record.pop("diagnostics_error", None)
+                    changed.append("diagnostics")
+                except Exception as exc:
+                    print(f"{path.name}: diagnostics failed: {exc!r}")
+            if changed:
                 path.write_text(json.dumps(record, indent=2))
-                print(f"backfilled {path.name}")
+                print(f"backfilled {path.name}: {', '.join(changed)}")
         return
     if args.minari_path:
         os.environ["MINARI_DATASETS_PATH"] = str(Path(args.minari_path).resolve())
