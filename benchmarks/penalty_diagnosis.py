@@ -14,7 +14,6 @@ is reused, not retrained); the table is printed and written to ``--out`` as JSON
 from __future__ import annotations
 
 import argparse
-import csv
 import json
 import os
 import platform
@@ -22,6 +21,7 @@ import subprocess
 from pathlib import Path
 
 import torch as th
+from run_quality import train_curves  # benchmarks/ is on sys.path when run as a script
 
 # variant -> (zoo_configs algorithm, overrides)
 VARIANTS = {
@@ -33,21 +33,12 @@ KEYS = ["bellman_error", "q_data", "q_ood_lse", "cql_penalty", "compensation", "
 
 
 def read_progress(run_root: Path) -> list[dict[str, float]]:
-    """The train/ rows of the newest progress.csv under ``run_root`` (empty if none)."""
-    files = sorted(run_root.glob("**/progress.csv"), key=lambda p: p.stat().st_mtime)
-    if not files:
-        return []
-    rows = []
-    for row in csv.DictReader(files[-1].open()):
-        if not row.get("train/bellman_error"):
-            continue
-        entry = {"step": int(float(row["time/total_timesteps"]))}
-        for key in KEYS:
-            value = row.get(f"train/{key}")
-            if value:
-                entry[key] = float(value)
-        rows.append(entry)
-    return rows
+    """The train/ rows of the newest run under ``run_root``, one dict per log interval (empty if none)."""
+    curves = train_curves(run_root, KEYS)
+    return [
+        {"step": step, **{k: curves[k][i] for k in KEYS if k in curves}}
+        for i, step in enumerate(curves.get("step", []))
+    ]
 
 
 def main() -> None:

@@ -117,12 +117,7 @@ def diagnostics(model_path: str, algo: str, task: str, n_samples: int = 20_000) 
         "k_policy_mean": float(k_pi.mean()),
     }
     if model.optimality_weighting:
-        from rcql_sb3.callbacks import compute_stored_q
-
-        # stored Q (and so w) from the final target critics, as the next refit would set it
-        model.policy.set_training_mode(False)
-        q_stored = compute_stored_q(model.critic_target, buffer)
-        buffer.set_stored_q(q_stored, temperature=model.weight_temperature, clip=model.weight_clip)
+        model.refresh_stored_q()  # w from the final target critics, as the next refit would set it
         w = buffer.weights if isinstance(buffer.weights, np.ndarray) else buffer.weights.cpu().numpy()
         w = np.asarray(w).reshape(-1)
         out.update(weight_mean=float(w.mean()), weight_max=float(w.max()), weight_std=float(w.std()))
@@ -132,11 +127,14 @@ def diagnostics(model_path: str, algo: str, task: str, n_samples: int = 20_000) 
 TRAIN_CURVE_KEYS = ["bellman_error", "q_data", "k_mu", "k_policy", "k_data", "weight_max", "behavior_nll"]
 
 
-def train_curves(run_path: str | Path) -> dict[str, list[float]]:
-    """The logged train/ statistics of a run (one value per log interval), from its progress.csv."""
+def train_curves(run_path: str | Path, keys: list[str] = TRAIN_CURVE_KEYS) -> dict[str, list[float]]:
+    """
+    The logged train/ statistics of a run (one value per log interval) from the newest progress.csv
+    under ``run_path``: ``{"step": [...], key: [...]}`` for each of ``keys`` that was logged.
+    """
     import csv
 
-    files = sorted(Path(run_path).glob("**/progress.csv"))
+    files = sorted(Path(run_path).glob("**/progress.csv"), key=lambda p: p.stat().st_mtime)
     if not files:
         return {}
     curves: dict[str, list[float]] = {"step": []}
@@ -144,7 +142,7 @@ def train_curves(run_path: str | Path) -> dict[str, list[float]]:
         if not row.get("train/critic_loss"):
             continue
         curves["step"].append(int(float(row["time/total_timesteps"])))
-        for key in TRAIN_CURVE_KEYS:
+        for key in keys:
             if row.get(f"train/{key}"):
                 curves.setdefault(key, []).append(float(row[f"train/{key}"]))
     return curves if curves["step"] else {}
@@ -198,6 +196,30 @@ def run_one(algo: str, task: str, seed: int, budget: int, out_dir: Path, log_dir
     return record
 
 
+def backfill(results: Path) -> None:
+    """Add train_curves and diagnostics to finished result files that lack them, from their run folders."""
+    for path in sorted(results.glob("*.json")):
+        record = json.loads(path.read_text())
+        run_path = Path(record.get("run_path", ""))
+        if not run_path.exists():
+            continue
+        changed = []
+        if "train_curves" not in record:
+            record["train_curves"] = train_curves(run_path)
+            changed.append("train_curves")
+        models = [p for p in run_path.glob("*.zip") if p.name != "best_model.zip"]
+        if record["algo"] != "bc" and not record.get("diagnostics") and models:
+            try:
+                record["diagnostics"] = diagnostics(str(models[0]), record["config"], record["task"])
+                record.pop("diagnostics_error", None)
+                changed.append("diagnostics")
+            except Exception as exc:
+                print(f"{path.name}: diagnostics failed: {exc!r}")
+        if changed:
+            path.write_text(json.dumps(record, indent=2))
+            print(f"backfilled {path.name}: {', '.join(changed)}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -237,32 +259,11 @@ def main() -> None:
         "(from their run folders), then exit",
     )
     args = parser.parse_args()
-    if args.backfill:
-        if args.minari_path:
-            os.environ["MINARI_DATASETS_PATH"] = str(Path(args.minari_path).resolve())
-        for path in sorted(Path(args.results).glob("*.json")):
-            record = json.loads(path.read_text())
-            run_path = Path(record.get("run_path", ""))
-            if not run_path.exists():
-                continue
-            changed = []
-            if "train_curves" not in record:
-                record["train_curves"] = train_curves(run_path)
-                changed.append("train_curves")
-            models = [p for p in run_path.glob("*.zip") if p.name != "best_model.zip"]
-            if record["algo"] != "bc" and not record.get("diagnostics") and models:
-                try:
-                    record["diagnostics"] = diagnostics(str(models[0]), record["config"], record["task"])
-                    record.pop("diagnostics_error", None)
-                    changed.append("diagnostics")
-                except Exception as exc:
-                    print(f"{path.name}: diagnostics failed: {exc!r}")
-            if changed:
-                path.write_text(json.dumps(record, indent=2))
-                print(f"backfilled {path.name}: {', '.join(changed)}")
-        return
     if args.minari_path:
         os.environ["MINARI_DATASETS_PATH"] = str(Path(args.minari_path).resolve())
+    if args.backfill:
+        backfill(Path(args.results))
+        return
     th.set_num_threads(args.threads)
     out_dir = Path(args.results)
     out_dir.mkdir(parents=True, exist_ok=True)

@@ -30,8 +30,8 @@ class BehaviorRefitCallback(BaseCallback):
     Every ``refit_freq`` gradient steps: copy π_ψ into the frozen π_β' and refresh the stored Q.
 
     RCQL attaches this callback itself at the start of ``learn``; users never add it. It expects the
-    model to provide ``policy.sync_behavior_target()``, ``critic_target``, ``replay_buffer``,
-    ``weight_temperature``, ``weight_clip`` and the switches ``relaxation``/``optimality_weighting``.
+    model to provide ``policy.sync_behavior_target()``, ``refresh_stored_q(batch_size=...)`` and the
+    switches ``relaxation``/``optimality_weighting``.
 
     The stored Q is ``min_j Q̄_j(s, a)`` of the target critics on every dataset sample (the thesis's
     "target Q values stored in the replay buffer in batches"); the optimality weights are recomputed
@@ -56,11 +56,7 @@ class BehaviorRefitCallback(BaseCallback):
         if model.relaxation or model.optimality_weighting:
             model.policy.sync_behavior_target()
         if model.optimality_weighting:
-            was_training = model.policy.training
-            model.policy.set_training_mode(False)
-            q = compute_stored_q(model.critic_target, model.replay_buffer, self.batch_size)
-            model.policy.set_training_mode(was_training)
-            model.replay_buffer.set_stored_q(q, temperature=model.weight_temperature, clip=model.weight_clip)
+            q = model.refresh_stored_q(batch_size=self.batch_size)
             self.logger.record("train/stored_q_mean", float(q.mean()))
         self.n_refits += 1
 

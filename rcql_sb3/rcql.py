@@ -299,8 +299,7 @@ class RCQL(OfflineAlgorithmMixin, SAC):
             self.logger.record(f"pretrain/{key}", value)
         self.policy.sync_behavior_target()
         if sarsa_target is not None:
-            q = compute_stored_q(sarsa_target, self.replay_buffer)
-            self.replay_buffer.set_stored_q(q, temperature=self.weight_temperature, clip=self.weight_clip)
+            q = self.refresh_stored_q(sarsa_target)
             self.logger.record("pretrain/stored_q_mean", float(q.mean()))
         if self.init_from_behavior:
             self.actor.load_state_dict(behavior.state_dict())
@@ -308,6 +307,24 @@ class RCQL(OfflineAlgorithmMixin, SAC):
                 self.critic.load_state_dict(sarsa.state_dict())
                 self.critic_target.load_state_dict(sarsa_target.state_dict())
         self._behavior_pretrained = True
+
+    def refresh_stored_q(self, critic: Any = None, batch_size: int = 65536) -> np.ndarray:
+        """
+        Alg. 1 line 2 / Sec. 3.3: store min_j Q_j(s_i, a_i) for every dataset sample, from which the
+        buffer recomputes the optimality weights w.
+
+        :param critic: The ensemble to evaluate (default: the target critics Q̄).
+        :param batch_size: Transitions per forward pass.
+        :return: (N,) the stored Q values.
+        """
+        assert self.replay_buffer is not None
+        critic = self.critic_target if critic is None else critic
+        was_training = self.policy.training
+        self.policy.set_training_mode(False)
+        q = compute_stored_q(critic, self.replay_buffer, batch_size)
+        self.policy.set_training_mode(was_training)
+        self.replay_buffer.set_stored_q(q, temperature=self.weight_temperature, clip=self.weight_clip)
+        return q
 
     # ------------------------------------------------------------------ losses
 
