@@ -8,6 +8,9 @@ For Hopper (11, 3) and HalfCheetah (17, 6) dimensions, batch 256, the default ne
 - ``floor``: the step's matrix-multiply FLOPs (from the network shapes and sample counts) divided by
   the GEMM throughput measured here at the same shapes.
 
+A profile of each step splits it into matrix products and the rest; ``bound_steps_per_s`` is the
+step's speed if every matrix product ran at the floor and the rest stayed as measured.
+
 RCQL's figure includes the stored-Q refresh and the π_β' copy amortised over ``behavior_refit_freq``;
 the fraction of its step spent on behavior-policy work (π_ψ update, k, refresh) is reported.
 
@@ -191,6 +194,22 @@ def time_steps(fn, warmup: int, steps: int) -> float:
     return steps / (time.perf_counter() - start)
 
 
+GEMM_OPS = ("aten::mm", "aten::bmm", "aten::baddbmm", "aten::addmm", "aten::addbmm")
+
+
+def gemm_fraction(fn, steps: int) -> float:
+    """Share of the ops' own CPU time that the matrix products take, from a profile of ``steps`` calls."""
+    from torch.profiler import ProfilerActivity, profile
+
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        for _ in range(steps):
+            fn()
+    events = prof.key_averages()
+    total = sum(e.self_cpu_time_total for e in events)
+    gemm = sum(e.self_cpu_time_total for e in events if e.key in GEMM_OPS)
+    return gemm / total if total else float("nan")
+
+
 def bench_model(name: str, obs_dim: int, act_dim: int, dataset, steps: int, **kwargs) -> dict:
     model = RCQL(
         "MlpPolicy",
@@ -204,7 +223,10 @@ def bench_model(name: str, obs_dim: int, act_dim: int, dataset, steps: int, **kw
     model.learn(1)  # pre-training (0 steps), stored Q, refit callback attached
     buffer = model.replay_buffer
     sps = time_steps(lambda: model._train_step(buffer.sample(BATCH)), warmup=5, steps=steps)
-    result = {"name": name, "steps_per_s_train_step": sps}
+    # The profile says how much of the step is matrix products; the rest (element-wise ops, dtype
+    # casts, reductions, optimiser, Python) would remain even if every GEMM ran at the floor.
+    frac = gemm_fraction(lambda: model._train_step(buffer.sample(BATCH)), steps=max(3, steps // 5))
+    result = {"name": name, "steps_per_s_train_step": sps, "gemm_fraction": frac}
     if model.uses_behavior:
         start = time.perf_counter()
         model._refit_callback.refit()
@@ -303,7 +325,17 @@ def main() -> None:
         for name, kwargs, is_rcql, precision in configs:
             res = bench_model(name, obs_dim, act_dim, data, args.steps, **kwargs)
             floor = floors[(precision, is_rcql)]
+            step_s = 1.0 / res["steps_per_s"]
+            non_gemm_s = step_s * (1.0 - res["gemm_fraction"])
+            # Upper bound on this step's speed with its matrix products at the measured floor (or as
+            # measured, where the step's own GEMM shapes already run faster than the floor's).
+            bound_sps = 1.0 / (min(floor["gemm_s"], step_s * res["gemm_fraction"]) + non_gemm_s)
             res.update(
+                gemm_s=step_s * res["gemm_fraction"],
+                non_gemm_s=non_gemm_s,
+                gemm_efficiency=floor["gemm_s"] / (step_s * res["gemm_fraction"]),
+                bound_steps_per_s=bound_sps,
+                bound_ratio_vs_plain=bound_sps / plain_sps,
                 task=task,
                 plain_fp32_steps_per_s=plain_sps,
                 floor_steps_per_s=1.0 / floor["gemm_s"],
@@ -317,7 +349,11 @@ def main() -> None:
                 f"{task:12s} {name:10s} {res['steps_per_s']:7.1f} steps/s  plain {plain_sps:6.1f}  "
                 f"x{res['ratio_vs_plain']:.2f} vs plain  {100 * res['ratio_vs_floor']:5.1f}% of floor "
                 f"({1.0 / floor['gemm_s']:.0f} steps/s, {floor['flops'] / 1e9:.2f} GFLOP)"
-                + (f"  behavior {100 * res['behavior_fraction']:.1f}%" if "behavior_fraction" in res else ""),
+                + (f"  behavior {100 * res['behavior_fraction']:.1f}%" if "behavior_fraction" in res else "")
+                + f"\n{'':23s} GEMM {1e3 * res['gemm_s']:.1f} ms"
+                f" ({100 * res['gemm_efficiency']:.0f}% of floor speed)"
+                f" + other {1e3 * res['non_gemm_s']:.1f} ms; GEMMs at the floor: at most"
+                f" {res['bound_steps_per_s']:.1f} steps/s = x{res['bound_ratio_vs_plain']:.2f} vs plain",
                 flush=True,
             )
     try:

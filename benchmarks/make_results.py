@@ -127,6 +127,28 @@ def precision_comparison(table: dict) -> list[str]:
     return lines
 
 
+def hyperparameters(runs: list[dict], algos: list[str]) -> list[str]:
+    """Hyperparameters per algorithm as the runs recorded them; a key whose value differs between runs is flagged."""
+    lines = [
+        "",
+        "## Hyperparameters (as recorded by each run)",
+        "",
+        "A value marked *mixed* differs between runs of the same algorithm; a missing key was the code's default.",
+        "",
+        "| algo | hyperparameters |",
+        "|---|---|",
+    ]
+    for algo in algos:
+        records = [r.get("hyperparams", {}) for r in runs if r["algo"] == algo]
+        keys = sorted({k for h in records for k in h} - {"n_timesteps"})
+        cells = []
+        for key in keys:
+            values = sorted({str(h.get(key, "default")) for h in records})
+            cells.append(f"{key}={values[0]}" if len(values) == 1 else f"{key}=*mixed: {' / '.join(values)}*")
+        lines.append(f"| {algo} | {', '.join(cells)} |")
+    return lines
+
+
 def penalty_diagnosis(path: Path) -> list[str]:
     """The short runs of benchmarks/penalty_diagnosis.py, if present."""
     if not path.exists():
@@ -232,6 +254,7 @@ def main() -> None:
                 f"{g('q_minus_mc_mean')} | {g('q_policy_mean')} | {g('k_data_mean')} | {g('k_policy_mean')} | "
                 f"{g('weight_mean')} | {g('weight_max')} |"
             )
+    lines += hyperparameters(runs, algos)
     lines += training_statistics(runs)
     lines += precision_comparison(table)
     lines += penalty_diagnosis(Path(args.penalty_diagnosis))

@@ -1,4 +1,4 @@
-"""Behavior cloning (BC): the maximum-likelihood baseline of the benchmark table."""
+"""Behavior cloning (BC): the imitation baseline of the benchmark table (deterministic BC, as CORL's)."""
 
 from __future__ import annotations
 
@@ -31,7 +31,8 @@ class BC(OfflineAlgorithmMixin, OffPolicyAlgorithm):
     :param policy: The policy model (``"MlpPolicy"`` = :class:`rcql_sb3.policies.BCPolicy`).
     :param env: The environment of the dataset (spaces and evaluation only; never stepped).
     :param dataset: The offline dataset (same forms as RCQL's ``dataset``), or None to only predict.
-    :param learning_rate: Learning rate (may be a schedule).
+    :param learning_rate: Learning rate (may be a schedule). CORL's BC default, 3e-4: at 1e-4 BC was
+        far from converged within the benchmark's 10k steps (halfcheetah-expert 34 vs 84 at 3e-4).
     :param batch_size: Minibatch size.
     :param dataset_kwargs: Extra arguments of ``StaticReplayBuffer.from_dataset``.
     :param stats_window_size: Window size for the rollout logging (SB3).
@@ -51,7 +52,7 @@ class BC(OfflineAlgorithmMixin, OffPolicyAlgorithm):
         policy: str | type[BCPolicy],
         env: GymEnv | str,
         dataset: Any = None,
-        learning_rate: float | Schedule = 1e-4,
+        learning_rate: float | Schedule = 3e-4,
         batch_size: int = 256,
         dataset_kwargs: dict[str, Any] | None = None,
         stats_window_size: int = 100,
