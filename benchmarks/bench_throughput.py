@@ -276,6 +276,35 @@ def first_layer_comparison(obs_dim: int, act_dim: int, repeats: int = 10) -> dic
     return out
 
 
+def compile_comparison(obs_dim: int, act_dim: int, repeats: int = 10) -> dict:
+    """Fused critic fwd+bwd on B·(3n+1) pairs, eager against ``torch.compile`` (compile time reported)."""
+    from rcql_sb3.policies import EnsembleCritic
+
+    critic = EnsembleCritic(
+        gym.spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32),
+        gym.spaces.Box(-1.0, 1.0, (act_dim,), np.float32),
+        net_arch=HIDDEN,
+        features_extractor=nn.Flatten(),
+        features_dim=obs_dim,
+    )
+    obs = th.randn(BATCH, obs_dim)
+    actions = th.rand(BATCH, 3 * N_SAMPLES + 1, act_dim) * 2 - 1
+    out = {}
+    for precision in ("fp32", "bf16"):
+        for name, fn in (("eager", critic.q_repeated), ("compiled", th.compile(critic.q_repeated))):
+
+            def step(fn=fn, precision=precision):
+                with th.autocast("cpu", dtype=th.bfloat16, enabled=precision == "bf16"):
+                    q = fn(obs, actions)
+                q.sum().backward()
+
+            start = time.perf_counter()
+            step()  # the first call compiles
+            out[f"{name}-{precision}-first-call-s"] = time.perf_counter() - start
+            out[f"{name}-{precision}-ms"] = 1e3 / time_steps(step, 2, repeats)
+    return out
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -284,12 +313,14 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=30, help="timed gradient steps per configuration")
     parser.add_argument("--tasks", nargs="+", default=list(DIMS))
     parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
+    parser.add_argument("--compile", action="store_true", help="also time the critic under torch.compile")
     args = parser.parse_args()
     if args.threads:
         th.set_num_threads(args.threads)
     th.manual_seed(0)
     rows = []
     first_layers = {}
+    compiled: dict[str, dict] = {}
     for task in args.tasks:
         obs_dim, act_dim = DIMS[task]
         data = synthetic_dataset(obs_dim, act_dim)
@@ -316,6 +347,12 @@ def main() -> None:
             + ", ".join(f"{k} {v:.1f}" for k, v in layer.items())
         )
         first_layers[task] = layer
+        if args.compile:
+            compiled[task] = compile_comparison(obs_dim, act_dim)
+            print(
+                f"{task:12s} critic fwd+bwd eager vs torch.compile: "
+                + ", ".join(f"{k} {v:.1f}" for k, v in compiled[task].items())
+            )
         configs = [
             ("cql-fp32", dict(relaxation=False, optimality_weighting=False, precision="fp32"), False, "fp32"),
             ("cql-bf16", dict(relaxation=False, optimality_weighting=False, precision="bf16"), False, "bf16"),
@@ -376,6 +413,7 @@ def main() -> None:
         "hidden": HIDDEN,
         "results": rows,
         "critic_first_layer_ms": first_layers,
+        "critic_compile": compiled,
     }
     Path(args.out).parent.mkdir(parents=True, exist_ok=True)
     Path(args.out).write_text(json.dumps(out, indent=2))
