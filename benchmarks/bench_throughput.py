@@ -250,8 +250,15 @@ def bench_model(name: str, obs_dim: int, act_dim: int, dataset, steps: int, **kw
     return result
 
 
-def first_layer_comparison(obs_dim: int, act_dim: int, repeats: int = 10) -> dict:
-    """Fused critic fwd+bwd on B·(3n+1) pairs: concatenated first layer vs split (state part once)."""
+def critic_variants(
+    obs_dim: int, act_dim: int, variants, repeats: int = 10, first_call: bool = False
+) -> dict:
+    """
+    Time fwd+bwd of the fused critic on B·(3n+1) pairs, fp32 and bf16, for each ``(name, make_fn)``.
+
+    ``make_fn(critic)`` returns the function of ``(obs, actions)`` to time; it is called once per precision
+    (so a compiled variant is compiled afresh). With ``first_call`` the first call's time is reported too.
+    """
     from rcql_sb3.policies import EnsembleCritic
 
     critic = EnsembleCritic(
@@ -265,44 +272,37 @@ def first_layer_comparison(obs_dim: int, act_dim: int, repeats: int = 10) -> dic
     actions = th.rand(BATCH, 3 * N_SAMPLES + 1, act_dim) * 2 - 1
     out = {}
     for precision in ("fp32", "bf16"):
-        for name, fn in (("concat", critic.q_repeated), ("split", critic.q_repeated_split)):
+        for name, make_fn in variants:
+            fn = make_fn(critic)
 
             def step(fn=fn, precision=precision):
                 with th.autocast("cpu", dtype=th.bfloat16, enabled=precision == "bf16"):
                     q = fn(obs, actions)
                 q.sum().backward()
 
+            if first_call:
+                start = time.perf_counter()
+                step()  # a compiled variant compiles here
+                out[f"{name}-{precision}-first-call-s"] = time.perf_counter() - start
             out[f"{name}-{precision}-ms"] = 1e3 / time_steps(step, 3, repeats)
     return out
 
 
-def compile_comparison(obs_dim: int, act_dim: int, repeats: int = 10) -> dict:
-    """Fused critic fwd+bwd on B·(3n+1) pairs, eager against ``torch.compile`` (compile time reported)."""
-    from rcql_sb3.policies import EnsembleCritic
-
-    critic = EnsembleCritic(
-        gym.spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32),
-        gym.spaces.Box(-1.0, 1.0, (act_dim,), np.float32),
-        net_arch=HIDDEN,
-        features_extractor=nn.Flatten(),
-        features_dim=obs_dim,
+def first_layer_comparison(obs_dim: int, act_dim: int) -> dict:
+    """Concatenated first layer vs split (state part once per state)."""
+    return critic_variants(
+        obs_dim, act_dim, (("concat", lambda c: c.q_repeated), ("split", lambda c: c.q_repeated_split))
     )
-    obs = th.randn(BATCH, obs_dim)
-    actions = th.rand(BATCH, 3 * N_SAMPLES + 1, act_dim) * 2 - 1
-    out = {}
-    for precision in ("fp32", "bf16"):
-        for name, fn in (("eager", critic.q_repeated), ("compiled", th.compile(critic.q_repeated))):
 
-            def step(fn=fn, precision=precision):
-                with th.autocast("cpu", dtype=th.bfloat16, enabled=precision == "bf16"):
-                    q = fn(obs, actions)
-                q.sum().backward()
 
-            start = time.perf_counter()
-            step()  # the first call compiles
-            out[f"{name}-{precision}-first-call-s"] = time.perf_counter() - start
-            out[f"{name}-{precision}-ms"] = 1e3 / time_steps(step, 2, repeats)
-    return out
+def compile_comparison(obs_dim: int, act_dim: int) -> dict:
+    """Eager against ``torch.compile`` (compile time in the first call)."""
+    return critic_variants(
+        obs_dim,
+        act_dim,
+        (("eager", lambda c: c.q_repeated), ("compiled", lambda c: th.compile(c.q_repeated))),
+        first_call=True,
+    )
 
 
 def main() -> None:
