@@ -363,14 +363,15 @@ def main() -> None:
             res = bench_model(name, obs_dim, act_dim, data, args.steps, **kwargs)
             floor = floors[(precision, is_rcql)]
             step_s = 1.0 / res["steps_per_s"]
-            non_gemm_s = step_s * (1.0 - res["gemm_fraction"])
+            gemm_s = step_s * res["gemm_fraction"]
+            non_gemm_s = step_s - gemm_s
             # Upper bound on this step's speed with its matrix products at the measured floor (or as
             # measured, where the step's own GEMM shapes already run faster than the floor's).
-            bound_sps = 1.0 / (min(floor["gemm_s"], step_s * res["gemm_fraction"]) + non_gemm_s)
+            bound_sps = 1.0 / (min(floor["gemm_s"], gemm_s) + non_gemm_s)
             res.update(
-                gemm_s=step_s * res["gemm_fraction"],
+                gemm_s=gemm_s,
                 non_gemm_s=non_gemm_s,
-                gemm_efficiency=floor["gemm_s"] / (step_s * res["gemm_fraction"]),
+                gemm_efficiency=floor["gemm_s"] / gemm_s,
                 bound_steps_per_s=bound_sps,
                 bound_ratio_vs_plain=bound_sps / plain_sps,
                 task=task,
