@@ -128,23 +128,41 @@ def precision_comparison(table: dict) -> list[str]:
 
 
 def hyperparameters(runs: list[dict], algos: list[str]) -> list[str]:
-    """Hyperparameters per algorithm as the runs recorded them; a key whose value differs between runs is flagged."""
+    """Hyperparameters per algorithm as the runs recorded them.
+
+    A value set per dataset in ``zoo_configs/`` (e.g. ``relax_log_c`` on expert data) is listed with the
+    datasets it applies to; a value that differs between runs of the same algorithm *and dataset* is
+    flagged, since those runs did not follow one protocol.
+    """
     lines = [
         "",
         "## Hyperparameters (as recorded by each run)",
         "",
-        "A value marked *mixed* differs between runs of the same algorithm; a missing key was the code's default.",
+        "A value given with datasets in brackets is set per dataset in `zoo_configs/`; one marked *mixed*",
+        "differs between runs of the same algorithm on the same dataset; a missing key was the code's default.",
         "",
         "| algo | hyperparameters |",
         "|---|---|",
     ]
     for algo in algos:
-        records = [r.get("hyperparams", {}) for r in runs if r["algo"] == algo]
-        keys = sorted({k for h in records for k in h} - {"n_timesteps"})
+        own = [r for r in runs if r["algo"] == algo]
+        keys = sorted({k for r in own for k in r.get("hyperparams", {})} - {"n_timesteps"})
         cells = []
         for key in keys:
-            values = sorted({str(h.get(key, "default")) for h in records})
-            cells.append(f"{key}={values[0]}" if len(values) == 1 else f"{key}=*mixed: {' / '.join(values)}*")
+            per_task: dict[str, set[str]] = defaultdict(set)
+            for r in own:
+                per_task[r["task"]].add(str(r.get("hyperparams", {}).get(key, "default")))
+            mixed = sorted(t for t, vals in per_task.items() if len(vals) > 1)
+            if mixed:
+                values = sorted(set().union(*per_task.values()))
+                cells.append(f"{key}=*mixed: {' / '.join(values)} on {', '.join(mixed)}*")
+                continue
+            by_value: dict[str, list[str]] = defaultdict(list)
+            for task, (value,) in sorted(per_task.items()):
+                by_value[value].append(task)
+            common = max(by_value, key=lambda v: len(by_value[v]))
+            exceptions = [f"{v} on {', '.join(ts)}" for v, ts in sorted(by_value.items()) if v != common]
+            cells.append(f"{key}={common}" + (f" ({'; '.join(exceptions)})" if exceptions else ""))
         lines.append(f"| {algo} | {', '.join(cells)} |")
     return lines
 
