@@ -190,6 +190,29 @@ def penalty_diagnosis(path: Path) -> list[str]:
     return lines
 
 
+def dataset_order(table: dict) -> list[str]:
+    """The datasets of ``table`` in BENCH.md's order, unknown ones last."""
+    return sorted(table, key=lambda t: list(BEHAVIOR_SCORE).index(t) if t in BEHAVIOR_SCORE else 99)
+
+
+def score_table(table: dict, algos: list[str], key: str, title: str, preamble: list[str]) -> list[str]:
+    """One dataset × algorithm table of ``table[task][algo][key]`` (mean ± std over seeds).
+
+    :param table: scores by task, algorithm and statistic ("final", "last3", "all")
+    :param algos: the columns, in order
+    :param key: which statistic to tabulate
+    :param title: the section's heading line
+    :param preamble: lines of text between the heading and the table
+    :return: the section's markdown lines
+    """
+    lines = ["", title, ""] + preamble + ([""] if preamble else [])
+    lines += ["| dataset | " + " | ".join(algos) + " |", "|---|" + "---|" * len(algos)]
+    for task in dataset_order(table):
+        cells = [fmt(table[task][a][key]) if a in table[task] else "–" for a in algos]
+        lines.append(f"| {task} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__)
     parser.add_argument("--results", default="benchmarks/results/quality")
@@ -207,6 +230,7 @@ def main() -> None:
     for r in runs:
         table[r["task"]][r["algo"]]["final"].append(r["final_score"])
         table[r["task"]][r["algo"]]["last3"].append(r["last3_score"])
+        table[r["task"]][r["algo"]]["all"].append(float(np.mean(r["normalized_scores"])))
         by_task[r["task"]].append(r)
     budgets = sorted({r["budget"] for r in runs})
     commits = sorted({r.get("commit") or "?" for r in runs})
@@ -232,7 +256,7 @@ def main() -> None:
         "| dataset | behavior data | " + " | ".join(algos) + " | thesis CQL / RCQL |",
         "|---|---|" + "---|" * len(algos) + "---|",
     ]
-    for task in sorted(table, key=lambda t: list(BEHAVIOR_SCORE).index(t) if t in BEHAVIOR_SCORE else 99):
+    for task in dataset_order(table):
         short = task.split("/", 1)[-1].rsplit("-v", 1)[0]
         thesis = THESIS.get(short)
         cells = [fmt(table[task][a]["final"]) if a in table[task] else "–" for a in algos]
@@ -240,16 +264,18 @@ def main() -> None:
         lines.append(
             f"| {task} | {BEHAVIOR_SCORE.get(task, '–')} | " + " | ".join(cells) + f" | {thesis_cell} |"
         )
-    lines += [
-        "",
-        "## Mean of the last three evaluations",
-        "",
-        "| dataset | " + " | ".join(algos) + " |",
-        "|---|" + "---|" * len(algos),
-    ]
-    for task in sorted(table, key=lambda t: list(BEHAVIOR_SCORE).index(t) if t in BEHAVIOR_SCORE else 99):
-        cells = [fmt(table[task][a]["last3"]) if a in table[task] else "–" for a in algos]
-        lines.append(f"| {task} | " + " | ".join(cells) + " |")
+    lines += score_table(table, algos, "last3", "## Mean of the last three evaluations", [])
+    lines += score_table(
+        table,
+        algos,
+        "all",
+        "## Mean of all ten evaluations",
+        [
+            "The mean of each run's ten evaluation scores (the area under its learning curve): less",
+            "sensitive than the final or last-three score to the 10–30-point swings between consecutive",
+            "evaluations on hopper.",
+        ],
+    )
     diag_rows = [r for r in runs if r.get("diagnostics")]
     if diag_rows:
         lines += [
