@@ -148,7 +148,16 @@ def train_curves(run_path: str | Path, keys: list[str] = TRAIN_CURVE_KEYS) -> di
     return curves if curves["step"] else {}
 
 
-def run_one(algo: str, task: str, seed: int, budget: int, out_dir: Path, log_dir: Path, device: str) -> dict:
+def run_one(
+    algo: str,
+    task: str,
+    seed: int,
+    budget: int,
+    out_dir: Path,
+    log_dir: Path,
+    device: str,
+    eval_freq: int | None = None,
+) -> dict:
     from rcql_sb3.cli.train import run_training
 
     conf_algo, overrides = ALGOS[algo]
@@ -160,7 +169,7 @@ def run_one(algo: str, task: str, seed: int, budget: int, out_dir: Path, log_dir
         seed=seed,
         log_folder=str(log_dir / algo),
         hyperparams=dict(overrides),
-        eval_freq=max(1, budget // 10),
+        eval_freq=eval_freq or max(1, budget // 10),
         eval_episodes=10,
         device=device,
         verbose=0,
@@ -230,6 +239,12 @@ def main() -> None:
     parser.add_argument(
         "--budget", type=int, default=10_000, help="gradient steps per run (the protocol: 10,000)"
     )
+    parser.add_argument(
+        "--eval-freq",
+        type=int,
+        default=None,
+        help="evaluate every this many gradient steps (default: budget/10; the 100k protocol: 5000)",
+    )
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
     parser.add_argument("--tasks", nargs="+", default=TASKS)
     parser.add_argument("--algos", nargs="+", default=[*MAIN_ALGOS, *RESTRICTED])
@@ -287,6 +302,7 @@ def main() -> None:
                 out_dir=out_dir.resolve(),
                 log_dir=(Path(args.logs) / name).resolve(),
                 device=args.device,
+                eval_freq=args.eval_freq,
             )
             runs.append(RayRun(name, kwargs))
         report = run_on_ray(
@@ -316,7 +332,9 @@ def main() -> None:
             continue
         print(f"[{time.strftime('%H:%M:%S')}] {algo} {task} seed {seed} budget {args.budget}", flush=True)
         try:
-            record = run_one(algo, task, seed, args.budget, out_dir, Path(args.logs), args.device)
+            record = run_one(
+                algo, task, seed, args.budget, out_dir, Path(args.logs), args.device, args.eval_freq
+            )
         except Exception:
             # a failed run is reported and retried next time; the others go on
             (out_dir / f"{path.stem}.failed.txt").write_text(traceback.format_exc())
