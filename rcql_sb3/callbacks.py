@@ -30,8 +30,8 @@ class BehaviorRefitCallback(BaseCallback):
     Every ``refit_freq`` gradient steps: copy π_ψ into the frozen π_β' and refresh the stored Q.
 
     RCQL attaches this callback itself at the start of ``learn``; users never add it. It expects the
-    model to provide ``policy.sync_behavior_target()``, ``refresh_stored_q(batch_size=...)`` and the
-    switches ``relaxation``/``optimality_weighting``.
+    model to provide ``sync_behavior_target()`` (which also re-derives C with ``relax_log_c="auto"``),
+    ``refresh_stored_q(batch_size=...)`` and the switches ``relaxation``/``optimality_weighting``.
 
     The stored Q is ``min_j Q̄_j(s, a)`` of the target critics on every dataset sample (the thesis's
     "target Q values stored in the replay buffer in batches"); the optimality weights are recomputed
@@ -54,7 +54,9 @@ class BehaviorRefitCallback(BaseCallback):
         """Do one refit now (also called by RCQL after pre-training)."""
         model = self.model
         if model.relaxation or model.optimality_weighting:
-            model.policy.sync_behavior_target()
+            model.sync_behavior_target()
+            if model.relaxation:
+                self.logger.record("train/relax_log_c", model.log_c)
         if model.optimality_weighting:
             q = model.refresh_stored_q(batch_size=self.batch_size)
             self.logger.record("train/stored_q_mean", float(q.mean()))

@@ -66,7 +66,13 @@ class RCQL(OfflineAlgorithmMixin, SAC):
     :param relaxation: Use the relaxation factor k(s,a) = (1 − π_β'(a|s)/C)_+^α_r; False ⇒ k ≡ 1.
     :param relax_alpha: α_r, exponent of the relaxation factor.
     :param relax_log_c: log C, the relaxation constant in log space; None ⇒ log ρ = −|A|·log 2, the
-        uniform density on [-1, 1]^|A|. Larger C (stronger penalty) suits expert data.
+        uniform density on [-1, 1]^|A|. Larger C (stronger penalty) suits expert data. ``"auto"``:
+        [reading] C adapts to the data (the thesis says it should, without a rule): at every refit
+        log C is set to the ``relax_c_quantile`` quantile of log π_β'(a|s) over the dataset's (s, a),
+        so that a fixed share of the data actions keeps part of its penalty whatever the scale of
+        π_β''s densities.
+    :param relax_c_quantile: With ``relax_log_c="auto"``: the share q of dataset actions whose
+        density under π_β' lies below C (those keep k > 0; the others have k = 0).
     :param penalty_form: How k enters the CQL(H) penalty and which E_π[k] the compensation uses:
         ``"weighted"`` (default): k weights each sampled action's share of CQL(H)'s soft-max push-down,
         and the compensation takes E_π[k] under that same soft-max, so push-down and push-up masses
@@ -79,7 +85,9 @@ class RCQL(OfflineAlgorithmMixin, SAC):
     :param cluster_size: Maximum members of a state cluster C(i).
     :param behavior_refit_freq: Gradient steps between π_β' ← π_ψ and stored-Q refreshes (1000).
     :param behavior_pretrain_steps: Steps of plain BC of π_ψ (and SARSA fit of Q^{π_β}) before training.
-    :param init_from_behavior: Alg. 1 line 1: start the actor from π_ψ and the critics from Q^{π_β}.
+    :param init_from_behavior: Alg. 1 line 1: start the actor from π_ψ and the critics from Q^{π_β}
+        (in CQL mode, both switches off: the actor from a BC-trained π_ψ, like CQL's BC warm-up; the
+        critics start fresh, as CQL's do).
     :param backup_entropy: Subtract α_ent·log π in the Bellman target (SAC: yes; CORL's CQL: no).
     :param precision: ``"fp32"``, or ``"bf16"`` (autocast on CPU with AMX/AVX-512-bf16 and on CUDA;
         fp32 master weights, fp32 last critic layer and losses).
@@ -116,7 +124,8 @@ class RCQL(OfflineAlgorithmMixin, SAC):
         n_action_samples: int = 10,
         relaxation: bool = True,
         relax_alpha: float = 1.0,
-        relax_log_c: float | None = None,
+        relax_log_c: float | str | None = None,
+        relax_c_quantile: float = 0.5,
         penalty_form: str = "weighted",
         optimality_weighting: bool = True,
         weight_temperature: float = 10.0,
@@ -142,6 +151,10 @@ class RCQL(OfflineAlgorithmMixin, SAC):
             raise ValueError(f"n_action_samples must be >= 1, got {n_action_samples}")
         if penalty_form not in PENALTY_FORMS:
             raise ValueError(f"penalty_form must be one of {PENALTY_FORMS}, got {penalty_form!r}")
+        if isinstance(relax_log_c, str) and relax_log_c != "auto":
+            raise ValueError(f"relax_log_c must be a number, None or 'auto', got {relax_log_c!r}")
+        if not 0.0 < relax_c_quantile < 1.0:
+            raise ValueError(f"relax_c_quantile must lie in (0, 1), got {relax_c_quantile}")
         if weight_temperature <= 0:
             raise ValueError(f"weight_temperature (τ) must be > 0, got {weight_temperature}")
         self.dataset = dataset
@@ -154,6 +167,7 @@ class RCQL(OfflineAlgorithmMixin, SAC):
         self.relaxation = relaxation
         self.relax_alpha = relax_alpha
         self.relax_log_c = relax_log_c
+        self.relax_c_quantile = relax_c_quantile
         self.penalty_form = penalty_form
         self.optimality_weighting = optimality_weighting
         self.weight_temperature = weight_temperature
@@ -207,7 +221,9 @@ class RCQL(OfflineAlgorithmMixin, SAC):
         action_dim = int(np.prod(self.action_space.shape))
         # log ρ of the uniform density on [-1, 1]^|A|: the importance weight of uniform proposals
         self._log_uniform_density = -action_dim * math.log(2.0)
-        self._log_c = self._log_uniform_density if self.relax_log_c is None else float(self.relax_log_c)
+        # "auto" starts from log ρ and is set from the data at the first π_β' sync (end of pre-training)
+        fixed_c = self.relax_log_c is None or self.relax_log_c == "auto"
+        self._log_c = self._log_uniform_density if fixed_c else float(self.relax_log_c)
         self.train_stats = TrainStats()
         self._refit_callback: BehaviorRefitCallback | None = None
 
@@ -235,7 +251,7 @@ class RCQL(OfflineAlgorithmMixin, SAC):
     def _on_offline_training_start(self) -> list[BaseCallback]:
         self._refit_callback = BehaviorRefitCallback(self.behavior_refit_freq)
         self._refit_callback.init_callback(self)
-        if self.uses_behavior and not self._behavior_pretrained:
+        if (self.uses_behavior or self.init_from_behavior) and not self._behavior_pretrained:
             self.pretrain_behavior()
         elif self.optimality_weighting and not self.replay_buffer.has_stored_q:
             # Continuing from a saved model on a freshly built buffer: stored Q from the current critics.
@@ -297,7 +313,9 @@ class RCQL(OfflineAlgorithmMixin, SAC):
             stats.add(step_stats)
         for key, value in stats.reduce().items():
             self.logger.record(f"pretrain/{key}", value)
-        self.policy.sync_behavior_target()
+        self.sync_behavior_target()
+        if self.relaxation:
+            self.logger.record("pretrain/relax_log_c", self._log_c)
         if sarsa_target is not None:
             q = self.refresh_stored_q(sarsa_target)
             self.logger.record("pretrain/stored_q_mean", float(q.mean()))
@@ -307,6 +325,36 @@ class RCQL(OfflineAlgorithmMixin, SAC):
                 self.critic.load_state_dict(sarsa.state_dict())
                 self.critic_target.load_state_dict(sarsa_target.state_dict())
         self._behavior_pretrained = True
+
+    @property
+    def log_c(self) -> float:
+        """log C of the relaxation factor in use (derived from the data with ``relax_log_c="auto"``)."""
+        return self._log_c
+
+    def sync_behavior_target(self) -> None:
+        """
+        π_β' ← π_ψ (Alg. 1 line 9); with ``relax_log_c="auto"`` also log C from the new π_β'.
+        """
+        self.policy.sync_behavior_target()
+        if self.relax_log_c == "auto":
+            self._log_c = self.data_log_c(self.relax_c_quantile)
+
+    @th.no_grad()
+    def data_log_c(self, quantile: float, batch_size: int = 65536) -> float:
+        """
+        The ``quantile`` of log π_β'(a|s) over every (s, a) of the dataset (``relax_log_c="auto"``).
+
+        :param quantile: q in (0, 1).
+        :param batch_size: Transitions per forward pass.
+        :return: log C such that a share q of the dataset's actions has π_β'(a|s) < C.
+        """
+        assert self.replay_buffer is not None
+        behavior = self.policy.behavior_target
+        log_density = th.empty(self.replay_buffer.size())
+        for index, obs, actions in self.replay_buffer.iter_batches(batch_size):
+            mean, log_std, _ = behavior.get_action_dist_params(obs)
+            log_density[index] = squashed_gaussian_log_prob(mean.float(), log_std.float(), actions).cpu()
+        return float(th.quantile(log_density, quantile))
 
     def refresh_stored_q(self, critic: Any = None, batch_size: int = 65536) -> np.ndarray:
         """

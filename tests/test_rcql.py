@@ -20,7 +20,7 @@ from stable_baselines3.common.logger import configure
 from torch import nn
 
 from rcql_sb3 import BC, RCQL
-from rcql_sb3.policies import EnsembleCritic
+from rcql_sb3.policies import EnsembleCritic, squashed_gaussian_log_prob
 
 SMALL = dict(
     batch_size=32,
@@ -415,3 +415,49 @@ def test_bc_learns_saves_and_predicts(env, tiny_dataset_id, tmp_path):
 def test_uniform_density_default_for_c(env, tiny_dataset_id):
     model = make(env, tiny_dataset_id)
     assert math.isclose(model._log_c, -3 * math.log(2.0))
+
+
+def test_auto_relax_c_is_the_quantile_of_behavior_density_at_data_actions(env, tiny_dataset_id):
+    """relax_log_c="auto": after pre-training (and at every refit) log C is the q-quantile of
+    log π_β'(a|s) over the dataset, so a share q of the data actions has k > 0."""
+    model = make(env, tiny_dataset_id, relax_log_c="auto", relax_c_quantile=0.25, behavior_refit_freq=10)
+    before = model.log_c
+    model.learn(10)  # pre-training syncs π_β' and sets C; the refit at step 10 re-derives it
+    buffer = model.replay_buffer
+    idx = th.arange(buffer.size())
+    batch = buffer.get_samples(idx)
+    obs, actions = batch.observations, batch.actions
+    with th.no_grad():
+        mean, log_std, _ = model.policy.behavior_target.get_action_dist_params(obs)
+        log_density = squashed_gaussian_log_prob(mean, log_std, actions)
+    assert model.log_c != before
+    assert model.log_c == pytest.approx(float(th.quantile(log_density, 0.25)), rel=1e-5, abs=1e-5)
+    k = model.relaxation_factor(obs, actions.unsqueeze(1)).squeeze(-1)
+    share_penalised = float((k > 0).float().mean())
+    assert share_penalised == pytest.approx(0.25, abs=2.0 / buffer.size())
+
+
+def test_relax_log_c_rejects_unknown_strings(env, tiny_dataset_id):
+    with pytest.raises(ValueError, match="relax_log_c must be a number, None or 'auto'"):
+        make(env, tiny_dataset_id, relax_log_c="median")
+    with pytest.raises(ValueError, match="relax_c_quantile"):
+        make(env, tiny_dataset_id, relax_log_c="auto", relax_c_quantile=1.0)
+
+
+def test_cql_mode_warm_start_copies_a_bc_actor(env, tiny_dataset_id):
+    """CQL with init_from_behavior: the actor starts from π_ψ after BC pre-training; critics start fresh."""
+    cold = make(env, tiny_dataset_id, relaxation=False, optimality_weighting=False)
+    warm = make(env, tiny_dataset_id, relaxation=False, optimality_weighting=False, init_from_behavior=True)
+    critic_before = {k: v.clone() for k, v in warm.critic.state_dict().items()}
+    warm.learn(1)
+    cold.learn(1)
+    assert warm._behavior_pretrained and not cold._behavior_pretrained
+    # one gradient step after the copy: the actor is still close to π_ψ, far from a fresh actor
+    behavior = warm.policy.behavior.state_dict()
+    actor = warm.actor.state_dict()
+    gap_warm = sum(float((actor[k] - behavior[k]).abs().max()) for k in behavior)
+    gap_cold = sum(float((cold.actor.state_dict()[k] - behavior[k]).abs().max()) for k in behavior)
+    assert gap_warm < 0.05 * gap_cold
+    # critics not taken from a SARSA fit (CQL mode fits none): they moved by one step only
+    moved = max(float((warm.critic.state_dict()[k] - v).abs().max()) for k, v in critic_before.items())
+    assert moved < 0.01

@@ -12,6 +12,7 @@ import json
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 import yaml
 
@@ -19,6 +20,7 @@ from rcql_sb3.cli import sweep
 from rcql_sb3.cli.sweep import RayRun, read_grid, run_name, run_on_ray
 
 # Small networks and phases, as in test_cli.py: a run takes a few seconds.
+SWEEPS = Path(__file__).resolve().parents[1] / "sweeps"
 TINY = {
     "policy_kwargs": "dict(net_arch=[16, 16])",
     "batch_size": 16,
@@ -102,17 +104,25 @@ def test_grid_file_is_the_cartesian_product(tmp_path, capsys):
     assert "unknown algorithm 'sac'" in capsys.readouterr().err
 
 
-@pytest.mark.parametrize("name", ["example", "table1", "optimize-hopper"])
+@pytest.mark.parametrize("name", ["example", "table1", "optimize-hopper", "tune-rcql", "tune-cql"])
 def test_shipped_grid_files_are_valid(name, tmp_path, capsys):
-    path = Path(__file__).resolve().parents[1] / "sweeps" / f"{name}.yml"
+    path = SWEEPS / f"{name}.yml"
     runs = read_grid(path).runs(tmp_path)
     assert runs and len({r.name for r in runs}) == len(runs)
     argv = [str(path), "--dry-run", "--results", str(tmp_path / "res")]
-    assert sweep.main(argv + (["--optimize"] if name.startswith("optimize") else [])) == 0
+    optimize = ["--optimize"] if name.startswith(("optimize", "tune")) else []
+    if name.startswith("tune"):
+        optimize += ["--dataset", "bench/hopper/medium-v0"]
+    assert sweep.main(argv + optimize) == 0
     if name == "table1":  # the thesis protocol: 8 datasets x 3 algorithms x 3 seeds + ablations
         assert len(runs) == 84 and {r.kwargs["n_timesteps"] for r in runs} == {1_000_000}
     if name.startswith("optimize"):
         assert "sampled: relax_log_c ('categorical', [None, 0.0, 2.0])" in capsys.readouterr().out
+    if name == "tune-rcql":  # only the thesis's additions, nothing the zoo config fixes
+        sampled = [line.split()[1] for line in capsys.readouterr().out.splitlines() if "sampled:" in line]
+        assert sampled == [
+            "relax_alpha", "relax_log_c", "relax_c_quantile", "weight_temperature", "init_from_behavior"
+        ]  # fmt: skip
 
 
 def test_module_shim():
@@ -256,3 +266,87 @@ def test_optuna_trials_in_ray_workers_join_one_study(local_ray, tiny_dataset_id,
     assert len(study.trials) == 3  # 1 from this process, then 1 from each of the two workers
     states = {t.state for t in study.trials}
     assert states <= {optuna.trial.TrialState.COMPLETE, optuna.trial.TrialState.PRUNED}
+
+
+def _multi_seed_argv(dataset: str, tmp_path: Path, *extra: str) -> list[str]:
+    params = [f"{k}:{v}" for k, v in TINY.items()]
+    return [
+        str(SWEEPS / "tune-cql.yml"),  # the benchmark's CQL study, on the tiny dataset
+        "--optimize", "--dataset", dataset, "-n", "20", "--eval-freq", "5",
+        "--eval-episodes", "1", "--seeds", "0", "1", "--score", "last3", "--pruner", "none",
+        "--storage", f"sqlite:///{tmp_path / 'study.db'}", "--study-name", "multi",
+        "--results", str(tmp_path / "records"), "-f", str(tmp_path / "optimize"),
+        "-params", *params, *extra,
+    ]  # fmt: skip
+
+
+def test_multi_seed_study_tops_up_to_max_trials_with_the_defaults_first(tiny_dataset_id, tmp_path):
+    """--seeds 0 1: a trial is one run per seed, its value the mean of their last-3 scores, each run a
+    benchmark record; --enqueue-defaults makes trial 0 the untuned values; --max-trials tops up."""
+    optuna = pytest.importorskip("optuna")
+    argv = _multi_seed_argv(tiny_dataset_id, tmp_path, "--n-trials", "5", "--max-trials", "2")
+    assert sweep.main([*argv, "--enqueue-defaults"]) == 0
+    assert sweep.main([*argv, "--enqueue-defaults"]) == 0  # already full: runs nothing more
+    study = optuna.load_study(study_name="multi", storage=f"sqlite:///{tmp_path / 'study.db'}")
+    assert len(study.trials) == 2
+    first, second = study.trials
+    assert first.params == {"cql_alpha": 5.0, "init_from_behavior": False}  # zoo config, constructor
+    for trial in study.trials:
+        records = [
+            json.loads((tmp_path / "records" / f"trial_{trial.number:03d}_s{s}.json").read_text())
+            for s in (0, 1)
+        ]
+        assert [r["seed"] for r in records] == [0, 1]
+        assert all(r["budget"] == 20 and len(r["normalized_scores"]) == 4 for r in records)
+        assert trial.user_attrs["seed_scores"] == {str(r["seed"]): r["last3_score"] for r in records}
+        assert trial.value == pytest.approx(np.mean([r["last3_score"] for r in records]))
+    assert second.params != first.params
+
+
+def test_a_killed_multi_seed_trial_is_retried_with_its_finished_seeds_kept(tiny_dataset_id, tmp_path):
+    optuna = pytest.importorskip("optuna")
+    argv = _multi_seed_argv(tiny_dataset_id, tmp_path, "--n-trials", "1")
+    storage = f"sqlite:///{tmp_path / 'study.db'}"
+    # a trial whose process died after seed 0: failed, with seed 0's score kept in its attributes
+    study = optuna.create_study(study_name="multi", storage=storage, direction="maximize")
+    dist = {
+        "cql_alpha": optuna.distributions.FloatDistribution(0.5, 20.0, log=True),
+        "init_from_behavior": optuna.distributions.CategoricalDistribution([False, True]),
+    }
+    study.add_trial(
+        optuna.trial.create_trial(
+            state=optuna.trial.TrialState.FAIL,
+            params={"cql_alpha": 2.0, "init_from_behavior": False},
+            distributions=dist,
+            user_attrs={"seed_scores": {"0": 123.0}},
+        )
+    )
+    sweep.retry_callback_class()()(study, study.trials[0])  # what the heartbeat check does
+    assert sweep.main(argv) == 0
+    retried = study.trials[1]
+    assert retried.state == optuna.trial.TrialState.COMPLETE and retried.params["cql_alpha"] == 2.0
+    assert not (tmp_path / "records" / "trial_001_s0.json").exists()  # seed 0 not run again
+    seed1 = json.loads((tmp_path / "records" / "trial_001_s1.json").read_text())
+    assert retried.value == pytest.approx((123.0 + seed1["last3_score"]) / 2)
+
+
+def test_conditional_search_space_entry_is_sampled_only_when_its_condition_holds():
+    optuna = pytest.importorskip("optuna")
+    space = sweep.parse_search_space(
+        {
+            "relax_log_c": [None, "auto"],
+            "relax_c_quantile": {"type": "float", "low": 0.1, "high": 0.9, "when": {"relax_log_c": "auto"}},
+            "weight_clip": None,
+        }
+    )
+    assert space["weight_clip"] is None
+    del space["weight_clip"]
+    study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0))
+    seen = set()
+    for _ in range(12):
+        params = sweep.sample_params(study.ask(), space, {})
+        seen.add(params["relax_log_c"])
+        assert ("relax_c_quantile" in params) == (params["relax_log_c"] == "auto")
+    assert seen == {None, "auto"}
+    fixed = sweep.sample_params(study.ask(), space, {"relax_log_c": "auto"})
+    assert set(fixed) == {"relax_c_quantile"}

@@ -36,6 +36,7 @@ import re
 import socket
 import sys
 import time
+import warnings
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
@@ -43,8 +44,8 @@ from typing import Any
 
 import yaml
 
-from rcql_sb3.cli.common import CLIError, OneLineArgumentParser, run_cli
-from rcql_sb3.cli.train import ALGOS, make_env, parse_params, run_training, task_name
+from rcql_sb3.cli.common import CLIError, OneLineArgumentParser, get_algo_class, run_cli
+from rcql_sb3.cli.train import ALGOS, make_env, parse_params, resolve_hyperparams, run_training, task_name
 
 RAY_HINT = 'pip install "rcql-sb3[ray]"'
 OPTUNA_HINT = 'pip install "rcql-sb3[optuna]"'
@@ -138,6 +139,17 @@ def machine_info() -> dict[str, Any]:
         "torch": th.__version__,
         "hostname": socket.gethostname(),
     }
+
+
+def git_commit() -> str | None:
+    """:return: the short commit of the working directory's checkout (None outside git)."""
+    import subprocess
+
+    try:
+        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
+    except OSError:
+        return None
+    return out.stdout.strip() or None
 
 
 def jsonable(value: Any) -> Any:
@@ -711,15 +723,18 @@ def run_grid_cell(
 # ----------------------------------------------------------------------------------------------------
 
 # What --optimize samples, per algorithm: name -> ("float", low, high, log) | ("int", low, high, log)
-# | ("categorical", [choices]). Ranges lie around zoo_configs' defaults, about an order of magnitude wide.
-# A grid file's `search_space` replaces entries (same forms, or {type, low, high, log} / {choices});
+# | ("categorical", [choices]), optionally followed by a condition {other: value}: the parameter is
+# sampled only in trials where `other` took `value` (e.g. relax_c_quantile only with relax_log_c="auto").
+# Ranges lie around zoo_configs' defaults, about an order of magnitude wide. A grid file's
+# `search_space` replaces entries (same forms, or {type, low, high, log, when} / {choices, when});
 # parameters fixed with -params or `hyperparams` are not sampled.
 SEARCH_SPACES: dict[str, dict[str, tuple[Any, ...]]] = {
     "rcql": {
         "cql_alpha": ("float", 0.5, 20.0, True),
         "relax_alpha": ("float", 0.25, 4.0, True),
         # None: log rho, the uniform density (the thesis's default C); larger C keeps more penalty
-        "relax_log_c": ("categorical", [None, -2.0, 0.0, 2.0, 4.0]),
+        "relax_log_c": ("categorical", [None, -2.0, 0.0, 2.0, 4.0, "auto"]),
+        "relax_c_quantile": ("float", 0.1, 0.9, False, {"relax_log_c": "auto"}),
         "weight_temperature": ("float", 1.0, 100.0, True),
         "weight_clip": ("categorical", [5.0, 10.0, 20.0, 50.0]),
         "actor_learning_rate": ("float", 1e-5, 3e-4, True),
@@ -739,12 +754,16 @@ SEARCH_SPACES: dict[str, dict[str, tuple[Any, ...]]] = {
 
 def parse_search_space(space: Mapping[str, Any]) -> dict[str, tuple[Any, ...]]:
     """
-    :param space: name -> ``[choices]``, ``{choices: [...]}`` or ``{type: float|int, low, high, log}``
-    :return: the :data:`SEARCH_SPACES` form
+    :param space: name -> ``[choices]``, ``{choices: [...], when}`` or ``{type: float|int, low, high,
+        log, when}``; ``when: {other: value}`` samples the parameter only where ``other`` took ``value``;
+        ``None`` (YAML ``null``) removes a parameter of the default space from the search
+    :return: the :data:`SEARCH_SPACES` form (None for a removed parameter)
     """
-    out: dict[str, tuple[Any, ...]] = {}
+    out: dict[str, tuple[Any, ...] | None] = {}
     for name, spec in space.items():
-        if isinstance(spec, (list, tuple)) and spec and spec[0] in ("float", "int", "categorical"):
+        if spec is None:  # drop a default entry: the zoo config's value is used
+            out[name] = None
+        elif isinstance(spec, (list, tuple)) and spec and spec[0] in ("float", "int", "categorical"):
             out[name] = tuple(spec)
         elif isinstance(spec, (list, tuple)):
             out[name] = ("categorical", list(spec))
@@ -762,7 +781,16 @@ def parse_search_space(space: Mapping[str, Any]) -> dict[str, tuple[Any, ...]]:
                 raise CLIError(f"search_space.{name} needs low and high") from e
         else:
             raise CLIError(f"search_space.{name}: use a list of choices or {{type, low, high, log}}")
+        if isinstance(spec, Mapping) and "when" in spec:
+            if not isinstance(spec["when"], Mapping):
+                raise CLIError(f"search_space.{name}.when: give {{parameter: value}}")
+            out[name] = (*out[name], dict(spec["when"]))
     return out
+
+
+def _condition(spec: tuple[Any, ...]) -> Mapping[str, Any] | None:
+    """:return: the ``{other: value}`` condition of a search-space entry, if it has one."""
+    return spec[-1] if isinstance(spec[-1], Mapping) else None
 
 
 def sample_params(
@@ -779,6 +807,9 @@ def sample_params(
     params: dict[str, Any] = {}
     for name, spec in space.items():
         if name in fixed:
+            continue
+        condition = _condition(spec)
+        if condition and any({**fixed, **params}.get(k) != v for k, v in condition.items()):
             continue
         kind = spec[0]
         if kind == "float":
@@ -860,15 +891,45 @@ class StudySettings:
     conf_file: str | None = None
     device: str = "cpu"
     verbose: int = 0
+    # Several seeds per trial: the trial's value is the mean of its runs' scores (no pruning then:
+    # a seed's intermediate scores say little about the mean). None: one run with ``seed``.
+    seeds: list[int] | None = None
+    # "final": the last evaluation's score; "last3": the mean of the last three evaluations
+    score: str = "final"
+    # where each run of a trial writes its benchmark record (``trial_<n>_s<seed>.json``); None: nowhere
+    records_dir: str | None = None
+
+    def make_storage(self) -> Any:
+        """
+        :return: the Optuna storage: ``storage`` with heartbeats for a database URL, so that a trial
+            whose process was killed (a stopped session) is marked failed by the next process that
+            joins the study and retried with the same parameters (``RetryFailedTrialCallback``)
+        """
+        optuna = import_optuna()
+        if self.storage is None or "://" not in self.storage:
+            return self.storage
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+            if hasattr(optuna.storages, "RetryHeartbeatStaleTrialCallback"):  # optuna >= 4.9
+                retry = {"heartbeat_stale_trial_callback": retry_callback_class()(max_retry=3)}
+            else:
+                retry = {"failed_trial_callback": retry_callback_class()(max_retry=3)}
+            return optuna.storages.RDBStorage(self.storage, heartbeat_interval=60, grace_period=180, **retry)
 
     def make_study(self, sampler_seed: int | None = None) -> Any:
-        """:return: the study (created, or loaded from ``storage`` when it exists)."""
+        """
+        :return: the study (created, or loaded from ``storage`` when it exists). A loaded study's
+            sampler is seeded with ``seed`` + its number of trials: a process that joins a study to
+            add trials would otherwise repeat the first proposals of the one before it
+        """
         optuna = import_optuna()
         seed = self.seed if sampler_seed is None else sampler_seed
-        if self.sampler == "random":
-            sampler = optuna.samplers.RandomSampler(seed=seed)
-        else:
-            sampler = optuna.samplers.TPESampler(n_startup_trials=self.n_startup_trials, seed=seed)
+
+        def make_sampler(seed: int) -> Any:
+            if self.sampler == "random":
+                return optuna.samplers.RandomSampler(seed=seed)
+            return optuna.samplers.TPESampler(n_startup_trials=self.n_startup_trials, seed=seed)
+
         if self.pruner == "median":
             # rl-zoo: no pruning before the first third of the budget (early scores say little)
             pruner = optuna.pruners.MedianPruner(
@@ -878,17 +939,23 @@ class StudySettings:
             pruner = optuna.pruners.SuccessiveHalvingPruner(min_resource=1, reduction_factor=4)
         else:
             pruner = optuna.pruners.NopPruner()
-        return optuna.create_study(
+        study = optuna.create_study(
             study_name=self.study_name,
-            storage=self.storage,
-            sampler=sampler,
+            storage=self.make_storage(),
+            sampler=make_sampler(seed),
             pruner=pruner,
             direction="maximize",
             load_if_exists=True,
         )
+        n_existing = len(study.get_trials(deepcopy=False))
+        if n_existing:
+            study.sampler = make_sampler(seed + n_existing)
+        return study
 
     def objective(self, trial: Any) -> float:
         """One trial: an offline run with sampled hyperparameters, scored by its final evaluation."""
+        if self.seeds is not None:
+            return self.multi_seed_objective(trial)
         optuna = import_optuna()
         from stable_baselines3.common.monitor import Monitor
         from stable_baselines3.common.vec_env import DummyVecEnv
@@ -924,6 +991,60 @@ class StudySettings:
             raise optuna.TrialPruned()
         return trial_score(callback)
 
+    def multi_seed_objective(self, trial: Any) -> float:
+        """
+        One trial of several seeds: a run per seed with the sampled hyperparameters, each written as a
+        benchmark record; the value is the mean of the runs' ``score``. A retried trial (its process
+        was killed) reuses the seeds that its earlier attempts finished.
+        """
+        optuna = import_optuna()
+        hyperparams = {**self.fixed, **sample_params(trial, self.space, self.fixed)}
+        scores: dict[str, float] = {}
+        trials = {t.number: t for t in trial.study.get_trials(deepcopy=False)}
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+            history = retry_callback_class().retry_history(trials[trial.number])
+        for number in history:
+            scores.update(trials[number].user_attrs.get("seed_scores", {}))
+        trial.set_user_attr("seed_scores", scores)
+        for seed in self.seeds:
+            if str(seed) in scores:
+                continue
+            try:
+                record = run_grid_cell(
+                    label=self.algo,
+                    algo=self.algo,
+                    dataset=self.dataset,
+                    seed=seed,
+                    n_timesteps=self.n_timesteps,
+                    hyperparams=hyperparams,
+                    eval_freq=self.eval_freq,
+                    eval_episodes=self.eval_episodes,
+                    log_folder=str(Path(self.log_folder) / f"trial_{trial.number}" / f"s{seed}"),
+                    conf_file=self.conf_file,
+                    device=self.device,
+                    verbose=self.verbose,
+                )
+            except FloatingPointError as e:
+                trial.set_user_attr("error", str(e))
+                raise optuna.TrialPruned(f"diverged: {e}") from e
+            value = record[f"{self.score}_score"]
+            if value is None:
+                raise CLIError(f"{self.dataset} has no reference scores: --seeds needs normalized scores")
+            if self.records_dir is not None:
+                record.update(
+                    study=self.study_name,
+                    trial=trial.number,
+                    params=dict(trial.params),
+                    machine=machine_info(),
+                    commit=git_commit(),
+                )
+                write_record(self.records_dir, f"trial_{trial.number:03d}_s{seed}", record)
+            scores[str(seed)] = float(value)
+            trial.set_user_attr("seed_scores", scores)
+            trial.set_user_attr("hyperparams", jsonable(record["hyperparams"]))
+        return float(sum(scores[str(seed)] for seed in self.seeds) / len(self.seeds))
+
     def optimize(self, n_trials: int, sampler_seed: int | None = None, study: Any = None) -> int:
         """
         Run ``n_trials`` trials of the study in this process.
@@ -952,6 +1073,52 @@ class StudySettings:
         if fatal:
             raise fatal[0]
         return n_trials
+
+
+def retry_callback_class() -> type:
+    """:return: Optuna's callback that re-enqueues a trial whose heartbeat stopped (renamed in 4.9)."""
+    optuna = import_optuna()
+    return getattr(optuna.storages, "RetryHeartbeatStaleTrialCallback", None) or (
+        optuna.storages.RetryFailedTrialCallback
+    )
+
+
+def counted_trials(study: Any) -> int:
+    """
+    :return: trials of the study that count towards ``--max-trials``: finished (complete or pruned)
+        and running ones, after marking those whose process died as failed (they are retried)
+    """
+    optuna = import_optuna()
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
+        optuna.storages.fail_stale_trials(study)
+    states = (
+        optuna.trial.TrialState.COMPLETE,
+        optuna.trial.TrialState.PRUNED,
+        optuna.trial.TrialState.RUNNING,
+    )
+    return len(study.get_trials(deepcopy=False, states=states))
+
+
+def default_params(settings: StudySettings) -> dict[str, Any]:
+    """
+    :return: the values the searched parameters take without a search (the zoo config's entry for
+        the dataset, else the algorithm's constructor default), e.g. to enqueue as the first trial
+    """
+    import inspect
+
+    _, config = resolve_hyperparams(settings.algo, settings.dataset, None, settings.conf_file, settings.fixed)
+    config = {**ALGOS[settings.algo][1], **config}
+    signature = inspect.signature(get_algo_class(ALGOS[settings.algo][0]).__init__).parameters
+    params: dict[str, Any] = {}
+    for name, spec in settings.space.items():
+        if name in settings.fixed:
+            continue
+        condition = _condition(spec)
+        if condition and any(params.get(k, config.get(k)) != v for k, v in condition.items()):
+            continue
+        params[name] = config[name] if name in config else signature[name].default
+    return params
 
 
 def _optimize_task(settings: StudySettings, n_trials: int, worker_index: int) -> dict[str, Any]:
@@ -994,6 +1161,8 @@ def run_optimize(
     cpus_per_run: float = 1.0,
     gpus_per_run: float = 0.0,
     ray_init_kwargs: Mapping[str, Any] | None = None,
+    max_trials: int | None = None,
+    enqueue_defaults: bool = False,
 ) -> tuple[Any, str]:
     """
     Run an Optuna study, in this process or (``n_jobs`` > 1, or a Ray address) in Ray workers that
@@ -1007,6 +1176,9 @@ def run_optimize(
     :param cpus_per_run: CPUs Ray reserves per worker
     :param gpus_per_run: GPUs Ray reserves per worker
     :param ray_init_kwargs: further ``ray.init`` arguments
+    :param max_trials: run only as many trials as the study lacks to count this many (finished or
+        running, see :func:`counted_trials`): rerunning the same command tops a stopped study up
+    :param enqueue_defaults: make the untuned values (:func:`default_params`) the study's first trial
     :return: (the study, the YAML block)
     """
     ray_address = ray_address or os.environ.get("RAY_ADDRESS") or None
@@ -1019,7 +1191,14 @@ def run_optimize(
         settings = replace(settings, storage=f"sqlite:///{log_folder / (settings.study_name + '.db')}")
         print(f"study storage: {settings.storage} (pass --storage for a database all nodes can reach)")
     study = settings.make_study()  # the driver creates it first so that the workers only load it
-    if use_ray:
+    if enqueue_defaults:
+        study.enqueue_trial(default_params(settings), skip_if_exists=True)
+    if max_trials is not None:
+        n_trials = min(n_trials, max(0, max_trials - counted_trials(study)))
+        print(f"study '{settings.study_name}': {n_trials} trial(s) to run towards --max-trials {max_trials}")
+    if n_trials == 0:
+        pass
+    elif use_ray:
         shares = split_trials(n_trials, n_jobs)
         runs = [
             RayRun(
@@ -1121,6 +1300,18 @@ def build_parser() -> argparse.ArgumentParser:
     )
     opt.add_argument("--n-startup-trials", type=int, default=5, help="trials before TPE and pruning start")
     opt.add_argument("--seed", type=int, default=0, help="seed of the trials and the sampler (default: 0)")
+    opt.add_argument(
+        "--score", choices=["final", "last3"], default="final",
+        help="a run's score: its last evaluation, or the mean of its last three (default: final)",
+    )  # fmt: skip
+    opt.add_argument(
+        "--max-trials", type=int, default=None,
+        help="top the study up to this many trials (finished or running) instead of adding --n-trials",
+    )  # fmt: skip
+    opt.add_argument(
+        "--enqueue-defaults", action="store_true",
+        help="the first trial runs the untuned values (zoo config / constructor defaults)",
+    )  # fmt: skip
     parser.add_argument("--verbose", type=int, default=1, help="0 quiet, 1 progress lines, 2 run output")
     return parser
 
@@ -1217,8 +1408,9 @@ def _run_optimize(args: argparse.Namespace, grid: Grid) -> int:
     if use_ray:
         import_ray()
     entry, dataset = grid.algos[0], grid.datasets[0]
-    space = dict(SEARCH_SPACES[entry.algo])
+    space: dict[str, Any] = dict(SEARCH_SPACES[entry.algo])
     space.update(parse_search_space(grid.search_space))
+    space = {name: spec for name, spec in space.items() if spec is not None}
     study_name = args.study_name or f"{entry.label}-{task_name(dataset)}"
     settings = StudySettings(
         algo=entry.algo,
@@ -1238,10 +1430,16 @@ def _run_optimize(args: argparse.Namespace, grid: Grid) -> int:
         conf_file=str(Path(grid.conf_file).resolve()) if grid.conf_file else None,
         device=grid.device,
         verbose=max(0, args.verbose - 1),
+        # several seeds (file or --seeds): every trial runs each, its value is their mean
+        seeds=list(grid.seeds) if len(grid.seeds) > 1 else None,
+        score=args.score,
+        records_dir=str(Path(grid.results)) if grid.results else None,
     )
     if args.dry_run:
         print(f"study '{study_name}': {entry.algo} on {dataset}, {settings.n_timesteps} steps per trial")
         print(f"fixed: {settings.fixed or 'nothing'}")
+        if settings.seeds:
+            print(f"seeds per trial: {settings.seeds} (value: mean {settings.score} score)")
         for name, spec in space.items():
             print(f"sampled: {name} {'(fixed)' if name in settings.fixed else spec}")
         return 0
@@ -1254,6 +1452,8 @@ def _run_optimize(args: argparse.Namespace, grid: Grid) -> int:
         num_cpus=args.num_cpus,
         cpus_per_run=grid.cpus_per_run,
         gpus_per_run=grid.gpus_per_run,
+        max_trials=args.max_trials,
+        enqueue_defaults=args.enqueue_defaults,
     )
     return 0
 
