@@ -7,6 +7,19 @@ skipped, so the grid fills over several sessions:
 
     nohup python benchmarks/run_quality.py --minari-path ../shared/minari &
 
+Every run also writes a resumable checkpoint (``rcql_sb3.checkpoint``) every ``--checkpoint-freq``
+gradient steps into ``<results>/checkpoints/<run>/`` (git-ignored; only the newest is kept, and it is
+deleted once the run's record is written). Rerunning the runner resumes every unfinished run from its
+checkpoint with the same result as a run never stopped, so a stop loses at most the steps since the
+last checkpoint. To carry unfinished runs to a fresh checkout, commit the checkpoints:
+``git add -f -A <results>/checkpoints``.
+
+The 100k-step comparison (issue 14), one runner per core:
+
+    nohup python benchmarks/run_quality.py --minari-path ../shared/minari --budget 100000 \
+        --eval-freq 5000 --precision bf16 --results benchmarks/results/long \
+        --tasks bench/hopper/medium-v0 bench/hopper/random-v0 --algos cql rcql rcql-untuned bc &
+
 ``python benchmarks/make_results.py`` turns the result files into ``benchmarks/RESULTS.md``.
 """
 
@@ -16,6 +29,7 @@ import argparse
 import json
 import os
 import platform
+import shutil
 import subprocess
 import time
 import traceback
@@ -45,6 +59,8 @@ ALGOS = {
     "rcql-relax-only": ("rcql", {"optimality_weighting": False}),
     "rcql-weight-only": ("rcql", {"relaxation": False}),
     "rcql-bf16": ("rcql", {"precision": "bf16"}),
+    # the zoo config's `default` entry, whatever the dataset's own (tuned) entry says
+    "rcql-untuned": ("rcql", {"config_key": "default"}),
 }
 RESTRICTED = {
     "rcql-relax-only": ABLATION_TASKS,
@@ -52,6 +68,29 @@ RESTRICTED = {
     "rcql-bf16": PRECISION_TASKS,
 }
 MAIN_ALGOS = ["cql", "rcql", "bc"]
+
+
+def claim(lock: Path) -> bool:
+    """
+    Claim a run for this process: several runners can share one results folder. A lock left by a
+    runner that is no longer alive (killed, or a session that ended) is taken over.
+
+    :return: whether this process now holds the lock
+    """
+    try:
+        with lock.open("x") as f:
+            f.write(f"{os.getpid()} {platform.node()}\n")
+        return True
+    except FileExistsError:
+        pid, _, host = lock.read_text().strip().partition(" ")
+        try:
+            alive = host == platform.node() and pid.isdigit() and (os.kill(int(pid), 0) is None)
+        except OSError:
+            alive = False
+        if alive:
+            return False
+        lock.write_text(f"{os.getpid()} {platform.node()}\n")
+        return True
 
 
 def task_slug(task: str) -> str:
@@ -157,10 +196,20 @@ def run_one(
     log_dir: Path,
     device: str,
     eval_freq: int | None = None,
+    precision: str | None = None,
+    checkpoint_dir: Path | None = None,
+    checkpoint_freq: int = 10_000,
 ) -> dict:
-    from rcql_sb3.cli.train import run_training
+    from rcql_sb3.cli.train import resolve_hyperparams, run_training
 
     conf_algo, overrides = ALGOS[algo]
+    overrides = dict(overrides)
+    if "config_key" in overrides:  # every value of another entry of the config file
+        _, entry = resolve_hyperparams(conf_algo, overrides.pop("config_key"))
+        overrides = {**entry, **overrides}
+        overrides.pop("n_timesteps", None)
+    if precision is not None and conf_algo != "bc":
+        overrides["precision"] = precision
     start = time.time()
     result = run_training(
         algo=conf_algo,
@@ -168,11 +217,13 @@ def run_one(
         n_timesteps=budget,
         seed=seed,
         log_folder=str(log_dir / algo),
-        hyperparams=dict(overrides),
+        hyperparams=overrides,
         eval_freq=eval_freq or max(1, budget // 10),
         eval_episodes=10,
         device=device,
         verbose=0,
+        checkpoint_dir=checkpoint_dir,
+        checkpoint_freq=checkpoint_freq,
     )
     evaluations = np.load(result["evaluations_path"])
     scores = evaluations["normalized_scores"].mean(axis=1) if "normalized_scores" in evaluations else None
@@ -195,6 +246,8 @@ def run_one(
         "train_time_s": result["train_time_s"],
         "wall_time_s": time.time() - start,
         "steps_per_second": result["steps_per_second"],
+        # steps/s and times above are of the last stretch when the run was resumed from this step
+        "resumed_from": result["resumed_from"],
         "run_path": str(result["run_path"]),
     }
     record["train_curves"] = train_curves(result["run_path"])
@@ -244,6 +297,12 @@ def main() -> None:
         type=int,
         default=None,
         help="evaluate every this many gradient steps (default: budget/10; the 100k protocol: 5000)",
+    )
+    parser.add_argument(
+        "--precision", choices=["fp32", "bf16"], default=None, help="precision of every CQL/RCQL run"
+    )
+    parser.add_argument(
+        "--checkpoint-freq", type=int, default=10_000, help="gradient steps between resumable checkpoints"
     )
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
     parser.add_argument("--tasks", nargs="+", default=TASKS)
@@ -303,6 +362,9 @@ def main() -> None:
                 log_dir=(Path(args.logs) / name).resolve(),
                 device=args.device,
                 eval_freq=args.eval_freq,
+                precision=args.precision,
+                checkpoint_dir=(out_dir / "checkpoints" / name).resolve(),
+                checkpoint_freq=args.checkpoint_freq,
             )
             runs.append(RayRun(name, kwargs))
         report = run_on_ray(
@@ -324,16 +386,24 @@ def main() -> None:
         if args.max_runs is not None and done >= args.max_runs:
             break
         lock = path.with_suffix(".lock")
-        try:
-            # several runner processes can share one results folder: each run is claimed once
-            lock.open("x").write(f"{os.getpid()}\n")
-        except FileExistsError:
-            print(f"skipping {path.stem}: claimed by {lock} (delete it if no runner is alive)", flush=True)
+        if not claim(lock):
+            print(f"skipping {path.stem}: claimed by the live runner in {lock}", flush=True)
             continue
+        checkpoint_dir = out_dir / "checkpoints" / path.stem
         print(f"[{time.strftime('%H:%M:%S')}] {algo} {task} seed {seed} budget {args.budget}", flush=True)
         try:
             record = run_one(
-                algo, task, seed, args.budget, out_dir, Path(args.logs), args.device, args.eval_freq
+                algo,
+                task,
+                seed,
+                args.budget,
+                out_dir,
+                Path(args.logs),
+                args.device,
+                args.eval_freq,
+                args.precision,
+                checkpoint_dir,
+                args.checkpoint_freq,
             )
         except Exception:
             # a failed run is reported and retried next time; the others go on
@@ -346,6 +416,7 @@ def main() -> None:
         tmp.write_text(json.dumps(record, indent=2))
         tmp.replace(path)
         (out_dir / f"{path.stem}.failed.txt").unlink(missing_ok=True)
+        shutil.rmtree(checkpoint_dir, ignore_errors=True)  # the record holds the finished run now
         lock.unlink(missing_ok=True)
         done += 1
         print(

@@ -187,11 +187,13 @@ class OfflineAlgorithmMixin:
             self.num_timesteps += 1
             for internal in internal_callbacks:
                 internal.on_step()
+            # Statistics are written before the user's callbacks run, so that a checkpoint or an
+            # evaluation at this step sees the log complete up to it.
+            if log_interval is not None and log_interval > 0 and self.num_timesteps % log_interval == 0:
+                self.dump_logs()
             callback.update_locals(locals())
             if not callback.on_step():
                 break
-            if log_interval is not None and log_interval > 0 and self.num_timesteps % log_interval == 0:
-                self.dump_logs()
         if log_interval is not None and log_interval > 0 and self.num_timesteps % log_interval != 0:
             self.dump_logs()
         callback.on_training_end()

@@ -221,9 +221,12 @@ class RCQL(OfflineAlgorithmMixin, SAC):
         action_dim = int(np.prod(self.action_space.shape))
         # log ρ of the uniform density on [-1, 1]^|A|: the importance weight of uniform proposals
         self._log_uniform_density = -action_dim * math.log(2.0)
-        # "auto" starts from log ρ and is set from the data at the first π_β' sync (end of pre-training)
-        fixed_c = self.relax_log_c is None or self.relax_log_c == "auto"
-        self._log_c = self._log_uniform_density if fixed_c else float(self.relax_log_c)
+        if self.relax_log_c == "auto":
+            # set from the data at every π_β' sync (the first at the end of pre-training); a loaded
+            # model keeps the value it was saved with
+            self._log_c = getattr(self, "_log_c", self._log_uniform_density)
+        else:
+            self._log_c = self._log_uniform_density if self.relax_log_c is None else float(self.relax_log_c)
         self.train_stats = TrainStats()
         self._refit_callback: BehaviorRefitCallback | None = None
 

@@ -417,7 +417,7 @@ def test_uniform_density_default_for_c(env, tiny_dataset_id):
     assert math.isclose(model._log_c, -3 * math.log(2.0))
 
 
-def test_auto_relax_c_is_the_quantile_of_behavior_density_at_data_actions(env, tiny_dataset_id):
+def test_auto_relax_c_is_the_quantile_of_behavior_density_at_data_actions(env, tiny_dataset_id, tmp_path):
     """relax_log_c="auto": after pre-training (and at every refit) log C is the q-quantile of
     log π_β'(a|s) over the dataset, so a share q of the data actions has k > 0."""
     model = make(env, tiny_dataset_id, relax_log_c="auto", relax_c_quantile=0.25, behavior_refit_freq=10)
@@ -435,6 +435,8 @@ def test_auto_relax_c_is_the_quantile_of_behavior_density_at_data_actions(env, t
     k = model.relaxation_factor(obs, actions.unsqueeze(1)).squeeze(-1)
     share_penalised = float((k > 0).float().mean())
     assert share_penalised == pytest.approx(0.25, abs=2.0 / buffer.size())
+    model.save(tmp_path / "auto.zip")  # a loaded model keeps its data-derived C
+    assert RCQL.load(tmp_path / "auto.zip", device="cpu").log_c == model.log_c
 
 
 def test_relax_log_c_rejects_unknown_strings(env, tiny_dataset_id):

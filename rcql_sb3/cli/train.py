@@ -215,6 +215,8 @@ def run_training(
     callbacks: Sequence[Any] = (),
     verbose: int = 1,
     cli_args: dict[str, Any] | None = None,
+    checkpoint_dir: str | Path | None = None,
+    checkpoint_freq: int = 10_000,
 ) -> dict[str, Any]:
     """
     Train one model and write an rl-zoo-style run folder; callable in-process (benchmarks, sweeps).
@@ -240,16 +242,22 @@ def run_training(
     :param callbacks: further SB3 callbacks (e.g. a Ray Tune reporter)
     :param verbose: 0 silent, 1 info
     :param cli_args: the command-line arguments, saved as ``args.yml``
+    :param checkpoint_dir: write a resumable checkpoint (:mod:`rcql_sb3.checkpoint`) here every
+        ``checkpoint_freq`` gradient steps; when it already holds one, resume that run instead (same
+        run folder, evaluations and log continued, same result as a run that was never stopped)
+    :param checkpoint_freq: gradient steps between resumable checkpoints
     :return: ``algo``, ``dataset``, ``env_id``, ``seed``, ``run_path``, ``model_path``,
         ``best_model_path`` (or None), ``evaluations_path`` (or None), ``config_path``, ``hyperparams``,
         ``n_timesteps``, ``train_time_s``, ``steps_per_second``, ``ref_min_score``, ``ref_max_score``,
         ``last_mean_return``, ``last_normalized_score``, ``best_mean_return``, ``best_normalized_score``
-        (the evaluation values are None without evaluation or reference scores)
+        (the evaluation values are None without evaluation or reference scores), ``resumed_from``
+        (the checkpoint's step, or None)
     """
     from stable_baselines3.common.callbacks import CheckpointCallback
     from stable_baselines3.common.monitor import Monitor
     from stable_baselines3.common.vec_env import DummyVecEnv
 
+    from rcql_sb3.checkpoint import TrainingCheckpointCallback, latest_checkpoint
     from rcql_sb3.data import DatasetError
     from rcql_sb3.evaluation import NormalizedEvalCallback
 
@@ -275,6 +283,19 @@ def run_training(
     ):
         raise CLIError(f"--trained-agent {trained_agent} is not a saved model .zip")
 
+    resume = latest_checkpoint(checkpoint_dir) if checkpoint_dir is not None else None
+    if resume is not None and trained_agent is not None:
+        raise CLIError(
+            f"{checkpoint_dir} holds a checkpoint to resume: drop --trained-agent, or the checkpoint"
+        )
+    if resume is not None and resume.step >= n_timesteps:
+        raise CLIError(
+            f"the checkpoint in {checkpoint_dir} is at step {resume.step}, the end of this "
+            f"{n_timesteps}-step run: nothing to resume (delete the folder to train again)"
+        )
+    if checkpoint_dir is not None and checkpoint_freq < 1:
+        raise CLIError(f"--checkpoint-freq must be >= 1, got {checkpoint_freq}")
+
     class_name, fixed = ALGOS[algo]
     algo_class = get_algo_class(class_name)
     kwargs = {**fixed, **{k: v for k, v in params.items() if k not in NON_ALGO_KEYS}}
@@ -282,10 +303,11 @@ def run_training(
         kwargs["policy_kwargs"] = eval_policy_kwargs(kwargs["policy_kwargs"])
 
     try:
-        if trained_agent is not None:
+        if trained_agent is not None or resume is not None:
             # as rl-zoo: the saved network architecture wins over the config's policy_kwargs
             kwargs.pop("policy_kwargs", None)
-            model = algo_class.load(trained_agent, env=train_env, dataset=dataset, device=device, **kwargs)
+            path = trained_agent if resume is None else resume.model_path
+            model = algo_class.load(path, env=train_env, dataset=dataset, device=device, **kwargs)
         else:
             model = algo_class(
                 params.get("policy", "MlpPolicy"),
@@ -303,8 +325,12 @@ def run_training(
 
     task = task_name(dataset)
     log_path = Path(log_folder) / algo
-    run_path = log_path / f"{task}_{get_latest_run_id(log_path, task) + 1}"
-    (run_path / task).mkdir(parents=True, exist_ok=False)
+    if resume is not None:  # the same run folder (made again if this checkout never had it)
+        run_path = log_path / resume.meta["run_name"]
+        (run_path / task).mkdir(parents=True, exist_ok=True)
+    else:
+        run_path = log_path / f"{task}_{get_latest_run_id(log_path, task) + 1}"
+        (run_path / task).mkdir(parents=True, exist_ok=False)
     config_path = run_path / task / "config.yml"
     saved_config = {"algo": algo, "dataset": dataset, "env": env_id, "seed": seed, "config_key": config_key}
     saved_config.update(params)
@@ -342,16 +368,32 @@ def run_training(
         callback_list.append(
             CheckpointCallback(save_freq, str(run_path), name_prefix="rl_model", verbose=verbose)
         )
+    if checkpoint_dir is not None:  # after the evaluation, so a checkpoint holds its step's evaluation
+        meta = {
+            "run_name": run_path.name,
+            "algo": algo,
+            "dataset": dataset,
+            "seed": seed,
+            "n_timesteps": n_timesteps,
+        }
+        callback_list.append(
+            TrainingCheckpointCallback(checkpoint_dir, checkpoint_freq, eval_callback, meta, verbose)
+        )
+    if resume is not None:
+        resume.restore(model, eval_callback)
+        if verbose >= 1:
+            print(f"Resuming from the checkpoint at step {resume.step}: {resume.path}")
 
     start = time.perf_counter()
     model.learn(
-        n_timesteps,
+        n_timesteps - (resume.step if resume is not None else 0),
         callback=callback_list,
         log_interval=log_interval,
-        reset_num_timesteps=trained_agent is None,
+        reset_num_timesteps=trained_agent is None and resume is None,
         progress_bar=progress,
     )
     train_time = time.perf_counter() - start
+    trained_steps = n_timesteps - (resume.step if resume is not None else 0)
     model_path = run_path / f"{task}.zip"
     model.save(model_path)
 
@@ -369,7 +411,8 @@ def run_training(
         "hyperparams": params,
         "n_timesteps": n_timesteps,
         "train_time_s": train_time,
-        "steps_per_second": n_timesteps / train_time if train_time > 0 else float("nan"),
+        "steps_per_second": trained_steps / train_time if train_time > 0 else float("nan"),
+        "resumed_from": resume.step if resume is not None else None,
         "ref_min_score": ref_min,
         "ref_max_score": ref_max,
         "last_mean_return": None,
@@ -434,6 +477,14 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--save-freq", type=int, default=-1, help="checkpoint every N gradient steps (<= 0: never)"
     )
+    parser.add_argument(
+        "--checkpoint-dir",
+        default=None,
+        help="write resumable checkpoints here; rerunning with the same folder resumes the stopped run",
+    )
+    parser.add_argument(
+        "--checkpoint-freq", type=int, default=10_000, help="gradient steps between resumable checkpoints"
+    )
     parser.add_argument("-tb", "--tensorboard-log", default=None, help="TensorBoard log folder")
     parser.add_argument("--device", default="auto", help="torch device: auto, cpu, cuda (default: auto)")
     parser.add_argument("-P", "--progress", action="store_true", help="show a progress bar")
@@ -473,6 +524,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             num_threads=args.num_threads,
             verbose=args.verbose,
             cli_args=vars(args),
+            checkpoint_dir=args.checkpoint_dir,
+            checkpoint_freq=args.checkpoint_freq,
         )
         return 0
 

@@ -1,0 +1,280 @@
+"""Resumable training checkpoints: everything a stopped offline run needs to go on as if never stopped.
+
+SB3's ``CheckpointCallback`` saves the model (with its optimizers); continuing from it reseeds the
+random generators, refits the stored Q from the current critics and restarts the evaluation history, so
+the continued run differs from one that was never stopped. A :class:`TrainingCheckpoint` also holds the
+rest of the training state:
+
+- the model with all optimizers (``model.zip``: actor, critics and targets, π_ψ and π_β', the
+  entropy coefficient, the step counters and, with ``relax_log_c="auto"``, the current log C);
+- the buffer's stored Q values (the optimality weights are recomputed from them exactly);
+- the torch, NumPy and Python random states, and those of the evaluation env;
+- the evaluation callback's history (``evaluations.npz`` is rewritten from it) and its call count;
+- the rows of ``progress.csv`` so far, and ``best_model.zip`` if there is one,
+
+so a checkpoint is self-contained: a run resumes from it even where its run folder is gone (a fresh
+checkout). :class:`TrainingCheckpointCallback` writes one every ``save_freq`` gradient steps into
+``<checkpoint_dir>/step-<N>/`` (complete or absent: written beside, then renamed) and keeps only the
+newest; :func:`latest_checkpoint` finds it; ``rcql-train --checkpoint-dir`` and the benchmark runners
+resume from it.
+"""
+
+from __future__ import annotations
+
+import csv
+import io
+import json
+import os
+import random
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch as th
+from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
+from stable_baselines3.common.logger import CSVOutputFormat, Logger
+
+MODEL_FILE = "model.zip"
+STATE_FILE = "state.pt"
+META_FILE = "meta.json"
+BEST_MODEL_FILE = "best_model.zip"
+
+# EvalCallback (and NormalizedEvalCallback) attributes that make up its history
+_EVAL_ATTRS = (
+    "evaluations_timesteps",
+    "evaluations_results",
+    "evaluations_length",
+    "evaluations_successes",
+    "evaluations_normalized",
+    "best_mean_reward",
+    "last_mean_reward",
+    "best_normalized_score",
+    "last_normalized_score",
+    "_last_eval_timestep",
+    "n_calls",
+)
+
+
+def rng_state() -> dict[str, Any]:
+    """:return: the torch (CPU and CUDA), NumPy and Python global random states."""
+    state = {"torch": th.get_rng_state(), "numpy": np.random.get_state(), "python": random.getstate()}
+    if th.cuda.is_available() and th.cuda.is_initialized():
+        state["cuda"] = th.cuda.get_rng_state_all()
+    return state
+
+
+def set_rng_state(state: dict[str, Any]) -> None:
+    """Restore what :func:`rng_state` returned."""
+    th.set_rng_state(state["torch"])
+    np.random.set_state(state["numpy"])
+    random.setstate(state["python"])
+    if "cuda" in state and th.cuda.is_available():
+        th.cuda.set_rng_state_all(state["cuda"])
+
+
+def _env_states(eval_env: Any) -> dict[str, Any]:
+    """The random state of each sub-env of a VecEnv (episode starts), and its pending reset seeds."""
+    envs = getattr(eval_env, "envs", None) or []
+    return {
+        "np_random": [env.unwrapped.np_random.bit_generator.state for env in envs],
+        "seeds": list(getattr(eval_env, "_seeds", [])),
+    }
+
+
+def _set_env_states(eval_env: Any, state: dict[str, Any]) -> None:
+    envs = getattr(eval_env, "envs", None) or []
+    if len(envs) != len(state["np_random"]):
+        raise ValueError(
+            f"the checkpoint has {len(state['np_random'])} evaluation envs, this run {len(envs)}: "
+            "resume with the same evaluation settings"
+        )
+    for env, bit_state in zip(envs, state["np_random"], strict=True):
+        env.unwrapped.np_random.bit_generator.state = bit_state
+    if hasattr(eval_env, "_seeds"):
+        eval_env._seeds = list(state["seeds"])
+
+
+def _csv_format(logger: Logger) -> CSVOutputFormat | None:
+    return next((f for f in logger.output_formats if isinstance(f, CSVOutputFormat)), None)
+
+
+def _progress_rows(logger: Logger) -> list[list[str]]:
+    """The rows (header first) that the logger's ``progress.csv`` holds now."""
+    fmt = _csv_format(logger)
+    if fmt is None:
+        return []
+    fmt.file.flush()
+    with open(fmt.file.name, newline="") as f:
+        return [row for row in csv.reader(f)]
+
+
+def _restore_progress(logger: Logger, rows: list[list[str]]) -> None:
+    """Write ``rows`` back into the logger's fresh ``progress.csv`` and make its writer continue them."""
+    fmt = _csv_format(logger)
+    if fmt is None or not rows:
+        return
+    buffer = io.StringIO()
+    csv.writer(buffer, lineterminator="\n").writerows(rows)
+    fmt.file.seek(0)
+    fmt.file.truncate()
+    fmt.file.write(buffer.getvalue())
+    fmt.file.flush()
+    # SB3's writer rewrites the header (and pads old rows) when new keys appear: start from these keys
+    fmt.keys = list(rows[0])
+
+
+@dataclass
+class TrainingCheckpoint:
+    """
+    One checkpoint folder (``<checkpoint_dir>/step-<N>/``).
+
+    :param path: the folder
+    :param step: the gradient step it was taken at (``model.num_timesteps``)
+    :param meta: what :class:`TrainingCheckpointCallback` recorded about the run (``run_name``, ...)
+    """
+
+    path: Path
+    step: int
+    meta: dict[str, Any]
+
+    @property
+    def model_path(self) -> Path:
+        return self.path / MODEL_FILE
+
+    def restore(self, model: Any, eval_callback: EvalCallback | None = None) -> None:
+        """
+        Put the saved training state into a model loaded from :attr:`model_path` (``Algo.load(...,
+        dataset=...)``) and its new evaluation callback, after the logger is set and right before
+        ``learn(..., reset_num_timesteps=False)``: the random states are restored last, so nothing done
+        while setting up the resumed run draws from them.
+
+        :param model: the loaded model, with its dataset and logger
+        :param eval_callback: the run's evaluation callback (its env must be built like the first one's)
+        """
+        state = th.load(self.path / STATE_FILE, weights_only=False)
+        if state["num_timesteps"] != model.num_timesteps:
+            raise ValueError(
+                f"{self.path}: model.zip is at step {model.num_timesteps}, state.pt at "
+                f"{state['num_timesteps']}; the checkpoint is damaged, delete it to start over"
+            )
+        buffer = model.replay_buffer
+        if state.get("stored_q") is not None:
+            buffer.set_stored_q(
+                state["stored_q"], temperature=state["weight_temperature"], clip=state["weight_clip"]
+            )
+        _restore_progress(model.logger, state["progress"])
+        if eval_callback is not None and state.get("eval") is not None:
+            for key, value in state["eval"].items():
+                setattr(eval_callback, key, value)
+            _set_env_states(eval_callback.eval_env, state["eval_env"])
+            if eval_callback.log_path is not None and eval_callback.evaluations_timesteps:
+                kwargs = {}
+                if getattr(eval_callback, "evaluations_normalized", None):
+                    kwargs["normalized_scores"] = eval_callback.evaluations_normalized
+                if eval_callback.evaluations_successes:
+                    kwargs["successes"] = eval_callback.evaluations_successes
+                np.savez(
+                    eval_callback.log_path,
+                    timesteps=eval_callback.evaluations_timesteps,
+                    results=eval_callback.evaluations_results,
+                    ep_lengths=eval_callback.evaluations_length,
+                    **kwargs,
+                )
+            best = self.path / BEST_MODEL_FILE
+            if best.is_file() and eval_callback.best_model_save_path is not None:
+                os.makedirs(eval_callback.best_model_save_path, exist_ok=True)
+                shutil.copyfile(best, Path(eval_callback.best_model_save_path) / BEST_MODEL_FILE)
+        set_rng_state(state["rng"])
+
+
+def latest_checkpoint(checkpoint_dir: str | Path) -> TrainingCheckpoint | None:
+    """
+    :param checkpoint_dir: a folder written by :class:`TrainingCheckpointCallback`
+    :return: its newest complete checkpoint, or None (no folder, or nothing complete in it)
+    """
+    root = Path(checkpoint_dir)
+    if not root.is_dir():
+        return None
+    found = []
+    for path in root.glob("step-*"):
+        meta_path = path / META_FILE  # written last: a folder without it is incomplete
+        if path.is_dir() and meta_path.is_file():
+            meta = json.loads(meta_path.read_text())
+            found.append(TrainingCheckpoint(path, int(meta["step"]), meta))
+    return max(found, key=lambda c: c.step) if found else None
+
+
+class TrainingCheckpointCallback(BaseCallback):
+    """
+    Every ``save_freq`` gradient steps, write a :class:`TrainingCheckpoint` and delete the older ones.
+
+    Add it after the evaluation callback, so that a checkpoint taken at an evaluation step holds that
+    evaluation.
+
+    :param checkpoint_dir: folder of the checkpoints (created)
+    :param save_freq: gradient steps between checkpoints (counted by ``model.num_timesteps``, so a
+        resumed run keeps the schedule)
+    :param eval_callback: the run's evaluation callback, whose history and env state are saved
+    :param meta: extra JSON-serialisable facts to keep with each checkpoint (e.g. the run folder's name)
+    :param verbose: 1: print a line per checkpoint
+    """
+
+    def __init__(
+        self,
+        checkpoint_dir: str | Path,
+        save_freq: int,
+        eval_callback: EvalCallback | None = None,
+        meta: dict[str, Any] | None = None,
+        verbose: int = 0,
+    ) -> None:
+        super().__init__(verbose)
+        if save_freq < 1:
+            raise ValueError(f"save_freq must be >= 1, got {save_freq}")
+        self.checkpoint_dir = Path(checkpoint_dir)
+        self.save_freq = save_freq
+        self.eval_callback = eval_callback
+        self.meta = dict(meta or {})
+
+    def _on_step(self) -> bool:
+        if self.model.num_timesteps % self.save_freq == 0:
+            self.save()
+        return True
+
+    def save(self) -> TrainingCheckpoint:
+        """Write a checkpoint of the current state now; :return: it."""
+        model = self.model
+        step = int(model.num_timesteps)
+        final = self.checkpoint_dir / f"step-{step}"
+        tmp = self.checkpoint_dir / f".step-{step}.tmp"
+        shutil.rmtree(tmp, ignore_errors=True)
+        tmp.mkdir(parents=True)
+        model.save(tmp / MODEL_FILE)
+        buffer = model.replay_buffer
+        state: dict[str, Any] = {
+            "num_timesteps": step,
+            "rng": rng_state(),
+            "progress": _progress_rows(model.logger),
+            "stored_q": buffer.stored_q.copy() if getattr(buffer, "has_stored_q", False) else None,
+            "weight_temperature": getattr(buffer, "weight_temperature", None),
+            "weight_clip": getattr(buffer, "weight_clip", None),
+            "eval": None,
+        }
+        callback = self.eval_callback
+        if callback is not None:
+            state["eval"] = {key: getattr(callback, key) for key in _EVAL_ATTRS if hasattr(callback, key)}
+            state["eval_env"] = _env_states(callback.eval_env)
+            best = Path(callback.best_model_save_path or "") / BEST_MODEL_FILE
+            if callback.best_model_save_path is not None and best.is_file():
+                shutil.copyfile(best, tmp / BEST_MODEL_FILE)
+        th.save(state, tmp / STATE_FILE)
+        (tmp / META_FILE).write_text(json.dumps({**self.meta, "step": step}, indent=2))
+        shutil.rmtree(final, ignore_errors=True)
+        os.replace(tmp, final)
+        for old in self.checkpoint_dir.glob("step-*"):
+            if old != final:
+                shutil.rmtree(old, ignore_errors=True)
+        if self.verbose >= 1:
+            print(f"Saved a resumable checkpoint at step {step} to {final}")
+        return TrainingCheckpoint(final, step, {**self.meta, "step": step})

@@ -1,0 +1,58 @@
+"""benchmarks/run_quality.py: a rerun resumes an unfinished run from its checkpoint, then drops it."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import pytest
+from stable_baselines3.common.callbacks import BaseCallback
+
+from rcql_sb3.cli.train import run_training
+
+RUNNER = Path(__file__).resolve().parents[1] / "benchmarks" / "run_quality.py"
+
+
+@pytest.fixture()
+def run_quality():
+    spec = importlib.util.spec_from_file_location("run_quality", RUNNER)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+class Kill(BaseCallback):
+    def _on_step(self) -> bool:
+        if self.model.num_timesteps == 15:
+            raise KeyboardInterrupt
+        return True
+
+
+def test_rerunning_the_runner_resumes_a_stopped_run(run_quality, tiny_dataset_id, tmp_path, monkeypatch):
+    results, logs = tmp_path / "results", tmp_path / "logs"
+    name = f"bc__{run_quality.task_slug(tiny_dataset_id)}__s0"
+    with pytest.raises(KeyboardInterrupt):  # the runner's first attempt, stopped after step 10's checkpoint
+        run_training(
+            algo="bc",
+            dataset=tiny_dataset_id,
+            n_timesteps=20,
+            seed=0,
+            log_folder=logs / "bc",
+            eval_freq=10,
+            verbose=0,
+            callbacks=[Kill()],
+            checkpoint_dir=results / "checkpoints" / name,
+            checkpoint_freq=10,
+        )
+    (results / f"{name}.lock").write_text("999999999 some-other-host\n")  # left by a dead runner
+    argv = [
+        "run_quality.py", "--tasks", tiny_dataset_id, "--algos", "bc", "--seeds", "0", "--budget", "20",
+        "--eval-freq", "10", "--checkpoint-freq", "10", "--results", str(results), "--logs", str(logs),
+    ]  # fmt: skip
+    monkeypatch.setattr(sys, "argv", argv)
+    run_quality.main()
+    record = json.loads((results / f"{name}.json").read_text())
+    assert record["resumed_from"] == 10 and record["timesteps"] == [10, 20]
+    assert not (results / "checkpoints" / name).exists() and not (results / f"{name}.lock").exists()

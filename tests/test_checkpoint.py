@@ -1,0 +1,153 @@
+"""Resumable checkpoints: a run stopped after a checkpoint and resumed equals a run never stopped."""
+
+from __future__ import annotations
+
+import csv
+import shutil
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch as th
+from stable_baselines3.common.callbacks import BaseCallback
+
+from rcql_sb3 import BC, RCQL
+from rcql_sb3.checkpoint import latest_checkpoint
+from rcql_sb3.cli.common import CLIError
+from rcql_sb3.cli.train import run_training
+
+TINY = {
+    "policy_kwargs": "dict(net_arch=[16, 16])",
+    "batch_size": 16,
+    "n_action_samples": 2,
+    "behavior_pretrain_steps": 5,
+    # refits off the checkpoint grid: between a checkpoint and the next refit the weights come from
+    # stored Q that only the checkpoint holds
+    "behavior_refit_freq": 7,
+}
+VARIANTS = {
+    "rcql": ("rcql", {**TINY, "relax_log_c": "auto"}),
+    "rcql-bf16": ("rcql", {**TINY, "precision": "bf16"}),
+    "cql-warm": ("cql", {**TINY, "init_from_behavior": True}),
+    "bc": ("bc", {"policy_kwargs": "dict(net_arch=[16, 16])", "batch_size": 16}),
+}
+
+
+class Kill(BaseCallback):
+    """Stops the process at a step the way a kill does: no saving, no evaluation at the end."""
+
+    def __init__(self, step: int) -> None:
+        super().__init__()
+        self.step = step
+
+    def _on_step(self) -> bool:
+        if self.model.num_timesteps == self.step:
+            raise KeyboardInterrupt
+        return True
+
+
+def train(variant: str, dataset: str, root: Path, **kwargs):
+    algo, params = VARIANTS[variant]
+    return run_training(
+        algo=algo,
+        dataset=dataset,
+        n_timesteps=30,
+        seed=3,
+        log_folder=root / "logs",
+        hyperparams=dict(params),
+        eval_freq=10,
+        eval_episodes=2,
+        log_interval=5,
+        device="cpu",
+        verbose=0,
+        checkpoint_dir=root / "checkpoints",
+        checkpoint_freq=10,
+        **kwargs,
+    )
+
+
+def progress(run_path: str) -> list[dict[str, str]]:
+    """The rows of progress.csv without the wall-clock columns."""
+    with open(Path(run_path) / "progress.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    return [
+        {k: v for k, v in row.items() if not k.startswith("time/") or k == "time/total_timesteps"}
+        for row in rows
+    ]
+
+
+def parameters(model_path: str, variant: str) -> dict[str, th.Tensor]:
+    cls = BC if variant == "bc" else RCQL
+    model = cls.load(model_path, device="cpu")
+    state = {f"policy.{k}": v for k, v in model.policy.state_dict().items()}
+    if variant != "bc":
+        state["log_ent_coef"] = model.log_ent_coef.detach()
+    return state
+
+
+@pytest.mark.parametrize("variant", list(VARIANTS))
+@pytest.mark.parametrize("lose_run_folder", [False, True])
+def test_stop_and_resume_equals_an_uninterrupted_run(variant, lose_run_folder, tiny_dataset_id, tmp_path):
+    th.set_num_threads(1)  # one thread: CPU kernels are then deterministic, so equality is exact
+    whole = train(variant, tiny_dataset_id, tmp_path / "whole")
+    with pytest.raises(KeyboardInterrupt):
+        train(variant, tiny_dataset_id, tmp_path / "stopped", callbacks=[Kill(25)])
+    checkpoint = latest_checkpoint(tmp_path / "stopped" / "checkpoints")
+    assert checkpoint is not None and checkpoint.step == 20  # the steps since (21-25) are lost
+    assert [p.name for p in (tmp_path / "stopped" / "checkpoints").iterdir()] == ["step-20"]
+    if lose_run_folder:  # a fresh checkout: only the committed checkpoint is left
+        shutil.rmtree(tmp_path / "stopped" / "logs")
+    resumed = train(variant, tiny_dataset_id, tmp_path / "stopped")
+    assert resumed["resumed_from"] == 20 and whole["resumed_from"] is None
+    assert Path(resumed["run_path"]).name == Path(whole["run_path"]).name
+
+    # the same parameters (all networks, the entropy coefficient) ...
+    a, b = parameters(whole["model_path"], variant), parameters(resumed["model_path"], variant)
+    assert a.keys() == b.keys()
+    for key in a:
+        assert th.equal(a[key], b[key]), key
+    # ... and optimizer states (the saved zips hold them) ...
+    with zipfile.ZipFile(whole["model_path"]) as za, zipfile.ZipFile(resumed["model_path"]) as zb:
+        opt_a = th.load(za.open("actor.optimizer.pth" if variant != "bc" else "policy.optimizer.pth"))
+        opt_b = th.load(zb.open("actor.optimizer.pth" if variant != "bc" else "policy.optimizer.pth"))
+    for sa, sb in zip(opt_a["state"].values(), opt_b["state"].values(), strict=True):
+        assert all(th.equal(sa[k], sb[k]) for k in sa)
+    # ... the same evaluations, with the ones before the stop kept ...
+    with np.load(whole["evaluations_path"]) as ea, np.load(resumed["evaluations_path"]) as eb:
+        assert ea["timesteps"].tolist() == [10, 20, 30]
+        for key in ea.files:
+            np.testing.assert_array_equal(ea[key], eb[key])
+    assert resumed["last_normalized_score"] == whole["last_normalized_score"]
+    assert resumed["best_mean_return"] == whole["best_mean_return"]
+    # ... and the same training log, continued in the same progress.csv
+    assert progress(resumed["run_path"]) == progress(whole["run_path"])
+    assert (Path(resumed["run_path"]) / "best_model.zip").is_file()
+
+
+def test_a_finished_checkpoint_or_two_sources_are_refused(tiny_dataset_id, tmp_path):
+    result = train("bc", tiny_dataset_id, tmp_path)
+    assert latest_checkpoint(tmp_path / "checkpoints").step == 30
+    with pytest.raises(CLIError, match="nothing to resume"):
+        train("bc", tiny_dataset_id, tmp_path)
+    (tmp_path / "more").mkdir()
+    shutil.copytree(tmp_path / "checkpoints", tmp_path / "more" / "checkpoints")
+    with pytest.raises(CLIError, match="drop --trained-agent"):
+        run_training(
+            algo="bc",
+            dataset=tiny_dataset_id,
+            n_timesteps=60,
+            log_folder=tmp_path / "more" / "logs",
+            hyperparams=dict(VARIANTS["bc"][1]),
+            eval_freq=0,
+            verbose=0,
+            trained_agent=result["model_path"],
+            checkpoint_dir=tmp_path / "more" / "checkpoints",
+        )
+
+
+def test_an_incomplete_checkpoint_folder_is_ignored(tmp_path):
+    (tmp_path / "step-10").mkdir(parents=True)  # killed while writing: no meta.json
+    (tmp_path / "step-10" / "model.zip").write_bytes(b"")
+    assert latest_checkpoint(tmp_path) is None
+    assert latest_checkpoint(tmp_path / "missing") is None
