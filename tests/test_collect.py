@@ -97,6 +97,29 @@ def test_bad_collect_input(collect_root, capsys):
     assert "NoSuchEnv-v0" in capsys.readouterr().err
 
 
+def test_random_is_an_untrained_sac_policy_sampled_and_uniform_is_uniform():
+    """D4RL's random tier: a randomly initialised SAC policy, seeded and sampled, so its actions depend
+    on the state; ``uniform`` draws from the action space."""
+    from stable_baselines3 import SAC
+
+    env = gym.make("Hopper-v5")
+    env.observation_space.seed(0)
+    states = [env.observation_space.sample().clip(-3, 3) for _ in range(20)]
+    random_policy = collect.make_behavior_policy("random", 10, env, seed=4)
+    got = [random_policy.act(s, False) for s in states]
+    reference = SAC("MlpPolicy", env, buffer_size=1, seed=4, device="cpu")  # reseeds torch: same draws
+    np.testing.assert_array_equal(got, [reference.predict(s, deterministic=False)[0] for s in states])
+    means = np.array([reference.predict(s, deterministic=True)[0] for s in states])
+    assert means.std(axis=0).min() > 1e-3  # state-dependent
+    uniform = collect.make_behavior_policy("uniform", 10, env, seed=4)
+    got = [uniform.act(s, False) for s in states]
+    env.action_space.seed(4)
+    np.testing.assert_array_equal(got, [env.action_space.sample() for _ in states])
+    assert (random_policy.name, random_policy.algo, uniform.name, uniform.algo) == (
+        "random", "random", "uniform", "uniform"
+    )  # fmt: skip
+
+
 def test_episode_cut_at_policy_switch_is_truncated():
     env = gym.make("Pendulum-v1")  # never terminates, 200-step time limit
     policies = [collect.make_behavior_policy("random", n, env, seed=0) for n in (250, 30)]

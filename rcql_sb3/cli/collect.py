@@ -6,7 +6,10 @@ Runs one or more behavior policies in a gymnasium env and writes the transitions
 - a saved SB3 / sb3-contrib model zip, rl-zoo agents included (their zips pickle old ``gym`` spaces,
   which are replaced by the env's; ``VecNormalize`` statistics are applied to the observations the
   policy sees, while the dataset keeps raw observations),
-- ``random``: uniform random actions,
+- ``random``: D4RL's random tier, actions sampled from a randomly initialised (untrained) SB3 SAC
+  policy (``SAC("MlpPolicy", env, seed=seed)``: 2x256, tanh-Gaussian), so they are state-dependent
+  and broader than uniform,
+- ``uniform``: uniform random actions (the behavior density is then the uniform one, ρ, everywhere),
 - a mixture: several policies, one after the other, each for its own number of steps (D4RL's
   medium-expert is medium + expert).
 
@@ -116,10 +119,10 @@ class BehaviorPolicy:
     """
     One behavior policy of a collection run.
 
-    :param name: label for the metadata (``random`` or the model file's name)
+    :param name: label for the metadata (``random``, ``uniform`` or the model file's name)
     :param n_steps: env steps to collect with it
     :param act: ``act(obs, episode_start) -> action`` for one raw observation
-    :param algo: its algorithm name (``random`` for random actions)
+    :param algo: its algorithm name (``random``: an untrained SAC policy; ``uniform``: uniform actions)
     """
 
     name: str
@@ -139,23 +142,34 @@ def make_behavior_policy(
     device: str = "cpu",
 ) -> BehaviorPolicy:
     """
-    :param spec: ``random`` or a model zip path
+    :param spec: ``random`` (an untrained SAC policy, sampled), ``uniform`` or a model zip path
     :param n_steps: env steps to collect with this policy
     :param env: the collection env
     :param algo: algorithm of the model (detected when None)
     :param vecnorm: VecNormalize pickle (looked for beside the model when None; ``none`` disables)
     :param deterministic: use the policy's deterministic action instead of sampling
-    :param seed: seed of the random policy's action sampling
+    :param seed: seed of the random policy's initialisation, of uniform actions
     :param device: torch device for the model
     :return: the behavior policy
     """
-    if spec == "random":
+    if spec == "uniform":
         space = env.action_space
         space.seed(seed)
-        return BehaviorPolicy("random", n_steps, lambda obs, start: space.sample())
+        return BehaviorPolicy("uniform", n_steps, lambda obs, start: space.sample(), algo="uniform")
+    if spec == "random":
+        from stable_baselines3 import SAC
+
+        # D4RL's random tier: the policy of a SAC agent before any training; buffer_size=1 because
+        # it is never trained (its 1M-transition buffer would only take memory)
+        untrained = SAC("MlpPolicy", env, buffer_size=1, seed=seed, device=device)
+        return BehaviorPolicy(
+            "random", n_steps, lambda obs, start: untrained.predict(obs, deterministic=deterministic)[0]
+        )
     path = Path(spec)
     if not path.is_file():
-        raise CLIError(f"no model at {spec}: give a saved SB3/sb3-contrib model zip or 'random'")
+        raise CLIError(
+            f"no model at {spec}: give a saved SB3/sb3-contrib model zip, 'random' or 'uniform'"
+        )
     model = load_agent(path, env, algo=algo, device=device)
     algo = algo or detect_algo(path)
     vecnorm_path = None if vecnorm == "none" else (Path(vecnorm) if vecnorm else find_vecnormalize(path))
@@ -405,7 +419,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--policy",
         nargs="+",
         default=["random"],
-        help="behavior policies, run one after the other (a mixture): model zip paths or 'random'",
+        help="behavior policies, run one after the other (a mixture): model zip paths, 'random' "
+        "(an untrained SAC policy, D4RL's random tier) or 'uniform' (uniform random actions)",
     )
     parser.add_argument(
         "-n",
