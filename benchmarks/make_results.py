@@ -14,11 +14,13 @@ import numpy as np
 
 # Behavior data's own normalized score (../shared/BENCH.md: mean return of the dataset's episodes).
 BEHAVIOR_SCORE = {
-    "bench/hopper/random-v0": 1.2,
+    "bench/hopper/uniform-v0": 1.2,
+    "bench/hopper/random-v0": 1.0,
     "bench/hopper/medium-v0": 47.8,
     "bench/hopper/expert-v0": 100.2,
     "bench/hopper/medium-expert-v0": 64.8,
-    "bench/halfcheetah/random-v0": 0.0,
+    "bench/halfcheetah/uniform-v0": 0.0,
+    "bench/halfcheetah/random-v0": -0.5,
     "bench/halfcheetah/medium-v0": 46.3,
     "bench/halfcheetah/expert-v0": 93.8,
     "bench/halfcheetah/medium-expert-v0": 69.8,

@@ -38,17 +38,22 @@ from pathlib import Path
 import numpy as np
 import torch as th
 
+# random-v0 is D4RL's recipe (an untrained SAC policy); uniform-v0 the uniform-action tier that was
+# random-v0 before 2026-12-14 (the results made on it then are relabelled uniform-v0). On uniform
+# data π_β = ρ, so k ≈ 0 at C = ρ and RCQL is nearly unpenalised SAC: a stress case.
 TASKS = [
+    "bench/hopper/uniform-v0",
     "bench/hopper/random-v0",
     "bench/hopper/medium-v0",
     "bench/hopper/medium-expert-v0",
     "bench/hopper/expert-v0",
+    "bench/halfcheetah/uniform-v0",
     "bench/halfcheetah/random-v0",
     "bench/halfcheetah/medium-v0",
     "bench/halfcheetah/medium-expert-v0",
     "bench/halfcheetah/expert-v0",
 ]
-ABLATION_TASKS = ["bench/hopper/random-v0", "bench/hopper/medium-v0"]
+ABLATION_TASKS = ["bench/hopper/uniform-v0", "bench/hopper/random-v0", "bench/hopper/medium-v0"]
 # issue #6: bf16 autocast is compared with fp32 RCQL on these two
 PRECISION_TASKS = ["bench/hopper/medium-v0", "bench/halfcheetah/medium-v0"]
 # name -> (zoo_configs algorithm, hyperparameter overrides)
