@@ -1,6 +1,10 @@
 """Generate ``benchmarks/RESULTS.md`` and learning-curve PNGs from the quality result files.
 
 python benchmarks/make_results.py [--results benchmarks/results/quality] [--out benchmarks/RESULTS.md]
+
+Besides the 10k-step grid (``--results``) it reports the 100k-step comparison
+(``--long-results benchmarks/results/long``, its curves in ``plots/long-<dataset>.png``) and the tuning
+studies of ``benchmarks/run_tuning.py`` (``--tuning benchmarks/results/tuning/studies.db``), when present.
 """
 
 from __future__ import annotations
@@ -25,7 +29,9 @@ BEHAVIOR_SCORE = {
     "bench/halfcheetah/expert-v0": 93.8,
     "bench/halfcheetah/medium-expert-v0": 69.8,
 }
-ALGO_ORDER = ["bc", "cql", "rcql", "rcql-relax-only", "rcql-weight-only", "rcql-bf16"]
+ALGO_ORDER = ["bc", "cql", "rcql", "rcql-untuned", "rcql-relax-only", "rcql-weight-only", "rcql-bf16"]
+# RCQL − CQL of at least this many normalized points, in every seed, counts as "RCQL beats CQL" (issue 14)
+MARGIN = 10.0
 THESIS = {  # Table 1 of the thesis (D4RL v2, 1M steps): CQL reprod. and RCQL
     "hopper/random": (5.3, 31.3),
     "hopper/medium": (61.9, 100.3),
@@ -49,7 +55,12 @@ def fmt(values: list[float]) -> str:
     return f"{arr.mean():.1f} ± {arr.std():.1f} (n={len(arr)})"
 
 
-def plot_curves(task: str, runs: list[dict], out: Path) -> None:
+def plot_curves(task: str, runs: list[dict], out: Path, spread: str = "std") -> None:
+    """
+    One learning-curve figure of a dataset: mean normalized score per algorithm over its seeds.
+
+    :param spread: the band around the mean: ``std`` (±1 std over seeds) or ``range`` (min to max)
+    """
     import matplotlib
 
     matplotlib.use("Agg")
@@ -65,8 +76,9 @@ def plot_curves(task: str, runs: list[dict], out: Path) -> None:
         steps = np.asarray(by_algo[algo][0]["timesteps"][:length])
         stacked = np.stack([c[:length] for c in curves])
         mean, std = stacked.mean(0), stacked.std(0)
+        low, high = (stacked.min(0), stacked.max(0)) if spread == "range" else (mean - std, mean + std)
         ax.plot(steps, mean, label=f"{algo} (n={len(curves)})")
-        ax.fill_between(steps, mean - std, mean + std, alpha=0.2)
+        ax.fill_between(steps, low, high, alpha=0.2)
     ax.axhline(BEHAVIOR_SCORE.get(task, np.nan), color="gray", ls="--", label="behavior data")
     ax.set_xlabel("gradient steps")
     ax.set_ylabel("D4RL normalized score")
@@ -192,6 +204,139 @@ def penalty_diagnosis(path: Path) -> list[str]:
     return lines
 
 
+def score_tables(runs: list[dict]) -> dict[str, dict[str, dict[str, list[float]]]]:
+    """:return: ``table[task][algo][stat]``: the final, last-3 and all-evaluations scores of each run."""
+    table: dict[str, dict[str, dict[str, list[float]]]] = defaultdict(
+        lambda: defaultdict(lambda: defaultdict(list))
+    )
+    for r in sorted(runs, key=lambda r: r["seed"]):
+        table[r["task"]][r["algo"]]["final"].append(r["final_score"])
+        table[r["task"]][r["algo"]]["last3"].append(r["last3_score"])
+        table[r["task"]][r["algo"]]["all"].append(float(np.mean(r["normalized_scores"])))
+        table[r["task"]][r["algo"]]["seeds"].append(r["seed"])
+    return table
+
+
+def long_section(runs: list[dict], plots: Path) -> list[str]:
+    """The 100k-step comparison: score tables, RCQL − CQL per seed, diagnostics, learning curves."""
+    if not runs:
+        return []
+    table = score_tables(runs)
+    algos = [a for a in ALGO_ORDER if any(a in table[t] for t in table)]
+    budgets = sorted({r["budget"] for r in runs})
+    precisions = sorted({str(r["hyperparams"].get("precision", "fp32")) for r in runs if r["config"] != "bc"})
+    lines = [
+        "",
+        "## 100k-step comparison (issue 14)",
+        "",
+        f"`benchmarks/run_quality.py --budget {budgets[-1]} --eval-freq 5000 --precision bf16 --results "
+        "benchmarks/results/long`: evaluation every 5,000 steps, 10 episodes; CQL and RCQL with the tuned",
+        "values of `zoo_configs/` (studies below), `rcql-untuned` with the config's `default` entry; mean ±",
+        f"std over seeds (n per cell). Budgets: {', '.join(map(str, budgets))}; CQL/RCQL precision:",
+        f"{', '.join(precisions)}; commits: {', '.join(sorted({r.get('commit') or '?' for r in runs}))}.",
+    ]
+    lines += score_table(table, algos, "final", "### Final evaluation (100k)", [])
+    lines += score_table(table, algos, "last3", "### Mean of the last three evaluations (100k)", [])
+    lines += score_table(table, algos, "all", "### Mean over all evaluations (100k)", [])
+    lines += [
+        "",
+        "### RCQL − CQL per seed (100k)",
+        "",
+        "Differences of the final / last-3 / all-evaluations scores, seed by seed; *beats* where every",
+        f"seed's last-3 difference is ≥ +{MARGIN:.0f} points.",
+        "",
+        "| dataset | seeds | final | last-3 | all evaluations | RCQL ≥ CQL + 10 in every seed |",
+        "|---|---|---|---|---|---|",
+    ]
+    for task in dataset_order(table):
+        if "cql" not in table[task] or "rcql" not in table[task]:
+            continue
+        cql, rcql = table[task]["cql"], table[task]["rcql"]
+        seeds = sorted(set(cql["seeds"]) & set(rcql["seeds"]))
+        if not seeds:
+            continue
+
+        def diff(stat: str, cql=cql, rcql=rcql, seeds=seeds) -> list[float]:
+            by_seed_c = dict(zip(cql["seeds"], cql[stat], strict=True))
+            by_seed_r = dict(zip(rcql["seeds"], rcql[stat], strict=True))
+            return [by_seed_r[s] - by_seed_c[s] for s in seeds]
+
+        cells = [" / ".join(f"{d:+.1f}" for d in diff(stat)) for stat in ("final", "last3", "all")]
+        verdict = "yes" if all(d >= MARGIN for d in diff("last3")) else "no"
+        lines.append(f"| {task} | {', '.join(map(str, seeds))} | " + " | ".join(cells) + f" | {verdict} |")
+    diag = [r for r in runs if r.get("diagnostics")]
+    if diag:
+        lines += [
+            "",
+            "### Diagnostics at 100k (per run)",
+            "",
+            "| dataset | algo | seed | Q data | MC return | Q − MC | Q policy | k data | k policy | w mean | w max |",
+            "|---|---|---|---|---|---|---|---|---|---|---|",
+        ]
+        for r in sorted(diag, key=lambda r: (r["task"], r["algo"], r["seed"])):
+            d = r["diagnostics"]
+            cells = [
+                f"{d[k]:.2f}" if k in d else "–"
+                for k in ("q_data_mean", "mc_return_mean", "q_minus_mc_mean", "q_policy_mean")
+                + ("k_data_mean", "k_policy_mean", "weight_mean", "weight_max")
+            ]
+            lines.append(f"| {r['task']} | {r['algo']} | {r['seed']} | " + " | ".join(cells) + " |")
+    lines += ["", "### Learning curves (100k; band: min to max over seeds)", ""]
+    by_task = defaultdict(list)
+    for r in runs:
+        by_task[r["task"]].append(r)
+    for task in dataset_order(by_task):
+        png = plots / f"long-{task.split('/', 1)[-1].replace('/', '-')}.png"
+        plot_curves(task, by_task[task], png, spread="range")
+        lines.append(f"![{task} at 100k](plots/{png.name})")
+    return lines
+
+
+def tuning_section(db: Path) -> list[str]:
+    """The Optuna studies of ``benchmarks/run_tuning.py``: every trial, and each study's best."""
+    if not db.is_file():
+        return []
+    import optuna
+
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    storage = f"sqlite:///{db}"
+    lines = [
+        "",
+        "## Tuning studies (issue 14)",
+        "",
+        "`benchmarks/run_tuning.py`: one Optuna study (TPE, 5 random start-up trials) per algorithm and",
+        "dataset, the same number of trials for both; a trial is two 10k-step bf16 runs (seeds 0, 1) and",
+        "its value the mean of their last-3 scores; trial 0 runs the untuned defaults. Search spaces:",
+        "`sweeps/tune-rcql.yml`, `sweeps/tune-cql.yml`; per-run records in `results/tuning/<study>/`.",
+    ]
+    for summary in sorted(optuna.study.get_all_study_summaries(storage), key=lambda s: s.study_name):
+        study = optuna.load_study(study_name=summary.study_name, storage=storage)
+        trials = study.get_trials(deepcopy=False)
+        complete = [t for t in trials if t.state == optuna.trial.TrialState.COMPLETE]
+        states = defaultdict(int)
+        for t in trials:
+            states[t.state.name.lower()] += 1
+        lines += ["", f"### {summary.study_name}", ""]
+        lines.append(f"Trials: {', '.join(f'{n} {s}' for s, n in sorted(states.items()))}.")
+        if complete:
+            values = np.array([t.value for t in complete])
+            best = max(complete, key=lambda t: t.value)
+            lines.append(
+                f"Best: trial {best.number}, {best.value:.1f} ({best.params}); values {values.min():.1f} to "
+                f"{values.max():.1f}, median {np.median(values):.1f}."
+            )
+        lines += ["", "| trial | state | value | seed 0 | seed 1 | parameters |", "|---|---|---|---|---|---|"]
+        for t in trials:
+            seeds = t.user_attrs.get("seed_scores", {})
+            value = "–" if t.value is None else f"{t.value:.1f}"
+            s0, s1 = (f"{seeds[k]:.1f}" if k in seeds else "–" for k in ("0", "1"))
+            params = ", ".join(
+                f"{k}={v:.3g}" if isinstance(v, float) else f"{k}={v}" for k, v in t.params.items()
+            )
+            lines.append(f"| {t.number} | {t.state.name.lower()} | {value} | {s0} | {s1} | {params} |")
+    return lines
+
+
 def dataset_order(table: dict) -> list[str]:
     """The datasets of ``table`` in BENCH.md's order, unknown ones last."""
     return sorted(table, key=lambda t: list(BEHAVIOR_SCORE).index(t) if t in BEHAVIOR_SCORE else 99)
@@ -220,19 +365,16 @@ def main() -> None:
     parser.add_argument("--results", default="benchmarks/results/quality")
     parser.add_argument("--out", default="benchmarks/RESULTS.md")
     parser.add_argument("--penalty-diagnosis", default="benchmarks/results/penalty_diagnosis.json")
+    parser.add_argument("--long-results", default="benchmarks/results/long")
+    parser.add_argument("--tuning", default="benchmarks/results/tuning/studies.db")
     args = parser.parse_args()
     runs = [r for r in load(Path(args.results)) if r.get("normalized_scores")]
     out = Path(args.out)
     plots = out.parent / "plots"
     plots.mkdir(parents=True, exist_ok=True)
-    table: dict[str, dict[str, dict[str, list[float]]]] = defaultdict(
-        lambda: defaultdict(lambda: defaultdict(list))
-    )
+    table = score_tables(runs)
     by_task = defaultdict(list)
     for r in runs:
-        table[r["task"]][r["algo"]]["final"].append(r["final_score"])
-        table[r["task"]][r["algo"]]["last3"].append(r["last3_score"])
-        table[r["task"]][r["algo"]]["all"].append(float(np.mean(r["normalized_scores"])))
         by_task[r["task"]].append(r)
     budgets = sorted({r["budget"] for r in runs})
     commits = sorted({r.get("commit") or "?" for r in runs})
@@ -310,6 +452,10 @@ def main() -> None:
         png = plots / f"{task.split('/', 1)[-1].replace('/', '-')}.png"
         plot_curves(task, task_runs, png)
         lines.append(f"![{task}](plots/{png.name})")
+    long_dir = Path(args.long_results)
+    long_runs = [r for r in load(long_dir) if r.get("normalized_scores")] if long_dir.is_dir() else []
+    lines += long_section(long_runs, plots)
+    lines += tuning_section(Path(args.tuning))
     out.write_text("\n".join(lines) + "\n")
     print(f"wrote {out} ({len(runs)} runs)")
 
