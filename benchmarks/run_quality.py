@@ -251,7 +251,7 @@ def run_one(
         "train_time_s": result["train_time_s"],
         "wall_time_s": time.time() - start,
         "steps_per_second": result["steps_per_second"],
-        # steps/s and times above are of the last stretch when the run was resumed from this step
+        # train time and steps/s add up every stretch of a resumed run (wall_time_s is the last one's)
         "resumed_from": result["resumed_from"],
         "run_path": str(result["run_path"]),
     }

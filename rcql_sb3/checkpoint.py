@@ -27,6 +27,7 @@ import json
 import os
 import random
 import shutil
+import time
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -218,6 +219,8 @@ class TrainingCheckpointCallback(BaseCallback):
         resumed run keeps the schedule)
     :param eval_callback: the run's evaluation callback, whose history and env state are saved
     :param meta: extra JSON-serialisable facts to keep with each checkpoint (e.g. the run folder's name)
+    :param prior_train_time: seconds of ``learn`` before this stretch (a resumed run's earlier ones);
+        each checkpoint records the total as ``train_time_s``
     :param verbose: 1: print a line per checkpoint
     """
 
@@ -227,15 +230,21 @@ class TrainingCheckpointCallback(BaseCallback):
         save_freq: int,
         eval_callback: EvalCallback | None = None,
         meta: dict[str, Any] | None = None,
+        prior_train_time: float = 0.0,
         verbose: int = 0,
     ) -> None:
         super().__init__(verbose)
+        self.prior_train_time = prior_train_time
+        self._start = time.perf_counter()
         if save_freq < 1:
             raise ValueError(f"save_freq must be >= 1, got {save_freq}")
         self.checkpoint_dir = Path(checkpoint_dir)
         self.save_freq = save_freq
         self.eval_callback = eval_callback
         self.meta = dict(meta or {})
+
+    def _on_training_start(self) -> None:
+        self._start = time.perf_counter()
 
     def _on_step(self) -> bool:
         if self.model.num_timesteps % self.save_freq == 0:
@@ -269,7 +278,9 @@ class TrainingCheckpointCallback(BaseCallback):
             if callback.best_model_save_path is not None and best.is_file():
                 shutil.copyfile(best, tmp / BEST_MODEL_FILE)
         th.save(state, tmp / STATE_FILE)
-        (tmp / META_FILE).write_text(json.dumps({**self.meta, "step": step}, indent=2))
+        train_time = self.prior_train_time + time.perf_counter() - self._start
+        meta = {**self.meta, "step": step, "train_time_s": train_time}
+        (tmp / META_FILE).write_text(json.dumps(meta, indent=2))
         shutil.rmtree(final, ignore_errors=True)
         os.replace(tmp, final)
         for old in self.checkpoint_dir.glob("step-*"):
@@ -277,4 +288,4 @@ class TrainingCheckpointCallback(BaseCallback):
                 shutil.rmtree(old, ignore_errors=True)
         if self.verbose >= 1:
             print(f"Saved a resumable checkpoint at step {step} to {final}")
-        return TrainingCheckpoint(final, step, {**self.meta, "step": step})
+        return TrainingCheckpoint(final, step, meta)

@@ -167,9 +167,7 @@ def make_behavior_policy(
         )
     path = Path(spec)
     if not path.is_file():
-        raise CLIError(
-            f"no model at {spec}: give a saved SB3/sb3-contrib model zip, 'random' or 'uniform'"
-        )
+        raise CLIError(f"no model at {spec}: give a saved SB3/sb3-contrib model zip, 'random' or 'uniform'")
     model = load_agent(path, env, algo=algo, device=device)
     algo = algo or detect_algo(path)
     vecnorm_path = None if vecnorm == "none" else (Path(vecnorm) if vecnorm else find_vecnormalize(path))

@@ -376,8 +376,9 @@ def run_training(
             "seed": seed,
             "n_timesteps": n_timesteps,
         }
+        prior = resume.meta.get("train_time_s", 0.0) if resume is not None else 0.0
         callback_list.append(
-            TrainingCheckpointCallback(checkpoint_dir, checkpoint_freq, eval_callback, meta, verbose)
+            TrainingCheckpointCallback(checkpoint_dir, checkpoint_freq, eval_callback, meta, prior, verbose)
         )
     if resume is not None:
         resume.restore(model, eval_callback)
@@ -392,8 +393,8 @@ def run_training(
         reset_num_timesteps=trained_agent is None and resume is None,
         progress_bar=progress,
     )
-    train_time = time.perf_counter() - start
-    trained_steps = n_timesteps - (resume.step if resume is not None else 0)
+    # a resumed run counts the time of its earlier stretches too (up to their last checkpoint)
+    train_time = time.perf_counter() - start + (resume.meta.get("train_time_s", 0.0) if resume else 0.0)
     model_path = run_path / f"{task}.zip"
     model.save(model_path)
 
@@ -411,7 +412,7 @@ def run_training(
         "hyperparams": params,
         "n_timesteps": n_timesteps,
         "train_time_s": train_time,
-        "steps_per_second": trained_steps / train_time if train_time > 0 else float("nan"),
+        "steps_per_second": n_timesteps / train_time if train_time > 0 else float("nan"),
         "resumed_from": resume.step if resume is not None else None,
         "ref_min_score": ref_min,
         "ref_max_score": ref_max,
