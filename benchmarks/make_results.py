@@ -305,7 +305,7 @@ def tuning_section(db: Path) -> list[str]:
         "## Tuning studies (issue 14)",
         "",
         "`benchmarks/run_tuning.py`: one Optuna study (TPE, 5 random start-up trials) per algorithm and",
-        "dataset, the same number of trials for both; a trial is two 10k-step bf16 runs (seeds 0, 1) and",
+        "dataset, the same number of trials for both; a trial is two 10k-step runs (fp32) (seeds 0, 1) and",
         "its value the mean of their last-3 scores; trial 0 runs the untuned defaults. Search spaces:",
         "`sweeps/tune-rcql.yml`, `sweeps/tune-cql.yml`; per-run records in `results/tuning/<study>/`.",
     ]

@@ -1,7 +1,7 @@
 """The benchmark's equal-budget tuning of CQL and RCQL (issue 14): four Optuna studies, resumable.
 
 One study per (algorithm, dataset) — RCQL and CQL on bench/hopper/medium-v0 and the D4RL-recipe
-bench/hopper/random-v0 — each topped up to ``--trials`` trials (8) of two 10,000-step bf16 runs
+bench/hopper/random-v0 — each topped up to ``--trials`` trials (8) of two 10,000-step fp32 runs
 (seeds 0 and 1) scored by the mean of their last three evaluations; the first trial of every study
 runs the untuned defaults. The search spaces are ``sweeps/tune-rcql.yml`` and ``sweeps/tune-cql.yml``.
 

@@ -9,7 +9,7 @@ n_timesteps: 10000
 n_evaluations: 10
 eval_episodes: 10
 hyperparams:
-  precision: bf16
+  precision: fp32  # as sweeps/tune-rcql.yml (see there)
 search_space:
   cql_alpha: {type: float, low: 0.5, high: 20.0, log: true}
   init_from_behavior: [false, true]

@@ -18,8 +18,10 @@ n_timesteps: 10000
 n_evaluations: 10
 eval_episodes: 10
 hyperparams:
-  # the 100k grid runs in bf16 (benchmarks/FINDINGS.md section 4), so the study does too
-  precision: bf16
+  # fp32: on the Intel Xeon (AVX-512 without avx512_bf16) these studies ran on, bf16 autocast is
+  # emulated and a step takes twice as long as in fp32 (FINDINGS section 7); quality is within noise
+  # either way at 10k steps (section 4). The 100k grid uses the same precision.
+  precision: fp32
 search_space:
   relax_log_c: [null, 0.0, 2.0, 4.0, auto]
   relax_c_quantile: {type: float, low: 0.1, high: 0.9, when: {relax_log_c: auto}}
