@@ -21,6 +21,7 @@ from stable_baselines3.sac import SAC
 
 from rcql_sb3.buffers import StaticReplayBuffer
 from rcql_sb3.callbacks import BehaviorRefitCallback, compute_stored_q
+from rcql_sb3.finetune import FinetuneMixin
 from rcql_sb3.offline import (
     OfflineAlgorithmMixin,
     TrainStats,
@@ -34,7 +35,7 @@ PRECISIONS = ("fp32", "bf16")
 PENALTY_FORMS = ("weighted", "logits_mean")
 
 
-class RCQL(OfflineAlgorithmMixin, SAC):
+class RCQL(OfflineAlgorithmMixin, FinetuneMixin, SAC):
     """
     Relaxed Conservative Q-Learning: offline SAC with a relaxed CQL(H) penalty, a compensation term
     and optimality-weighted critic and behavior updates (thesis Alg. 1, Eq. 16–18).
@@ -43,7 +44,8 @@ class RCQL(OfflineAlgorithmMixin, SAC):
     the critic loss is then exactly η·(logsumexp − Q_data) + ½·Bellman error per critic.
 
     One ``learn`` timestep is one gradient step; the env is never stepped (it supplies the spaces and
-    is what evaluation callbacks run on).
+    is what evaluation callbacks run on). ``finetune`` continues online in the env, SAC-style, on batches
+    mixed from the dataset and the new transitions (:class:`rcql_sb3.finetune.FinetuneMixin`).
 
     :param policy: The policy model to use (``"MlpPolicy"`` = :class:`rcql_sb3.policies.RCQLPolicy`).
     :param env: The environment of the dataset (used for its spaces and for evaluation only).
@@ -317,13 +319,14 @@ class RCQL(OfflineAlgorithmMixin, SAC):
         :param batch_size: Transitions per forward pass.
         :return: (N,) the stored Q values.
         """
-        assert self.replay_buffer is not None
+        buffer = self.offline_buffer  # the dataset, also while fine-tuning on a mixed buffer
+        assert buffer is not None
         critic = self.critic_target if critic is None else critic
         was_training = self.policy.training
         self.policy.set_training_mode(False)
-        q = compute_stored_q(critic, self.replay_buffer, batch_size)
+        q = compute_stored_q(critic, buffer, batch_size)
         self.policy.set_training_mode(was_training)
-        self.replay_buffer.set_stored_q(q, temperature=self.weight_temperature, clip=self.weight_clip)
+        buffer.set_stored_q(q, temperature=self.weight_temperature, clip=self.weight_clip)
         return q
 
     # ------------------------------------------------------------------ losses
@@ -532,7 +535,15 @@ class RCQL(OfflineAlgorithmMixin, SAC):
         if self.uses_behavior:
             b_mean, b_log_std, _ = self.policy.behavior.get_action_dist_params(obs)
             nll = -squashed_gaussian_log_prob(b_mean.float(), b_log_std.float(), actions)
-            losses["behavior_loss"] = (weights.squeeze(-1) * nll).mean()
+            behavior_weights = weights.squeeze(-1)
+            offline_mask = getattr(data, "offline_mask", None)
+            if offline_mask is None:
+                losses["behavior_loss"] = (behavior_weights * nll).mean()
+            else:  # fine-tuning: π_ψ models the dataset's behavior, so only offline samples train it
+                offline_mask = offline_mask.squeeze(-1)
+                losses["behavior_loss"] = (
+                    offline_mask * behavior_weights * nll
+                ).sum() / offline_mask.sum().clamp(min=1.0)
         stats = {
             **critic_terms,
             "actor_loss": actor_loss,

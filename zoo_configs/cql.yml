@@ -23,6 +23,18 @@ default: &cql-default
   relaxation: false
   optimality_weighting: false
   precision: fp32
+  # Online fine-tuning after the offline training (rcql-train --finetune-steps N, RCQL.finetune):
+  # one gradient step per env step on batches half dataset, half online (RLPD's symmetric
+  # sampling), the offline policy acting from the first env step (no random warm-up), the offline
+  # penalty weight kept (cql_alpha: null; 0 switches the penalty off). n_timesteps here would make
+  # every run fine-tune; --finetune-steps sets it per run.
+  finetune:
+    offline_fraction: 0.5
+    cql_alpha: null
+    learning_starts: 0
+    train_freq: 1
+    gradient_steps: 1
+    buffer_size: 1000000
 
 # the shipped dataset, with the same budget as rcql.yml's entry
 rcql/hopper/medium-v0:

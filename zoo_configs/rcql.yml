@@ -34,6 +34,21 @@ default: &rcql-default
   behavior_refit_freq: 1000
   behavior_pretrain_steps: 10000
   precision: fp32
+  # Online fine-tuning after the offline training (rcql-train --finetune-steps N, RCQL.finetune):
+  # one gradient step per env step on batches half dataset, half online (RLPD's symmetric
+  # sampling), the offline policy acting from the first env step (no random warm-up), the offline
+  # penalty weight kept (cql_alpha: null; 0 switches the penalty off). n_timesteps here would make
+  # every run fine-tune; --finetune-steps sets it per run.
+  finetune:
+    offline_fraction: 0.5
+    cql_alpha: null
+    # null keeps the offline switches: k from the frozen pi_beta', weights on the dataset's samples
+    relaxation: null
+    optimality_weighting: null
+    learning_starts: 0
+    train_freq: 1
+    gradient_steps: 1
+    buffer_size: 1000000
 
 # The dataset shipped with the package (30k SAC transitions): the README's main job (`make demo`),
 # sized to train in about 4 minutes on one CPU core: 2x256 networks, 4 sampled actions per proposal,

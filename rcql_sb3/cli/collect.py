@@ -12,6 +12,9 @@ Runs one or more behavior policies in a gymnasium env and writes the transitions
 
 Actions are sampled from the policy (D4RL's way) unless ``--deterministic``.
 
+``--from-replay-buffer buffer.pkl`` instead turns a replay buffer saved by SB3's ``save_replay_buffer``
+(an online training run: D4RL's "replay" tier) into a Minari dataset; see :func:`convert_replay_buffer`.
+
 Example (the dataset shipped with the package)::
 
     python -m rcql_sb3.collect --env Hopper-v5 --policy sac-Hopper.zip -n 30000 \\
@@ -351,6 +354,152 @@ def collect_dataset(
     return summary
 
 
+def convert_replay_buffer(
+    dataset_id: str,
+    buffer_path: str | Path,
+    env_id: str,
+    ref_min_score: float | None = None,
+    ref_max_score: float | None = None,
+    author: str | None = None,
+    description: str | None = None,
+    max_episode_steps: int | None = None,
+    overwrite: bool = False,
+    compress: bool = False,
+    verbose: int = 1,
+) -> dict[str, Any]:
+    """
+    Write the transitions of a saved SB3 replay buffer as a Minari dataset in the local Minari root.
+
+    Episodes are split at terminations and time-limit truncations (SB3's ``timeouts``); the episode still
+    running when the buffer was saved is marked truncated; next observations are the stored ones; actions
+    are mapped back to the env's units. See :func:`rcql_sb3.online_buffers.replay_buffer_episodes` for
+    SB3's ``optimize_memory_usage`` layout, which does not keep the observation after an episode's end.
+
+    :param dataset_id: Minari id of the new dataset, e.g. ``"mine/hopper/replay-v0"``
+    :param buffer_path: the pickle written by ``model.save_replay_buffer``
+    :param env_id: the env the buffer was collected in (its spaces must be the buffer's)
+    :param ref_min_score: random-policy return (default: D4RL's for the env)
+    :param ref_max_score: expert return (default: D4RL's for the env)
+    :param author: metadata author
+    :param description: metadata description (default: generated)
+    :param max_episode_steps: the time limit, to tell truncations from terminations in buffers saved with
+        ``handle_timeout_termination=False`` (default: the env's)
+    :param overwrite: replace an existing local dataset with the same id
+    :param compress: gzip the HDF5 file
+    :param verbose: 0 silent, 1 notes
+    :return: summary with ``dataset_id``, ``path``, ``n_steps``, ``n_episodes``, ``mean_return``,
+        ``normalized_score``, ``ref_min_score``, ``ref_max_score``, ``n_dropped``, ``n_placeholder_obs``,
+        ``n_inferred_truncations``
+    """
+    from minari.storage import get_dataset_path
+    from stable_baselines3.common.save_util import load_from_pkl
+
+    from rcql_sb3.data import write_minari_dataset
+    from rcql_sb3.online_buffers import replay_buffer_episodes
+
+    path = Path(buffer_path)
+    if not path.is_file():
+        raise CLIError(
+            f"no replay buffer at {buffer_path}: give the .pkl written by model.save_replay_buffer"
+        )
+    try:
+        env = gym.make(env_id)
+    except gym.error.Error as e:
+        raise CLIError(f"cannot make env {env_id}: {e}") from e
+    try:
+        try:
+            buffer = load_from_pkl(path)
+        except Exception as e:  # a truncated file or another pickle: say which file, not a traceback
+            raise CLIError(f"cannot read {buffer_path} as a pickled SB3 replay buffer: {e}") from e
+        for kind in ("observation", "action"):
+            buffer_space, env_space = getattr(buffer, f"{kind}_space", None), getattr(env, f"{kind}_space")
+            if buffer_space is None or getattr(buffer_space, "shape", None) != env_space.shape:
+                raise CLIError(
+                    f"the replay buffer's {kind} space {buffer_space} does not match {env_id}'s {env_space}: "
+                    "give the env the buffer was collected in with --env"
+                )
+        if max_episode_steps is None and env.spec is not None:
+            max_episode_steps = env.spec.max_episode_steps
+        try:
+            converted = replay_buffer_episodes(
+                buffer, action_space=env.action_space, max_episode_steps=max_episode_steps
+            )
+        except (TypeError, ValueError) as e:
+            raise CLIError(f"{buffer_path}: {e}") from e
+        if not converted.episodes:
+            raise CLIError(f"{buffer_path} holds no complete transition to write")
+
+        if ref_min_score is None or ref_max_score is None:
+            refs = d4rl_reference_scores(env_id)
+            if refs is not None:
+                ref_min_score = refs[0] if ref_min_score is None else ref_min_score
+                ref_max_score = refs[1] if ref_max_score is None else ref_max_score
+            elif verbose >= 1:
+                print(f"note: no D4RL reference scores for {env_id}; give --ref-min-score/--ref-max-score")
+        if (get_dataset_path(dataset_id) / "data").exists():
+            if not overwrite:
+                raise CLIError(
+                    f"dataset {dataset_id} already exists in {get_dataset_path()}: pass --overwrite"
+                )
+            import shutil
+
+            shutil.rmtree(get_dataset_path(dataset_id))
+        episodes = converted.episodes
+        layout = "optimize_memory_usage" if buffer.optimize_memory_usage else "standard"
+        notes = []
+        if converted.n_dropped:
+            notes.append(f"{converted.n_dropped} truncated episode ends without a next observation dropped")
+        if converted.n_placeholder_obs:
+            notes.append(
+                f"{converted.n_placeholder_obs} terminated episodes end on a copy of their last observation"
+            )
+        if converted.n_inferred_truncations:
+            notes.append(
+                f"{converted.n_inferred_truncations} truncations inferred from the time limit "
+                f"({max_episode_steps} steps)"
+            )
+        if verbose >= 1:
+            for note in notes:
+                print(f"note: {note} ({layout} layout)")
+        write_minari_dataset(
+            dataset_id,
+            episodes,
+            env,
+            ref_min_score=ref_min_score,
+            ref_max_score=ref_max_score,
+            algorithm_name=f"SB3 replay buffer ({path.name})",
+            author=author or "rcql-sb3 collect",
+            description=description
+            or (
+                f"{env_id}, {converted.n_transitions} transitions in {len(episodes)} episodes from the SB3 "
+                f"replay buffer {path.name} ({layout} layout{'; ' if notes else ''}{'; '.join(notes)}); "
+                "converted by rcql_sb3.collect --from-replay-buffer"
+            ),
+        )
+    finally:
+        env.close()
+    if compress:
+        compress_minari_dataset(get_dataset_path(dataset_id))
+    rewards = np.concatenate([ep["rewards"] for ep in episodes])
+    ends = np.concatenate([ep["terminations"] | ep["truncations"] for ep in episodes])
+    summary: dict[str, Any] = {
+        "dataset_id": dataset_id,
+        "path": str(get_dataset_path(dataset_id)),
+        "n_steps": converted.n_transitions,
+        "n_episodes": len(episodes),
+        "mean_return": float(np.mean(episode_returns(rewards, ends))),
+        "ref_min_score": ref_min_score,
+        "ref_max_score": ref_max_score,
+        "normalized_score": None,
+        "n_dropped": converted.n_dropped,
+        "n_placeholder_obs": converted.n_placeholder_obs,
+        "n_inferred_truncations": converted.n_inferred_truncations,
+    }
+    if ref_min_score is not None and ref_max_score is not None:
+        summary["normalized_score"] = normalized_score(summary["mean_return"], ref_min_score, ref_max_score)
+    return summary
+
+
 def compress_minari_dataset(dataset_path: str | Path, level: int = 9) -> int:
     """
     Rewrite a Minari dataset's ``main_data.hdf5`` with gzip (and byte shuffling, which helps floats);
@@ -395,7 +544,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = OneLineArgumentParser(
         prog="rcql-collect",
         description="Create a Minari dataset D4RL-style from saved SB3/sb3-contrib/rl-zoo agents "
-        "or random actions.",
+        "or random actions, or from a saved SB3 replay buffer (--from-replay-buffer).",
     )
     parser.add_argument("--env", required=True, help="gymnasium env id, e.g. Hopper-v5")
     parser.add_argument(
@@ -404,16 +553,29 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--policy",
         nargs="+",
-        default=["random"],
-        help="behavior policies, run one after the other (a mixture): model zip paths or 'random'",
+        default=None,
+        help="behavior policies, run one after the other (a mixture): model zip paths or 'random' "
+        "(default: random)",
     )
     parser.add_argument(
         "-n",
         "--n-steps",
         type=int,
         nargs="+",
-        default=[100_000],
-        help="steps per policy, or one total split evenly",
+        default=None,
+        help="steps per policy, or one total split evenly (default: 100000)",
+    )
+    parser.add_argument(
+        "--from-replay-buffer",
+        default=None,
+        metavar="PKL",
+        help="convert a replay buffer saved by SB3's save_replay_buffer instead of running policies",
+    )
+    parser.add_argument(
+        "--max-episode-steps",
+        type=int,
+        default=None,
+        help="with --from-replay-buffer: the time limit, for buffers without timeouts (default: the env's)",
     )
     parser.add_argument(
         "--algo", nargs="+", default=None, help="algorithm per policy (default: read from the zip)"
@@ -444,11 +606,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
 
     def run(args: argparse.Namespace) -> int:
+        if args.from_replay_buffer is not None:
+            return run_conversion(args)
+        if args.max_episode_steps is not None:
+            raise CLIError("--max-episode-steps applies to --from-replay-buffer only")
         summary = collect_dataset(
             args.dataset_id,
             args.env,
-            policies=args.policy,
-            n_steps=args.n_steps,
+            policies=args.policy or ["random"],
+            n_steps=args.n_steps or [100_000],
             algos=args.algo,
             vecnorms=args.vecnorm,
             deterministic=args.deterministic,
@@ -458,6 +624,40 @@ def main(argv: Sequence[str] | None = None) -> int:
             author=args.author,
             description=args.description,
             device=args.device,
+            overwrite=args.overwrite,
+            compress=args.compress,
+        )
+        score = summary["normalized_score"]
+        score_text = "" if score is None else f", normalized score {score:.1f}"
+        print(
+            f"wrote {summary['dataset_id']} to {summary['path']}: {summary['n_steps']} steps, "
+            f"{summary['n_episodes']} episodes, mean return {summary['mean_return']:.1f}{score_text}"
+        )
+        return 0
+
+    def run_conversion(args: argparse.Namespace) -> int:
+        given = [
+            flag
+            for flag, value in (
+                ("--policy", args.policy),
+                ("-n/--n-steps", args.n_steps),
+                ("--algo", args.algo),
+                ("--vecnorm", args.vecnorm),
+                ("--deterministic", args.deterministic),
+            )
+            if value
+        ]
+        if given:
+            raise CLIError(f"--from-replay-buffer converts a saved buffer: {', '.join(given)} do not apply")
+        summary = convert_replay_buffer(
+            args.dataset_id,
+            args.from_replay_buffer,
+            args.env,
+            ref_min_score=args.ref_min_score,
+            ref_max_score=args.ref_max_score,
+            author=args.author,
+            description=args.description,
+            max_episode_steps=args.max_episode_steps,
             overwrite=args.overwrite,
             compress=args.compress,
         )

@@ -10,6 +10,8 @@ Each run writes ``<log-folder>/<algo>/<task>_<N>/``::
     <task>/config.yml     resolved hyperparameters   <task>/args.yml  the command-line arguments
 
 where ``<task>`` is the dataset id with ``/`` replaced by ``-``. Offline, a timestep is one gradient step.
+With ``--finetune-steps N`` the model then fine-tunes online for N env steps (``RCQL.finetune`` with the
+config's ``finetune:`` block) and writes the same files, counted in env steps, to ``<run>/finetune/``.
 """
 
 from __future__ import annotations
@@ -28,6 +30,7 @@ import numpy as np
 import yaml
 
 from rcql_sb3.cli.common import CLIError, OneLineArgumentParser, get_algo_class, run_cli
+from rcql_sb3.cli.train_finetune import resolve_finetune, run_finetune
 from rcql_sb3.datasets import DEFAULT_DATASET_ID, ensure_dataset
 
 # --algo name -> (class name for get_algo_class, kwargs that define the algorithm, applied under the config)
@@ -37,7 +40,7 @@ ALGOS: dict[str, tuple[str, dict[str, Any]]] = {
     "bc": ("bc", {}),
 }
 # Keys of a config entry that are not constructor arguments of the algorithm.
-NON_ALGO_KEYS = ("n_timesteps", "policy", "dataset", "env")
+NON_ALGO_KEYS = ("n_timesteps", "policy", "dataset", "env", "finetune")
 CONFIG_DIR = Path(__file__).resolve().parents[2] / "zoo_configs"
 
 
@@ -215,6 +218,7 @@ def run_training(
     callbacks: Sequence[Any] = (),
     verbose: int = 1,
     cli_args: dict[str, Any] | None = None,
+    finetune_steps: int | None = None,
 ) -> dict[str, Any]:
     """
     Train one model and write an rl-zoo-style run folder; callable in-process (benchmarks, sweeps).
@@ -240,11 +244,14 @@ def run_training(
     :param callbacks: further SB3 callbacks (e.g. a Ray Tune reporter)
     :param verbose: 0 silent, 1 info
     :param cli_args: the command-line arguments, saved as ``args.yml``
+    :param finetune_steps: env steps of online fine-tuning after the offline training (None or < 0: the
+        config's ``finetune: n_timesteps``, else none); eval/save frequencies count env steps there
     :return: ``algo``, ``dataset``, ``env_id``, ``seed``, ``run_path``, ``model_path``,
         ``best_model_path`` (or None), ``evaluations_path`` (or None), ``config_path``, ``hyperparams``,
         ``n_timesteps``, ``train_time_s``, ``steps_per_second``, ``ref_min_score``, ``ref_max_score``,
         ``last_mean_return``, ``last_normalized_score``, ``best_mean_return``, ``best_normalized_score``
-        (the evaluation values are None without evaluation or reference scores)
+        (the evaluation values are None without evaluation or reference scores), and ``finetune``: None,
+        or the fine-tuning phase's results (:func:`rcql_sb3.cli.train_finetune.run_finetune`)
     """
     from stable_baselines3.common.callbacks import CheckpointCallback
     from stable_baselines3.common.monitor import Monitor
@@ -270,6 +277,9 @@ def run_training(
     if n_timesteps <= 0:
         raise CLIError("give the number of gradient steps: -n/--n-timesteps N, or n_timesteps in the config")
     params["n_timesteps"] = n_timesteps
+    finetune_steps, finetune_kwargs = resolve_finetune(algo, params, finetune_steps)
+    if finetune_steps == 0:
+        params.pop("finetune", None)  # recorded only for runs that fine-tune
     if trained_agent is not None and not (
         str(trained_agent).endswith(".zip") and os.path.isfile(trained_agent)
     ):
@@ -396,6 +406,23 @@ def run_training(
         )
         if result["evaluations_path"]:
             print(f"Evaluations: {result['evaluations_path']}, best model: {result['best_model_path']}")
+    result["finetune"] = None
+    if finetune_steps > 0:
+        result["finetune"] = run_finetune(
+            model,
+            finetune_steps,
+            finetune_kwargs,
+            run_path / "finetune",
+            task,
+            make_eval_env=lambda: Monitor(make_env(dataset, env)),
+            make_logger=lambda path: _make_logger(path, tensorboard_log, f"{task}_finetune", verbose),
+            seed=seed,
+            eval_freq=eval_freq,
+            eval_episodes=eval_episodes,
+            save_freq=save_freq,
+            progress=progress,
+            verbose=verbose,
+        )
     train_env.close()
     return result
 
@@ -445,6 +472,13 @@ def build_parser() -> argparse.ArgumentParser:
         "--num-threads", type=int, default=-1, help="torch CPU threads (default: -1, torch's choice)"
     )
     parser.add_argument("--verbose", type=int, default=1, help="0: quiet, 1: info (default: 1)")
+    parser.add_argument(
+        "--finetune-steps",
+        type=int,
+        default=-1,
+        help="then fine-tune online for N env steps (RCQL.finetune with the config's finetune: block; "
+        "default: its n_timesteps, else none); written to <run>/finetune/",
+    )
     return parser
 
 
@@ -473,6 +507,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             num_threads=args.num_threads,
             verbose=args.verbose,
             cli_args=vars(args),
+            finetune_steps=args.finetune_steps,
         )
         return 0
 

@@ -1,0 +1,233 @@
+"""Offline → online fine-tuning (issue 18): does the offline start help, how deep is the dip at the switch?
+
+On one dataset (default ``bench/hopper/medium-v0``), per seed:
+
+- ``cql`` / ``rcql``: ``--offline-steps`` gradient steps offline (``zoo_configs/``, via ``rcql-train``'s
+  ``run_training``), then ``--online-steps`` env steps of ``RCQL.finetune`` with the config's
+  ``finetune:`` block (one gradient step per env step on half-offline, half-online batches);
+- ``sac``: SB3's SAC (its defaults) from scratch for the same env steps.
+
+Every run is evaluated every ``--eval-freq`` env steps with ``--eval-episodes`` episodes (D4RL-normalized
+with the dataset's reference scores); env step 0 is the offline model's final evaluation (SAC: its
+untrained policy). Each run writes ``<results>/<algo>__s<seed>.json`` (finished runs are skipped), and
+the table of all result files is printed at the end (``--table-only`` prints it without running)::
+
+    python benchmarks/bench_finetune.py --minari-path ../shared/minari
+
+The dip is the lowest online score minus the score at the switch (env step 0); negative is a dip.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import time
+from pathlib import Path
+
+import numpy as np
+import torch as th
+
+ALGOS = ("cql", "rcql", "sac")
+
+
+def scores_of(evaluations: Path) -> tuple[list[int], list[float], list[float]]:
+    """(timesteps, mean normalized score, mean return) of an ``evaluations.npz``."""
+    data = np.load(evaluations)
+    return (
+        data["timesteps"].tolist(),
+        data["normalized_scores"].mean(axis=1).tolist(),
+        data["results"].mean(axis=1).tolist(),
+    )
+
+
+def run_offline_online(algo: str, args: argparse.Namespace, seed: int) -> dict:
+    """Offline training, then fine-tuning, through rcql-train's ``run_training``."""
+    from rcql_sb3.cli.train import parse_params, run_training
+
+    result = run_training(
+        algo=algo,
+        dataset=args.dataset,
+        n_timesteps=args.offline_steps,
+        seed=seed,
+        log_folder=str(Path(args.logs) / f"{algo}__s{seed}"),
+        hyperparams=parse_params(args.hyperparams),
+        eval_freq=args.eval_freq,
+        eval_episodes=args.eval_episodes,
+        device=args.device,
+        verbose=0,
+        finetune_steps=args.online_steps,
+    )
+    offline_t, offline_scores, offline_returns = scores_of(Path(result["evaluations_path"]))
+    online_t, online_scores, online_returns = scores_of(Path(result["finetune"]["evaluations_path"]))
+    return {
+        "offline_curve": {"timesteps": offline_t, "normalized_scores": offline_scores},
+        "env_steps": [0, *online_t],
+        "normalized_scores": [offline_scores[-1], *online_scores],
+        "mean_returns": [offline_returns[-1], *online_returns],
+        "offline_train_time_s": result["train_time_s"],
+        "online_train_time_s": result["finetune"]["train_time_s"],
+        "hyperparams": {
+            k: (v if isinstance(v, (int, float, str, bool, type(None))) else str(v))
+            for k, v in result["hyperparams"].items()
+        },
+    }
+
+
+def run_sac(args: argparse.Namespace, seed: int) -> dict:
+    """SB3's SAC from scratch in the dataset's env, evaluated like the fine-tuned runs."""
+    import minari
+    from stable_baselines3 import SAC
+    from stable_baselines3.common.monitor import Monitor
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from rcql_sb3.data import recover_env
+    from rcql_sb3.evaluation import NormalizedEvalCallback, evaluate_model, get_reference_scores
+
+    ref_min, ref_max = get_reference_scores(minari.load_dataset(args.dataset))
+    log_path = Path(args.logs) / f"sac__s{seed}"
+    log_path.mkdir(parents=True, exist_ok=True)
+    model = SAC("MlpPolicy", recover_env(args.dataset), seed=seed, device=args.device, verbose=0)
+    start_env = Monitor(recover_env(args.dataset))
+    start_env.reset(seed=seed)
+    start = evaluate_model(model, start_env, args.eval_episodes, ref_min_score=ref_min, ref_max_score=ref_max)
+    eval_env = DummyVecEnv([lambda: Monitor(recover_env(args.dataset))])
+    eval_env.seed(seed)
+    callback = NormalizedEvalCallback(
+        eval_env,
+        ref_min_score=ref_min,
+        ref_max_score=ref_max,
+        n_eval_episodes=args.eval_episodes,
+        eval_freq=args.eval_freq,
+        log_path=str(log_path),
+        verbose=0,
+        evaluate_at_end=True,
+    )
+    began = time.perf_counter()
+    model.learn(args.online_steps, callback=callback)
+    online_t, online_scores, online_returns = scores_of(log_path / "evaluations.npz")
+    return {
+        "env_steps": [0, *online_t],
+        "normalized_scores": [start["mean_normalized_score"], *online_scores],
+        "mean_returns": [start["mean_return"], *online_returns],
+        "online_train_time_s": time.perf_counter() - began,
+    }
+
+
+def summarise(record: dict) -> dict:
+    """Switch score, dip (lowest online score minus it, and where), final score."""
+    scores = record["normalized_scores"]
+    online = scores[1:]
+    low = int(np.argmin(online)) + 1
+    return {
+        "switch_score": scores[0],
+        "dip": float(min(online) - scores[0]),
+        "dip_env_step": record["env_steps"][low],
+        "final_score": scores[-1],
+    }
+
+
+def print_table(results: Path) -> None:
+    """Mean ± std over seeds of every algorithm's curve, with dip and final score."""
+    records = [json.loads(p.read_text()) for p in sorted(results.glob("*__s*.json"))]
+    if not records:
+        print(f"no results in {results}")
+        return
+    steps = records[0]["env_steps"]
+    header = ["algo", "seeds", *(f"{s // 1000}k" if s >= 1000 else str(s) for s in steps), "dip", "final"]
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for algo in ALGOS:
+        own = [r for r in records if r["algo"] == algo and r["env_steps"] == steps]
+        if not own:
+            continue
+        curves = np.array([r["normalized_scores"] for r in own])
+        cells = [f"{m:.1f} ± {s:.1f}" for m, s in zip(curves.mean(0), curves.std(0), strict=True)]
+        dips = np.array([r["summary"]["dip"] for r in own])
+        finals = curves[:, -1]
+        lines.append(
+            f"| {algo} | {len(own)} | "
+            + " | ".join(cells)
+            + f" | {dips.mean():.1f} ± {dips.std():.1f} | {finals.mean():.1f} ± {finals.std():.1f} |"
+        )
+    print("\n".join(lines))
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument(
+        "--minari-path", default=None, help="folder holding bench/... (e.g. ../shared/minari)"
+    )
+    parser.add_argument("--dataset", default="bench/hopper/medium-v0")
+    parser.add_argument(
+        "--offline-steps", type=int, default=10_000, help="offline gradient steps (CQL, RCQL)"
+    )
+    parser.add_argument("--online-steps", type=int, default=20_000, help="env steps online (all three)")
+    parser.add_argument("--eval-freq", type=int, default=2_000, help="evaluate every this many steps")
+    parser.add_argument("--eval-episodes", type=int, default=5)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
+    parser.add_argument("--algos", nargs="+", default=list(ALGOS), choices=ALGOS)
+    parser.add_argument(
+        "-params",
+        "--hyperparams",
+        nargs="+",
+        default=None,
+        metavar="KEY:VALUE",
+        help="overrides of the zoo_configs entry for cql and rcql (e.g. for a smoke run)",
+    )
+    parser.add_argument("--results", default="benchmarks/results/finetune")
+    parser.add_argument("--logs", default="logs/bench_finetune")
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads (one run per core)")
+    parser.add_argument("--table-only", action="store_true", help="print the table of the result files")
+    args = parser.parse_args()
+    if args.minari_path:
+        os.environ["MINARI_DATASETS_PATH"] = str(Path(args.minari_path).resolve())
+    results = Path(args.results)
+    if args.table_only:
+        print_table(results)
+        return
+    th.set_num_threads(args.threads)
+    results.mkdir(parents=True, exist_ok=True)
+    commit = subprocess.run(
+        ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True
+    ).stdout.strip()
+    machine = {"platform": platform.platform(), "cpus": os.cpu_count(), "torch": th.__version__}
+    for seed in args.seeds:
+        for algo in args.algos:
+            path = results / f"{algo}__s{seed}.json"
+            if path.exists():
+                print(f"{path.name}: done before, skipped")
+                continue
+            began = time.time()
+            record = run_sac(args, seed) if algo == "sac" else run_offline_online(algo, args, seed)
+            record.update(
+                algo=algo,
+                dataset=args.dataset,
+                seed=seed,
+                offline_steps=0 if algo == "sac" else args.offline_steps,
+                online_steps=args.online_steps,
+                eval_freq=args.eval_freq,
+                eval_episodes=args.eval_episodes,
+                overrides=args.hyperparams,
+                wall_time_s=time.time() - began,
+                commit=commit,
+                machine=machine,
+            )
+            record["summary"] = summarise(record)
+            tmp = path.with_suffix(".tmp")
+            tmp.write_text(json.dumps(record, indent=2))
+            tmp.replace(path)
+            s = record["summary"]
+            print(
+                f"{path.name}: switch {s['switch_score']:.1f}, dip {s['dip']:.1f} at {s['dip_env_step']}, "
+                f"final {s['final_score']:.1f} ({record['wall_time_s']:.0f} s)"
+            )
+    print_table(results)
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,351 @@
+"""Offline → online fine-tuning: ``finetune`` continues an offline-trained model in its env.
+
+``finetune`` is SB3's ``OffPolicyAlgorithm.learn`` run on a
+:class:`rcql_sb3.online_buffers.MixedReplayBuffer`: SB3's ``collect_rollouts`` steps the env
+(timesteps are env steps again), stores the transitions in an online SB3 ``ReplayBuffer`` and calls
+the callbacks after every env step; every gradient step trains on a batch mixed from the offline
+dataset and the online buffer. ``learning_starts``, ``train_freq``, ``gradient_steps``, callbacks,
+progress bar and ``reset_num_timesteps`` mean what they mean for SAC. ``save_replay_buffer`` /
+``load_replay_buffer`` save and load the online buffer (a plain SB3 ``ReplayBuffer``), so a run
+saved mid-way continues after ``load``.
+"""
+
+from __future__ import annotations
+
+import io
+import pathlib
+from typing import TypeVar
+
+import numpy as np
+from gymnasium import spaces
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.callbacks import BaseCallback, CallbackList
+from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
+from stable_baselines3.common.save_util import load_from_pkl, save_to_pkl
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
+from stable_baselines3.common.vec_env import VecEnv, unwrap_vec_normalize
+
+from rcql_sb3.buffers import StaticReplayBuffer
+from rcql_sb3.online_buffers import MixedReplayBuffer, check_offline_fraction
+
+SelfFinetune = TypeVar("SelfFinetune", bound="FinetuneMixin")
+
+
+class FinetuneMixin:
+    """
+    ``finetune`` for offline algorithms built on SB3's ``OffPolicyAlgorithm`` (RCQL).
+
+    The class using it keeps its offline dataset in ``replay_buffer`` (a
+    :class:`rcql_sb3.buffers.StaticReplayBuffer`) and trains with ``train(gradient_steps, batch_size)``
+    on whatever ``replay_buffer.sample`` returns; it may provide ``_on_offline_training_start()`` (see
+    :class:`rcql_sb3.offline.OfflineAlgorithmMixin`), which fine-tuning runs too, and the switches
+    ``cql_alpha``, ``relaxation`` and ``optimality_weighting``, which ``finetune`` can set.
+
+    ``online_buffer`` (None until the first ``finetune``) holds the env transitions; it is kept between
+    calls, as SAC keeps its replay buffer, and never saved with the model (``save_replay_buffer``).
+    """
+
+    online_buffer: ReplayBuffer | None = None
+    offline_fraction: float = 0.5
+    _online_phase: bool = False
+
+    @property
+    def offline_buffer(self) -> StaticReplayBuffer | None:
+        """The offline dataset, also while ``replay_buffer`` is the mixed buffer of fine-tuning."""
+        buffer = self.replay_buffer
+        return buffer.offline if isinstance(buffer, MixedReplayBuffer) else buffer
+
+    def finetune(
+        self: SelfFinetune,
+        total_timesteps: int,
+        env: GymEnv | None = None,
+        callback: MaybeCallback = None,
+        log_interval: int = 4,
+        tb_log_name: str | None = None,
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+        *,
+        offline_fraction: float | None = None,
+        cql_alpha: float | None = None,
+        relaxation: bool | None = None,
+        optimality_weighting: bool | None = None,
+        learning_starts: int | None = None,
+        train_freq: int | tuple[int, str] | None = None,
+        gradient_steps: int | None = None,
+        buffer_size: int = 1_000_000,
+    ) -> SelfFinetune:
+        """
+        Continue training online: step ``env`` for ``total_timesteps`` env steps, as SAC's ``learn``
+        does, and train on batches mixed from the offline dataset and the new online transitions.
+
+        The settings below (but ``buffer_size``) become the model's, are saved with it, and None
+        keeps the model's current value: a continued run (``reset_num_timesteps=False``, also after
+        ``load``) keeps them unless they are given again. What fine-tuning does with RCQL's parts:
+
+        - the conservative penalty (and RCQL's compensation) acts on every sample of the batch with
+          weight ``cql_alpha``: keep it (None), scale it, or switch it off (0);
+        - with ``relaxation`` on, k(s, a) keeps coming from the frozen behavior policy π_β' of the
+          dataset, on offline and online samples alike;
+        - with ``optimality_weighting`` on, offline samples keep their cluster-normalised weights and
+          online samples weigh 1; the stored Q of the dataset is refreshed every ``behavior_refit_freq``
+          timesteps (env steps now);
+        - π_ψ (and so π_β' at each refit) keeps learning from the offline part of each batch only: it
+          models the dataset's behavior. With both switches off (CQL) there is no behavior work.
+
+        :param total_timesteps: Env steps to collect (per ``num_timesteps``, SB3's counter).
+        :param env: The env to fine-tune in (default: the model's); its spaces must be the dataset's.
+            Observations must be raw (no ``VecNormalize``): the policy normalises with the dataset's
+            statistics.
+        :param callback: SB3 callback(s) called after every env step (``EvalCallback``,
+            ``CheckpointCallback`` with ``save_replay_buffer=True``, ...).
+        :param log_interval: Dump the logger every this many episodes (SAC's meaning).
+        :param tb_log_name: Name of the TensorBoard run (default: ``<class name>_finetune``).
+        :param reset_num_timesteps: Reset ``num_timesteps`` (False continues counting, e.g. from the
+            offline gradient steps or from a fine-tuning run saved mid-way).
+        :param progress_bar: Show a progress bar (tqdm + rich).
+        :param offline_fraction: Share of each batch drawn from the offline dataset, in [0, 1]
+            (0.5, the default of a first call: RLPD's symmetric sampling; 0: online data only).
+        :param cql_alpha: η of the online phase (None: the model's; 0 switches the penalty off).
+        :param relaxation: Keep the relaxation factor k on (None: the model's setting).
+        :param optimality_weighting: Keep the optimality weights on (None: the model's setting).
+        :param learning_starts: Timesteps of random actions before training starts, compared with
+            ``num_timesteps`` as in SAC (None: the model's, 0 for RCQL: the offline policy acts and
+            learns from the first step).
+        :param train_freq: Update every this many steps, or ``(n, "episode")`` (None: the model's, 1).
+        :param gradient_steps: Gradient steps per update, -1 as many as env steps collected
+            (None: the model's, 1).
+        :param buffer_size: Capacity of the online buffer when it is created (first call; ignored
+            once there is one).
+        :return: the fine-tuned model.
+        """
+        cls_name = type(self).__name__
+        env = self._check_finetune_env(env)
+        self.check_finetune_settings(
+            offline_fraction=offline_fraction,
+            cql_alpha=cql_alpha,
+            relaxation=relaxation,
+            optimality_weighting=optimality_weighting,
+            learning_starts=learning_starts,
+            train_freq=train_freq,
+            gradient_steps=gradient_steps,
+            buffer_size=buffer_size,
+        )
+        if self.offline_buffer is None:
+            raise ValueError(
+                f"{cls_name}.finetune mixes the offline dataset into the batches (and normalises with its "
+                f"statistics): the model has none. Load it with {cls_name}.load(path, env=env, "
+                "dataset=...) or call set_dataset(...)."
+            )
+        n_envs = self.n_envs if env is None else (env.num_envs if isinstance(env, VecEnv) else 1)
+        if self.online_buffer is not None and self.online_buffer.n_envs != n_envs:
+            raise ValueError(
+                f"The online buffer holds {self.online_buffer.n_envs} env(s), the env has {n_envs}: "
+                "fine-tune with as many envs as the buffer was collected with."
+            )
+        # Everything is valid: from here on the settings are the model's.
+        if env is not None:
+            self.set_env(env)
+        if learning_starts is not None:
+            self.learning_starts = int(learning_starts)
+        if train_freq is not None:
+            # YAML gives [n, "episode"] where SB3 takes a tuple
+            self.train_freq = tuple(train_freq) if isinstance(train_freq, list) else train_freq
+            self._convert_train_freq()
+        if gradient_steps is not None:
+            self.gradient_steps = int(gradient_steps)
+        if offline_fraction is not None:
+            self.offline_fraction = float(offline_fraction)
+        if cql_alpha is not None:
+            self.cql_alpha = float(cql_alpha)
+        if relaxation is not None:
+            self.relaxation = bool(relaxation)
+        if optimality_weighting is not None:
+            self.optimality_weighting = bool(optimality_weighting)
+        if self.online_buffer is None:
+            self.online_buffer = ReplayBuffer(
+                buffer_size,
+                self.observation_space,
+                self.action_space,
+                device=self.device,
+                n_envs=self.n_envs,
+                optimize_memory_usage=False,
+                handle_timeout_termination=True,
+            )
+
+        self._online_phase = True
+        try:
+            # SB3's own loop; _setup_learn (below) swaps the mixed buffer in once the logger exists.
+            OffPolicyAlgorithm.learn(
+                self,  # type: ignore[arg-type]
+                total_timesteps,
+                callback=callback,
+                log_interval=log_interval,
+                tb_log_name=tb_log_name or f"{cls_name}_finetune",
+                reset_num_timesteps=reset_num_timesteps,
+                progress_bar=progress_bar,
+            )
+        finally:
+            self._online_phase = False
+            if isinstance(self.replay_buffer, MixedReplayBuffer):
+                self.replay_buffer = self.replay_buffer.offline
+        return self
+
+    @staticmethod
+    def check_finetune_settings(
+        offline_fraction: float | None = None,
+        cql_alpha: float | None = None,
+        relaxation: bool | None = None,
+        optimality_weighting: bool | None = None,
+        learning_starts: int | None = None,
+        train_freq: int | tuple[int, str] | None = None,
+        gradient_steps: int | None = None,
+        buffer_size: int = 1_000_000,
+    ) -> None:
+        """
+        Check ``finetune``'s settings without a model (e.g. a config's ``finetune:`` block before the
+        offline training). None is always valid (it keeps the model's value).
+
+        :raises TypeError: for an argument ``finetune`` does not take (when called with ``**kwargs``)
+        :raises ValueError: naming the bad setting and its valid range
+        """
+        if offline_fraction is not None:
+            check_offline_fraction(offline_fraction)
+        if cql_alpha is not None and not (isinstance(cql_alpha, (int, float)) and cql_alpha >= 0):
+            raise ValueError(
+                f"cql_alpha must be a number >= 0 (0 switches the penalty off), got {cql_alpha!r}."
+            )
+        for name, value in (("relaxation", relaxation), ("optimality_weighting", optimality_weighting)):
+            if value is not None and not isinstance(value, bool):
+                raise ValueError(f"{name} must be true or false, got {value!r}.")
+        if learning_starts is not None and not (isinstance(learning_starts, int) and learning_starts >= 0):
+            raise ValueError(f"learning_starts must be an integer >= 0, got {learning_starts!r}.")
+        if train_freq is not None:
+            frequency, unit = train_freq if isinstance(train_freq, (tuple, list)) else (train_freq, "step")
+            if not (isinstance(frequency, int) and frequency >= 1 and unit in ("step", "episode")):
+                raise ValueError(
+                    f"train_freq must be an integer >= 1 or (n, 'step' | 'episode'), got {train_freq!r}."
+                )
+        if gradient_steps is not None and not (isinstance(gradient_steps, int) and gradient_steps >= -1):
+            raise ValueError(
+                "gradient_steps must be an integer >= 0, or -1 (as many as env steps collected), "
+                f"got {gradient_steps!r}."
+            )
+        if not (isinstance(buffer_size, int) and buffer_size >= 1):
+            raise ValueError(f"buffer_size must be an integer >= 1, got {buffer_size!r}.")
+
+    def _setup_learn(
+        self,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        reset_num_timesteps: bool = True,
+        tb_log_name: str = "run",
+        progress_bar: bool = False,
+    ) -> tuple[int, BaseCallback]:
+        total_timesteps, callback = super()._setup_learn(  # type: ignore[misc]
+            total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
+        )
+        if not self._online_phase:
+            return total_timesteps, callback
+        # The offline start (behavior pre-training, first stored Q) needs the logger and samples the
+        # dataset alone, so it runs here, before the mixed buffer replaces the dataset.
+        internal: list[BaseCallback] = []
+        if hasattr(self, "_on_offline_training_start"):
+            internal = self._on_offline_training_start()
+        self.replay_buffer = MixedReplayBuffer(self.offline_buffer, self.online_buffer, self.offline_fraction)
+        if internal:
+            # The algorithm's own callbacks (behavior refits) run before the user's at every env step.
+            callback = CallbackList([*internal, callback])
+            callback.init_callback(self)  # type: ignore[arg-type]
+        return total_timesteps, callback
+
+    def _check_finetune_env(self, env: GymEnv | None) -> GymEnv | None:
+        """One clear error for an env fine-tuning cannot use; nothing is changed before it."""
+        cls_name = type(self).__name__
+        if env is None and self.env is None:
+            raise ValueError(
+                f"{cls_name}.finetune needs an env to step: pass env=..., or load the model with "
+                f"{cls_name}.load(path, env=env, dataset=...)."
+            )
+        candidate = self.env if env is None else env
+        obs_space, act_space = candidate.observation_space, candidate.action_space
+        if not isinstance(act_space, spaces.Box) or not isinstance(obs_space, spaces.Box):
+            raise ValueError(
+                f"{cls_name}.finetune needs an env with Box observation and action spaces (continuous "
+                f"control, like the dataset's); got observations {obs_space} and actions {act_space}."
+            )
+        for kind, env_space, model_space in (
+            ("observation", obs_space, self.observation_space),
+            ("action", act_space, self.action_space),
+        ):
+            if env_space.shape != model_space.shape or not (
+                (env_space.low == model_space.low).all() and (env_space.high == model_space.high).all()
+            ):
+                raise ValueError(
+                    f"The env's {kind} space {env_space} does not match the model's {model_space} (the "
+                    "dataset's): fine-tune in the env the dataset was collected in."
+                )
+        if env is not None:
+            n_envs = env.num_envs if isinstance(env, VecEnv) else 1
+            if n_envs != self.n_envs:
+                raise ValueError(
+                    f"The env has {n_envs} parallel envs, the model {self.n_envs}: pass a VecEnv with "
+                    f"{self.n_envs}, or load the model with {cls_name}.load(path, env=env)."
+                )
+        if isinstance(candidate, VecEnv) and unwrap_vec_normalize(candidate) is not None:
+            raise ValueError(
+                f"{cls_name} normalises observations with the dataset's statistics: fine-tune in an env "
+                "without VecNormalize (raw observations and rewards, as in the dataset)."
+            )
+        return env
+
+    # ------------------------------------------------------------------------- buffers
+
+    def save_replay_buffer(self, path: str | pathlib.Path | io.BufferedIOBase) -> None:
+        """
+        Save the online buffer of fine-tuning (a plain SB3 ``ReplayBuffer``: ``rcql-collect
+        --from-replay-buffer`` turns it into a Minari dataset); before any fine-tuning, the offline
+        dataset's buffer.
+
+        :param path: Path to the file where the replay buffer should be saved.
+        """
+        buffer = self.online_buffer if self.online_buffer is not None else self.offline_buffer
+        if buffer is None:
+            raise ValueError(f"{type(self).__name__} has no replay buffer to save.")
+        save_to_pkl(path, buffer, self.verbose)
+
+    def load_replay_buffer(
+        self, path: str | pathlib.Path | io.BufferedIOBase, truncate_last_traj: bool = True
+    ) -> None:
+        """
+        Load a replay buffer saved by ``save_replay_buffer``: an SB3 ``ReplayBuffer`` becomes the online
+        buffer that the next ``finetune`` continues from (SAC's saved buffers too); a
+        ``StaticReplayBuffer`` becomes the offline dataset.
+
+        :param path: Path to the pickled replay buffer.
+        :param truncate_last_traj: Unused (SB3's HER buffers only).
+        """
+        buffer = load_from_pkl(path, self.verbose)
+        if isinstance(buffer, StaticReplayBuffer):
+            buffer.device = self.device
+            self.replay_buffer = buffer
+            return
+        if not isinstance(buffer, ReplayBuffer):
+            raise TypeError(f"{path} holds a {type(buffer).__name__}, not an SB3 ReplayBuffer.")
+        for kind in ("observation", "action"):
+            if getattr(buffer, f"{kind}_space").shape != getattr(self, f"{kind}_space").shape:
+                raise ValueError(
+                    f"The replay buffer's {kind} space {getattr(buffer, f'{kind}_space')} does not match "
+                    f"the model's {getattr(self, f'{kind}_space')}."
+                )
+        if buffer.optimize_memory_usage:
+            raise ValueError(
+                "Fine-tuning needs a replay buffer with next observations (optimize_memory_usage=False)."
+            )
+        if not hasattr(buffer, "handle_timeout_termination"):  # saved by SB3 < 1.1, as SB3 handles it
+            buffer.handle_timeout_termination = False
+            buffer.timeouts = np.zeros_like(buffer.dones)
+        buffer.device = self.device
+        self.online_buffer = buffer
+
+    def _excluded_save_params(self) -> list[str]:
+        return [*super()._excluded_save_params(), "online_buffer", "_online_phase"]  # type: ignore[misc]

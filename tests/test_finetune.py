@@ -1,0 +1,394 @@
+"""Offline -> online fine-tuning: env steps as SAC counts them, mixed batches, what trains on which part,
+save/load mid-way, one clear error for an env or setting it cannot use, rcql-train --finetune-steps."""
+
+from __future__ import annotations
+
+import inspect
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch as th
+import yaml
+from stable_baselines3 import SAC
+from stable_baselines3.common.buffers import ReplayBuffer
+from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback, EvalCallback
+from stable_baselines3.common.monitor import Monitor
+from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+from rcql_sb3 import RCQL, StaticReplayBuffer
+from rcql_sb3.callbacks import BehaviorRefitCallback
+from rcql_sb3.cli import train
+from rcql_sb3.cli.common import CLIError
+from rcql_sb3.cli.train_finetune import resolve_finetune
+from rcql_sb3.finetune import FinetuneMixin
+from rcql_sb3.online_buffers import MixedReplayBuffer, replay_buffer_episodes
+from rcql_sb3.policies import squashed_gaussian_log_prob
+
+REPO = Path(__file__).resolve().parents[1]
+SMALL = dict(
+    batch_size=32,
+    n_action_samples=2,
+    behavior_pretrain_steps=10,
+    behavior_refit_freq=20,
+    policy_kwargs=dict(net_arch=[16, 16]),
+    seed=0,
+    device="cpu",
+)
+CQL = dict(relaxation=False, optimality_weighting=False)
+
+
+class StepCounter(gym.Wrapper):
+    """Counts the env steps taken."""
+
+    def __init__(self, env: gym.Env):
+        super().__init__(env)
+        self.n_steps = 0
+
+    def step(self, action):
+        self.n_steps += 1
+        return self.env.step(action)
+
+
+def hopper(max_episode_steps: int = 25) -> gym.Env:
+    return gym.make("Hopper-v5", max_episode_steps=max_episode_steps)
+
+
+def make(env, dataset, **kwargs) -> RCQL:
+    return RCQL("MlpPolicy", env, dataset=dataset, **{**SMALL, **kwargs})
+
+
+def test_finetune_steps_the_env_and_trains_as_sac_learn_does(tiny_dataset_id):
+    env = StepCounter(hopper())
+    model = make(env, tiny_dataset_id)
+    model.learn(10)
+    assert env.n_steps == 0  # offline: gradient steps only
+    updates = model._n_updates
+    model.finetune(15)
+    # one gradient step after every env step from the first (learning_starts 0, train_freq 1)
+    assert env.n_steps == 15 and model.num_timesteps == 15 and model.online_buffer.size() == 15
+    assert model._n_updates - updates == 15
+    assert isinstance(model.replay_buffer, StaticReplayBuffer)  # the dataset again after fine-tuning
+    model.finetune(5, reset_num_timesteps=False)
+    assert env.n_steps == 20 and model.num_timesteps == 20 and model.online_buffer.size() == 20
+
+    # learning_starts / train_freq / gradient_steps: the updates SAC itself makes
+    settings = dict(learning_starts=10, train_freq=3, gradient_steps=2)
+    cql = make(hopper(), tiny_dataset_id, **CQL)
+    cql.finetune(20, **settings)
+    sac = SAC("MlpPolicy", hopper(), batch_size=16, policy_kwargs=dict(net_arch=[16]), seed=0, **settings)
+    sac.learn(20)
+    assert cql._n_updates == sac._n_updates > 0
+    cql.finetune(
+        2, train_freq=[1, "episode"], gradient_steps=0, reset_num_timesteps=False
+    )  # as YAML gives it
+    assert cql.num_timesteps > 22  # a rollout is one whole episode, as in SAC
+
+
+@pytest.fixture
+def mixed(tiny_dataset_id):
+    """A mixed buffer: the tiny dataset (with non-trivial weights) and 7 marked online transitions."""
+    offline = StaticReplayBuffer.from_dataset(tiny_dataset_id, cluster_size=50, device="cpu")
+    offline.set_stored_q(np.random.default_rng(0).normal(size=offline.size()), temperature=1.0, clip=None)
+    env = hopper()
+    online = ReplayBuffer(100, env.observation_space, env.action_space, device="cpu")
+    for i in range(7):
+        online.add(
+            np.full((1, 11), 1000.0 + i),
+            np.full((1, 11), 2000.0 + i),
+            np.full((1, 3), 0.5),
+            np.array([float(i)]),
+            np.array([i in (3, 5)]),
+            [{"TimeLimit.truncated": i == 5}],
+        )
+    return MixedReplayBuffer(offline, online)
+
+
+@pytest.mark.parametrize("fraction", [0.0, 0.25, 0.5, 1.0])
+def test_mixed_batch_has_the_asked_fraction(mixed, fraction):
+    mixed.offline_fraction = fraction
+    n_off = round(40 * fraction)
+    batch = mixed.sample(40)
+    assert all(t.shape[0] == 40 for t in batch if t is not None)
+    assert all(t.dtype == th.float32 for t in (batch.observations, batch.actions, batch.rewards, batch.dones))
+    np.testing.assert_array_equal(batch.offline_mask.squeeze(1).numpy(), [1.0] * n_off + [0.0] * (40 - n_off))
+    off, on = slice(0, n_off), slice(n_off, 40)
+    offline = mixed.offline
+    idx = batch.indices[off]
+    assert (idx >= 0).all() and (batch.indices[on] == -1).all()
+    assert th.equal(batch.observations[off], offline._obs_t[idx])
+    assert th.equal(batch.weights[off], offline.weights_tensor[idx].unsqueeze(1))
+    marker = batch.observations[on, 0] - 1000.0  # which online transition
+    assert ((marker >= 0) & (marker < 7)).all()
+    assert th.equal(batch.next_observations[on, 0], marker + 2000.0)
+    assert th.equal(batch.rewards[on, 0], marker)
+    # done only for the termination (3), not for the time-limit truncation (5)
+    assert th.equal(batch.dones[on, 0], (marker == 3).float())
+    assert (batch.weights[on] == 1).all() and (batch.next_action_mask[on] == 0).all()
+
+
+def test_bad_fraction_is_rejected(mixed):
+    with pytest.raises(ValueError, match="offline_fraction must be in"):
+        MixedReplayBuffer(mixed.offline, mixed.online, offline_fraction=1.5)
+
+
+def test_batches_of_finetuning_have_the_fraction_and_behavior_learns_from_offline_only(tiny_dataset_id):
+    model = make(hopper(), tiny_dataset_id)
+    model.learn(5)
+    batches = []
+    train_step = model._train_step
+
+    def spy(data):
+        batches.append(data)
+        return train_step(data)
+
+    model._train_step = spy
+    model.finetune(10, offline_fraction=0.25)
+    assert len(batches) == 10
+    assert all(float(b.offline_mask.sum()) == 8 for b in batches)  # 0.25 of 32
+
+    # π_ψ's loss: the weighted NLL of the offline part alone; the online part's actions do not enter it
+    data = MixedReplayBuffer(model.replay_buffer, model.online_buffer, 0.25).sample(32)
+    behavior_loss = model._losses(data)[0]["behavior_loss"]
+    with th.no_grad():
+        mean, log_std, _ = model.policy.behavior.get_action_dist_params(data.observations[:8])
+        nll = -squashed_gaussian_log_prob(mean, log_std, data.actions[:8])
+    expected = (data.weights[:8].squeeze(1) * nll).mean()
+    th.testing.assert_close(behavior_loss.detach(), expected)
+    other_actions = data.actions.clone()
+    other_actions[8:] = -0.9
+    changed = model._losses(data._replace(actions=other_actions))[0]["behavior_loss"]
+    th.testing.assert_close(changed.detach(), behavior_loss.detach())
+
+
+def test_refits_continue_online_and_can_be_switched_off(tiny_dataset_id, monkeypatch):
+    refits = []
+    refit = BehaviorRefitCallback.refit
+    monkeypatch.setattr(BehaviorRefitCallback, "refit", lambda self: (refits.append(1), refit(self)))
+    model = make(hopper(), tiny_dataset_id, behavior_refit_freq=8)
+    model.learn(5)
+    refits.clear()
+    stored_q = model.replay_buffer.stored_q.copy()
+    model.finetune(16)  # refits at env steps 8 and 16
+    assert len(refits) == 2
+    assert not np.array_equal(model.replay_buffer.stored_q, stored_q)
+    assert "behavior_nll" in model.train_stats.reduce()
+    refits.clear()
+    model.finetune(16, relaxation=False, optimality_weighting=False)
+    assert refits == [] and not model.uses_behavior
+    assert "behavior_nll" not in model.train_stats.reduce()
+
+
+def test_penalty_kept_scaled_or_off(tiny_dataset_id):
+    model = make(hopper(), tiny_dataset_id, **CQL)
+    model.finetune(5)
+    assert model.cql_alpha == 5.0  # kept
+    data = MixedReplayBuffer(model.replay_buffer, model.online_buffer).sample(32)
+    losses, stats = model._losses(data)[:2]
+    assert float(losses["critic_loss"].detach()) != pytest.approx(float(stats["bellman_error"].detach()))
+    model.finetune(5, cql_alpha=0.0)
+    assert model.cql_alpha == 0.0
+    losses, stats = model._losses(data)[:2]
+    # two critics, ½·MSE each: with the penalty off the critic loss is the Bellman error alone
+    th.testing.assert_close(losses["critic_loss"], stats["bellman_error"])
+
+
+def test_save_load_mid_finetuning_continues(tiny_dataset_id, tmp_path):
+    model = make(hopper(), tiny_dataset_id)
+    model.learn(5)
+    checkpoint = CheckpointCallback(10, str(tmp_path), name_prefix="ft", save_replay_buffer=True)
+    model.finetune(12, callback=checkpoint, offline_fraction=0.25, cql_alpha=1.0, gradient_steps=2)
+    assert (tmp_path / "ft_replay_buffer_10_steps.pkl").is_file()
+
+    env = StepCounter(hopper())
+    loaded = RCQL.load(tmp_path / "ft_10_steps.zip", env=env, dataset=tiny_dataset_id, device="cpu")
+    assert (loaded.offline_fraction, loaded.cql_alpha, loaded.gradient_steps) == (0.25, 1.0, 2)
+    assert loaded.num_timesteps == 10 and loaded.online_buffer is None
+    loaded.load_replay_buffer(tmp_path / "ft_replay_buffer_10_steps.pkl")
+    # SB3's callbacks run before the step's transition is stored: 9 transitions at step 10
+    n_saved = loaded.online_buffer.size()
+    assert n_saved == 9
+    np.testing.assert_array_equal(
+        loaded.online_buffer.observations[:n_saved], model.online_buffer.observations[:n_saved]
+    )
+    assert replay_buffer_episodes(loaded.online_buffer).n_transitions == n_saved
+    updates = loaded._n_updates
+    loaded.finetune(5, reset_num_timesteps=False)
+    assert env.n_steps == 5 and loaded.num_timesteps == 15
+    assert loaded.online_buffer.size() == n_saved + 5 and loaded._n_updates == updates + 2 * 5
+    # offline training still works afterwards, on the dataset alone
+    loaded.learn(3)
+    assert env.n_steps == 5 and isinstance(loaded.replay_buffer, StaticReplayBuffer)
+
+
+def test_discrete_env_or_mismatched_spaces_get_one_clear_error(tiny_dataset_id):
+    env = hopper()
+    model = make(env, tiny_dataset_id, **CQL)
+    vec_normalize = VecNormalize(DummyVecEnv([hopper]))
+    cases = [
+        (gym.make("CartPole-v1"), "needs an env with Box observation and action spaces"),
+        (gym.make("Pendulum-v1"), "does not match the model's"),
+        (vec_normalize, "without VecNormalize"),
+    ]
+    for bad_env, message in cases:
+        with pytest.raises(ValueError, match=message) as error:
+            model.finetune(10, env=bad_env, offline_fraction=0.1, cql_alpha=0.0)
+        assert len(str(error.value).splitlines()) == 1
+    for settings, message in [
+        (dict(offline_fraction=2.0), "offline_fraction"),
+        (dict(train_freq=(1, "hour")), "train_freq"),
+        (dict(cql_alpha=-1.0, offline_fraction=0.1), "cql_alpha"),
+    ]:
+        with pytest.raises(ValueError, match=message):
+            model.finetune(10, **settings)
+    # nothing changed by a refused call
+    assert model.online_buffer is None and model.offline_fraction == 0.5 and model.cql_alpha == 5.0
+    assert model.env.observation_space == env.observation_space and model.num_timesteps == 0
+
+
+def test_without_dataset_the_error_says_how_to_load_one(tiny_dataset_id, tmp_path):
+    model = make(hopper(), tiny_dataset_id, **CQL)
+    model.save(tmp_path / "m.zip")
+    loaded = RCQL.load(tmp_path / "m.zip", env=hopper(), device="cpu")
+    with pytest.raises(ValueError, match=r"dataset=\.\.\."):
+        loaded.finetune(5)
+
+
+def test_eval_callback_and_progress_bar_count_env_steps(tiny_dataset_id, tmp_path):
+    model = make(hopper(), tiny_dataset_id, **CQL)
+
+    class Steps(BaseCallback):
+        def __init__(self):
+            super().__init__()
+            self.steps = []
+
+        def _on_step(self):
+            self.steps.append(self.num_timesteps)
+            return True
+
+    steps = Steps()
+    evaluation = EvalCallback(Monitor(hopper(20)), eval_freq=15, n_eval_episodes=1, log_path=str(tmp_path))
+    model.finetune(30, callback=[steps, evaluation], progress_bar=True)
+    assert steps.steps == list(range(1, 31))
+    assert list(np.load(tmp_path / "evaluations.npz")["timesteps"]) == [15, 30]
+
+
+def test_finetune_of_an_untrained_model_pretrains_the_behavior_first(tiny_dataset_id, monkeypatch):
+    """BC-initialised start: init_from_behavior copies π_ψ into the actor before the first env step."""
+    model = make(hopper(), tiny_dataset_id, init_from_behavior=True)
+    calls = []
+    pretrain = model.pretrain_behavior
+    monkeypatch.setattr(model, "pretrain_behavior", lambda *a: (calls.append(1), pretrain(*a)))
+    actor_at_start = []
+
+    class FirstStep(BaseCallback):
+        def _on_step(self):
+            if not actor_at_start:  # after the first env step, before the first update
+                for net in (self.model.actor, self.model.policy.behavior):
+                    actor_at_start.append({k: v.clone() for k, v in net.state_dict().items()})
+            return True
+
+    model.finetune(3, callback=FirstStep())
+    assert calls == [1] and model._behavior_pretrained
+    actor, behavior = actor_at_start
+    assert all(th.equal(actor[k], behavior[k]) for k in actor)
+    assert not th.equal(model.actor.mu.weight, actor["mu.weight"])  # and then it trains
+
+
+def test_zoo_finetune_blocks_are_valid_finetune_settings():
+    accepted = set(inspect.signature(RCQL.finetune).parameters)
+    for algo in ("rcql", "cql"):
+        config = yaml.safe_load((REPO / "zoo_configs" / f"{algo}.yml").read_text())
+        for task, entry in config.items():
+            block = {k: v for k, v in entry["finetune"].items() if k != "n_timesteps"}
+            assert set(block) <= accepted, f"{algo}.yml {task}: {set(block) - accepted}"
+            FinetuneMixin.check_finetune_settings(**block)
+
+
+TINY = [
+    "policy_kwargs:dict(net_arch=[16, 16])",
+    "batch_size:16",
+    "n_action_samples:2",
+    "behavior_pretrain_steps:5",
+    "behavior_refit_freq:10",
+]
+
+
+def test_rcql_train_finetune_steps(tiny_dataset_id, tmp_path, capsys):
+    params = train.parse_params([*TINY, "finetune:{'offline_fraction': 0.25, 'cql_alpha': 1.0}"])
+    result = train.run_training(
+        "cql",
+        tiny_dataset_id,
+        n_timesteps=6,
+        log_folder=tmp_path,
+        hyperparams=params,
+        eval_freq=10,
+        eval_episodes=1,
+        verbose=0,
+        finetune_steps=20,
+    )
+    finetuned = result["finetune"]
+    assert Path(finetuned["model_path"]).parent == Path(result["run_path"]) / "finetune"
+    assert list(np.load(finetuned["evaluations_path"])["timesteps"]) == [10, 20]
+    assert finetuned["last_normalized_score"] is not None
+    model = RCQL.load(finetuned["model_path"])
+    assert (model.offline_fraction, model.cql_alpha, model.num_timesteps) == (0.25, 1.0, 20)
+    assert RCQL.load(result["model_path"]).num_timesteps == 6  # the offline model is kept
+    config = yaml.safe_load(
+        (
+            Path(result["run_path"]) / Path(result["run_path"]).name.rsplit("_", 1)[0] / "config.yml"
+        ).read_text()
+    )
+    assert config["finetune"]["offline_fraction"] == 0.25
+
+    # without --finetune-steps nothing fine-tunes, and the block is not recorded
+    plain = train.run_training(
+        "cql",
+        tiny_dataset_id,
+        n_timesteps=2,
+        log_folder=tmp_path / "plain",
+        hyperparams=train.parse_params(TINY),
+        eval_freq=0,
+        verbose=0,
+    )
+    assert plain["finetune"] is None and "finetune" not in plain["hyperparams"]
+
+    # mistakes are one-line errors before any training
+    for argv, message in [
+        (["--algo", "bc", "--finetune-steps", "5"], "BC has no critic"),
+        (
+            ["--algo", "cql", "--finetune-steps", "5", "-params", "finetune:{'offline_fraction': 2}"],
+            "offline_fraction",
+        ),
+        (["--algo", "cql", "--finetune-steps", "5", "-params", "finetune:{'alpha': 1}"], "alpha"),
+    ]:
+        code = train.main(["--dataset", tiny_dataset_id, "-f", str(tmp_path / "bad"), "-n", "3", *argv])
+        err = capsys.readouterr().err
+        assert code == 2 and message in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "bad").exists()
+    with pytest.raises(CLIError, match="mapping"):
+        resolve_finetune("cql", {"finetune": [1]}, 5)
+
+
+def test_a_sac_replay_buffer_loads_as_online_data(tiny_dataset_id, tmp_path):
+    sac = SAC("MlpPolicy", hopper(), learning_starts=1000, policy_kwargs=dict(net_arch=[16]), seed=0)
+    sac.learn(30)
+    sac.save_replay_buffer(tmp_path / "sac_buffer")
+    model = make(hopper(), tiny_dataset_id, **CQL)
+    model.load_replay_buffer(tmp_path / "sac_buffer")
+    assert model.online_buffer.size() == 30
+    model.finetune(5, offline_fraction=0.0)
+    assert model.online_buffer.size() == 35
+    optimized = SAC(
+        "MlpPolicy",
+        hopper(),
+        learning_starts=1000,
+        optimize_memory_usage=True,
+        replay_buffer_kwargs=dict(handle_timeout_termination=False),
+    )
+    optimized.learn(3)
+    optimized.save_replay_buffer(tmp_path / "optimized")
+    with pytest.raises(ValueError, match="optimize_memory_usage=False"):
+        model.load_replay_buffer(tmp_path / "optimized")
+    assert model.online_buffer.size() == 35
