@@ -207,10 +207,15 @@ def run_one(
 
 def backfill(results: Path) -> None:
     """Add train_curves and diagnostics to finished result files that lack them, from their run folders."""
+    from rcql_sb3.cli.common import run_failure
+
     for path in sorted(results.glob("*.json")):
         record = json.loads(path.read_text())
         run_path = Path(record.get("run_path", ""))
         if not run_path.exists():
+            continue
+        if run_failure(run_path) is not None:
+            print(f"{path.name}: skipping {run_path}: it failed ({run_failure(run_path)})")
             continue
         changed = []
         if "train_curves" not in record:

@@ -17,6 +17,7 @@ from rcql_sb3.offline import (
     TrainStats,
     check_finite,
 )
+from rcql_sb3.params import check_action_space, check_hyperparams
 from rcql_sb3.policies import BCPolicy, squashed_gaussian_log_prob
 
 
@@ -63,6 +64,8 @@ class BC(OfflineAlgorithmMixin, OffPolicyAlgorithm):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ) -> None:
+        check_hyperparams("bc", locals())  # types and ranges: rcql_sb3/params.py
+        check_action_space(env, "BC")
         self.dataset = dataset
         self.dataset_kwargs = dataset_kwargs
         self.dataset_info: dict[str, Any] = {}

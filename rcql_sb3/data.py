@@ -26,7 +26,7 @@ import dataclasses
 import os
 import shutil
 import warnings
-from collections.abc import Mapping, Sequence
+from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -265,7 +265,7 @@ def _from_minari(ds) -> TransitionData:
     terms = np.zeros(total, dtype=bool)
     truncs = np.zeros(total, dtype=bool)
     pos = 0
-    for ep in ds.storage.get_episodes(ds.episode_indices):
+    for ep in _read_episodes(ds):
         ep_obs = np.asarray(ep["observations"])
         ep_act = np.asarray(ep["actions"])
         t = len(ep["rewards"])
@@ -311,6 +311,20 @@ def _from_minari(ds) -> TransitionData:
         ref_min_score=_opt_float(meta.get("ref_min_score")),
         ref_max_score=_opt_float(meta.get("ref_max_score")),
     )
+
+
+def _read_episodes(ds) -> Iterator[dict[str, Any]]:
+    """The episodes of a Minari dataset; a damaged data file gives a DatasetError that says how to fix it."""
+    try:
+        yield from ds.storage.get_episodes(ds.episode_indices)
+    except (OSError, KeyError, RuntimeError) as exc:  # what h5py raises for a truncated or corrupt file
+        path = getattr(ds.storage, "_file_path", None) or getattr(ds.storage, "data_path", "?")
+        reason = " ".join(str(exc).split()) or type(exc).__name__
+        raise DatasetError(
+            f"Minari dataset {ds.id!r}: cannot read {path}, it looks truncated or corrupt ({reason}). "
+            f"Delete {Path(path).parent.parent} and fetch it again with `minari download {ds.id}` "
+            "(a dataset shipped with rcql-sb3 is copied in again on its next use)."
+        ) from exc
 
 
 def _opt_float(x: Any) -> float | None:

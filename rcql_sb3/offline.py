@@ -146,8 +146,12 @@ class OfflineAlgorithmMixin:
             self.policy.set_obs_normalization(buffer.obs_mean, buffer.obs_std)
             self.dataset_info = dataset_info_dict(buffer.dataset_info)
 
-    def _on_offline_training_start(self) -> list[BaseCallback]:
-        """Work done once before the first gradient step; returns the algorithm's own callbacks."""
+    def _on_offline_training_start(self, progress_bar: bool = False) -> list[BaseCallback]:
+        """
+        Work done once before the first gradient step; returns the algorithm's own callbacks.
+
+        :param progress_bar: ``learn``'s ``progress_bar`` (a pre-training phase shows its own bar).
+        """
         return []
 
     def learn(
@@ -178,8 +182,9 @@ class OfflineAlgorithmMixin:
         total_timesteps, callback = self._setup_learn(
             total_timesteps, callback, reset_num_timesteps, tb_log_name or type(self).__name__, progress_bar
         )
+        # Pre-training first: it shows its own progress bar, and rich shows one live bar at a time.
+        internal_callbacks = self._on_offline_training_start(progress_bar)
         callback.on_training_start(locals(), globals())
-        internal_callbacks = self._on_offline_training_start()
         self.policy.set_training_mode(True)
         while self.num_timesteps < total_timesteps:
             self._update_current_progress_remaining(self.num_timesteps, total_timesteps)

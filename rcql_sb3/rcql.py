@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import time
 from typing import Any, ClassVar
 
 import numpy as np
@@ -16,7 +17,7 @@ import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv
-from stable_baselines3.common.utils import polyak_update, update_learning_rate
+from stable_baselines3.common.utils import configure_logger, polyak_update, update_learning_rate
 from stable_baselines3.sac import SAC
 
 from rcql_sb3.buffers import StaticReplayBuffer
@@ -28,10 +29,8 @@ from rcql_sb3.offline import (
     check_finite,
     dataset_info_dict,
 )
+from rcql_sb3.params import check_action_space, check_hyperparams
 from rcql_sb3.policies import RCQLPolicy, sample_squashed_gaussian, squashed_gaussian_log_prob
-
-PRECISIONS = ("fp32", "bf16")
-PENALTY_FORMS = ("weighted", "logits_mean")
 
 
 class RCQL(OfflineAlgorithmMixin, SAC):
@@ -136,14 +135,8 @@ class RCQL(OfflineAlgorithmMixin, SAC):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ) -> None:
-        if precision not in PRECISIONS:
-            raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
-        if n_action_samples < 1:
-            raise ValueError(f"n_action_samples must be >= 1, got {n_action_samples}")
-        if penalty_form not in PENALTY_FORMS:
-            raise ValueError(f"penalty_form must be one of {PENALTY_FORMS}, got {penalty_form!r}")
-        if weight_temperature <= 0:
-            raise ValueError(f"weight_temperature (τ) must be > 0, got {weight_temperature}")
+        check_hyperparams("rcql", locals())  # types and ranges: rcql_sb3/params.py
+        check_action_space(env, "RCQL")
         self.dataset = dataset
         self.dataset_kwargs = dataset_kwargs
         self.dataset_info: dict[str, Any] = {}
@@ -232,11 +225,11 @@ class RCQL(OfflineAlgorithmMixin, SAC):
             return th.autocast(device_type=self.device.type, dtype=th.bfloat16)
         return contextlib.nullcontext()
 
-    def _on_offline_training_start(self) -> list[BaseCallback]:
+    def _on_offline_training_start(self, progress_bar: bool = False) -> list[BaseCallback]:
         self._refit_callback = BehaviorRefitCallback(self.behavior_refit_freq)
         self._refit_callback.init_callback(self)
         if self.uses_behavior and not self._behavior_pretrained:
-            self.pretrain_behavior()
+            self.pretrain_behavior(progress_bar=progress_bar)
         elif self.optimality_weighting and not self.replay_buffer.has_stored_q:
             # Continuing from a saved model on a freshly built buffer: stored Q from the current critics.
             self._refit_callback.refit()
@@ -244,18 +237,36 @@ class RCQL(OfflineAlgorithmMixin, SAC):
 
     # ------------------------------------------------------------ pre-training
 
-    def pretrain_behavior(self, n_steps: int | None = None) -> None:
+    def pretrain_behavior(
+        self, n_steps: int | None = None, progress_bar: bool = False, log_interval: int | None = None
+    ) -> None:
         """
         Alg. 1 "Require" and lines 1–2: BC pre-training of π_ψ and the initial stored Q.
 
         π_ψ is trained by plain BC (w ≡ 1). [reading] Q^{π_β} is fitted in the same phase by SARSA on
         the dataset's own next actions (π_ψ's action where the episode has no next step), so no
         out-of-distribution action is ever evaluated; the stored Q of every sample starts from it.
+        ``learn`` calls it before its first step; it may also be called on its own before ``learn``.
 
         :param n_steps: Gradient steps (default ``behavior_pretrain_steps``).
+        :param progress_bar: Show a progress bar of these steps (tqdm + rich, as SB3's).
+        :param log_interval: Dump the ``pretrain/`` statistics every this many steps (default: a tenth
+            of ``n_steps``, at most 1000).
         """
-        assert self.replay_buffer is not None
+        if self.replay_buffer is None:
+            raise ValueError(
+                "RCQL has no dataset to pre-train on: pass dataset=... or call set_dataset first."
+            )
+        if getattr(self, "_logger", None) is None:  # learn() configures SB3's logger; on its own: stdout
+            self._logger = configure_logger(self.verbose)
         n_steps = self.behavior_pretrain_steps if n_steps is None else n_steps
+        log_interval = log_interval or max(1, min(1000, n_steps // 10))
+        bar = None
+        if progress_bar:
+            from stable_baselines3.common.callbacks import tqdm  # tqdm.rich, with SB3's warning filter
+
+            bar = tqdm(total=n_steps, desc="pre-training")
+        start = time.time()
         behavior = self.policy.behavior
         sarsa = sarsa_target = None
         if self.optimality_weighting:
@@ -269,7 +280,7 @@ class RCQL(OfflineAlgorithmMixin, SAC):
             sarsa_target.set_training_mode(False)
             sarsa_optimizer = self.policy.optimizer_class(sarsa.parameters(), lr=self.lr_schedule(1))
         stats = TrainStats()
-        for _ in range(n_steps):
+        for step in range(1, n_steps + 1):
             data = self.replay_buffer.sample(self.batch_size)
             with self._autocast():
                 mean, log_std, _ = behavior.get_action_dist_params(data.observations)
@@ -295,12 +306,23 @@ class RCQL(OfflineAlgorithmMixin, SAC):
                 step_stats["sarsa_loss"] = sarsa_loss
             check_finite(step_stats, 0, "RCQL pre-training")
             stats.add(step_stats)
-        for key, value in stats.reduce().items():
-            self.logger.record(f"pretrain/{key}", value)
+            if bar is not None:
+                bar.update(1)
+            if step % log_interval == 0 or step == n_steps:
+                for key, value in stats.reduce().items():
+                    self.logger.record(f"pretrain/{key}", value)
+                self.logger.record("pretrain/steps", step)
+                self.logger.record("pretrain/time_elapsed", int(time.time() - start), exclude="tensorboard")
+                if step < n_steps:  # the last row also gets the stored Q below
+                    self.logger.dump(step=step)
+        if bar is not None:
+            bar.close()
         self.policy.sync_behavior_target()
         if sarsa_target is not None:
             q = self.refresh_stored_q(sarsa_target)
             self.logger.record("pretrain/stored_q_mean", float(q.mean()))
+        if n_steps > 0:  # at the pre-training step: TensorBoard's pretrain/ curves are over those steps
+            self.logger.dump(step=n_steps)
         if self.init_from_behavior:
             self.actor.load_state_dict(behavior.state_dict())
             if sarsa is not None:

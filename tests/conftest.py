@@ -19,7 +19,10 @@ Fixtures (all session-scoped, built once per test session, in a temporary direct
   ``write_minari_dataset``); tests must not modify them.
 
 An autouse session fixture also points ``RCQL_SB3_CACHE_DIR`` at a temporary directory, so the
-cluster cache of the tests never touches ``~/.cache``.
+cluster cache of the tests never touches ``~/.cache``, and another runs the session in a temporary
+working directory: MuJoCo writes its warnings (e.g. the deprecated ``settotalmass`` of gymnasium's
+Hopper XML, on every ``gym.make``) to ``MUJOCO_LOG.TXT`` in the working directory, which must not
+land in the checkout.
 """
 
 from __future__ import annotations
@@ -93,6 +96,23 @@ def _isolated_cluster_cache(tmp_path_factory):
         os.environ.pop("RCQL_SB3_CACHE_DIR", None)
     else:
         os.environ["RCQL_SB3_CACHE_DIR"] = old
+
+
+@pytest.fixture(scope="session", autouse=True)
+def _temporary_working_directory(tmp_path_factory):
+    import rcql_sb3
+
+    old_cwd, old_path = os.getcwd(), os.environ.get("PYTHONPATH")
+    # subprocesses (python -m rcql_sb3.train) import the same rcql_sb3 as this process, wherever they run
+    source_root = os.path.dirname(os.path.dirname(os.path.abspath(rcql_sb3.__file__)))
+    os.environ["PYTHONPATH"] = os.pathsep.join(p for p in (source_root, old_path) if p)
+    os.chdir(tmp_path_factory.mktemp("cwd"))
+    yield
+    os.chdir(old_cwd)
+    if old_path is None:
+        os.environ.pop("PYTHONPATH", None)
+    else:
+        os.environ["PYTHONPATH"] = old_path
 
 
 @pytest.fixture(scope="session")

@@ -77,8 +77,10 @@ def test_resolve_hyperparams_dataset_then_env_then_default(tmp_path):
 
 @pytest.mark.parametrize("algo", ["rcql", "cql", "bc"])
 def test_zoo_configs_are_valid_for_their_algorithm(algo):
-    """Shipped config entries name only constructor arguments; CQL is RCQL minus both additions."""
-    config = yaml.safe_load((REPO / "zoo_configs" / f"{algo}.yml").read_text())
+    """Shipped config entries name only constructor arguments with allowed values; CQL is RCQL minus
+    both additions; the package reads the repository's zoo_configs/ (package data)."""
+    assert train.default_conf_file(algo).read_text() == (REPO / "zoo_configs" / f"{algo}.yml").read_text()
+    config = yaml.safe_load(train.default_conf_file(algo).read_text())
     assert "default" in config
     algo_class = BC if algo == "bc" else RCQL
     accepted = set(inspect.signature(algo_class.__init__).parameters)
@@ -86,7 +88,7 @@ def test_zoo_configs_are_valid_for_their_algorithm(algo):
         assert {"n_timesteps", "policy", "policy_kwargs"} <= set(entry), task
         unknown = set(entry) - accepted - set(NON_ALGO_KEYS)
         assert not unknown, f"{algo}.yml {task}: {unknown}"
-        train.eval_policy_kwargs(entry["policy_kwargs"])
+        train.check_config(algo, entry)
         if algo == "cql":
             assert entry["relaxation"] is False and entry["optimality_weighting"] is False
 
@@ -212,3 +214,246 @@ def test_module_shims_run():
     for name in ("evaluate", "plot", "collect"):
         shim = importlib.import_module(f"rcql_sb3.{name}")
         assert shim.main is importlib.import_module(f"rcql_sb3.cli.{name}").main
+
+
+# ------------------------------------------------ user errors: one line, exit 2, nothing written
+
+
+def assert_one_line_error(code, err, *parts):
+    assert code == 2, err
+    assert err.count("\n") == 1 and "Traceback" not in err, err
+    for part in parts:
+        assert part in err, err
+
+
+@pytest.mark.parametrize(
+    "param, message",
+    [
+        ("cql_alpha:abc", "hyperparameter cql_alpha='abc' is invalid: cql_alpha must be a number >= 0"),
+        ("cql_alpha:-1", "hyperparameter cql_alpha=-1 is invalid: cql_alpha must be a number >= 0"),
+        ("batch_size:0", "hyperparameter batch_size=0 is invalid: batch_size must be an integer >= 1"),
+        ("gamma:1.5", "hyperparameter gamma=1.5 is invalid: gamma must be a number in (0, 1]"),
+        ("learning_rate:0", "hyperparameter learning_rate=0 is invalid"),
+        ("penalty_form:'bogus'", "penalty_form must be one of 'weighted', 'logits_mean'"),
+        ("precision:fp16", "precision must be one of 'fp32', 'bf16'"),
+        ("relaxation:yes", "relaxation must be True or False"),
+        ("behavior_pretrain_steps:2.5", "behavior_pretrain_steps must be an integer >= 0"),
+        ("no_such_argument:1", "unknown hyperparameter 'no_such_argument' for rcql: use one of"),
+    ],
+)
+def test_bad_hyperparameters_fail_before_anything_is_written(
+    param, message, tiny_dataset_id, tmp_path, capsys
+):
+    logs = tmp_path / "logs"
+    code, _, err = run_main(
+        train, ["--dataset", tiny_dataset_id, "-f", str(logs), "-n", "2", "-params", param], capsys
+    )
+    assert_one_line_error(code, err, "rcql-train: error: ", message)
+    assert not logs.exists()
+
+
+def test_bad_config_entry_and_whole_float_steps(tiny_dataset_id, tmp_path, capsys):
+    conf = tmp_path / "conf.yml"
+    conf.write_text(yaml.safe_dump({"default": {"n_timesteps": 5, "policy": "MlpPolicy", "tau": 0}}))
+    argv = ["--dataset", tiny_dataset_id, "-f", str(tmp_path / "logs"), "-conf", str(conf)]
+    code, _, err = run_main(train, argv, capsys)
+    assert_one_line_error(code, err, "tau=0 is invalid: tau must be a number in (0, 1]")
+    conf.write_text("- a list, not a mapping\n")
+    code, _, err = run_main(train, argv, capsys)
+    assert_one_line_error(code, err, "must map task names to hyperparameters")
+    assert not (tmp_path / "logs").exists()
+    # rl-zoo writes step counts as floats (n_timesteps: !!float 1e6): whole ones are taken as ints
+    conf.write_text(yaml.safe_dump({"default": {"n_timesteps": 3.0, "behavior_pretrain_steps": 4.0}}))
+    code, _, err = run_main(
+        train, [*argv, "--eval-freq", "-1", "--verbose", "0", "-params", *TINY[:4]], capsys
+    )
+    assert code == 0, err
+    config = yaml.safe_load(next((tmp_path / "logs").glob("rcql/*/*/config.yml")).read_text())
+    assert config["n_timesteps"] == 3 and config["behavior_pretrain_steps"] == 5  # TINY's -params win
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--env", "CartPole-v1"], "RCQL needs a continuous (Box) action space; CartPole-v1 has Discrete(2)"),
+        (["--algo", "bc", "--env", "CartPole-v1"], "BC needs a continuous (Box) action space"),
+        (["--env", "HalfCheetah-v5"], "observation space has shape (11,) but the env's has (17,)"),
+        (["--eval-episodes", "0"], "--eval-episodes must be >= 1"),
+        (["--device", "tpu9"], "--device tpu9: not a torch device"),
+    ],
+)
+def test_unusable_env_or_flag_fails_before_anything_is_written(
+    argv, message, tiny_dataset_id, tmp_path, capsys
+):
+    logs = tmp_path / "logs"
+    code, _, err = run_main(train, ["--dataset", tiny_dataset_id, "-f", str(logs), "-n", "2", *argv], capsys)
+    assert_one_line_error(code, err, message)
+    assert not logs.exists()
+
+
+@pytest.fixture
+def broken_dataset(tiny_dataset_id, minari_root, request):
+    """A copy of the tiny dataset whose HDF5 file is cut to half ("truncated") or has its header zeroed."""
+    import json
+    import shutil
+
+    dataset_id = f"rcqltest/hopper/broken-{request.param}-v0"
+    folder = minari_root / dataset_id
+    shutil.rmtree(folder, ignore_errors=True)
+    shutil.copytree(minari_root / tiny_dataset_id, folder)
+    meta = folder / "data" / "metadata.json"
+    meta.write_text(json.dumps({**json.loads(meta.read_text()), "dataset_id": dataset_id}))
+    hdf5 = folder / "data" / "main_data.hdf5"
+    data = bytearray(hdf5.read_bytes())
+    if request.param == "truncated":
+        data = data[: len(data) // 2]
+    else:
+        data[:4096] = bytes(4096)
+    hdf5.write_bytes(bytes(data))
+    if request.param == "missing":
+        hdf5.unlink()
+    yield dataset_id, hdf5
+    shutil.rmtree(folder, ignore_errors=True)
+
+
+@pytest.fixture(scope="module")
+def tiny_model_zips(tiny_dataset_id, tmp_path_factory):
+    """An untrained RCQL and BC model of the tiny dataset (saved right after construction)."""
+    import gymnasium as gym
+
+    folder = tmp_path_factory.mktemp("models")
+    for name, cls in (("rcql", RCQL), ("bc", BC)):
+        # a fresh policy_kwargs each: SB3 adds its own entries to the dict it is given
+        model = cls("MlpPolicy", gym.make("Hopper-v5"), dataset=tiny_dataset_id, batch_size=16,
+                    policy_kwargs={"net_arch": [16, 16]}, device="cpu")  # fmt: skip
+        model.save(folder / f"{name}.zip")
+    return {"rcql": folder / "rcql.zip", "bc": folder / "bc.zip"}
+
+
+@pytest.mark.parametrize("broken_dataset", ["truncated", "zeroed"], indirect=True)
+def test_corrupt_dataset_file_is_one_line_in_train_and_evaluate(
+    broken_dataset, tiny_model_zips, tmp_path, capsys
+):
+    dataset_id, hdf5 = broken_dataset
+    logs = tmp_path / "logs"
+    code, _, err = run_main(train, ["--dataset", dataset_id, "-f", str(logs), "-n", "2"], capsys)
+    assert_one_line_error(code, err, str(hdf5), "looks truncated or corrupt", f"minari download {dataset_id}")
+    assert not logs.exists()
+    argv = ["--model", str(tiny_model_zips["rcql"]), "--dataset", dataset_id, "-n", "1"]
+    code, _, err = run_main(evaluate, argv, capsys)
+    assert_one_line_error(code, err, str(hdf5), "looks truncated or corrupt", "--no-behavior")
+
+
+@pytest.mark.parametrize("broken_dataset", ["missing"], indirect=True)
+def test_incomplete_dataset_folder_is_one_line(broken_dataset, tiny_model_zips, tmp_path, capsys):
+    dataset_id, hdf5 = broken_dataset
+    logs = tmp_path / "logs"
+    code, _, err = run_main(train, ["--dataset", dataset_id, "-f", str(logs), "-n", "2"], capsys)
+    assert_one_line_error(
+        code, err, f"dataset {dataset_id} in", "looks incomplete or corrupt", "minari download"
+    )
+    assert not logs.exists()
+    argv = ["--model", str(tiny_model_zips["rcql"]), "--dataset", dataset_id, "-n", "1"]
+    code, _, err = run_main(evaluate, argv, capsys)
+    assert_one_line_error(code, err, "looks incomplete or corrupt", "--no-behavior")
+
+
+def test_unreadable_evaluations_and_discrete_collect_are_one_line(minari_root, tmp_path, capsys):
+    from rcql_sb3.cli import collect
+
+    run = tmp_path / "logs" / "rcql" / "task_1"
+    run.mkdir(parents=True)
+    (run / "evaluations.npz").write_bytes(b"cut short")
+    code, _, err = run_main(plot, [str(tmp_path / "logs"), "-o", str(tmp_path / "curves.png")], capsys)
+    assert_one_line_error(code, err, f"cannot read {run / 'evaluations.npz'}")
+    assert not (tmp_path / "curves.png").exists()
+    argv = ["--env", "CartPole-v1", "--policy", "random", "-n", "5", "--dataset-id", "rcqltest/cartpole/x-v0"]
+    code, _, err = run_main(collect, argv, capsys)
+    assert_one_line_error(code, err, "CartPole-v1 has Discrete(2)")
+
+
+def test_model_for_other_spaces_or_algorithm_is_one_line(tiny_dataset_id, tiny_model_zips, tmp_path, capsys):
+    code, _, err = run_main(
+        evaluate, ["--model", str(tiny_model_zips["rcql"]), "--env", "HalfCheetah-v5"], capsys
+    )
+    assert_one_line_error(
+        code, err, "was trained with observation space", "HalfCheetah-v5 has", "--env Hopper-v5"
+    )
+    code, _, err = run_main(evaluate, ["--model", str(tiny_model_zips["bc"]), "--algo", "rcql"], capsys)
+    assert_one_line_error(code, err, "was saved by bc, not rcql")
+    damaged = tmp_path / "damaged.zip"
+    damaged.write_bytes(tiny_model_zips["rcql"].read_bytes()[:2000])
+    code, _, err = run_main(evaluate, ["--model", str(damaged)], capsys)
+    assert_one_line_error(code, err, "is not a Stable-Baselines3 model zip")
+
+    logs = tmp_path / "logs"
+    argv = ["--dataset", tiny_dataset_id, "-f", str(logs), "-n", "2", "-i", str(tiny_model_zips["bc"])]
+    code, _, err = run_main(train, argv, capsys)
+    assert_one_line_error(code, err, "was saved by bc, not rcql: pass the --algo it was trained with")
+    assert not logs.exists()
+
+
+def test_failed_runs_are_marked_and_skipped(tiny_dataset_id, tmp_path, capsys):
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class FailAt(BaseCallback):
+        def __init__(self, step, error):
+            super().__init__()
+            self.step, self.error = step, error
+
+        def _on_step(self):
+            if self.num_timesteps == self.step:
+                raise self.error
+            return True
+
+    logs = tmp_path / "logs"
+    kwargs = dict(n_timesteps=4, seed=0, log_folder=logs, hyperparams=parse_params(TINY), verbose=0)
+    kwargs.update(eval_freq=2, eval_episodes=1)
+    finished = train.run_training("rcql", tiny_dataset_id, **kwargs)
+    with pytest.raises(RuntimeError, match="boom"):
+        train.run_training("rcql", tiny_dataset_id, callbacks=[FailAt(3, RuntimeError("boom"))], **kwargs)
+    with pytest.raises(KeyboardInterrupt):
+        train.run_training("rcql", tiny_dataset_id, callbacks=[FailAt(3, KeyboardInterrupt())], **kwargs)
+    task = tiny_dataset_id.replace("/", "-")
+    run1, run2, run3 = (logs / "rcql" / f"{task}_{i}" for i in (1, 2, 3))
+    assert Path(finished["run_path"]) == run1 and not (run1 / "FAILED").exists()
+    failed = (run2 / "FAILED").read_text()
+    assert failed.startswith("RuntimeError: boom\n") and "Traceback" in failed
+    assert (run3 / "FAILED").read_text().startswith("interrupted (KeyboardInterrupt)\n")
+    assert (run2 / "evaluations.npz").is_file()  # evaluated at step 2, before it failed
+
+    # rcql-evaluate takes the latest run that did not fail, and says which it skipped
+    argv = ["--algo", "rcql", "--dataset", tiny_dataset_id, "-f", str(logs), "-n", "1", "--no-behavior"]
+    code, out, err = run_main(evaluate, argv, capsys)
+    assert code == 0, err
+    assert f"skipping {run3}: it failed (interrupted (KeyboardInterrupt))" in out
+    assert f"skipping {run2}: it failed (RuntimeError: boom)" in out
+    assert f"model:   {run1 / f'{task}.zip'}" in out
+    code, _, err = run_main(evaluate, [*argv, "--exp-id", "2"], capsys)
+    assert_one_line_error(code, err, f"run {run2} failed (RuntimeError: boom; see its FAILED file)")
+
+    # rcql-plot leaves the failed run's curve out, and says so
+    code, out, err = run_main(plot, [str(logs), "-o", str(tmp_path / "curves.png")], capsys)
+    assert code == 0, err
+    assert f"skipping {run2}: it failed (RuntimeError: boom)" in out and f"rcql {task}: 1 run(s)" in out
+
+    # a training run that diverges is one line too, and marked
+    code, _, err = run_main(
+        train,
+        ["--dataset", tiny_dataset_id, "-f", str(logs), "-n", "3", "--eval-freq", "-1", "--verbose", "0",
+         "-params", *TINY, "learning_rate:1e30", "actor_learning_rate:1e30", "cql_alpha:1e30"],
+        capsys,
+    )  # fmt: skip
+    assert_one_line_error(code, err, "non-finite value")
+    assert (logs / "rcql" / f"{task}_4" / "FAILED").read_text().startswith("FloatingPointError: ")
+
+
+def test_suite_runs_outside_the_checkout():
+    """MuJoCo writes MUJOCO_LOG.TXT into the working directory (conftest moves it to a temporary one)."""
+    import gymnasium as gym
+
+    log = REPO / "MUJOCO_LOG.TXT"
+    before = log.stat().st_mtime_ns if log.exists() else None
+    gym.make("Hopper-v5").close()
+    assert Path.cwd().resolve() != REPO
+    assert (log.stat().st_mtime_ns if log.exists() else None) == before

@@ -184,8 +184,7 @@ def test_a_failing_run_is_reported_the_others_finish_and_a_rerun_retries_it(
     task = tiny_dataset_id.replace("/", "-")
     assert "1 finished, 0 skipped (already done), 1 failed" in out
     assert (
-        f"failed: broken__{task}__s0: CLIError: bad hyperparameter for cql" in out
-        and "no_such_argument" in out
+        f"failed: broken__{task}__s0: HyperparameterError: unknown hyperparameter 'no_such_argument'" in out
     )
     assert (results / f"cql__{task}__s0.json").is_file()
     assert "no_such_argument" in (results / f"broken__{task}__s0.failed.txt").read_text()

@@ -294,12 +294,9 @@ def collect_dataset(
             ref_max_score = refs[1] if ref_max_score is None else ref_max_score
         elif verbose >= 1:
             print(f"note: no D4RL reference scores for {env_id}; give --ref-min-score/--ref-max-score")
-    if (get_dataset_path(dataset_id) / "data").exists():
-        if not overwrite:
-            raise CLIError(f"dataset {dataset_id} already exists in {get_dataset_path()}: pass --overwrite")
-        import shutil
-
-        shutil.rmtree(get_dataset_path(dataset_id))
+    exists = (get_dataset_path(dataset_id) / "data").exists()
+    if exists and not overwrite:
+        raise CLIError(f"dataset {dataset_id} already exists in {get_dataset_path()}: pass --overwrite")
 
     from stable_baselines3.common.utils import set_random_seed
 
@@ -308,6 +305,11 @@ def collect_dataset(
         env = gym.make(env_id, **(env_kwargs or {}))
     except gym.error.Error as e:
         raise CLIError(f"cannot make env {env_id}: {e}") from e
+    if not isinstance(env.action_space, gym.spaces.Box):
+        raise CLIError(
+            f"RCQL needs a continuous (Box) action space, so rcql-collect writes only those; "
+            f"{env_id} has {env.action_space}"
+        )
     behavior = [
         make_behavior_policy(
             p, n, env, algo=a, vecnorm=v, deterministic=deterministic, seed=seed, device=device
@@ -322,6 +324,10 @@ def collect_dataset(
     mode = "deterministic" if deterministic else "stochastic"
     mixture = ", ".join(f"{p.name}: {p.n_steps}" for p in behavior)
     algorithm_name = " + ".join(sorted({p.algo for p in behavior}))
+    if exists:  # only now: a collection that fails keeps the old dataset
+        import shutil
+
+        shutil.rmtree(get_dataset_path(dataset_id))
     write_minari_dataset(
         dataset_id,
         episodes,

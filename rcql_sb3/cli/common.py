@@ -1,17 +1,32 @@
-"""What the command-line tools share: one-line errors instead of tracebacks for user mistakes."""
+"""What the command-line tools share: one-line errors instead of tracebacks for user mistakes, and the
+``FAILED`` marker of run folders whose training did not finish."""
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import sys
+import traceback
 import zipfile
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from pathlib import Path
+
+from rcql_sb3.data import DatasetError
+from rcql_sb3.params import HyperparameterError, UnsupportedSpaceError
+
+# Written into a run folder when its training raised or was interrupted: the error's first line, then
+# the traceback. rcql-evaluate, rcql-plot and the benchmark runner skip such runs.
+FAILED_FILE = "FAILED"
 
 
 class CLIError(Exception):
     """A user mistake (bad flag value, unknown task, missing file): reported in one line, exit code 2."""
+
+
+# Errors of the layers below that describe a user mistake in one sentence: reported like CLIError.
+# FloatingPointError is training diverging (check_finite), which names the step and what to change.
+USER_ERRORS = (CLIError, DatasetError, HyperparameterError, UnsupportedSpaceError, FloatingPointError)
 
 
 class OneLineArgumentParser(argparse.ArgumentParser):
@@ -37,12 +52,44 @@ def run_cli(
     args = parser.parse_args(argv)
     try:
         return run(args)
-    except CLIError as e:
-        print(f"{parser.prog}: error: {e}", file=sys.stderr)
+    except USER_ERRORS as e:
+        message = " ".join(str(e).split())  # one line, also for a multi-line message from below
+        print(f"{parser.prog}: error: {message}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:
         print(f"{parser.prog}: interrupted", file=sys.stderr)
         return 130
+
+
+def run_failure(run_path: str | Path) -> str | None:
+    """
+    :param run_path: a run folder
+    :return: the first line of its ``FAILED`` marker (the error), or None when it has none
+    """
+    path = Path(run_path) / FAILED_FILE
+    if not path.is_file():
+        return None
+    lines = path.read_text(errors="replace").splitlines()
+    return lines[0].strip() if lines and lines[0].strip() else "failed"
+
+
+@contextlib.contextmanager
+def marks_failure(run_path: str | Path) -> Iterator[None]:
+    """
+    Write ``run_path/FAILED`` (the error and its traceback) when the block raises or is interrupted,
+    then re-raise, so that a half-written run folder is never taken for a finished one.
+
+    :param run_path: the run folder, already created
+    """
+    try:
+        yield
+    except BaseException as e:
+        summary = "interrupted (KeyboardInterrupt)" if isinstance(e, KeyboardInterrupt) else None
+        summary = summary or f"{type(e).__name__}: {' '.join(str(e).split())}".rstrip(": ")
+        with contextlib.suppress(OSError):  # the original error matters more than the marker
+            details = "".join(traceback.format_exception(type(e), e, e.__traceback__))
+            (Path(run_path) / FAILED_FILE).write_text(f"{summary}\n\n{details}")
+        raise
 
 
 # Algorithms whose zips can be loaded, by rl-zoo name. Our own RCQL/BC are loaded lazily (layer 3).

@@ -17,14 +17,22 @@ import argparse
 import os
 import subprocess
 import sys
+import zipfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from rcql_sb3.cli.common import CLIError, OneLineArgumentParser, detect_algo, get_algo_class, run_cli
-from rcql_sb3.cli.train import ALGOS, get_latest_run_id, task_name
+from rcql_sb3.cli.common import (
+    CLIError,
+    OneLineArgumentParser,
+    detect_algo,
+    get_algo_class,
+    run_cli,
+    run_failure,
+)
+from rcql_sb3.cli.train import ALGOS, check_dataset, task_name
 
 
 def find_model(
@@ -44,22 +52,46 @@ def find_model(
     :param exp_id: run number (0: the latest)
     :param load_best: the best model of the evaluations instead of the final one
     :param load_checkpoint: the checkpoint saved at this many gradient steps
-    :return: the zip's path
+    :return: the zip's path. The latest run skips runs marked FAILED, and says so.
     """
     task = task_name(dataset)
     log_path = Path(log_folder) / algo
-    exp_id = exp_id if exp_id > 0 else get_latest_run_id(log_path, task)
-    run_path = log_path / f"{task}_{exp_id}"
-    if exp_id == 0 or not run_path.is_dir():
+    runs = sorted(
+        (int(p.name[len(task) + 1 :]), p)
+        for p in log_path.glob(f"{task}_*")
+        if p.is_dir() and p.name[len(task) + 1 :].isdigit()
+    )
+    if exp_id > 0:
+        runs = [(i, p) for i, p in runs if i == exp_id]
+    if not runs:
         raise CLIError(f"no run of {algo} on {dataset} in {log_path}: train one, or pass --model PATH.zip")
+    if exp_id > 0 and run_failure(runs[0][1]) is not None:
+        raise CLIError(
+            f"run {runs[0][1]} failed ({run_failure(runs[0][1])}; see its FAILED file): "
+            "pick another with --exp-id, or train again"
+        )
+    finished = [p for _, p in runs if run_failure(p) is None]
+    for _, p in runs[::-1]:
+        if finished and p == finished[-1]:
+            break
+        print(f"skipping {p}: it failed ({run_failure(p)})")
+    if not finished:
+        raise CLIError(f"every run of {algo} on {dataset} in {log_path} failed (see their FAILED files)")
+    run_path = finished[-1]
     if load_best:
-        path = run_path / "best_model.zip"
+        path, why = run_path / "best_model.zip", "runs save best_model.zip only with evaluation on"
     elif load_checkpoint is not None:
         path = run_path / f"rl_model_{load_checkpoint}_steps.zip"
+        saved = sorted(p.name for p in run_path.glob("rl_model_*_steps.zip"))
+        why = (
+            f"checkpoints there: {', '.join(saved)}"
+            if saved
+            else "runs save checkpoints only with --save-freq"
+        )
     else:
-        path = run_path / f"{task}.zip"
+        path, why = run_path / f"{task}.zip", "the run has not finished: still training, or it was killed"
     if not path.is_file():
-        raise CLIError(f"{path} not found (runs save best_model.zip only with evaluation on)")
+        raise CLIError(f"{path} not found ({why})")
     return path
 
 
@@ -72,8 +104,29 @@ def load_model(path: str | Path, algo: str | None = None, device: str = "auto") 
     """
     if not Path(path).is_file():
         raise CLIError(f"no model at {path}")
-    name = ALGOS[algo][0] if algo in ALGOS else (algo or detect_algo(path))
-    return get_algo_class(name).load(path, device=device)
+    saved_by = detect_algo(path)  # also: a file that is not a model zip
+    name = ALGOS[algo][0] if algo in ALGOS else (algo or saved_by)
+    if name != saved_by:
+        raise CLIError(
+            f"{path} was saved by {saved_by}, not {name}: pass --algo {saved_by} or leave --algo out"
+        )
+    try:
+        return get_algo_class(name).load(path, device=device)
+    except (KeyError, ValueError, EOFError, RuntimeError, zipfile.BadZipFile) as e:
+        raise CLIError(f"cannot load {path}: {' '.join(str(e).split())} (the zip looks damaged)") from e
+
+
+def check_spaces(model: Any, env: Any, model_path: str | Path, env_id: str) -> None:
+    """Fail in one line when the model was trained in other spaces than the env's."""
+    for kind in ("observation", "action"):
+        ours, theirs = getattr(model, f"{kind}_space"), getattr(env, f"{kind}_space")
+        if ours != theirs:
+            trained = (model.dataset_info or {}).get("env_id") if hasattr(model, "dataset_info") else None
+            hint = f"--env {trained}" if trained else "the env it was trained in"
+            raise CLIError(
+                f"{model_path} was trained with {kind} space {ours}, but {env_id} has {theirs}: "
+                f"evaluate it on {hint}"
+            )
 
 
 def behavior_returns(dataset_id: str) -> np.ndarray | None:
@@ -84,14 +137,19 @@ def behavior_returns(dataset_id: str) -> np.ndarray | None:
     """
     from minari.storage import get_dataset_path
 
-    from rcql_sb3.data import load_dataset
+    from rcql_sb3.data import DatasetError, load_dataset
     from rcql_sb3.datasets import ensure_dataset
     from rcql_sb3.evaluation import dataset_episode_returns
 
     ensure_dataset(dataset_id)
     if not (get_dataset_path(dataset_id) / "data").is_dir():
         return None
-    return dataset_episode_returns(load_dataset(dataset_id))
+    no_behavior = "Or pass --no-behavior to evaluate without the dataset's own score."
+    try:
+        check_dataset(dataset_id)
+        return dataset_episode_returns(load_dataset(dataset_id))
+    except (CLIError, DatasetError) as e:
+        raise CLIError(f"{e}. {no_behavior}".replace(".. ", ". ")) from e
 
 
 def probe_renderer(env_id: str) -> str | None:
@@ -214,6 +272,7 @@ def run_evaluation(args: argparse.Namespace) -> dict[str, Any]:
             env = gym.make(env_id)
         except gym.error.Error as e:
             raise CLIError(f"unknown env '{env_id}': {e}") from e
+    check_spaces(model, env, model_path, env_id)
     env.reset(seed=args.seed)
     result = evaluate_model(
         model,

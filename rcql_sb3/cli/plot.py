@@ -14,13 +14,14 @@ from __future__ import annotations
 import argparse
 import re
 import sys
+import zipfile
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from rcql_sb3.cli.common import CLIError, OneLineArgumentParser, run_cli
+from rcql_sb3.cli.common import CLIError, OneLineArgumentParser, run_cli, run_failure
 
 
 def find_evaluations(paths: Sequence[str | Path]) -> list[Path]:
@@ -86,21 +87,36 @@ def plot_learning_curves(
     :param output: PNG path
     :param group: one line per algorithm and task (mean ± std over runs); False: one line per run
     :param title: figure title
-    :return: ``output``, ``metric`` (``normalized_scores`` or ``results``) and ``lines``: label ->
-        (steps, mean, std, number of runs)
+    :return: ``output``, ``metric`` (``normalized_scores`` or ``results``), ``lines``: label ->
+        (steps, mean, std, number of runs), and ``skipped``: run folder -> error of the runs left out
+        because they are marked FAILED (their curves stop where they broke off)
     """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    files = find_evaluations(paths)
+    files, skipped = [], {}
+    for f in find_evaluations(paths):
+        failure = run_failure(f.parent)
+        if failure is None:
+            files.append(f)
+        else:
+            skipped[str(f.parent)] = failure
     if not files:
-        raise CLIError(f"no evaluations.npz under {', '.join(map(str, paths))}: train with --eval-freq > 0")
+        note = f" ({len(skipped)} failed run(s) skipped)" if skipped else ""
+        raise CLIError(
+            f"no evaluations.npz under {', '.join(map(str, paths))}{note}: train with --eval-freq > 0"
+        )
     has_scores = []
     for f in files:
-        with np.load(f) as data:
-            has_scores.append("normalized_scores" in data)
+        try:
+            with np.load(f) as data:
+                has_scores.append("normalized_scores" in data)
+        except (OSError, ValueError, EOFError, zipfile.BadZipFile) as e:
+            raise CLIError(
+                f"cannot read {f} ({e}): is its run still writing it? Delete it or leave it out"
+            ) from e
     key = "normalized_scores" if all(has_scores) else "results"
     groups: dict[str, list[tuple[np.ndarray, np.ndarray]]] = {}
     for f in files:
@@ -127,7 +143,7 @@ def plot_learning_curves(
     output.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(output, dpi=120)
     plt.close(fig)
-    return {"output": str(output), "metric": key, "lines": lines}
+    return {"output": str(output), "metric": key, "lines": lines, "skipped": skipped}
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -154,6 +170,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         first = Path(paths[0])
         output = args.output or (first if first.is_dir() else first.parent) / "learning_curves.png"
         result = plot_learning_curves(paths, output, group=not args.no_group, title=args.title)
+        for run, failure in result["skipped"].items():
+            print(f"skipping {run}: it failed ({failure})")
         for label, (steps, mean, std, n) in result["lines"].items():
             print(f"{label}: {n} run(s), last at {int(steps[-1])} steps: {mean[-1]:.1f} +/- {std[-1]:.1f}")
         print(f"learning curves: {result['output']}")

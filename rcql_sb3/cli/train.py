@@ -10,25 +10,40 @@ Each run writes ``<log-folder>/<algo>/<task>_<N>/``::
     <task>/config.yml     resolved hyperparameters   <task>/args.yml  the command-line arguments
 
 where ``<task>`` is the dataset id with ``/`` replaced by ``-``. Offline, a timestep is one gradient step.
+Hyperparameters are checked (rcql_sb3/params.py) before the folder is made; a run that fails or is
+interrupted once it exists gets a ``FAILED`` file (the error, then its traceback), and ``rcql-evaluate``,
+``rcql-plot`` and the benchmark runner skip it.
 """
 
 from __future__ import annotations
 
 import argparse
 import ast
+import importlib.resources
 import os
 import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 import numpy as np
 import yaml
 
-from rcql_sb3.cli.common import CLIError, OneLineArgumentParser, get_algo_class, run_cli
+from rcql_sb3.cli.common import (
+    CLIError,
+    OneLineArgumentParser,
+    detect_algo,
+    get_algo_class,
+    marks_failure,
+    run_cli,
+)
 from rcql_sb3.datasets import DEFAULT_DATASET_ID, ensure_dataset
+from rcql_sb3.params import HyperparameterError, check_hyperparams, hyperparameters
+
+if TYPE_CHECKING:
+    from importlib.resources.abc import Traversable
 
 # --algo name -> (class name for get_algo_class, kwargs that define the algorithm, applied under the config)
 ALGOS: dict[str, tuple[str, dict[str, Any]]] = {
@@ -38,7 +53,6 @@ ALGOS: dict[str, tuple[str, dict[str, Any]]] = {
 }
 # Keys of a config entry that are not constructor arguments of the algorithm.
 NON_ALGO_KEYS = ("n_timesteps", "policy", "dataset", "env")
-CONFIG_DIR = Path(__file__).resolve().parents[2] / "zoo_configs"
 
 
 def task_name(dataset_id: str) -> str:
@@ -100,9 +114,21 @@ def eval_policy_kwargs(value: Any) -> dict[str, Any]:
     return result
 
 
-def default_conf_file(algo: str) -> Path:
-    """:return: ``zoo_configs/<algo>.yml`` of the source tree (editable install / checkout)."""
-    return CONFIG_DIR / f"{algo}.yml"
+def config_dir() -> Traversable:
+    """
+    :return: the folder of the shipped ``<algo>.yml`` files, the package data ``rcql_sb3.zoo_configs``: in
+        a checkout a symlink to the repository's top-level ``zoo_configs/``, in a wheel the files
+        themselves. Where a checkout has no symlinks (git on Windows without them), that folder itself.
+    """
+    try:
+        return importlib.resources.files("rcql_sb3.zoo_configs")
+    except ModuleNotFoundError:
+        return Path(__file__).resolve().parents[2] / "zoo_configs"
+
+
+def default_conf_file(algo: str) -> Traversable:
+    """:return: the shipped ``zoo_configs/<algo>.yml`` (see :func:`config_dir`)."""
+    return config_dir() / f"{algo}.yml"
 
 
 def resolve_hyperparams(
@@ -127,10 +153,13 @@ def resolve_hyperparams(
     if not path.is_file():
         raise CLIError(f"config file {path} not found: pass -conf/--conf-file PATH.yml")
     try:
-        with open(path) as f:
-            config = yaml.safe_load(f) or {}
+        config = yaml.safe_load(path.read_text()) or {}
+    except (OSError, UnicodeDecodeError) as e:
+        raise CLIError(f"cannot read {path}: {e}") from e
     except yaml.YAMLError as e:
         raise CLIError(f"cannot parse {path}: {str(e).splitlines()[0]}") from e
+    if not isinstance(config, dict):
+        raise CLIError(f"{path} must map task names to hyperparameters, got a {type(config).__name__}")
     for key in (dataset_id, env_id, "default"):
         if key is not None and key in config:
             break
@@ -139,9 +168,46 @@ def resolve_hyperparams(
             f"no hyperparameters for '{dataset_id}'{f' or {env_id}' if env_id else ''} in {path}: "
             "add an entry for it (or a 'default' entry), or pass -conf with another file"
         )
+    if not isinstance(config[key] or {}, dict):
+        raise CLIError(f"entry '{key}' of {path} must map hyperparameter names to values")
     hyperparams = dict(config[key] or {})
     hyperparams.update(overrides or {})
     return key, hyperparams
+
+
+def check_config(algo: str, params: dict[str, Any]) -> dict[str, Any]:
+    """
+    Check a resolved config entry against the hyperparameter table (rcql_sb3/params.py) before
+    anything is built or written.
+
+    :param algo: ``rcql``, ``cql`` or ``bc``
+    :param params: the entry with ``-params`` applied (``policy_kwargs`` may still be a string)
+    :return: the entry with ``policy_kwargs`` evaluated and whole floats made ints where ints belong
+    :raises HyperparameterError: for an unknown name or a value that is not allowed
+    """
+    known = hyperparameters(algo, config=True)
+
+    def unknown(name: str) -> None:
+        raise HyperparameterError(
+            f"unknown hyperparameter '{name}' for {algo}: use one of {', '.join(sorted(known))}"
+        )
+
+    params = dict(params)
+    if "policy_kwargs" in params:
+        params["policy_kwargs"] = eval_policy_kwargs(params["policy_kwargs"])
+    return check_hyperparams(algo, params, config=True, coerce=True, on_unknown=unknown)
+
+
+def check_device(device: str) -> None:
+    """Fail in one line for a torch device that does not exist here (torch would fail mid-setup)."""
+    import torch as th
+
+    try:
+        parsed = th.device(device) if device != "auto" else None
+    except (RuntimeError, TypeError) as e:
+        raise CLIError(f"--device {device}: not a torch device (use auto, cpu, cuda or cuda:N)") from e
+    if parsed is not None and parsed.type == "cuda" and not th.cuda.is_available():
+        raise CLIError(f"--device {device}: this torch has no CUDA device available (use --device cpu)")
 
 
 def get_latest_run_id(log_path: Path, task: str) -> int:
@@ -159,11 +225,23 @@ def check_dataset(dataset_id: str) -> None:
     from minari.storage import get_dataset_path
 
     ensure_dataset(dataset_id)  # the datasets shipped with the package are copied in on first use
-    if not (get_dataset_path(dataset_id) / "data").is_dir():
+    folder = get_dataset_path(dataset_id)
+    if not (folder / "data").is_dir():
         raise CLIError(
             f"dataset {dataset_id} not found in {get_dataset_path()}: download it with "
             f"`minari download {dataset_id}`, or set MINARI_DATASETS_PATH to the folder that holds it"
         )
+    import minari
+
+    try:  # reads the metadata only; the data file is read (and checked) when the model is built
+        minari.load_dataset(dataset_id)
+    except (ValueError, OSError, KeyError) as e:  # JSONDecodeError is a ValueError
+        raise CLIError(
+            f"dataset {dataset_id} in {folder} cannot be opened, it looks incomplete or corrupt "
+            f"({' '.join(str(e).split())}): delete the folder and fetch it again with "
+            f"`minari download {dataset_id}` (a dataset shipped with rcql-sb3 is copied in again on its "
+            "next use)"
+        ) from e
 
 
 def make_env(dataset_id: str, env_id: str | None) -> gym.Env:
@@ -255,6 +333,21 @@ def run_training(
 
     if algo not in ALGOS:
         raise CLIError(f"unknown algorithm '{algo}': use one of {', '.join(ALGOS)}")
+    if eval_freq > 0 and eval_episodes < 1:
+        raise CLIError(
+            f"--eval-episodes must be >= 1 when evaluating (--eval-freq {eval_freq}), got {eval_episodes}"
+        )
+    check_device(device)
+    if trained_agent is not None and not (
+        str(trained_agent).endswith(".zip") and os.path.isfile(trained_agent)
+    ):
+        raise CLIError(f"--trained-agent {trained_agent} is not a saved model .zip")
+    class_name, fixed = ALGOS[algo]
+    if trained_agent is not None and detect_algo(trained_agent) != class_name:
+        raise CLIError(
+            f"--trained-agent {trained_agent} was saved by {detect_algo(trained_agent)}, not {class_name}: "
+            "pass the --algo it was trained with"
+        )
     if num_threads > 0:
         import torch as th
 
@@ -263,23 +356,23 @@ def run_training(
     check_dataset(dataset)
     train_env = make_env(dataset, env)
     env_id = train_env.spec.id if train_env.spec is not None else env
+    if not isinstance(train_env.action_space, gym.spaces.Box):
+        raise CLIError(
+            f"{class_name.upper()} needs a continuous (Box) action space; "
+            f"{env_id or 'the env'} has {train_env.action_space}"
+        )
     config_key, params = resolve_hyperparams(algo, dataset, env_id, conf_file, hyperparams)
-    n_timesteps = int(
-        n_timesteps if n_timesteps is not None and n_timesteps > 0 else params.get("n_timesteps", 0)
-    )
-    if n_timesteps <= 0:
+    if n_timesteps is not None and n_timesteps > 0:
+        params["n_timesteps"] = n_timesteps
+    checked = check_config(algo, params)
+    # the saved config.yml keeps policy_kwargs as written (rl-zoo's string form is valid YAML, nn.ReLU is not)
+    params = {**checked, **{k: params[k] for k in ("policy_kwargs",) if k in params}}
+    n_timesteps = params.get("n_timesteps")
+    if n_timesteps is None:
         raise CLIError("give the number of gradient steps: -n/--n-timesteps N, or n_timesteps in the config")
-    params["n_timesteps"] = n_timesteps
-    if trained_agent is not None and not (
-        str(trained_agent).endswith(".zip") and os.path.isfile(trained_agent)
-    ):
-        raise CLIError(f"--trained-agent {trained_agent} is not a saved model .zip")
 
-    class_name, fixed = ALGOS[algo]
     algo_class = get_algo_class(class_name)
-    kwargs = {**fixed, **{k: v for k, v in params.items() if k not in NON_ALGO_KEYS}}
-    if "policy_kwargs" in kwargs:
-        kwargs["policy_kwargs"] = eval_policy_kwargs(kwargs["policy_kwargs"])
+    kwargs = {**fixed, **{k: v for k, v in checked.items() if k not in NON_ALGO_KEYS}}
 
     try:
         if trained_agent is not None:
@@ -296,108 +389,127 @@ def run_training(
                 **kwargs,
             )
     except TypeError as e:
-        # an unknown key in the config or -params: name it instead of a traceback
+        # a name the table knows but this version of the class does not take: name it, no traceback
         raise CLIError(f"bad hyperparameter for {algo}: {e}") from e
     except DatasetError as e:  # e.g. --env with other spaces than the dataset's
         raise CLIError(f"dataset {dataset}: {e}") from e
+    except ValueError as e:
+        if trained_agent is not None and "spaces do not match" in str(e):  # SB3's check_for_correct_spaces
+            raise CLIError(
+                f"--trained-agent {trained_agent} was trained in other spaces than {env_id}'s ({e}): "
+                "continue it on a dataset of the env it was trained in"
+            ) from e
+        raise
 
     task = task_name(dataset)
     log_path = Path(log_folder) / algo
     run_path = log_path / f"{task}_{get_latest_run_id(log_path, task) + 1}"
-    (run_path / task).mkdir(parents=True, exist_ok=False)
-    config_path = run_path / task / "config.yml"
-    saved_config = {"algo": algo, "dataset": dataset, "env": env_id, "seed": seed, "config_key": config_key}
-    saved_config.update(params)
-    with open(config_path, "w") as f:
-        yaml.safe_dump(saved_config, f, sort_keys=False)
-    if cli_args is not None:
-        with open(run_path / task / "args.yml", "w") as f:
-            yaml.safe_dump(cli_args, f, sort_keys=False)
-    if verbose >= 1:
-        print(
-            f"{algo} on {dataset} ({env_id}), {n_timesteps} gradient steps, config '{config_key}': {run_path}"
+    try:
+        (run_path / task).mkdir(parents=True, exist_ok=False)
+    except OSError as e:
+        raise CLIError(f"cannot create the run folder {run_path}: {e.strerror or e} (pick another -f)") from e
+    # from here on a failure leaves the folder marked FAILED (rcql-evaluate and rcql-plot skip it)
+    with marks_failure(run_path):
+        config_path = run_path / task / "config.yml"
+        saved_config = {
+            "algo": algo,
+            "dataset": dataset,
+            "env": env_id,
+            "seed": seed,
+            "config_key": config_key,
+        }
+        saved_config.update(params)
+        with open(config_path, "w") as f:
+            yaml.safe_dump(saved_config, f, sort_keys=False)
+        if cli_args is not None:
+            with open(run_path / task / "args.yml", "w") as f:
+                yaml.safe_dump(cli_args, f, sort_keys=False)
+        if verbose >= 1:
+            steps = f"{n_timesteps} gradient steps"
+            print(f"{algo} on {dataset} ({env_id}), {steps}, config '{config_key}': {run_path}")
+
+        model.set_logger(
+            _make_logger(run_path, tensorboard_log, f"{task}_{run_path.name.rsplit('_', 1)[1]}", verbose)
         )
 
-    model.set_logger(
-        _make_logger(run_path, tensorboard_log, f"{task}_{run_path.name.rsplit('_', 1)[1]}", verbose)
-    )
-
-    callback_list = list(callbacks)
-    eval_callback = None
-    if eval_freq > 0:
-        eval_env = DummyVecEnv([lambda: Monitor(make_env(dataset, env))])
-        if seed is not None:
-            eval_env.seed(seed)
-        eval_callback = NormalizedEvalCallback(
-            eval_env,
-            n_eval_episodes=eval_episodes,
-            eval_freq=eval_freq,
-            log_path=str(run_path),
-            best_model_save_path=str(run_path),
-            verbose=verbose,
-            evaluate_at_end=True,
-        )
-        callback_list.append(eval_callback)
-    if save_freq > 0:
-        callback_list.append(
-            CheckpointCallback(save_freq, str(run_path), name_prefix="rl_model", verbose=verbose)
-        )
-
-    start = time.perf_counter()
-    model.learn(
-        n_timesteps,
-        callback=callback_list,
-        log_interval=log_interval,
-        reset_num_timesteps=trained_agent is None,
-        progress_bar=progress,
-    )
-    train_time = time.perf_counter() - start
-    model_path = run_path / f"{task}.zip"
-    model.save(model_path)
-
-    ref_min, ref_max = model.dataset_info.get("ref_min_score"), model.dataset_info.get("ref_max_score")
-    result: dict[str, Any] = {
-        "algo": algo,
-        "dataset": dataset,
-        "env_id": env_id,
-        "seed": seed,
-        "run_path": str(run_path),
-        "model_path": str(model_path),
-        "best_model_path": None,
-        "evaluations_path": None,
-        "config_path": str(config_path),
-        "hyperparams": params,
-        "n_timesteps": n_timesteps,
-        "train_time_s": train_time,
-        "steps_per_second": n_timesteps / train_time if train_time > 0 else float("nan"),
-        "ref_min_score": ref_min,
-        "ref_max_score": ref_max,
-        "last_mean_return": None,
-        "last_normalized_score": None,
-        "best_mean_return": None,
-        "best_normalized_score": None,
-    }
-    if eval_callback is not None and eval_callback.evaluations_timesteps:
-        result.update(
-            best_model_path=str(run_path / "best_model.zip"),
-            evaluations_path=str(run_path / "evaluations.npz"),
-            last_mean_return=eval_callback.last_mean_reward,
-            best_mean_return=eval_callback.best_mean_reward,
-        )
-        if eval_callback.has_reference_scores:
-            result.update(
-                last_normalized_score=eval_callback.last_normalized_score,
-                best_normalized_score=float(np.max(np.mean(eval_callback.evaluations_normalized, axis=1))),
+        callback_list = list(callbacks)
+        eval_callback = None
+        if eval_freq > 0:
+            eval_env = DummyVecEnv([lambda: Monitor(make_env(dataset, env))])
+            if seed is not None:
+                eval_env.seed(seed)
+            eval_callback = NormalizedEvalCallback(
+                eval_env,
+                n_eval_episodes=eval_episodes,
+                eval_freq=eval_freq,
+                log_path=str(run_path),
+                best_model_save_path=str(run_path),
+                verbose=verbose,
+                evaluate_at_end=True,
             )
-    if verbose >= 1:
-        print(
-            f"Trained {n_timesteps} gradient steps in {train_time:.0f} s "
-            f"({result['steps_per_second']:.1f} steps/s). Saved model to {model_path}"
+            callback_list.append(eval_callback)
+        if save_freq > 0:
+            callback_list.append(
+                CheckpointCallback(save_freq, str(run_path), name_prefix="rl_model", verbose=verbose)
+            )
+
+        start = time.perf_counter()
+        model.learn(
+            n_timesteps,
+            callback=callback_list,
+            log_interval=log_interval,
+            reset_num_timesteps=trained_agent is None,
+            progress_bar=progress,
         )
-        if result["evaluations_path"]:
-            print(f"Evaluations: {result['evaluations_path']}, best model: {result['best_model_path']}")
-    train_env.close()
-    return result
+        train_time = time.perf_counter() - start
+        model_path = run_path / f"{task}.zip"
+        model.save(model_path)
+
+        ref_min, ref_max = model.dataset_info.get("ref_min_score"), model.dataset_info.get("ref_max_score")
+        result: dict[str, Any] = {
+            "algo": algo,
+            "dataset": dataset,
+            "env_id": env_id,
+            "seed": seed,
+            "run_path": str(run_path),
+            "model_path": str(model_path),
+            "best_model_path": None,
+            "evaluations_path": None,
+            "config_path": str(config_path),
+            "hyperparams": params,
+            "n_timesteps": n_timesteps,
+            "train_time_s": train_time,
+            "steps_per_second": n_timesteps / train_time if train_time > 0 else float("nan"),
+            "ref_min_score": ref_min,
+            "ref_max_score": ref_max,
+            "last_mean_return": None,
+            "last_normalized_score": None,
+            "best_mean_return": None,
+            "best_normalized_score": None,
+        }
+        if eval_callback is not None and eval_callback.evaluations_timesteps:
+            result.update(
+                best_model_path=str(run_path / "best_model.zip"),
+                evaluations_path=str(run_path / "evaluations.npz"),
+                last_mean_return=eval_callback.last_mean_reward,
+                best_mean_return=eval_callback.best_mean_reward,
+            )
+            if eval_callback.has_reference_scores:
+                result.update(
+                    last_normalized_score=eval_callback.last_normalized_score,
+                    best_normalized_score=float(
+                        np.max(np.mean(eval_callback.evaluations_normalized, axis=1))
+                    ),
+                )
+        if verbose >= 1:
+            print(
+                f"Trained {n_timesteps} gradient steps in {train_time:.0f} s "
+                f"({result['steps_per_second']:.1f} steps/s). Saved model to {model_path}"
+            )
+            if result["evaluations_path"]:
+                print(f"Evaluations: {result['evaluations_path']}, best model: {result['best_model_path']}")
+        train_env.close()
+        return result
 
 
 def build_parser() -> argparse.ArgumentParser:

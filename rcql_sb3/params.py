@@ -1,0 +1,283 @@
+"""The hyperparameters of RCQL, CQL and BC: one table of types and ranges from which every check is derived.
+
+The constructors (:class:`rcql_sb3.RCQL`, :class:`rcql_sb3.BC`) check their arguments against it before
+anything is built, and ``rcql-train`` checks a resolved config entry (``zoo_configs`` plus ``-params``)
+against it before it builds a model or writes a run folder, so a bad value fails at once with a
+message that names the parameter, the value and what is allowed, instead of minutes later inside
+training.
+
+Example: ``check_hyperparams("rcql", {"cql_alpha": -1.0})`` raises :class:`HyperparameterError`
+``hyperparameter cql_alpha=-1.0 is invalid: cql_alpha must be a number >= 0``.
+"""
+
+from __future__ import annotations
+
+import math
+import numbers
+import os
+import re
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any
+
+__all__ = [
+    "HYPERPARAMETERS",
+    "PENALTY_FORMS",
+    "PRECISIONS",
+    "Hyperparameter",
+    "HyperparameterError",
+    "UnsupportedSpaceError",
+    "check_action_space",
+    "check_hyperparams",
+    "hyperparameters",
+]
+
+PRECISIONS = ("fp32", "bf16")
+PENALTY_FORMS = ("weighted", "logits_mean")
+
+
+class HyperparameterError(ValueError):
+    """A hyperparameter of the wrong type or outside its range (the message names it, its value and what
+    is allowed)."""
+
+
+class UnsupportedSpaceError(ValueError):
+    """An env whose action space the algorithm cannot act in (RCQL, CQL and BC need a continuous Box)."""
+
+
+@dataclass(frozen=True)
+class Hyperparameter:
+    """
+    One row of the table: what a hyperparameter may be.
+
+    :param name: The constructor argument (or config key).
+    :param kind: ``float`` (any real number; ints are accepted), ``int``, ``bool``, ``str`` or ``dict``.
+    :param low: Lower bound of a number (None: unbounded).
+    :param high: Upper bound of a number (None: unbounded).
+    :param low_open: The lower bound itself is excluded.
+    :param high_open: The upper bound itself is excluded.
+    :param choices: For ``str``: the allowed values; for a number: strings allowed besides numbers
+        (``"auto"``).
+    :param pattern: A regular expression that further allowed strings match in full, with how to
+        say it (``(r"auto_...", "'auto_<initial value>'")``).
+    :param nullable: None is allowed.
+    :param schedule: A callable (an SB3 schedule of the remaining progress) is allowed.
+    :param algos: The algorithms that take it (``"rcql"``, also for CQL, and ``"bc"``).
+    :param config_only: A key of a config entry that is not a constructor argument (``n_timesteps``).
+    """
+
+    name: str
+    kind: type
+    low: float | None = None
+    high: float | None = None
+    low_open: bool = False
+    high_open: bool = False
+    choices: tuple[str, ...] = ()
+    pattern: tuple[str, str] | None = None
+    nullable: bool = False
+    schedule: bool = False
+    algos: tuple[str, ...] = ("rcql",)
+    config_only: bool = False
+
+    def allowed(self) -> str:
+        """:return: what the value may be, in words (``"a number in (0, 1]"``)."""
+        if self.kind is bool:
+            parts = ["True or False"]
+        elif self.kind is str and self.choices:
+            parts = ["one of " + ", ".join(repr(c) for c in self.choices)]
+        elif self.kind is str:
+            parts = ["a string"]
+        elif self.kind is dict:
+            parts = ["a dict"]
+        else:
+            parts = [("an integer" if self.kind is int else "a number") + self._range()]
+            parts += [repr(c) for c in self.choices]
+            if self.pattern is not None:
+                parts.append(self.pattern[1])
+        if self.schedule:
+            parts.append("a schedule (a callable of the remaining progress)")
+        if self.nullable:
+            parts.append("None")
+        return parts[0] if len(parts) == 1 else ", ".join(parts[:-1]) + " or " + parts[-1]
+
+    def _range(self) -> str:
+        low, high = _fmt(self.low), _fmt(self.high)
+        if self.low is not None and self.high is not None:
+            return f" in {'(' if self.low_open else '['}{low}, {high}{')' if self.high_open else ']'}"
+        if self.low is not None:
+            return f" {'>' if self.low_open else '>='} {low}"
+        if self.high is not None:
+            return f" {'<' if self.high_open else '<='} {high}"
+        return ""
+
+    def check(self, value: Any, coerce: bool = False) -> Any:
+        """
+        :param value: The value to check.
+        :param coerce: Turn a whole float into an int where an int belongs (``1e4`` from a config or
+            ``-params``).
+        :return: the value (an int for a whole float with ``coerce``).
+        :raises HyperparameterError: when the value is not allowed.
+        """
+        if value is None and self.nullable:
+            return value
+        if self.schedule and callable(value):
+            return value
+        if isinstance(value, str) and (
+            value in self.choices or (self.pattern is not None and re.fullmatch(self.pattern[0], value))
+        ):
+            return value
+        if self.kind is bool:
+            if isinstance(value, bool):
+                return value
+        elif self.kind is dict:
+            if isinstance(value, Mapping):
+                return value
+        elif self.kind is str:
+            if isinstance(value, (str, os.PathLike)) and not self.choices:
+                return value
+        elif isinstance(value, numbers.Real) and not isinstance(value, bool):
+            if self.kind is int and not isinstance(value, numbers.Integral):
+                if coerce and float(value).is_integer():
+                    value = int(value)
+                else:
+                    self._fail(value)
+            if math.isfinite(value) and self._in_range(value):
+                return value
+        self._fail(value)
+
+    def _in_range(self, value: float) -> bool:
+        if self.low is not None and (value <= self.low if self.low_open else value < self.low):
+            return False
+        return not (self.high is not None and (value >= self.high if self.high_open else value > self.high))
+
+    def _fail(self, value: Any) -> None:
+        raise HyperparameterError(
+            f"hyperparameter {self.name}={value!r} is invalid: {self.name} must be {self.allowed()}"
+        )
+
+
+def _fmt(x: float | None) -> str:
+    if x is None:
+        return ""
+    return str(int(x)) if float(x).is_integer() else f"{x:g}"
+
+
+_BOTH = ("rcql", "bc")
+_POSITIVE = {"low": 0.0, "low_open": True}
+_FRACTION = {"low": 0.0, "high": 1.0, "low_open": True}  # (0, 1]
+
+# The table. Bounds are those where the algorithm is defined, not those that are sensible.
+HYPERPARAMETERS: dict[str, Hyperparameter] = {
+    p.name: p
+    for p in (
+        # keys of a config entry that the CLI takes, not the constructor
+        Hyperparameter("n_timesteps", int, low=1, algos=_BOTH, config_only=True),
+        Hyperparameter("policy", str, choices=("MlpPolicy",), algos=_BOTH, config_only=True),
+        Hyperparameter("dataset", str, nullable=True, algos=_BOTH, config_only=True),
+        Hyperparameter("env", str, nullable=True, algos=_BOTH, config_only=True),
+        # shared by RCQL and BC
+        Hyperparameter("learning_rate", float, **_POSITIVE, schedule=True, algos=_BOTH),
+        Hyperparameter("batch_size", int, low=1, algos=_BOTH),
+        Hyperparameter("policy_kwargs", dict, nullable=True, algos=_BOTH),
+        Hyperparameter("dataset_kwargs", dict, nullable=True, algos=_BOTH),
+        Hyperparameter("stats_window_size", int, low=1, algos=_BOTH),
+        Hyperparameter("tensorboard_log", str, nullable=True, algos=_BOTH),
+        Hyperparameter("verbose", int, low=0, algos=_BOTH),
+        Hyperparameter("seed", int, low=0, high=2**32 - 1, nullable=True, algos=_BOTH),
+        # RCQL (and CQL, which is RCQL with both additions off)
+        Hyperparameter("actor_learning_rate", float, **_POSITIVE),
+        Hyperparameter("behavior_lr", float, **_POSITIVE),
+        Hyperparameter("tau", float, **_FRACTION),
+        Hyperparameter("gamma", float, **_FRACTION),
+        Hyperparameter(
+            "ent_coef",
+            float,
+            **_POSITIVE,
+            choices=("auto",),
+            pattern=(r"auto_(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?", "'auto_<initial value>'"),
+        ),
+        Hyperparameter("target_update_interval", int, low=1),
+        Hyperparameter("target_entropy", float, choices=("auto",)),
+        Hyperparameter("cql_alpha", float, low=0.0),
+        Hyperparameter("n_action_samples", int, low=1),
+        Hyperparameter("relaxation", bool),
+        Hyperparameter("relax_alpha", float, low=0.0),
+        # None: log of the uniform density; "auto": C as a quantile of π_β'(a|s) at the dataset's actions
+        Hyperparameter("relax_log_c", float, choices=("auto",), nullable=True),
+        Hyperparameter("relax_c_quantile", float, low=0.0, high=1.0, low_open=True, high_open=True),
+        Hyperparameter("penalty_form", str, choices=PENALTY_FORMS),
+        Hyperparameter("optimality_weighting", bool),
+        Hyperparameter("weight_temperature", float, **_POSITIVE),
+        Hyperparameter("weight_clip", float, **_POSITIVE, nullable=True),
+        Hyperparameter("cluster_size", int, low=1),
+        Hyperparameter("behavior_refit_freq", int, low=1),
+        Hyperparameter("behavior_pretrain_steps", int, low=0),
+        Hyperparameter("init_from_behavior", bool),
+        Hyperparameter("backup_entropy", bool),
+        Hyperparameter("precision", str, choices=PRECISIONS),
+        Hyperparameter("compile", bool),
+    )
+}
+
+
+def hyperparameters(algo: str, config: bool = False) -> dict[str, Hyperparameter]:
+    """
+    :param algo: ``"rcql"``, ``"cql"`` or ``"bc"`` (or the class name ``"RCQL"``, ``"BC"``).
+    :param config: Include the keys of a config entry that are not constructor arguments.
+    :return: name -> row of the table, for that algorithm.
+    """
+    key = algo.lower()
+    key = "rcql" if key == "cql" else key
+    if key not in _BOTH:
+        raise ValueError(f"unknown algorithm {algo!r}: use one of rcql, cql, bc")
+    return {n: p for n, p in HYPERPARAMETERS.items() if key in p.algos and (config or not p.config_only)}
+
+
+def check_hyperparams(
+    algo: str,
+    values: Mapping[str, Any],
+    config: bool = False,
+    coerce: bool = False,
+    on_unknown: Callable[[str], None] | None = None,
+) -> dict[str, Any]:
+    """
+    Check hyperparameters against the table before anything is built.
+
+    :param algo: ``"rcql"``, ``"cql"`` or ``"bc"``.
+    :param values: name -> value; names the table does not hold for ``algo`` (``self``, ``env``,
+        ``device``, ...) are passed through unchecked, so a constructor can pass its ``locals()``.
+    :param config: ``values`` is a config entry: its non-constructor keys (``n_timesteps``, ``policy``)
+        are checked too.
+    :param coerce: Turn whole floats into ints where an int belongs (``behavior_pretrain_steps:1e4``).
+    :param on_unknown: Called with each name the table does not hold (e.g. to reject it).
+    :return: the values, coerced where asked.
+    :raises HyperparameterError: for the first value that is not allowed.
+    """
+    table = hyperparameters(algo, config=config)
+    checked = dict(values)
+    for name, value in values.items():
+        if name in table:
+            checked[name] = table[name].check(value, coerce=coerce)
+        elif on_unknown is not None:
+            on_unknown(name)
+    return checked
+
+
+def check_action_space(env: Any, algo: str) -> None:
+    """
+    Fail early, in one sentence, for an env the algorithm cannot act in (SB3 would assert later).
+
+    :param env: A gymnasium env or SB3 VecEnv; an env id (str) is left to SB3, which makes the env.
+    :param algo: The algorithm's name for the message (``"RCQL"``).
+    :raises UnsupportedSpaceError: when the action space is not a ``gymnasium.spaces.Box``.
+    """
+    from gymnasium import spaces
+
+    space = getattr(env, "action_space", None)
+    if space is None or isinstance(space, spaces.Box):
+        return
+    spec = getattr(env, "spec", None)
+    if spec is None and hasattr(env, "envs"):  # DummyVecEnv
+        spec = getattr(env.envs[0], "spec", None)
+    name = spec.id if spec is not None else type(env).__name__
+    raise UnsupportedSpaceError(f"{algo} needs a continuous (Box) action space; {name} has {space}")
