@@ -279,7 +279,7 @@ def test_finetune_of_an_untrained_model_pretrains_the_behavior_first(tiny_datase
     model = make(hopper(), tiny_dataset_id, init_from_behavior=True)
     calls = []
     pretrain = model.pretrain_behavior
-    monkeypatch.setattr(model, "pretrain_behavior", lambda *a: (calls.append(1), pretrain(*a)))
+    monkeypatch.setattr(model, "pretrain_behavior", lambda *a, **k: (calls.append(1), pretrain(*a, **k)))
     actor_at_start = []
 
     class FirstStep(BaseCallback):

@@ -440,7 +440,7 @@ def test_auto_relax_c_is_the_quantile_of_behavior_density_at_data_actions(env, t
 
 
 def test_relax_log_c_rejects_unknown_strings(env, tiny_dataset_id):
-    with pytest.raises(ValueError, match="relax_log_c must be a number, None or 'auto'"):
+    with pytest.raises(ValueError, match="relax_log_c must be a number, 'auto' or None"):
         make(env, tiny_dataset_id, relax_log_c="median")
     with pytest.raises(ValueError, match="relax_c_quantile"):
         make(env, tiny_dataset_id, relax_log_c="auto", relax_c_quantile=1.0)
