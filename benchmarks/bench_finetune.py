@@ -45,7 +45,7 @@ def scores_of(evaluations: Path) -> tuple[list[int], list[float], list[float]]:
 
 def run_offline_online(algo: str, args: argparse.Namespace, seed: int) -> dict:
     """Offline training, then fine-tuning, through rcql-train's ``run_training``."""
-    from rcql_sb3.cli.train import parse_params, run_training
+    from rcql_sb3.experiment import parse_params, run_training
 
     result = run_training(
         algo=algo,
@@ -78,15 +78,15 @@ def run_offline_online(algo: str, args: argparse.Namespace, seed: int) -> dict:
 
 def run_sac(args: argparse.Namespace, seed: int) -> dict:
     """SB3's SAC from scratch in the dataset's env, evaluated like the fine-tuned runs."""
-    import minari
     from stable_baselines3 import SAC
     from stable_baselines3.common.monitor import Monitor
     from stable_baselines3.common.vec_env import DummyVecEnv
 
-    from rcql_sb3.data import recover_env
-    from rcql_sb3.evaluation import NormalizedEvalCallback, evaluate_model, get_reference_scores
+    from rcql_sb3.data import minari_dataset_info, open_minari, recover_env
+    from rcql_sb3.evaluation import NormalizedEvalCallback, evaluate_model
 
-    ref_min, ref_max = get_reference_scores(minari.load_dataset(args.dataset))
+    info = minari_dataset_info(open_minari(args.dataset))
+    ref_min, ref_max = info.ref_min_score, info.ref_max_score
     log_path = Path(args.logs) / f"sac__s{seed}"
     log_path.mkdir(parents=True, exist_ok=True)
     model = SAC("MlpPolicy", recover_env(args.dataset), seed=seed, device=args.device, verbose=0)

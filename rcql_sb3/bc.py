@@ -12,11 +12,8 @@ from stable_baselines3.common.type_aliases import GymEnv, Schedule
 from stable_baselines3.common.utils import update_learning_rate
 
 from rcql_sb3.buffers import StaticReplayBuffer
-from rcql_sb3.offline import (
-    OfflineAlgorithmMixin,
-    TrainStats,
-    check_finite,
-)
+from rcql_sb3.data import DatasetInfo
+from rcql_sb3.offline import OfflineAlgorithmMixin, TrainStats, check_finite
 from rcql_sb3.params import check_action_space, check_hyperparams
 from rcql_sb3.policies import BCPolicy, squashed_gaussian_log_prob
 
@@ -68,7 +65,7 @@ class BC(OfflineAlgorithmMixin, OffPolicyAlgorithm):
         check_action_space(env, "BC")
         self.dataset = dataset
         self.dataset_kwargs = dataset_kwargs
-        self.dataset_info: dict[str, Any] = {}
+        self.dataset_info = DatasetInfo()
         super().__init__(
             policy,
             env,

@@ -32,7 +32,7 @@ from stable_baselines3.common.buffers import BaseBuffer, ReplayBuffer
 from stable_baselines3.common.utils import get_device
 
 from rcql_sb3.clustering import cluster_states
-from rcql_sb3.data import TransitionData, load_dataset
+from rcql_sb3.data import DatasetInfo, load_dataset
 
 __all__ = ["RCQLReplayBufferSamples", "StaticReplayBuffer"]
 
@@ -149,7 +149,7 @@ class StaticReplayBuffer(ReplayBuffer):
         self.full = True
         self.optimize_memory_usage = False
         self.handle_timeout_termination = True
-        self.dataset_info: TransitionData = data.info()
+        self.dataset_info: DatasetInfo = data.info
 
         obs = data.observations
         next_obs = data.next_observations

@@ -2,13 +2,13 @@
 
 The normalized score of a return ``R`` is D4RL's ``100 * (R - ref_min) / (ref_max - ref_min)``, where
 ``ref_min``/``ref_max`` are the returns of a random and an expert policy. Minari datasets record them in
-their metadata (``ref_min_score``, ``ref_max_score``); the data layer carries them in
-``TransitionData.ref_min_score``/``ref_max_score`` and a trained model in ``model.dataset_info``.
+their metadata (``ref_min_score``, ``ref_max_score``); the data layer carries them in a
+:class:`~rcql_sb3.data.DatasetInfo` (``TransitionData.info``), and a trained model in ``model.dataset_info``.
+The formula itself is :func:`rcql_sb3.data.normalized_score`, the one place it is computed.
 """
 
 from __future__ import annotations
 
-import os
 from typing import Any
 
 import gymnasium as gym
@@ -17,7 +17,20 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
 from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
-from stable_baselines3.common.vec_env import VecEnv, sync_envs_normalization
+from stable_baselines3.common.vec_env import VecEnv
+
+from rcql_sb3.data import DatasetInfo, normalized_score
+
+__all__ = [
+    "D4RL_REF_SCORES",
+    "NormalizedEvalCallback",
+    "d4rl_reference_scores",
+    "dataset_episode_returns",
+    "episode_returns",
+    "evaluate_model",
+    "model_dataset_info",
+    "normalized_score",
+]
 
 # D4RL's random / expert returns (d4rl/infos.py REF_MIN_SCORE / REF_MAX_SCORE), by lower-case env name.
 # Used when a dataset is collected here and the user gives no reference scores, so that scores stay on
@@ -43,39 +56,13 @@ def d4rl_reference_scores(env_id: str | None) -> tuple[float, float] | None:
     return D4RL_REF_SCORES.get(name)
 
 
-def normalized_score(returns: Any, ref_min: float, ref_max: float) -> Any:
+def model_dataset_info(model: Any) -> DatasetInfo:
     """
-    D4RL-normalized score: ``100 * (returns - ref_min) / (ref_max - ref_min)``.
-
-    :param returns: one return or an array of returns
-    :param ref_min: return of the random policy (score 0)
-    :param ref_max: return of the expert policy (score 100)
-    :return: a float for a scalar input, else an array of the input's shape
+    :param model: an RCQL / BC model (``model.dataset_info``), or any other SB3 model
+    :return: the description of the dataset it was trained on (empty for models without one)
     """
-    if ref_max == ref_min:
-        raise ValueError(f"ref_max_score ({ref_max}) must differ from ref_min_score ({ref_min})")
-    scores = 100.0 * (np.asarray(returns, dtype=np.float64) - ref_min) / (ref_max - ref_min)
-    return float(scores) if scores.ndim == 0 else scores
-
-
-def get_reference_scores(source: Any) -> tuple[float | None, float | None]:
-    """
-    Reference scores of a dataset, read from a model (``model.dataset_info``), a ``TransitionData``,
-    its ``dataset_info`` stand-in, a ``minari.MinariDataset`` or a mapping.
-
-    :param source: where to look
-    :return: ``(ref_min_score, ref_max_score)``; ``(None, None)`` when unknown
-    """
-    info = getattr(source, "dataset_info", None)
-    if info is not None and not isinstance(source, dict):
-        source = info
-    if isinstance(source, dict):
-        return source.get("ref_min_score"), source.get("ref_max_score")
-    storage = getattr(source, "storage", None)  # minari.MinariDataset keeps metadata on its storage
-    if storage is not None and hasattr(storage, "metadata"):
-        meta = storage.metadata
-        return meta.get("ref_min_score"), meta.get("ref_max_score")
-    return getattr(source, "ref_min_score", None), getattr(source, "ref_max_score", None)
+    info = getattr(model, "dataset_info", None)
+    return info if isinstance(info, DatasetInfo) else DatasetInfo()
 
 
 def episode_returns(rewards: np.ndarray, episode_ends: np.ndarray) -> np.ndarray:
@@ -128,10 +115,9 @@ def evaluate_model(
     :return: dict with ``returns``, ``lengths``, ``mean_return``, ``std_return`` and, when reference
         scores are known, ``normalized_scores``, ``mean_normalized_score``, ``std_normalized_score``
     """
-    if ref_min_score is None or ref_max_score is None:
-        model_min, model_max = get_reference_scores(model)
-        ref_min_score = model_min if ref_min_score is None else ref_min_score
-        ref_max_score = model_max if ref_max_score is None else ref_max_score
+    info = model_dataset_info(model)
+    ref_min_score = info.ref_min_score if ref_min_score is None else ref_min_score
+    ref_max_score = info.ref_max_score if ref_max_score is None else ref_max_score
     if not isinstance(env, VecEnv) and not _has_monitor(env):
         env = Monitor(env)
     returns, lengths = evaluate_policy(
@@ -171,8 +157,13 @@ class NormalizedEvalCallback(EvalCallback):
     offline algorithms; ``best_model.zip`` is kept by mean return; ``evaluations.npz`` holds
     ``timesteps``, ``results``, ``ep_lengths`` and ``successes`` when present), plus:
 
-    - ``eval/normalized_score`` in the logger (and TensorBoard),
+    - ``eval/normalized_score`` in the logger (and TensorBoard), in the same row as ``eval/mean_reward``,
     - ``normalized_scores`` in ``evaluations.npz``, shaped like ``results``, when reference scores are known.
+
+    It extends ``EvalCallback`` through its hooks: the per-step callback that ``evaluate_policy`` calls
+    (``_log_success_callback``) sees each episode end, so the score is recorded once the last episode
+    ends, before ``EvalCallback`` writes its logger row; ``evaluations.npz`` is written again with the
+    scores after each evaluation.
 
     :param eval_env: the environment used for evaluation
     :param ref_min_score: random-policy return; default: ``model.dataset_info.ref_min_score``
@@ -228,6 +219,7 @@ class NormalizedEvalCallback(EvalCallback):
         self.ref_max_score = ref_max_score
         self.evaluate_at_end = evaluate_at_end
         self._last_eval_timestep: int | None = None
+        self._episode_returns: list[float] = []
         self.evaluations_normalized: list[list[float]] = []
         self.last_normalized_score = float("nan")
         self.best_normalized_score = -np.inf
@@ -238,91 +230,63 @@ class NormalizedEvalCallback(EvalCallback):
 
     def _init_callback(self) -> None:
         super()._init_callback()
-        if not self.has_reference_scores:
-            model_min, model_max = get_reference_scores(self.model)
-            self.ref_min_score = model_min if self.ref_min_score is None else self.ref_min_score
-            self.ref_max_score = model_max if self.ref_max_score is None else self.ref_max_score
+        info = model_dataset_info(self.model)
+        self.ref_min_score = info.ref_min_score if self.ref_min_score is None else self.ref_min_score
+        self.ref_max_score = info.ref_max_score if self.ref_max_score is None else self.ref_max_score
+
+    def _log_success_callback(self, locals_: dict[str, Any], globals_: dict[str, Any]) -> None:
+        super()._log_success_callback(locals_, globals_)
+        if not (locals_["done"] and self.has_reference_scores):
+            return
+        # the return evaluate_policy counts for this episode (Monitor's, when the env has one)
+        if locals_["is_monitor_wrapped"]:
+            if "episode" not in locals_["info"]:
+                return  # an inner reset (e.g. Atari lives) that evaluate_policy does not count either
+            episode_return = float(locals_["info"]["episode"]["r"])
+        else:
+            episode_return = float(locals_["current_rewards"][locals_["i"]])
+        self._episode_returns.append(episode_return)
+        if len(self._episode_returns) == self.n_eval_episodes:  # the last one: EvalCallback's row follows
+            scores = normalized_score(self._episode_returns, self.ref_min_score, self.ref_max_score)
+            self.last_normalized_score = float(np.mean(scores))
+            self.logger.record("eval/normalized_score", self.last_normalized_score)
+            if self.log_path is not None:
+                self.evaluations_normalized.append(list(map(float, scores)))
 
     def _on_step(self) -> bool:
-        if self.eval_freq > 0 and self.n_calls % self.eval_freq == 0:
-            return self._evaluate()
-        return True
+        if not (self.eval_freq > 0 and self.n_calls % self.eval_freq == 0):
+            return True
+        self._episode_returns = []
+        best_before = self.best_mean_reward
+        continue_training = super()._on_step()
+        self._last_eval_timestep = self.num_timesteps
+        if self.has_reference_scores:
+            if self.best_mean_reward != best_before:
+                self.best_normalized_score = self.last_normalized_score
+            if self.verbose >= 1:
+                print(f"Normalized score: {self.last_normalized_score:.1f}")
+            if self.log_path is not None:
+                self._save_evaluations()
+        return continue_training
+
+    def _save_evaluations(self) -> None:
+        """``evaluations.npz`` with EvalCallback's arrays and ``normalized_scores``."""
+        kwargs: dict[str, Any] = {"normalized_scores": self.evaluations_normalized}
+        if self.evaluations_successes:
+            kwargs["successes"] = self.evaluations_successes
+        np.savez(
+            self.log_path,
+            timesteps=self.evaluations_timesteps,
+            results=self.evaluations_results,
+            ep_lengths=self.evaluations_length,
+            **kwargs,
+        )
 
     def _on_training_end(self) -> None:
         if self.evaluate_at_end and self._last_eval_timestep != self.num_timesteps:
-            self._evaluate()
-
-    def _evaluate(self) -> bool:
-        # Mirrors EvalCallback._on_step: the normalized score must be recorded before its logger.dump.
-        continue_training = True
-        self._last_eval_timestep = self.num_timesteps
-        if self.model.get_vec_normalize_env() is not None:
-            sync_envs_normalization(self.training_env, self.eval_env)
-        self._is_success_buffer = []
-        episode_rewards, episode_lengths = evaluate_policy(
-            self.model,
-            self.eval_env,
-            n_eval_episodes=self.n_eval_episodes,
-            render=self.render,
-            deterministic=self.deterministic,
-            return_episode_rewards=True,
-            warn=self.warn,
-            callback=self._log_success_callback,
-        )
-        assert isinstance(episode_rewards, list) and isinstance(episode_lengths, list)
-        mean_reward, std_reward = float(np.mean(episode_rewards)), float(np.std(episode_rewards))
-        mean_ep_length = float(np.mean(episode_lengths))
-        self.last_mean_reward = mean_reward
-        scores = None
-        if self.has_reference_scores:
-            scores = normalized_score(episode_rewards, self.ref_min_score, self.ref_max_score)
-            self.last_normalized_score = float(np.mean(scores))
-
-        if self.log_path is not None:
-            self.evaluations_timesteps.append(self.num_timesteps)
-            self.evaluations_results.append(episode_rewards)
-            self.evaluations_length.append(episode_lengths)
-            kwargs: dict[str, Any] = {}
-            if len(self._is_success_buffer) > 0:
-                self.evaluations_successes.append(self._is_success_buffer)
-                kwargs["successes"] = self.evaluations_successes
-            if scores is not None:
-                self.evaluations_normalized.append(list(map(float, scores)))
-                kwargs["normalized_scores"] = self.evaluations_normalized
-            np.savez(
-                self.log_path,
-                timesteps=self.evaluations_timesteps,
-                results=self.evaluations_results,
-                ep_lengths=self.evaluations_length,
-                **kwargs,
-            )
-
-        if self.verbose >= 1:
-            line = f"Eval num_timesteps={self.num_timesteps}, "
-            line += f"episode_reward={mean_reward:.2f} +/- {std_reward:.2f}"
-            if scores is not None:
-                line += f", normalized_score={self.last_normalized_score:.1f} +/- {np.std(scores):.1f}"
-            print(line)
-            print(f"Episode length: {mean_ep_length:.2f} +/- {np.std(episode_lengths):.2f}")
-        self.logger.record("eval/mean_reward", mean_reward)
-        self.logger.record("eval/mean_ep_length", mean_ep_length)
-        if scores is not None:
-            self.logger.record("eval/normalized_score", self.last_normalized_score)
-        if len(self._is_success_buffer) > 0:
-            self.logger.record("eval/success_rate", float(np.mean(self._is_success_buffer)))
-        self.logger.record("time/total_timesteps", self.num_timesteps, exclude="tensorboard")
-        self.logger.dump(self.num_timesteps)
-
-        if mean_reward > self.best_mean_reward:
-            if self.verbose >= 1:
-                print("New best mean reward!")
-            if self.best_model_save_path is not None:
-                self.model.save(os.path.join(self.best_model_save_path, "best_model"))
-            self.best_mean_reward = mean_reward
-            if scores is not None:
-                self.best_normalized_score = self.last_normalized_score
-            if self.callback_on_new_best is not None:
-                continue_training = self.callback_on_new_best.on_step()
-        if self.callback is not None:
-            continue_training = continue_training and self._on_event()
-        return continue_training
+            # EvalCallback evaluates when n_calls is a multiple of eval_freq: every call is, for this one
+            eval_freq, self.eval_freq = self.eval_freq, 1
+            try:
+                self._on_step()
+            finally:
+                self.eval_freq = eval_freq

@@ -8,15 +8,18 @@ and progress bars count gradient steps.
 
 from __future__ import annotations
 
+import io
+import pathlib
+from collections.abc import Iterable
 from typing import Any, TypeVar
 
-import numpy as np
 import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.type_aliases import MaybeCallback
 
 from rcql_sb3.buffers import StaticReplayBuffer
+from rcql_sb3.data import DatasetInfo
 
 SelfOffline = TypeVar("SelfOffline", bound="OfflineAlgorithmMixin")
 
@@ -74,22 +77,12 @@ class NoBuffer:
     """Placeholder that keeps SB3's ``_setup_model`` from allocating a 1M-transition online buffer."""
 
 
-def dataset_info_dict(info: Any) -> dict[str, Any]:
-    """The small, picklable description of a dataset that is saved with a model."""
-    keys = ("dataset_id", "env_id", "ref_min_score", "ref_max_score")
-    if info is None:
-        return {}
-    if isinstance(info, dict):
-        return {k: info.get(k) for k in keys}
-    return {k: getattr(info, k, None) for k in keys}
-
-
 def build_static_buffer(
     dataset: Any,
     observation_space: spaces.Space,
     action_space: spaces.Space,
     device: th.device,
-    cluster_size: int,
+    cluster_size: int | None,
     dataset_kwargs: dict[str, Any] | None,
 ) -> StaticReplayBuffer:
     """
@@ -99,7 +92,7 @@ def build_static_buffer(
     :param observation_space: The env's observation space (the dataset must match it).
     :param action_space: The env's action space (the dataset must match it).
     :param device: Torch device of the sampled tensors.
-    :param cluster_size: Maximum members per state cluster.
+    :param cluster_size: Maximum members per state cluster (None: no clusters, the weights stay 1).
     :param dataset_kwargs: Extra arguments of ``StaticReplayBuffer.from_dataset`` (``download``, ...).
     """
     if isinstance(dataset, StaticReplayBuffer):
@@ -125,9 +118,14 @@ class OfflineAlgorithmMixin:
     """
 
     train_stats: TrainStats
+    dataset_info: DatasetInfo
+    # Members of the state clusters behind the optimality weights; None: no clusters (BC never weights).
+    cluster_size: int | None = None
 
     def _setup_model(self) -> None:
         """SB3's setup with the static buffer built from ``self.dataset`` (kept out of the saved model)."""
+        if isinstance(self.dataset_info, dict):  # loaded from a zip: a mapping (DatasetInfo.to_dict)
+            self.dataset_info = DatasetInfo.from_dict(self.dataset_info)
         buffer = None
         if self.dataset is not None:
             buffer = build_static_buffer(
@@ -135,7 +133,7 @@ class OfflineAlgorithmMixin:
                 self.observation_space,
                 self.action_space,
                 self.device,
-                getattr(self, "cluster_size", 50),
+                self.cluster_size,
                 self.dataset_kwargs,
             )
         self.replay_buffer = buffer if buffer is not None else NoBuffer()  # type: ignore[assignment]
@@ -144,7 +142,21 @@ class OfflineAlgorithmMixin:
         self.dataset = None  # the buffer holds it; a model never saves its dataset
         if buffer is not None:
             self.policy.set_obs_normalization(buffer.obs_mean, buffer.obs_std)
-            self.dataset_info = dataset_info_dict(buffer.dataset_info)
+            self.dataset_info = buffer.dataset_info
+
+    def save(
+        self,
+        path: str | pathlib.Path | io.BufferedIOBase,
+        exclude: Iterable[str] | None = None,
+        include: Iterable[str] | None = None,
+    ) -> None:
+        """SB3's ``save``; the zip keeps ``dataset_info`` as a plain mapping (readable by any version)."""
+        info = self.dataset_info
+        self.dataset_info = info.to_dict()  # type: ignore[assignment]
+        try:
+            super().save(path, exclude, include)  # type: ignore[misc]
+        finally:
+            self.dataset_info = info
 
     def _on_offline_training_start(self, progress_bar: bool = False) -> list[BaseCallback]:
         """
@@ -210,8 +222,3 @@ class OfflineAlgorithmMixin:
             self.logger.record(f"train/{key}", value)
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         super().dump_logs()  # type: ignore[misc]
-
-
-def as_numpy(x: th.Tensor) -> np.ndarray:
-    """Detach, move to CPU, float32 numpy."""
-    return x.detach().float().cpu().numpy()

@@ -168,22 +168,6 @@ class EnsembleCritic(BaseModel):
             self.weights.append(nn.Parameter(th.empty(n_critics, fan_in, fan_out).uniform_(-bound, bound)))
             self.biases.append(nn.Parameter(th.empty(n_critics, 1, fan_out).uniform_(-bound, bound)))
 
-    @classmethod
-    def from_linear_stacks(cls, critic: EnsembleCritic, networks: list[list[nn.Linear]]) -> None:
-        """
-        Load the weights of separate ``nn.Linear`` stacks (one list per critic) into ``critic``.
-
-        Used by tests and for importing weights of SB3's ``ContinuousCritic`` (``qf0``, ``qf1``...).
-
-        :param critic: The ensemble to overwrite in place.
-        :param networks: ``networks[j][l]`` is layer ``l`` of critic ``j``.
-        """
-        with th.no_grad():
-            for j, layers in enumerate(networks):
-                for layer_idx, linear in enumerate(layers):
-                    critic.weights[layer_idx][j].copy_(linear.weight.T)
-                    critic.biases[layer_idx][j, 0].copy_(linear.bias)
-
     def _tail(self, hidden: th.Tensor) -> th.Tensor:
         """Hidden layers after the first and the float32 output layer; hidden is (n, M, h)."""
         hidden = self.activation(hidden)

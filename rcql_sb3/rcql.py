@@ -22,13 +22,13 @@ from stable_baselines3.sac import SAC
 
 from rcql_sb3.buffers import StaticReplayBuffer
 from rcql_sb3.callbacks import BehaviorRefitCallback, compute_stored_q
+from rcql_sb3.data import DatasetInfo
 from rcql_sb3.finetune import FinetuneMixin
 from rcql_sb3.offline import (
     OfflineAlgorithmMixin,
     TrainStats,
     build_static_buffer,
     check_finite,
-    dataset_info_dict,
 )
 from rcql_sb3.params import check_action_space, check_hyperparams
 from rcql_sb3.policies import RCQLPolicy, sample_squashed_gaussian, squashed_gaussian_log_prob
@@ -150,7 +150,7 @@ class RCQL(OfflineAlgorithmMixin, FinetuneMixin, SAC):
         check_action_space(env, "RCQL")
         self.dataset = dataset
         self.dataset_kwargs = dataset_kwargs
-        self.dataset_info: dict[str, Any] = {}
+        self.dataset_info = DatasetInfo()
         self.actor_learning_rate = actor_learning_rate
         self.behavior_lr = behavior_lr
         self.cql_alpha = cql_alpha
@@ -235,7 +235,7 @@ class RCQL(OfflineAlgorithmMixin, FinetuneMixin, SAC):
             self.cluster_size,
             self.dataset_kwargs,
         )
-        self.dataset_info = dataset_info_dict(self.replay_buffer.dataset_info)
+        self.dataset_info = self.replay_buffer.dataset_info
 
     def _autocast(self) -> contextlib.AbstractContextManager:
         if self.precision == "bf16":

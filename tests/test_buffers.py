@@ -48,7 +48,7 @@ def test_is_an_sb3_replay_buffer_of_the_whole_dataset(tiny_buffer, tiny_dataset_
     assert tiny_buffer.observations.dtype == np.float32
     info = tiny_buffer.dataset_info
     assert info.env_id == "Hopper-v5" and info.dataset_id == tiny_dataset_id
-    assert info.ref_min_score == pytest.approx(-20.272305) and len(info) == 0
+    assert info.ref_min_score == pytest.approx(-20.272305) and info.n_transitions == len(data)
 
 
 def test_static_buffer_refuses_add_and_reset(tiny_buffer):

@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 from gymnasium import spaces
 
-from rcql_sb3.data import DatasetError, TransitionData, load_dataset, recover_env, write_minari_dataset
+from rcql_sb3.data import DatasetError, DatasetInfo, load_dataset, recover_env, write_minari_dataset
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
@@ -121,10 +121,10 @@ def test_transition_data_roundtrip_and_info(tiny_dataset_id):
     data = load_dataset(tiny_dataset_id)
     again = load_dataset(data, observation_space=data.observation_space, action_space=data.action_space)
     np.testing.assert_array_equal(again.observations, data.observations)
-    info = data.info()
-    assert isinstance(info, TransitionData) and len(info) == 0
+    info = data.info
+    assert isinstance(info, DatasetInfo) and info.n_transitions == len(data) > 0
     assert info.env_id == "Hopper-v5" and info.ref_min_score == data.ref_min_score
-    assert info.observations.shape == (0, 11) and info.actions.shape == (0, 3)
+    assert info.n_episodes == data.num_episodes == 5 and '"id": "Hopper-v5"' in info.env_spec
     assert data.get_normalized_score(data.ref_max_score) == pytest.approx(100.0)
 
 

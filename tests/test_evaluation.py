@@ -8,12 +8,13 @@ import pytest
 from stable_baselines3 import A2C
 from stable_baselines3.common.logger import configure
 
+from rcql_sb3.data import DatasetInfo
 from rcql_sb3.evaluation import (
     NormalizedEvalCallback,
     d4rl_reference_scores,
     episode_returns,
     evaluate_model,
-    get_reference_scores,
+    model_dataset_info,
     normalized_score,
 )
 
@@ -47,18 +48,18 @@ def test_episode_returns_split_at_ends():
     np.testing.assert_allclose(episode_returns(rewards, np.zeros(6, dtype=bool)), [21.0])
 
 
-def test_reference_scores_from_model_info_and_mappings():
+def test_dataset_info_of_models_and_saved_mappings():
     class Model:
-        dataset_info = {"dataset_id": "x/y-v0", "ref_min_score": 1.0, "ref_max_score": 2.0}
+        dataset_info = DatasetInfo("x/y-v0", ref_min_score=1.0, ref_max_score=2.0)
 
-    assert get_reference_scores(Model()) == (1.0, 2.0)
-    assert get_reference_scores({"ref_min_score": 3.0, "ref_max_score": 4.0}) == (3.0, 4.0)
-
-    class Info:
-        ref_min_score, ref_max_score = 5.0, 6.0
-
-    assert get_reference_scores(Info()) == (5.0, 6.0)
-    assert get_reference_scores(object()) == (None, None)
+    info = model_dataset_info(Model())
+    assert (info.ref_min_score, info.ref_max_score) == (1.0, 2.0) and info.normalized_score(2.0) == 100.0
+    # models saved before DatasetInfo hold a four-key dict; unknown keys are ignored
+    old = DatasetInfo.from_dict({"dataset_id": "x/y-v0", "env_id": "Hopper-v5", "ref_min_score": 3.0,
+                                 "ref_max_score": 4.0, "something_else": 1})  # fmt: skip
+    assert old == DatasetInfo("x/y-v0", "Hopper-v5", ref_min_score=3.0, ref_max_score=4.0)
+    assert DatasetInfo.from_dict(old.to_dict()) == old
+    assert model_dataset_info(object()) == DatasetInfo() and not DatasetInfo().has_reference_scores
 
 
 @pytest.fixture(scope="module")

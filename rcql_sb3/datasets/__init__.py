@@ -2,7 +2,7 @@
 
 They are stored in Minari's on-disk layout (``<namespace>/<name>-v<N>/data/main_data.hdf5`` with
 gzip-compressed HDF5 and ``metadata.json``). :func:`ensure_dataset` copies one into the local Minari
-root (``MINARI_DATASETS_PATH`` or ``~/.minari/datasets``) the first time it is asked for, after which
+root (:func:`rcql_sb3.data.minari_root`) the first time it is asked for, after which
 it is an ordinary Minari dataset: ``minari.load_dataset("rcql/hopper/medium-v0")`` works everywhere.
 """
 
@@ -11,7 +11,7 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
-from minari.storage import get_dataset_path
+from rcql_sb3.data.minari_io import dataset_path
 
 SHIPPED_ROOT = Path(__file__).resolve().parent
 
@@ -42,7 +42,7 @@ def ensure_dataset(dataset_id: str) -> bool:
     :param dataset_id: a Minari dataset id
     :return: True when the dataset is now (or already was) in the local Minari root
     """
-    local = get_dataset_path(dataset_id)
+    local = dataset_path(dataset_id)
     if (local / "data" / "metadata.json").is_file():
         return True
     shipped = shipped_dataset_path(dataset_id)

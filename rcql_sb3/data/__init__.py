@@ -1,0 +1,117 @@
+"""Offline datasets: Minari datasets, D4RL-style mappings and :class:`TransitionData`.
+
+:func:`load_dataset` turns any supported input into a validated :class:`TransitionData`, a flat
+array-of-transitions view with raw (unscaled) actions, true terminations and truncations kept
+apart, and the index of each transition's successor in its episode. :func:`write_minari_dataset`
+writes episodes as a Minari dataset (used by the tests and the ``collect`` tool) and
+:func:`recover_env` rebuilds the environment a dataset was collected in. :class:`DatasetInfo` describes
+a dataset without its transitions (ids, env, reference scores, sizes); it is what a model saves.
+
+Modules: :mod:`~rcql_sb3.data.info` (``DatasetInfo``, the normalized score), ``transitions``
+(``TransitionData``), ``checks`` (validation), ``mapping`` (D4RL-style dicts), ``minari_io`` (the
+Minari root, opening, reading, writing, the env).
+
+Validation policy (every check runs before anything is built, and each error says what is wrong
+and how to fix it):
+
+- observation and action spaces must be 1-D :class:`gymnasium.spaces.Box` (other spaces: "not
+  supported yet"), the action space with finite bounds;
+- spaces given by the caller (the env's) must match the dataset's in shape and bounds;
+- no NaN or inf in observations, next observations, actions or rewards;
+- at least one transition; all arrays the same length;
+- actions outside the action bounds are **clipped, with a warning** (beyond a float rounding
+  tolerance). MuJoCo clamps controls to the same box, so the clipped action is the one the
+  environment actually applied, and the scaled action must lie in [-1, 1] for the tanh policies.
+"""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Mapping
+from typing import Any
+
+from gymnasium import spaces
+
+from rcql_sb3.data.checks import require_box, validate
+from rcql_sb3.data.info import DatasetError, DatasetInfo, normalized_score
+from rcql_sb3.data.mapping import from_mapping
+from rcql_sb3.data.minari_io import (
+    compress_minari_dataset,
+    dataset_path,
+    from_minari,
+    is_local,
+    is_minari_dataset,
+    minari_dataset_info,
+    minari_root,
+    open_minari,
+    recover_env,
+    write_minari_dataset,
+)
+from rcql_sb3.data.transitions import TransitionData
+
+__all__ = [
+    "DatasetError",
+    "DatasetInfo",
+    "TransitionData",
+    "compress_minari_dataset",
+    "dataset_path",
+    "is_local",
+    "load_dataset",
+    "minari_dataset_info",
+    "minari_root",
+    "normalized_score",
+    "open_minari",
+    "recover_env",
+    "write_minari_dataset",
+]
+
+
+def load_dataset(
+    dataset: Any,
+    download: bool = False,
+    observation_space: spaces.Space | None = None,
+    action_space: spaces.Space | None = None,
+) -> TransitionData:
+    """
+    Load and validate an offline dataset (checks and the action-clipping policy in the module
+    docstring).
+
+    :param dataset: one of
+
+        - a Minari dataset id (``"bench/hopper/medium-v0"``), looked up in the local root
+          (:func:`minari_root`) and downloaded only when ``download=True``; a path to a Minari
+          dataset directory also works;
+        - a ``minari.MinariDataset``;
+        - a D4RL-style mapping of arrays: ``observations``, ``actions``, ``rewards``,
+          ``terminals`` (or ``terminations``), ``timeouts`` (or ``truncations``) and optionally
+          ``next_observations``; episodes end where ``terminals | timeouts``. Without
+          ``next_observations`` the next observation is the following row, and the last transition
+          of an episode that ends by a timeout (or by the end of the arrays) is dropped, as D4RL's
+          ``qlearning_dataset`` does: its next observation is unknown. Optional metadata keys:
+          ``env_id``, ``dataset_id``, ``ref_min_score``, ``ref_max_score``, ``observation_space``,
+          ``action_space``. A mapping needs an action space: from ``action_space=``, the
+          ``action_space`` key or the ``env_id`` key;
+        - a :class:`TransitionData` (validated again, e.g. against the env's spaces).
+    :param download: download a Minari dataset that is not in the local root
+    :param observation_space: the env's observation space; the dataset must match it
+    :param action_space: the env's action space; the dataset must match it
+    :return: the validated dataset (float32 arrays, the given spaces when passed)
+    """
+    if observation_space is not None:
+        require_box(observation_space, "observation", "The env's")
+    if action_space is not None:
+        require_box(action_space, "action", "The env's")
+    if isinstance(dataset, TransitionData):
+        data = dataset
+    elif isinstance(dataset, (str, os.PathLike)):
+        data = from_minari(open_minari(dataset, download))
+    elif isinstance(dataset, Mapping):
+        data = from_mapping(dataset, observation_space, action_space)
+    elif is_minari_dataset(dataset):
+        data = from_minari(dataset)
+    else:
+        raise TypeError(
+            f"Cannot load a dataset from {type(dataset).__name__}: pass a Minari id, a minari.MinariDataset, "
+            "a D4RL-style mapping of arrays or a TransitionData."
+        )
+    return validate(data, observation_space, action_space)

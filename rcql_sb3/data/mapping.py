@@ -1,0 +1,140 @@
+"""D4RL-style mappings of arrays as :class:`~rcql_sb3.data.TransitionData`."""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+
+from rcql_sb3.data.checks import check_lengths
+from rcql_sb3.data.info import DatasetError, optional_float
+from rcql_sb3.data.transitions import TransitionData
+
+
+def _pick(mapping: Mapping, names: Sequence[str], required: bool = True) -> np.ndarray | None:
+    present = [k for k in names if k in mapping]
+    if not present:
+        if required:
+            raise DatasetError(
+                f"The dataset mapping has no {' / '.join(repr(k) for k in names)} array "
+                f"(keys present: {sorted(map(str, mapping))})."
+            )
+        return None
+    arrays = [np.asarray(mapping[k]) for k in present]
+    if len(arrays) == 2 and (arrays[0].shape != arrays[1].shape or not np.array_equal(arrays[0], arrays[1])):
+        raise DatasetError(
+            f"The dataset mapping has both {present[0]!r} and {present[1]!r} and they differ; keep only one."
+        )
+    return arrays[0]
+
+
+def from_mapping(
+    mapping: Mapping, observation_space: spaces.Space | None, action_space: spaces.Space | None
+) -> TransitionData:
+    obs = _pick(mapping, ["observations"])
+    actions = _pick(mapping, ["actions"])
+    rewards = _pick(mapping, ["rewards"])
+    terms = _pick(mapping, ["terminals", "terminations"])
+    truncs = _pick(mapping, ["timeouts", "truncations"])
+    next_obs = _pick(mapping, ["next_observations"], required=False)
+    arrays = {
+        "observations": obs,
+        "actions": actions,
+        "rewards": rewards,
+        "terminals": terms,
+        "timeouts": truncs,
+    }
+    if next_obs is not None:
+        arrays["next_observations"] = next_obs
+    check_lengths(arrays)
+    if len(rewards) == 0:
+        raise DatasetError("The dataset is empty (0 transitions).")
+    if obs.ndim != 2:
+        raise DatasetError(
+            f"'observations' must be a 2-D array (N, obs_dim), got shape {obs.shape}; "
+            "only flat Box observations are supported yet."
+        )
+    if actions.ndim == 1:
+        actions = actions[:, None]
+    rewards = rewards.reshape(len(rewards), -1)
+    if rewards.shape[1] != 1:
+        raise DatasetError(
+            f"'rewards' must hold one reward per transition, got shape {np.shape(mapping['rewards'])}."
+        )
+    rewards = rewards[:, 0]
+    terms = terms.reshape(len(terms)).astype(bool)
+    truncs = truncs.reshape(len(truncs)).astype(bool)
+
+    env_id = mapping.get("env_id")
+    obs_space = observation_space if observation_space is not None else mapping.get("observation_space")
+    act_space = action_space if action_space is not None else mapping.get("action_space")
+    if (obs_space is None or act_space is None) and env_id is not None:
+        try:
+            env = gym.make(env_id)
+        except Exception as exc:
+            raise DatasetError(
+                f"Could not make the env {env_id!r} named by the mapping's 'env_id' to get its spaces "
+                f"({exc}); pass observation_space= and action_space= instead."
+            ) from exc
+        obs_space = env.observation_space if obs_space is None else obs_space
+        act_space = env.action_space if act_space is None else act_space
+        env.close()
+    if act_space is None:
+        raise DatasetError(
+            "A D4RL-style mapping does not say its action space, which is needed to scale actions to "
+            "[-1, 1]: pass action_space=env.action_space (and observation_space=), or add an 'env_id' key."
+        )
+    if obs_space is None:
+        obs_space = spaces.Box(-np.inf, np.inf, shape=obs.shape[1:], dtype=np.float32)
+
+    if next_obs is None:
+        obs, actions, rewards, next_obs, terms, truncs = _derive_next_observations(
+            obs, actions, rewards, terms, truncs
+        )
+    return TransitionData(
+        observations=obs,
+        actions=actions,
+        rewards=rewards,
+        next_observations=next_obs,
+        terminations=terms,
+        truncations=truncs,
+        observation_space=obs_space,
+        action_space=act_space,
+        dataset_id=mapping.get("dataset_id"),
+        env_id=env_id,
+        ref_min_score=optional_float(mapping.get("ref_min_score")),
+        ref_max_score=optional_float(mapping.get("ref_max_score")),
+    )
+
+
+def _derive_next_observations(obs, actions, rewards, terms, truncs):
+    n = len(obs)
+    end = terms | truncs
+    end[-1] = True
+    # s' of a terminal transition is never used (done=1 stops the bootstrap), but it must be finite.
+    next_obs = np.empty_like(obs)
+    next_obs[:-1] = obs[1:]
+    next_obs[terms] = obs[terms]
+    keep = ~(end & ~terms)
+    if not keep.any():
+        raise DatasetError(
+            "Without 'next_observations', the last transition of each time-limited episode is dropped, and "
+            "that leaves no transition here; add 'next_observations' to the mapping."
+        )
+    idx = np.flatnonzero(keep)
+    # The transition before a dropped one now ends its (shortened) episode: a cut, so bootstrap.
+    new_trunc = np.zeros(n, dtype=bool)
+    dropped = np.flatnonzero(~keep)
+    before = dropped - 1
+    before = before[before >= 0]
+    new_trunc[before] = keep[before] & ~terms[before]
+    return (
+        obs[idx],
+        actions[idx],
+        rewards[idx],
+        next_obs[idx],
+        terms[idx],
+        (truncs & keep & ~terms)[idx] | new_trunc[idx],
+    )
