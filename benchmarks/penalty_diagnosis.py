@@ -60,7 +60,7 @@ def main() -> None:
     if args.minari_path:
         os.environ["MINARI_DATASETS_PATH"] = str(Path(args.minari_path).resolve())
     th.set_num_threads(args.threads)
-    from rcql_sb3.cli.train import run_training
+    from rcql_sb3.experiment import run_training
 
     results = {}
     for variant in args.variants:

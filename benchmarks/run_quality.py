@@ -205,7 +205,7 @@ def run_one(
     checkpoint_dir: Path | None = None,
     checkpoint_freq: int = 10_000,
 ) -> dict:
-    from rcql_sb3.cli.train import resolve_hyperparams, run_training
+    from rcql_sb3.experiment import resolve_hyperparams, run_training
 
     conf_algo, overrides = ALGOS[algo]
     overrides = dict(overrides)
@@ -265,7 +265,7 @@ def run_one(
 
 def backfill(results: Path) -> None:
     """Add train_curves and diagnostics to finished result files that lack them, from their run folders."""
-    from rcql_sb3.cli.common import run_failure
+    from rcql_sb3.experiment import run_failure
 
     for path in sorted(results.glob("*.json")):
         record = json.loads(path.read_text())

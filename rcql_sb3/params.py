@@ -175,7 +175,7 @@ HYPERPARAMETERS: dict[str, Hyperparameter] = {
         Hyperparameter("policy", str, choices=("MlpPolicy",), algos=_BOTH, config_only=True),
         Hyperparameter("dataset", str, nullable=True, algos=_BOTH, config_only=True),
         Hyperparameter("env", str, nullable=True, algos=_BOTH, config_only=True),
-        # the online fine-tuning block (checked key by key by cli/train_finetune.resolve_finetune)
+        # the online fine-tuning block (checked key by key by rcql_sb3.experiment.config.resolve_finetune)
         Hyperparameter("finetune", dict, nullable=True, algos=("rcql",), config_only=True),
         # shared by RCQL and BC
         Hyperparameter("learning_rate", float, **_POSITIVE, schedule=True, algos=_BOTH),

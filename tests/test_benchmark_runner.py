@@ -10,7 +10,7 @@ from pathlib import Path
 import pytest
 from stable_baselines3.common.callbacks import BaseCallback
 
-from rcql_sb3.cli.train import run_training
+from rcql_sb3.experiment import run_training
 
 RUNNER = Path(__file__).resolve().parents[1] / "benchmarks" / "run_quality.py"
 

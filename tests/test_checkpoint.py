@@ -15,7 +15,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from rcql_sb3 import BC, RCQL
 from rcql_sb3.checkpoint import latest_checkpoint
 from rcql_sb3.cli.common import CLIError
-from rcql_sb3.cli.train import run_training
+from rcql_sb3.experiment import run_training
 
 TINY = {
     "policy_kwargs": "dict(net_arch=[16, 16])",

@@ -16,7 +16,8 @@ import yaml
 from rcql_sb3 import BC, RCQL
 from rcql_sb3.cli import evaluate, plot, train
 from rcql_sb3.cli.common import CLIError
-from rcql_sb3.cli.train import NON_ALGO_KEYS, parse_params, resolve_hyperparams
+from rcql_sb3.experiment import config as run_config
+from rcql_sb3.experiment.config import NON_ALGO_KEYS, parse_params, resolve_hyperparams
 
 REPO = Path(__file__).resolve().parents[1]
 # Small networks and phases: the end-to-end runs take seconds, not minutes.
@@ -43,12 +44,12 @@ def test_parse_params_reads_python_literals_like_rl_zoo():
         "policy_kwargs": "dict(net_arch=[64, 64])",
         "net": [32, 32],
     }
-    assert train.eval_policy_kwargs(params["policy_kwargs"]) == {"net_arch": [64, 64]}
-    assert train.eval_policy_kwargs("dict(activation_fn=nn.Tanh)")["activation_fn"].__name__ == "Tanh"
+    assert run_config.eval_policy_kwargs(params["policy_kwargs"]) == {"net_arch": [64, 64]}
+    assert run_config.eval_policy_kwargs("dict(activation_fn=nn.Tanh)")["activation_fn"].__name__ == "Tanh"
     with pytest.raises(CLIError):
         parse_params(["cql_alpha"])
     with pytest.raises(CLIError):
-        train.eval_policy_kwargs("[1, 2]")
+        run_config.eval_policy_kwargs("[1, 2]")
 
 
 def test_resolve_hyperparams_dataset_then_env_then_default(tmp_path):
@@ -79,8 +80,10 @@ def test_resolve_hyperparams_dataset_then_env_then_default(tmp_path):
 def test_zoo_configs_are_valid_for_their_algorithm(algo):
     """Shipped config entries name only constructor arguments with allowed values; CQL is RCQL minus
     both additions; the package reads the repository's zoo_configs/ (package data)."""
-    assert train.default_conf_file(algo).read_text() == (REPO / "zoo_configs" / f"{algo}.yml").read_text()
-    config = yaml.safe_load(train.default_conf_file(algo).read_text())
+    assert (
+        run_config.default_conf_file(algo).read_text() == (REPO / "zoo_configs" / f"{algo}.yml").read_text()
+    )
+    config = yaml.safe_load(run_config.default_conf_file(algo).read_text())
     assert "default" in config
     algo_class = BC if algo == "bc" else RCQL
     accepted = set(inspect.signature(algo_class.__init__).parameters)
@@ -88,7 +91,7 @@ def test_zoo_configs_are_valid_for_their_algorithm(algo):
         assert {"n_timesteps", "policy", "policy_kwargs"} <= set(entry), task
         unknown = set(entry) - accepted - set(NON_ALGO_KEYS)
         assert not unknown, f"{algo}.yml {task}: {unknown}"
-        train.check_config(algo, entry)
+        run_config.check_config(algo, entry)
         if algo == "cql":
             assert entry["relaxation"] is False and entry["optimality_weighting"] is False
 

@@ -12,9 +12,11 @@ import numpy as np
 import pytest
 
 from rcql_sb3.cli import collect
-from rcql_sb3.cli.common import CLIError, detect_algo
+from rcql_sb3.cli.common import CLIError
 from rcql_sb3.data import load_dataset
 from rcql_sb3.evaluation import D4RL_REF_SCORES
+from rcql_sb3.experiment import collect as collect_lib
+from rcql_sb3.experiment.algos import detect_algo
 
 ZOO = Path(__file__).resolve().parents[2] / "shared" / "zoo"
 needs_zoo = pytest.mark.skipif(not ZOO.is_dir(), reason="../shared/zoo (rl-zoo agents) not present")
@@ -71,8 +73,8 @@ def test_random_policy_dataset_has_right_sizes_and_metadata(collect_root, capsys
 
 def test_collect_is_reproducible_and_refs_can_be_given(collect_root):
     kwargs = dict(env_id="Hopper-v5", policies=["random"], n_steps=[50], seed=7, verbose=0)
-    first = collect.collect_dataset("test/hopper/a-v0", ref_min_score=0.0, ref_max_score=10.0, **kwargs)
-    second = collect.collect_dataset("test/hopper/b-v0", compress=True, **kwargs)  # gzip changes no value
+    first = collect_lib.collect_dataset("test/hopper/a-v0", ref_min_score=0.0, ref_max_score=10.0, **kwargs)
+    second = collect_lib.collect_dataset("test/hopper/b-v0", compress=True, **kwargs)  # gzip changes no value
     a, b = load_dataset("test/hopper/a-v0"), load_dataset("test/hopper/b-v0")
     np.testing.assert_array_equal(a.actions, b.actions)
     np.testing.assert_array_equal(a.observations, b.observations)
@@ -105,13 +107,13 @@ def test_random_is_an_untrained_sac_policy_sampled_and_uniform_is_uniform():
     env = gym.make("Hopper-v5")
     env.observation_space.seed(0)
     states = [env.observation_space.sample().clip(-3, 3) for _ in range(20)]
-    random_policy = collect.make_behavior_policy("random", 10, env, seed=4)
+    random_policy = collect_lib.make_behavior_policy("random", 10, env, seed=4)
     got = [random_policy.act(s, False) for s in states]
     reference = SAC("MlpPolicy", env, buffer_size=1, seed=4, device="cpu")  # reseeds torch: same draws
     np.testing.assert_array_equal(got, [reference.predict(s, deterministic=False)[0] for s in states])
     means = np.array([reference.predict(s, deterministic=True)[0] for s in states])
     assert means.std(axis=0).min() > 1e-3  # state-dependent
-    uniform = collect.make_behavior_policy("uniform", 10, env, seed=4)
+    uniform = collect_lib.make_behavior_policy("uniform", 10, env, seed=4)
     got = [uniform.act(s, False) for s in states]
     env.action_space.seed(4)
     np.testing.assert_array_equal(got, [env.action_space.sample() for _ in states])
@@ -122,8 +124,8 @@ def test_random_is_an_untrained_sac_policy_sampled_and_uniform_is_uniform():
 
 def test_episode_cut_at_policy_switch_is_truncated():
     env = gym.make("Pendulum-v1")  # never terminates, 200-step time limit
-    policies = [collect.make_behavior_policy("random", n, env, seed=0) for n in (250, 30)]
-    episodes = collect.collect_episodes(env, policies, verbose=0)
+    policies = [collect_lib.make_behavior_policy("random", n, env, seed=0) for n in (250, 30)]
+    episodes = collect_lib.collect_episodes(env, policies, verbose=0)
     assert [len(ep["actions"]) for ep in episodes] == [200, 50, 30]
     assert all(ep["truncations"][-1] and not ep["terminations"].any() for ep in episodes)
 
@@ -133,9 +135,9 @@ def test_rl_zoo_agents_load_and_are_detected():
     assert detect_algo(ZOO / "sac-Hopper.zip") == "sac"
     assert detect_algo(ZOO / "tqc-Hopper.zip") == "tqc"
     assert detect_algo(ZOO / "ppo-Hopper.zip") == "ppo"
-    assert collect.find_vecnormalize(ZOO / "ppo-Hopper.zip") == ZOO / "ppo-Hopper.vecnorm.pkl"
-    assert collect.find_vecnormalize(ZOO / "sac-Hopper.zip") is None
-    vec_normalize = collect.load_vecnormalize(ZOO / "ppo-Hopper.vecnorm.pkl")
+    assert collect_lib.find_vecnormalize(ZOO / "ppo-Hopper.zip") == ZOO / "ppo-Hopper.vecnorm.pkl"
+    assert collect_lib.find_vecnormalize(ZOO / "sac-Hopper.zip") is None
+    vec_normalize = collect_lib.load_vecnormalize(ZOO / "ppo-Hopper.vecnorm.pkl")
     assert vec_normalize.obs_rms.mean.shape == (11,)
     assert sys.modules.get("gym") is not gym  # the unpickling alias is removed again
     with pytest.raises(CLIError):
@@ -144,7 +146,7 @@ def test_rl_zoo_agents_load_and_are_detected():
 
 @needs_zoo
 def test_mixture_of_zoo_agents_and_random(collect_root):
-    summary = collect.collect_dataset(
+    summary = collect_lib.collect_dataset(
         "test/hopper/mix-v0",
         "Hopper-v5",
         policies=[str(ZOO / "sac-Hopper.zip"), str(ZOO / "ppo-Hopper.zip"), "random"],

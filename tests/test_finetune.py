@@ -21,7 +21,7 @@ from rcql_sb3 import RCQL, StaticReplayBuffer
 from rcql_sb3.callbacks import BehaviorRefitCallback
 from rcql_sb3.cli import train
 from rcql_sb3.cli.common import CLIError
-from rcql_sb3.cli.train_finetune import resolve_finetune
+from rcql_sb3.experiment.config import resolve_finetune
 from rcql_sb3.finetune import FinetuneMixin
 from rcql_sb3.online_buffers import MixedReplayBuffer, replay_buffer_episodes
 from rcql_sb3.policies import squashed_gaussian_log_prob

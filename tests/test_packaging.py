@@ -24,7 +24,7 @@ import json, sys
 sys.path[:0] = [{wheel_dir!r}]
 sys.path += {site_dirs!r}
 import rcql_sb3
-from rcql_sb3.cli.train import default_conf_file, resolve_hyperparams
+from rcql_sb3.experiment.config import default_conf_file, resolve_hyperparams
 from rcql_sb3.datasets import DEFAULT_DATASET_ID
 key, params = resolve_hyperparams("rcql", DEFAULT_DATASET_ID, "Hopper-v5")
 print(json.dumps({{"package": rcql_sb3.__file__, "config": str(default_conf_file("rcql")), "key": key,

@@ -24,75 +24,10 @@ from typing import Any
 
 import numpy as np
 
-from rcql_sb3.cli.common import (
-    CLIError,
-    OneLineArgumentParser,
-    detect_algo,
-    get_algo_class,
-    run_cli,
-    run_failure,
-)
-from rcql_sb3.cli.train import ALGOS, check_dataset, task_name
-
-
-def find_model(
-    log_folder: str | Path,
-    algo: str,
-    dataset: str,
-    exp_id: int = 0,
-    load_best: bool = False,
-    load_checkpoint: int | None = None,
-) -> Path:
-    """
-    The model zip of an rl-zoo-style run folder ``<log_folder>/<algo>/<task>_<exp_id>``.
-
-    :param log_folder: root log folder
-    :param algo: ``rcql``, ``cql`` or ``bc``
-    :param dataset: dataset id of the run
-    :param exp_id: run number (0: the latest)
-    :param load_best: the best model of the evaluations instead of the final one
-    :param load_checkpoint: the checkpoint saved at this many gradient steps
-    :return: the zip's path. The latest run skips runs marked FAILED, and says so.
-    """
-    task = task_name(dataset)
-    log_path = Path(log_folder) / algo
-    runs = sorted(
-        (int(p.name[len(task) + 1 :]), p)
-        for p in log_path.glob(f"{task}_*")
-        if p.is_dir() and p.name[len(task) + 1 :].isdigit()
-    )
-    if exp_id > 0:
-        runs = [(i, p) for i, p in runs if i == exp_id]
-    if not runs:
-        raise CLIError(f"no run of {algo} on {dataset} in {log_path}: train one, or pass --model PATH.zip")
-    if exp_id > 0 and run_failure(runs[0][1]) is not None:
-        raise CLIError(
-            f"run {runs[0][1]} failed ({run_failure(runs[0][1])}; see its FAILED file): "
-            "pick another with --exp-id, or train again"
-        )
-    finished = [p for _, p in runs if run_failure(p) is None]
-    for _, p in runs[::-1]:
-        if finished and p == finished[-1]:
-            break
-        print(f"skipping {p}: it failed ({run_failure(p)})")
-    if not finished:
-        raise CLIError(f"every run of {algo} on {dataset} in {log_path} failed (see their FAILED files)")
-    run_path = finished[-1]
-    if load_best:
-        path, why = run_path / "best_model.zip", "runs save best_model.zip only with evaluation on"
-    elif load_checkpoint is not None:
-        path = run_path / f"rl_model_{load_checkpoint}_steps.zip"
-        saved = sorted(p.name for p in run_path.glob("rl_model_*_steps.zip"))
-        why = (
-            f"checkpoints there: {', '.join(saved)}"
-            if saved
-            else "runs save checkpoints only with --save-freq"
-        )
-    else:
-        path, why = run_path / f"{task}.zip", "the run has not finished: still training, or it was killed"
-    if not path.is_file():
-        raise CLIError(f"{path} not found ({why})")
-    return path
+from rcql_sb3.cli.common import CLIError, OneLineArgumentParser, run_cli
+from rcql_sb3.evaluation import model_dataset_info
+from rcql_sb3.experiment.algos import ALGOS, detect_algo, get_algo_class
+from rcql_sb3.experiment.folder import find_model
 
 
 def load_model(path: str | Path, algo: str | None = None, device: str = "auto") -> Any:
@@ -121,7 +56,7 @@ def check_spaces(model: Any, env: Any, model_path: str | Path, env_id: str) -> N
     for kind in ("observation", "action"):
         ours, theirs = getattr(model, f"{kind}_space"), getattr(env, f"{kind}_space")
         if ours != theirs:
-            trained = (model.dataset_info or {}).get("env_id") if hasattr(model, "dataset_info") else None
+            trained = model_dataset_info(model).env_id
             hint = f"--env {trained}" if trained else "the env it was trained in"
             raise CLIError(
                 f"{model_path} was trained with {kind} space {ours}, but {env_id} has {theirs}: "
@@ -135,19 +70,17 @@ def behavior_returns(dataset_id: str) -> np.ndarray | None:
 
     :param dataset_id: Minari dataset id
     """
-    from minari.storage import get_dataset_path
-
-    from rcql_sb3.data import DatasetError, load_dataset
+    from rcql_sb3.data import DatasetError, is_local, load_dataset
     from rcql_sb3.datasets import ensure_dataset
     from rcql_sb3.evaluation import dataset_episode_returns
+    from rcql_sb3.experiment.run import open_dataset
 
     ensure_dataset(dataset_id)
-    if not (get_dataset_path(dataset_id) / "data").is_dir():
+    if not is_local(dataset_id):
         return None
     no_behavior = "Or pass --no-behavior to evaluate without the dataset's own score."
     try:
-        check_dataset(dataset_id)
-        return dataset_episode_returns(load_dataset(dataset_id))
+        return dataset_episode_returns(load_dataset(open_dataset(dataset_id)))
     except (CLIError, DatasetError) as e:
         raise CLIError(f"{e}. {no_behavior}".replace(".. ", ". ")) from e
 
@@ -257,9 +190,9 @@ def run_evaluation(args: argparse.Namespace) -> dict[str, Any]:
             args.log_folder, args.algo, args.dataset, args.exp_id, args.load_best, args.load_checkpoint
         )
     model = load_model(model_path, args.algo, args.device)
-    info = dict(getattr(model, "dataset_info", None) or {})
-    dataset_id = args.dataset or info.get("dataset_id")
-    env_id = args.env or info.get("env_id")
+    info = model_dataset_info(model)
+    dataset_id = args.dataset or info.dataset_id
+    env_id = args.env or info.env_id
     if env_id is None:
         raise CLIError(f"{model_path} does not record its env: pass --env ENV_ID")
 

@@ -21,7 +21,8 @@ from typing import Any
 
 import numpy as np
 
-from rcql_sb3.cli.common import CLIError, OneLineArgumentParser, run_cli, run_failure
+from rcql_sb3.cli.common import CLIError, OneLineArgumentParser, run_cli
+from rcql_sb3.experiment.folder import run_failure
 
 
 def find_evaluations(paths: Sequence[str | Path]) -> list[Path]:

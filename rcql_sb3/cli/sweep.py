@@ -44,8 +44,16 @@ from typing import Any
 
 import yaml
 
-from rcql_sb3.cli.common import CLIError, OneLineArgumentParser, get_algo_class, run_cli
-from rcql_sb3.cli.train import ALGOS, make_env, parse_params, resolve_hyperparams, run_training, task_name
+from rcql_sb3.cli.common import CLIError, OneLineArgumentParser, run_cli
+from rcql_sb3.experiment import (
+    ALGOS,
+    get_algo_class,
+    parse_params,
+    resolve_hyperparams,
+    run_training,
+    task_name,
+)
+from rcql_sb3.experiment.run import make_env, open_dataset
 
 RAY_HINT = 'pip install "rcql-sb3[ray]"'
 OPTUNA_HINT = 'pip install "rcql-sb3[optuna]"'
@@ -961,7 +969,8 @@ class StudySettings:
         from stable_baselines3.common.vec_env import DummyVecEnv
 
         hyperparams = {**self.fixed, **sample_params(trial, self.space, self.fixed)}
-        eval_env = DummyVecEnv([lambda: Monitor(make_env(self.dataset, self.env))])
+        data = open_dataset(self.dataset)
+        eval_env = DummyVecEnv([lambda: Monitor(make_env(data, self.env))])
         eval_env.seed(self.seed)
         callback = _make_trial_callbacks(trial, eval_env, self.eval_freq, self.eval_episodes, self.verbose)
         try:

@@ -1,0 +1,394 @@
+"""One offline run, rl-zoo style, in parts: checks and dataset, model, callbacks, run folder, results.
+
+:func:`run_training` puts them together (the code of ``rcql-train``, callable in-process by the sweeps and
+the benchmarks). The parts: :func:`check_run_flags`, :func:`open_dataset` (the one time a run opens
+its Minari dataset: the envs and the transitions come from that object), :func:`make_env`,
+:func:`rcql_sb3.experiment.config.resolve_run`, :func:`find_resume`, :func:`build_model`,
+:func:`rcql_sb3.experiment.folder.make_run_folder`, :func:`make_callbacks`.
+"""
+
+from __future__ import annotations
+
+import os
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+import gymnasium as gym
+
+from rcql_sb3.experiment.algos import ALGOS, check_algo, detect_algo, get_algo_class
+from rcql_sb3.experiment.callbacks import evaluation_summary, make_eval_callback, make_logger
+from rcql_sb3.experiment.config import RunSpec, resolve_run
+from rcql_sb3.experiment.errors import UserError
+from rcql_sb3.experiment.finetune import run_finetune
+from rcql_sb3.experiment.folder import make_run_folder, marks_failure, write_run_config
+
+if TYPE_CHECKING:
+    import minari
+
+    from rcql_sb3.checkpoint import TrainingCheckpoint
+
+
+def check_device(device: str) -> None:
+    """Fail in one line for a torch device that does not exist here (torch would fail mid-setup)."""
+    import torch as th
+
+    try:
+        parsed = th.device(device) if device != "auto" else None
+    except (RuntimeError, TypeError) as e:
+        raise UserError(f"--device {device}: not a torch device (use auto, cpu, cuda or cuda:N)") from e
+    if parsed is not None and parsed.type == "cuda" and not th.cuda.is_available():
+        raise UserError(f"--device {device}: this torch has no CUDA device available (use --device cpu)")
+
+
+def check_run_flags(
+    algo: str, eval_freq: int, eval_episodes: int, device: str, trained_agent: str | Path | None
+) -> None:
+    """Fail in one line for flags that cannot work, before anything is opened or built."""
+    check_algo(algo)
+    if eval_freq > 0 and eval_episodes < 1:
+        raise UserError(
+            f"--eval-episodes must be >= 1 when evaluating (--eval-freq {eval_freq}), got {eval_episodes}"
+        )
+    check_device(device)
+    if trained_agent is None:
+        return
+    if not (str(trained_agent).endswith(".zip") and os.path.isfile(trained_agent)):
+        raise UserError(f"--trained-agent {trained_agent} is not a saved model .zip")
+    class_name = ALGOS[algo][0]
+    if detect_algo(trained_agent) != class_name:
+        raise UserError(
+            f"--trained-agent {trained_agent} was saved by {detect_algo(trained_agent)}, not {class_name}: "
+            "pass the --algo it was trained with"
+        )
+
+
+def open_dataset(dataset_id: str) -> minari.MinariDataset:
+    """
+    Open a run's Minari dataset (its metadata; the data file is read when the model is built), with
+    what to do when it is missing or damaged. A dataset shipped with the package is copied into the
+    Minari root on first use.
+
+    :param dataset_id: Minari id
+    :return: the open dataset, from which the run makes its envs and reads its transitions
+    """
+    from rcql_sb3.data import dataset_path, is_local, minari_root, open_minari
+    from rcql_sb3.datasets import ensure_dataset
+
+    ensure_dataset(dataset_id)
+    if not is_local(dataset_id):
+        raise UserError(
+            f"dataset {dataset_id} not found in {minari_root()}: download it with "
+            f"`minari download {dataset_id}`, or set MINARI_DATASETS_PATH to the folder that holds it"
+        )
+    try:
+        return open_minari(dataset_id)
+    except (ValueError, OSError, KeyError) as e:  # JSONDecodeError is a ValueError
+        raise UserError(
+            f"dataset {dataset_id} in {dataset_path(dataset_id)} cannot be opened, it looks incomplete or "
+            f"corrupt ({' '.join(str(e).split())}): delete the folder and fetch it again with "
+            f"`minari download {dataset_id}` (a dataset shipped with rcql-sb3 is copied in again on its "
+            "next use)"
+        ) from e
+
+
+def make_env(dataset: minari.MinariDataset, env_id: str | None = None) -> gym.Env:
+    """:return: the dataset's env (from its Minari metadata), or ``env_id``'s when given."""
+    if env_id is not None:
+        try:
+            return gym.make(env_id)
+        except gym.error.Error as e:
+            raise UserError(f"unknown env '{env_id}': {e}") from e
+    return dataset.recover_environment()
+
+
+def find_resume(
+    checkpoint_dir: str | Path | None,
+    checkpoint_freq: int,
+    n_timesteps: int,
+    trained_agent: str | Path | None,
+) -> TrainingCheckpoint | None:
+    """
+    :return: the checkpoint in ``checkpoint_dir`` that this run resumes, or None (a new run); fails
+        in one line for a checkpoint that cannot be resumed
+    """
+    from rcql_sb3.checkpoint import latest_checkpoint
+
+    resume = latest_checkpoint(checkpoint_dir) if checkpoint_dir is not None else None
+    if resume is not None and trained_agent is not None:
+        raise UserError(
+            f"{checkpoint_dir} holds a checkpoint to resume: drop --trained-agent, or the checkpoint"
+        )
+    if resume is not None and resume.step >= n_timesteps:
+        raise UserError(
+            f"the checkpoint in {checkpoint_dir} is at step {resume.step}, the end of this "
+            f"{n_timesteps}-step run: nothing to resume (delete the folder to train again)"
+        )
+    if checkpoint_dir is not None and checkpoint_freq < 1:
+        raise UserError(f"--checkpoint-freq must be >= 1, got {checkpoint_freq}")
+    return resume
+
+
+def build_model(
+    spec: RunSpec,
+    env: gym.Env,
+    dataset: Any,
+    device: str = "auto",
+    trained_agent: str | Path | None = None,
+    resume: TrainingCheckpoint | None = None,
+) -> Any:
+    """
+    The run's model: new, continued from ``trained_agent``, or loaded from the checkpoint it resumes.
+
+    :param spec: the run
+    :param env: its env (spaces, evaluation)
+    :param dataset: its dataset (the open ``MinariDataset``, or any form the algorithms accept)
+    :param device: torch device
+    :param trained_agent: model zip to continue from
+    :param resume: checkpoint to resume
+    :return: the model, with its dataset loaded
+    """
+    from rcql_sb3.data import DatasetError
+
+    algo_class = get_algo_class(spec.class_name)
+    kwargs = dict(spec.algo_kwargs)
+    try:
+        if trained_agent is not None or resume is not None:
+            # as rl-zoo: the saved network architecture wins over the config's policy_kwargs
+            kwargs.pop("policy_kwargs", None)
+            path = trained_agent if resume is None else resume.model_path
+            return algo_class.load(path, env=env, dataset=dataset, device=device, **kwargs)
+        return algo_class(spec.policy, env, dataset=dataset, seed=spec.seed, device=device, **kwargs)
+    except TypeError as e:
+        # a name the table knows but this version of the class does not take: name it, no traceback
+        raise UserError(f"bad hyperparameter for {spec.algo}: {e}") from e
+    except DatasetError as e:  # e.g. --env with other spaces than the dataset's
+        raise UserError(f"dataset {spec.dataset}: {e}") from e
+    except ValueError as e:
+        if trained_agent is not None and "spaces do not match" in str(e):  # SB3's check_for_correct_spaces
+            raise UserError(
+                f"--trained-agent {trained_agent} was trained in other spaces than {spec.env_id}'s ({e}): "
+                "continue it on a dataset of the env it was trained in"
+            ) from e
+        raise
+
+
+def make_callbacks(
+    spec: RunSpec,
+    run_path: Path,
+    make_eval_env: Callable[[], Any],
+    eval_freq: int = 5000,
+    eval_episodes: int = 10,
+    save_freq: int = -1,
+    checkpoint_dir: str | Path | None = None,
+    checkpoint_freq: int = 10_000,
+    resume: TrainingCheckpoint | None = None,
+    callbacks: Sequence[Any] = (),
+    callback_after_eval: Any = None,
+    verbose: int = 1,
+) -> tuple[list[Any], Any]:
+    """
+    The run's callbacks, in order: the caller's, the evaluation, SB3's checkpoints, the resumable
+    checkpoints (after the evaluation, so that a checkpoint holds its step's evaluation).
+
+    :return: (the callbacks, the evaluation callback or None)
+    """
+    from stable_baselines3.common.callbacks import CheckpointCallback
+
+    from rcql_sb3.checkpoint import TrainingCheckpointCallback
+
+    callback_list = list(callbacks)
+    eval_callback = None
+    if eval_freq > 0:
+        eval_callback = make_eval_callback(
+            make_eval_env, run_path, eval_freq, eval_episodes, spec.seed, verbose, callback_after_eval
+        )
+        callback_list.append(eval_callback)
+    if save_freq > 0:
+        callback_list.append(
+            CheckpointCallback(save_freq, str(run_path), name_prefix="rl_model", verbose=verbose)
+        )
+    if checkpoint_dir is not None:
+        meta = {
+            "run_name": run_path.name,
+            "algo": spec.algo,
+            "dataset": spec.dataset,
+            "seed": spec.seed,
+            "n_timesteps": spec.n_timesteps,
+        }
+        prior = resume.meta.get("train_time_s", 0.0) if resume is not None else 0.0
+        callback_list.append(
+            TrainingCheckpointCallback(checkpoint_dir, checkpoint_freq, eval_callback, meta, prior, verbose)
+        )
+    return callback_list, eval_callback
+
+
+def run_training(
+    algo: str = "rcql",
+    dataset: str | None = None,
+    n_timesteps: int | None = None,
+    seed: int | None = 0,
+    log_folder: str | Path = "logs",
+    hyperparams: dict[str, Any] | None = None,
+    env: str | None = None,
+    conf_file: str | Path | None = None,
+    eval_freq: int = 5000,
+    eval_episodes: int = 10,
+    save_freq: int = -1,
+    tensorboard_log: str | None = None,
+    device: str = "auto",
+    progress: bool = False,
+    trained_agent: str | Path | None = None,
+    log_interval: int = 1000,
+    num_threads: int = -1,
+    callbacks: Sequence[Any] = (),
+    verbose: int = 1,
+    cli_args: dict[str, Any] | None = None,
+    checkpoint_dir: str | Path | None = None,
+    checkpoint_freq: int = 10_000,
+    finetune_steps: int | None = None,
+    callback_after_eval: Any = None,
+) -> dict[str, Any]:
+    """
+    Train one model and write an rl-zoo-style run folder; callable in-process (benchmarks, sweeps).
+
+    :param algo: ``rcql``, ``cql`` (RCQL with relaxation and optimality weighting off) or ``bc``
+    :param dataset: Minari dataset id (default: the dataset shipped with the package)
+    :param n_timesteps: gradient steps (default: the config's ``n_timesteps``)
+    :param seed: random seed (None: random)
+    :param log_folder: root of the run folders (``<log_folder>/<algo>/<task>_<N>``)
+    :param hyperparams: overrides of the config entry (like ``-params``)
+    :param env: evaluation env id (default: the dataset's env)
+    :param conf_file: hyperparameter YAML (default: ``zoo_configs/<algo>.yml``)
+    :param eval_freq: evaluate every this many gradient steps (<= 0: no evaluation)
+    :param eval_episodes: episodes per evaluation
+    :param save_freq: save a checkpoint every this many gradient steps (<= 0: none)
+    :param tensorboard_log: TensorBoard root folder (None: off)
+    :param device: torch device
+    :param progress: show a progress bar
+    :param trained_agent: model zip to continue training from
+    :param log_interval: dump training statistics every this many gradient steps
+    :param num_threads: torch CPU threads (-1: torch's default). On a busy machine one thread can be
+        several times faster than two that compete with other processes for the cores
+    :param callbacks: further SB3 callbacks
+    :param verbose: 0 silent, 1 info
+    :param cli_args: the command-line arguments, saved as ``args.yml``
+    :param checkpoint_dir: write a resumable checkpoint (:mod:`rcql_sb3.checkpoint`) here every
+        ``checkpoint_freq`` gradient steps; when it already holds one, resume that run instead (same
+        run folder, evaluations and log continued, same result as a run that was never stopped)
+    :param checkpoint_freq: gradient steps between resumable checkpoints
+    :param finetune_steps: env steps of online fine-tuning after the offline training (None or < 0: the
+        config's ``finetune: n_timesteps``, else none); eval/save frequencies count env steps there
+    :param callback_after_eval: an SB3 callback the evaluation calls after each evaluation (its
+        ``parent`` is the :class:`rcql_sb3.evaluation.NormalizedEvalCallback`), e.g. a search's reporter
+    :return: ``algo``, ``dataset``, ``env_id``, ``seed``, ``run_path``, ``model_path``,
+        ``best_model_path`` (or None), ``evaluations_path`` (or None), ``config_path``, ``hyperparams``,
+        ``n_timesteps``, ``train_time_s``, ``steps_per_second``, ``ref_min_score``, ``ref_max_score``,
+        ``last_mean_return``, ``last_normalized_score``, ``best_mean_return``, ``best_normalized_score``
+        (the evaluation values are None without evaluation or reference scores), ``resumed_from``
+        (the checkpoint's step, or None), and ``finetune``: None, or the fine-tuning phase's results
+        (:func:`rcql_sb3.experiment.finetune.run_finetune`)
+    """
+    from stable_baselines3.common.monitor import Monitor
+
+    from rcql_sb3.datasets import DEFAULT_DATASET_ID
+
+    check_run_flags(algo, eval_freq, eval_episodes, device, trained_agent)
+    if num_threads > 0:
+        import torch as th
+
+        th.set_num_threads(num_threads)
+    dataset = dataset or DEFAULT_DATASET_ID
+    data = open_dataset(dataset)
+    train_env = make_env(data, env)
+    env_id = train_env.spec.id if train_env.spec is not None else env
+    if not isinstance(train_env.action_space, gym.spaces.Box):
+        raise UserError(
+            f"{ALGOS[algo][0].upper()} needs a continuous (Box) action space; "
+            f"{env_id or 'the env'} has {train_env.action_space}"
+        )
+    spec = resolve_run(algo, dataset, env_id, seed, conf_file, hyperparams, n_timesteps, finetune_steps)
+    resume = find_resume(checkpoint_dir, checkpoint_freq, spec.n_timesteps, trained_agent)
+    model = build_model(spec, train_env, data, device, trained_agent, resume)
+    run_path = make_run_folder(log_folder, spec, resume.meta["run_name"] if resume is not None else None)
+    # from here on a failure leaves the folder marked FAILED (rcql-evaluate and rcql-plot skip it)
+    with marks_failure(run_path):
+        config_path = write_run_config(run_path, spec, cli_args)
+        if verbose >= 1:
+            print(
+                f"{algo} on {dataset} ({env_id}), {spec.n_timesteps} gradient steps, "
+                f"config '{spec.config_key}': {run_path}"
+            )
+        model.set_logger(
+            make_logger(run_path, tensorboard_log, f"{spec.task}_{run_path.name.rsplit('_', 1)[1]}", verbose)
+        )
+
+        def make_eval_env() -> gym.Env:
+            return Monitor(make_env(data, env))
+
+        callback_list, eval_callback = make_callbacks(
+            spec, run_path, make_eval_env, eval_freq, eval_episodes, save_freq, checkpoint_dir,
+            checkpoint_freq, resume, callbacks, callback_after_eval, verbose,
+        )  # fmt: skip
+        if resume is not None:
+            resume.restore(model, eval_callback)
+            if verbose >= 1:
+                print(f"Resuming from the checkpoint at step {resume.step}: {resume.path}")
+
+        start = time.perf_counter()
+        model.learn(
+            spec.n_timesteps - (resume.step if resume is not None else 0),
+            callback=callback_list,
+            log_interval=log_interval,
+            reset_num_timesteps=trained_agent is None and resume is None,
+            progress_bar=progress,
+        )
+        # a resumed run counts the time of its earlier stretches too (up to their last checkpoint)
+        train_time = time.perf_counter() - start + (resume.meta.get("train_time_s", 0.0) if resume else 0.0)
+        model_path = run_path / f"{spec.task}.zip"
+        model.save(model_path)
+
+        result: dict[str, Any] = {
+            "algo": algo,
+            "dataset": dataset,
+            "env_id": env_id,
+            "seed": seed,
+            "run_path": str(run_path),
+            "model_path": str(model_path),
+            "config_path": str(config_path),
+            "hyperparams": spec.hyperparams,
+            "n_timesteps": spec.n_timesteps,
+            "train_time_s": train_time,
+            "steps_per_second": spec.n_timesteps / train_time if train_time > 0 else float("nan"),
+            "resumed_from": resume.step if resume is not None else None,
+            "ref_min_score": model.dataset_info.ref_min_score,
+            "ref_max_score": model.dataset_info.ref_max_score,
+        }
+        result.update(evaluation_summary(eval_callback, run_path))
+        if verbose >= 1:
+            print(
+                f"Trained {spec.n_timesteps} gradient steps in {train_time:.0f} s "
+                f"({result['steps_per_second']:.1f} steps/s). Saved model to {model_path}"
+            )
+            if result["evaluations_path"]:
+                print(f"Evaluations: {result['evaluations_path']}, best model: {result['best_model_path']}")
+        result["finetune"] = None
+        if spec.finetune_steps > 0:
+            result["finetune"] = run_finetune(
+                model,
+                spec.finetune_steps,
+                spec.finetune_kwargs,
+                run_path / "finetune",
+                spec.task,
+                make_eval_env=make_eval_env,
+                make_logger=lambda path: make_logger(path, tensorboard_log, f"{spec.task}_finetune", verbose),
+                seed=seed,
+                eval_freq=eval_freq,
+                eval_episodes=eval_episodes,
+                save_freq=save_freq,
+                progress=progress,
+                verbose=verbose,
+            )
+        train_env.close()
+        return result
