@@ -356,7 +356,7 @@ def main() -> None:
         ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True
     ).stdout.strip()
     if args.ray or args.ray_address:
-        from rcql_sb3.cli.sweep import RayRun, print_report, run_on_ray
+        from rcql_sb3.experiment.runner import RayRun, print_report, run_on_ray
 
         runs = []
         for algo, task, seed in grid(args.seeds, args.tasks, args.algos):

@@ -46,7 +46,7 @@ def load_study(storage: str, name: str):
 
 def pick_study(storage: str, trials: int) -> tuple[str, str] | None:
     """:return: (algo, dataset) of the next trial to run, or None when every study is full."""
-    from rcql_sb3.cli.sweep import counted_trials
+    from rcql_sb3.experiment.search import counted_trials
 
     for dataset in DATASETS:
         counts = {}
@@ -109,8 +109,12 @@ def main() -> int:
     import torch as th
 
     th.set_num_threads(args.threads)
-    from rcql_sb3.cli import sweep
+    from rcql_sb3.experiment import USER_ERRORS
+    from rcql_sb3.experiment.grid import read_grid
+    from rcql_sb3.experiment.study import optimize_grid, study_settings
 
+    if args.minari_path:
+        os.environ["MINARI_DATASETS_PATH"] = str(Path(args.minari_path).resolve())
     ran = 0
     while args.max_trials_here is None or ran < args.max_trials_here:
         picked = pick_study(storage, args.trials)
@@ -119,27 +123,19 @@ def main() -> int:
             break
         algo, dataset = picked
         name = study_name(algo, dataset)
-        argv = [
-            str(ROOT / "sweeps" / f"tune-{algo}.yml"),
-            "--optimize",
-            "--dataset", dataset,
-            "--storage", storage,
-            "--study-name", name,
-            "--n-trials", "1",
-            "--max-trials", str(args.trials),
-            "--enqueue-defaults",
-            "--pruner", "none",
-            "--score", "last3",
-            "--results", str(results / name),
-            "-f", str(Path(args.logs).resolve() / name),
-        ]  # fmt: skip
-        if args.minari_path:
-            argv += ["--minari-path", args.minari_path]
+        # what `rcql-sweep sweeps/tune-<algo>.yml --optimize --dataset D --pruner none --score last3
+        # --max-trials N --enqueue-defaults --results R/<study> -f LOGS/<study>` runs
+        grid = read_grid(ROOT / "sweeps" / f"tune-{algo}.yml")
+        grid.datasets = [dataset]
+        grid.results = str(results / name)
+        grid.log_folder = str(Path(args.logs).resolve() / name)
         print(f"{name}: one trial", flush=True)
-        code = sweep.main(argv)
-        if code != 0:
-            print(f"{name}: rcql-sweep exited {code}", flush=True)
-            return code
+        try:
+            settings = study_settings(grid, study_name=name, storage=storage, pruner="none", score="last3")
+            optimize_grid(settings, 1, max_trials=args.trials, enqueue_defaults=True)
+        except USER_ERRORS as e:
+            print(f"{name}: {' '.join(str(e).split())}", flush=True)
+            return 2
         ran += 1
     return 0
 

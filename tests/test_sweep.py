@@ -17,7 +17,9 @@ import pytest
 import yaml
 
 from rcql_sb3.cli import sweep
-from rcql_sb3.cli.sweep import RayRun, read_grid, run_name, run_on_ray
+from rcql_sb3.experiment.grid import read_grid, run_name
+from rcql_sb3.experiment.runner import RayRun, run_on_ray
+from rcql_sb3.experiment.search import parse_search_space, retry_callback_class, sample_params
 
 # Small networks and phases, as in test_cli.py: a run takes a few seconds.
 SWEEPS = Path(__file__).resolve().parents[1] / "sweeps"
@@ -229,6 +231,28 @@ def test_a_killed_worker_is_reported_and_the_others_finish(local_ray, tmp_path):
     assert report.finished == ["again"] and (tmp_path / "res2" / "again.json").is_file()
 
 
+def test_a_stopped_sweep_continues_its_tune_experiment(local_ray, tmp_path, capsys):
+    def _die_once(flag: str) -> dict:  # defined here: Ray ships it by value (tests are no package)
+        """A job whose worker dies the first time it runs (a lost node), then succeeds."""
+        import os
+
+        if not os.path.exists(flag):
+            open(flag, "w").close()
+            os._exit(1)
+        return {"ok": True}
+
+    runs = [RayRun("lost", {"flag": str(tmp_path / "lost.flag")}), RayRun("fine", {"flag": str(tmp_path)})]
+    report = run_on_ray(_die_once, runs, tmp_path / "res", max_retries=0)
+    assert report.finished == ["fine"] and list(report.failed) == ["lost"]
+    assert (tmp_path / "res" / ".tune" / "sweep").is_dir()
+    capsys.readouterr()
+    # the same sweep again: the errored trial is what is left, so the Tune experiment is restored
+    report = run_on_ray(_die_once, runs, tmp_path / "res", max_retries=0)
+    assert "continuing the stopped sweep" in capsys.readouterr().out
+    assert report.skipped == ["fine"] and report.finished == ["lost"] and not report.failed
+    assert json.loads((tmp_path / "res" / "lost.json").read_text())["ok"] is True
+
+
 def _optimize_argv(dataset: str, tmp_path: Path, n_trials: int, *extra: str) -> list[str]:
     params = [f"{k}:{v}" for k, v in TINY.items()]
     return [
@@ -320,7 +344,7 @@ def test_a_killed_multi_seed_trial_is_retried_with_its_finished_seeds_kept(tiny_
             user_attrs={"seed_scores": {"0": 123.0}},
         )
     )
-    sweep.retry_callback_class()()(study, study.trials[0])  # what the heartbeat check does
+    retry_callback_class()()(study, study.trials[0])  # what the heartbeat check does
     assert sweep.main(argv) == 0
     retried = study.trials[1]
     assert retried.state == optuna.trial.TrialState.COMPLETE and retried.params["cql_alpha"] == 2.0
@@ -331,7 +355,7 @@ def test_a_killed_multi_seed_trial_is_retried_with_its_finished_seeds_kept(tiny_
 
 def test_conditional_search_space_entry_is_sampled_only_when_its_condition_holds():
     optuna = pytest.importorskip("optuna")
-    space = sweep.parse_search_space(
+    space = parse_search_space(
         {
             "relax_log_c": [None, "auto"],
             "relax_c_quantile": {"type": "float", "low": 0.1, "high": 0.9, "when": {"relax_log_c": "auto"}},
@@ -343,9 +367,45 @@ def test_conditional_search_space_entry_is_sampled_only_when_its_condition_holds
     study = optuna.create_study(sampler=optuna.samplers.RandomSampler(seed=0))
     seen = set()
     for _ in range(12):
-        params = sweep.sample_params(study.ask(), space, {})
+        params = sample_params(study.ask(), space, {})
         seen.add(params["relax_log_c"])
         assert ("relax_c_quantile" in params) == (params["relax_log_c"] == "auto")
     assert seen == {None, "auto"}
-    fixed = sweep.sample_params(study.ask(), space, {"relax_log_c": "auto"})
+    fixed = sample_params(study.ask(), space, {"relax_log_c": "auto"})
     assert set(fixed) == {"relax_c_quantile"}
+
+
+def test_run_tuning_runs_the_study_rcql_sweep_runs(tmp_path, monkeypatch):
+    """benchmarks/run_tuning.py calls the experiment layer, not the CLI: the same study settings."""
+    import importlib.util
+
+    from rcql_sb3.experiment import study as study_module
+
+    seen = []
+    monkeypatch.setattr(
+        study_module, "optimize_grid", lambda settings, *a, **k: seen.append((settings, a, k))
+    )
+    monkeypatch.setattr(sweep, "optimize_grid", lambda settings, *a, **k: seen.append((settings, a, k)))
+    runner = Path(__file__).resolve().parents[1] / "benchmarks" / "run_tuning.py"
+    spec = importlib.util.spec_from_file_location("run_tuning", runner)
+    run_tuning = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(run_tuning)
+    results, logs = tmp_path / "results", tmp_path / "logs"
+    argv = ["run_tuning.py", "--results", str(results), "--logs", str(logs), "--max-trials-here", "1"]
+    monkeypatch.setattr(sys, "argv", argv)
+    assert run_tuning.main() == 0
+    name, dataset = "rcql-hopper-medium", "bench/hopper/medium-v0"  # the first study to fill
+    storage = f"sqlite:///{results.resolve() / 'studies.db'}"
+    cli = [
+        str(SWEEPS / "tune-rcql.yml"), "--optimize", "--dataset", dataset, "--storage", storage,
+        "--study-name", name, "--n-trials", "1", "--max-trials", "8", "--enqueue-defaults",
+        "--pruner", "none", "--score", "last3", "--results", str(results.resolve() / name),
+        "-f", str(logs.resolve() / name),
+    ]  # fmt: skip
+    assert sweep.main(cli) == 0
+    (benchmark, b_args, b_kwargs), (command, c_args, c_kwargs) = seen
+    assert benchmark == command and benchmark.seeds == [0, 1] and benchmark.score == "last3"
+    assert b_args == c_args == (1,)
+    assert b_kwargs["max_trials"] == c_kwargs["max_trials"] == 8
+    assert b_kwargs["enqueue_defaults"] is c_kwargs["enqueue_defaults"] is True
+    assert c_kwargs.get("n_jobs", 1) == 1 and c_kwargs.get("ray_address") is None

@@ -1,0 +1,122 @@
+"""The benchmark's JSON record of a run (``benchmarks/run_quality.py``'s format, which
+``benchmarks/make_results.py`` tabulates), and how records are written."""
+
+from __future__ import annotations
+
+import json
+import os
+import platform
+import socket
+from collections.abc import Mapping
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+
+def machine_info() -> dict[str, Any]:
+    """:return: where a run ran, in the keys of ``benchmarks/run_quality.py`` (plus the host name)."""
+    import torch as th
+
+    return {
+        "platform": platform.platform(),
+        "cpus": os.cpu_count(),
+        "torch": th.__version__,
+        "hostname": socket.gethostname(),
+    }
+
+
+def git_commit() -> str | None:
+    """:return: the short commit of the working directory's checkout (None outside git)."""
+    import subprocess
+
+    try:
+        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
+    except OSError:
+        return None
+    return out.stdout.strip() or None
+
+
+def jsonable(value: Any) -> Any:
+    """:return: ``value`` with everything JSON cannot hold (numpy scalars, classes, ...) as str/float."""
+    if isinstance(value, Mapping):
+        return {str(k): jsonable(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [jsonable(v) for v in value]
+    if isinstance(value, (bool, int, str, type(None))):
+        return value
+    if isinstance(value, float):
+        return value
+    if hasattr(value, "item") and callable(value.item):  # numpy / torch scalars
+        try:
+            return jsonable(value.item())
+        except (TypeError, ValueError):
+            pass
+    return str(value)
+
+
+def write_record(results_dir: str | Path, name: str, record: Mapping[str, Any]) -> Path:
+    """
+    Write ``<results_dir>/<name>.json`` atomically (temporary file, then rename), so that a reader,
+    or a rerun deciding what to skip, never sees half a file, even with a worker and the driver
+    writing the same file on a shared filesystem.
+
+    :param results_dir: folder (created if missing)
+    :param name: run name
+    :param record: JSON-serializable record
+    :return: the file's path
+    """
+    results_dir = Path(results_dir)
+    results_dir.mkdir(parents=True, exist_ok=True)
+    path = results_dir / f"{name}.json"
+    tmp = results_dir / f".{name}.{socket.gethostname()}.{os.getpid()}.tmp"
+    tmp.write_text(json.dumps(jsonable(record), indent=2))
+    os.replace(tmp, path)
+    return path
+
+
+def run_record(
+    result: Mapping[str, Any], label: str, algo: str, overrides: Mapping[str, Any]
+) -> dict[str, Any]:
+    """
+    The benchmark record of a finished run.
+
+    :param result: what :func:`rcql_sb3.experiment.run.run_training` returned
+    :param label: the algorithm's name in the grid (``record["algo"]``)
+    :param algo: ``rcql``, ``cql`` or ``bc`` (``record["config"]``)
+    :param overrides: the run's hyperparameter overrides
+    :return: the record (``final_score`` is the last evaluation's mean normalized score, ``last3_score``
+        the mean of the last three, both None without reference scores)
+    """
+    record: dict[str, Any] = {
+        "algo": label,
+        "config": algo,
+        "overrides": dict(overrides),
+        "task": result["dataset"],
+        "env_id": result["env_id"],
+        "seed": result["seed"],
+        "budget": result["n_timesteps"],
+        "timesteps": [],
+        "mean_returns": [],
+        "normalized_scores": None,
+        "final_score": None,
+        "last3_score": None,
+        "best_score": result["best_normalized_score"],
+        "hyperparams": result["hyperparams"],
+        "train_time_s": result["train_time_s"],
+        "steps_per_second": result["steps_per_second"],
+        "run_path": result["run_path"],
+        "model_path": result["model_path"],
+    }
+    if result["evaluations_path"]:
+        with np.load(result["evaluations_path"]) as evaluations:
+            record["timesteps"] = evaluations["timesteps"].tolist()
+            record["mean_returns"] = evaluations["results"].mean(axis=1).tolist()
+            if "normalized_scores" in evaluations:
+                scores = evaluations["normalized_scores"].mean(axis=1)
+                record.update(
+                    normalized_scores=scores.tolist(),
+                    final_score=float(scores[-1]),
+                    last3_score=float(np.mean(scores[-3:])),
+                )
+    return record
