@@ -37,6 +37,8 @@ import torch as th
 from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
 from stable_baselines3.common.logger import CSVOutputFormat, Logger
 
+from rcql_sb3.evaluation import save_evaluations
+
 MODEL_FILE = "model.zip"
 STATE_FILE = "state.pt"
 META_FILE = "meta.json"
@@ -170,19 +172,7 @@ class TrainingCheckpoint:
             for key, value in state["eval"].items():
                 setattr(eval_callback, key, value)
             _set_env_states(eval_callback.eval_env, state["eval_env"])
-            if eval_callback.log_path is not None and eval_callback.evaluations_timesteps:
-                kwargs = {}
-                if getattr(eval_callback, "evaluations_normalized", None):
-                    kwargs["normalized_scores"] = eval_callback.evaluations_normalized
-                if eval_callback.evaluations_successes:
-                    kwargs["successes"] = eval_callback.evaluations_successes
-                np.savez(
-                    eval_callback.log_path,
-                    timesteps=eval_callback.evaluations_timesteps,
-                    results=eval_callback.evaluations_results,
-                    ep_lengths=eval_callback.evaluations_length,
-                    **kwargs,
-                )
+            save_evaluations(eval_callback)  # evaluations.npz as it was at the checkpoint
             best = self.path / BEST_MODEL_FILE
             if best.is_file() and eval_callback.best_model_save_path is not None:
                 os.makedirs(eval_callback.best_model_save_path, exist_ok=True)

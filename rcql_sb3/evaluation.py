@@ -30,6 +30,7 @@ __all__ = [
     "evaluate_model",
     "model_dataset_info",
     "normalized_score",
+    "save_evaluations",
 ]
 
 # D4RL's random / expert returns (d4rl/infos.py REF_MIN_SCORE / REF_MAX_SCORE), by lower-case env name.
@@ -149,6 +150,29 @@ def _has_monitor(env: gym.Env) -> bool:
     return False
 
 
+def save_evaluations(callback: EvalCallback) -> None:
+    """
+    Write an evaluation callback's history to its ``evaluations.npz``: SB3's arrays, ``successes`` when
+    recorded and ``normalized_scores`` when it has them (a :class:`NormalizedEvalCallback`).
+
+    :param callback: the callback (nothing is written without a ``log_path`` or an evaluation)
+    """
+    if callback.log_path is None or not callback.evaluations_timesteps:
+        return
+    kwargs: dict[str, Any] = {}
+    if getattr(callback, "evaluations_normalized", None):
+        kwargs["normalized_scores"] = callback.evaluations_normalized
+    if callback.evaluations_successes:
+        kwargs["successes"] = callback.evaluations_successes
+    np.savez(
+        callback.log_path,
+        timesteps=callback.evaluations_timesteps,
+        results=callback.evaluations_results,
+        ep_lengths=callback.evaluations_length,
+        **kwargs,
+    )
+
+
 class NormalizedEvalCallback(EvalCallback):
     """
     SB3's ``EvalCallback`` that also reports the D4RL-normalized score.
@@ -265,22 +289,8 @@ class NormalizedEvalCallback(EvalCallback):
                 self.best_normalized_score = self.last_normalized_score
             if self.verbose >= 1:
                 print(f"Normalized score: {self.last_normalized_score:.1f}")
-            if self.log_path is not None:
-                self._save_evaluations()
+            save_evaluations(self)
         return continue_training
-
-    def _save_evaluations(self) -> None:
-        """``evaluations.npz`` with EvalCallback's arrays and ``normalized_scores``."""
-        kwargs: dict[str, Any] = {"normalized_scores": self.evaluations_normalized}
-        if self.evaluations_successes:
-            kwargs["successes"] = self.evaluations_successes
-        np.savez(
-            self.log_path,
-            timesteps=self.evaluations_timesteps,
-            results=self.evaluations_results,
-            ep_lengths=self.evaluations_length,
-            **kwargs,
-        )
 
     def _on_training_end(self) -> None:
         if self.evaluate_at_end and self._last_eval_timestep != self.num_timesteps:

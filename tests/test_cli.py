@@ -208,6 +208,19 @@ def test_run_training_in_process_returns_results(tiny_dataset_id, tmp_path):
     assert model.relaxation is False and model.optimality_weighting is False
 
 
+def test_a_run_opens_its_dataset_once(tiny_dataset_id, tmp_path, monkeypatch):
+    import minari
+
+    opened = []
+    init = minari.MinariDataset.__init__
+    monkeypatch.setattr(
+        minari.MinariDataset, "__init__", lambda self, *a, **k: (opened.append(a), init(self, *a, **k))[1]
+    )
+    kwargs = dict(n_timesteps=4, log_folder=tmp_path, eval_freq=2, eval_episodes=1, verbose=0)
+    train.run_training("bc", tiny_dataset_id, hyperparams={"batch_size": 16}, **kwargs)
+    assert len(opened) == 1  # the envs (training, evaluation) and the transitions come from that one
+
+
 def test_module_shims_run():
     proc = subprocess.run(
         [sys.executable, "-m", "rcql_sb3.train", "--help"], capture_output=True, text=True, timeout=120

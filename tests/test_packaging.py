@@ -67,3 +67,34 @@ def test_wheel_ships_the_default_configs(tmp_path):
     assert found["package"].startswith(str(tmp_path / "site"))
     assert found["config"] == str(tmp_path / "site" / "rcql_sb3" / "zoo_configs" / "rcql.yml")
     assert found["key"] == "rcql/hopper/medium-v0" and found["n_timesteps"] == 3000 and found["bc"]
+
+
+# docs/ARCHITECTURE.md's layers, bottom up: a module imports only from its own layer or below.
+LAYERS = [
+    ("data", "datasets", "params", "clustering", "buffers", "online_buffers"),
+    ("policies", "callbacks", "evaluation", "offline", "finetune", "checkpoint"),
+    ("rcql", "bc"),
+    ("experiment",),
+    ("cli", "train", "evaluate", "plot", "collect", "sweep", "__init__"),
+]
+
+
+def test_modules_import_only_from_their_layer_or_below():
+    import ast
+
+    import rcql_sb3
+
+    package = Path(rcql_sb3.__file__).parent
+    layer_of = {name: i for i, names in enumerate(LAYERS) for name in names}
+    wrong = []
+    for path in sorted(package.rglob("*.py")):
+        top = path.relative_to(package).parts[0].removesuffix(".py")
+        for node in ast.walk(ast.parse(path.read_text())):  # function-level imports count too
+            modules = [a.name for a in node.names] if isinstance(node, ast.Import) else []
+            if isinstance(node, ast.ImportFrom) and node.module:
+                modules = [node.module]
+            for module in modules:
+                parts = module.split(".")
+                if parts[0] == "rcql_sb3" and len(parts) > 1 and layer_of[parts[1]] > layer_of[top]:
+                    wrong.append(f"{path.relative_to(package)} imports {module}")
+    assert not wrong, wrong

@@ -412,6 +412,44 @@ def test_bc_learns_saves_and_predicts(env, tiny_dataset_id, tmp_path):
     np.testing.assert_allclose(actions, loaded.predict(obs, deterministic=True)[0], atol=1e-6)
 
 
+def test_bc_builds_no_state_clusters(env, tiny_dataset_id, monkeypatch):
+    from rcql_sb3 import buffers
+
+    def no_clustering(*args, **kwargs):
+        raise AssertionError("BC never weights its samples: it needs no state clusters")
+
+    monkeypatch.setattr(buffers, "cluster_states", no_clustering)
+    model = BC("MlpPolicy", env, dataset=tiny_dataset_id, batch_size=32, device="cpu")
+    assert model.replay_buffer.num_clusters == model.replay_buffer.size()
+
+
+def test_a_model_zip_keeps_its_dataset_info_as_a_mapping_and_old_zips_load(env, tiny_dataset_id, tmp_path):
+    import json
+
+    model = BC("MlpPolicy", env, dataset=tiny_dataset_id, batch_size=32, device="cpu")
+    model.save(tmp_path / "new.zip")
+    with zipfile.ZipFile(tmp_path / "new.zip") as archive:
+        saved = json.loads(archive.read("data"))["dataset_info"]
+    assert saved["dataset_id"] == tiny_dataset_id and saved["n_transitions"] == model.replay_buffer.size()
+    assert BC.load(tmp_path / "new.zip").dataset_info == model.dataset_info
+    # a zip written before DatasetInfo: the four-key dict
+    with zipfile.ZipFile(tmp_path / "new.zip") as src, zipfile.ZipFile(tmp_path / "old.zip", "w") as dst:
+        for item in src.infolist():
+            content = src.read(item.filename)
+            if item.filename == "data":
+                data = json.loads(content)
+                data["dataset_info"] = {
+                    k: saved[k] for k in ("dataset_id", "env_id", "ref_min_score", "ref_max_score")
+                }
+                content = json.dumps(data).encode()
+            dst.writestr(item, content)
+    old = BC.load(tmp_path / "old.zip")
+    assert (
+        old.dataset_info.ref_max_score == model.dataset_info.ref_max_score
+        and old.dataset_info.env_id == "Hopper-v5"
+    )
+
+
 def test_uniform_density_default_for_c(env, tiny_dataset_id):
     model = make(env, tiny_dataset_id)
     assert math.isclose(model._log_c, -3 * math.log(2.0))

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 import warnings
 from collections.abc import Mapping
 from typing import Any
@@ -150,18 +149,8 @@ def validate(
         if not (terms[-1] or truncs[-1]):
             truncs[-1] = True
         next_indices = None
-    return dataclasses.replace(
-        data,
-        observations=obs,
-        actions=actions,
-        rewards=rewards,
-        next_observations=next_obs,
-        terminations=terms,
-        truncations=truncs,
-        observation_space=obs_space,
-        action_space=act_space,
-        next_indices=next_indices,
-    )
+    arrays = (obs, actions, rewards, next_obs, terms, truncs)
+    return TransitionData.from_arrays(arrays, obs_space, act_space, data.info, next_indices)
 
 
 def _clip_actions(actions: np.ndarray, action_space: spaces.Box) -> np.ndarray:

@@ -9,7 +9,7 @@ import numpy as np
 from gymnasium import spaces
 
 from rcql_sb3.data.checks import check_lengths
-from rcql_sb3.data.info import DatasetError, optional_float
+from rcql_sb3.data.info import DatasetError, DatasetInfo, optional_float
 from rcql_sb3.data.transitions import TransitionData
 
 
@@ -93,19 +93,14 @@ def from_mapping(
         obs, actions, rewards, next_obs, terms, truncs = _derive_next_observations(
             obs, actions, rewards, terms, truncs
         )
-    return TransitionData(
-        observations=obs,
-        actions=actions,
-        rewards=rewards,
-        next_observations=next_obs,
-        terminations=terms,
-        truncations=truncs,
-        observation_space=obs_space,
-        action_space=act_space,
+    info = DatasetInfo(
         dataset_id=mapping.get("dataset_id"),
         env_id=env_id,
         ref_min_score=optional_float(mapping.get("ref_min_score")),
         ref_max_score=optional_float(mapping.get("ref_max_score")),
+    )
+    return TransitionData.from_arrays(
+        (obs, actions, rewards, next_obs, terms, truncs), obs_space, act_space, info
     )
 
 

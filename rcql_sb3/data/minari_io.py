@@ -156,22 +156,8 @@ def from_minari(ds: minari.MinariDataset) -> TransitionData:
     if pos < total:
         obs, next_obs, actions = obs[:pos].copy(), next_obs[:pos].copy(), actions[:pos].copy()
         rewards, terms, truncs = rewards[:pos], terms[:pos], truncs[:pos]
-    info = minari_dataset_info(ds)
-    return TransitionData(
-        observations=obs,
-        actions=actions,
-        rewards=rewards,
-        next_observations=next_obs,
-        terminations=terms,
-        truncations=truncs,
-        observation_space=obs_space,
-        action_space=act_space,
-        dataset_id=info.dataset_id,
-        env_id=info.env_id,
-        ref_min_score=info.ref_min_score,
-        ref_max_score=info.ref_max_score,
-        env_spec=info.env_spec,
-    )
+    arrays = (obs, actions, rewards, next_obs, terms, truncs)
+    return TransitionData.from_arrays(arrays, obs_space, act_space, minari_dataset_info(ds))
 
 
 def _read_episodes(ds) -> Iterator[dict[str, Any]]:

@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 from gymnasium import spaces
 
 from rcql_sb3.data.info import DatasetInfo
+
+# the fields of a TransitionData that its DatasetInfo repeats
+_DESCRIPTION = ("dataset_id", "env_id", "env_spec", "ref_min_score", "ref_max_score")
 
 
 @dataclass(eq=False)  # array fields: element-wise == would make dataclass equality ambiguous
@@ -51,6 +55,35 @@ class TransitionData:
         if self.next_indices is None and len(self.terminations) == len(self.truncations):
             self.next_indices = _next_indices(np.asarray(self.terminations) | np.asarray(self.truncations))
 
+    @classmethod
+    def from_arrays(
+        cls,
+        arrays: Sequence[np.ndarray],
+        observation_space: spaces.Box,
+        action_space: spaces.Box,
+        info: DatasetInfo,
+        next_indices: np.ndarray | None = None,
+    ) -> TransitionData:
+        """
+        :param arrays: ``(observations, actions, rewards, next_observations, terminations, truncations)``
+        :param observation_space: the observation space
+        :param action_space: the action space
+        :param info: the dataset's ids, env and reference scores (its sizes are the arrays')
+        :param next_indices: successor indices (None: derived from the episode ends)
+        :return: the transitions
+        """
+        return cls(
+            *arrays,
+            observation_space=observation_space,
+            action_space=action_space,
+            dataset_id=info.dataset_id,
+            env_id=info.env_id,
+            ref_min_score=info.ref_min_score,
+            ref_max_score=info.ref_max_score,
+            next_indices=next_indices,
+            env_spec=info.env_spec,
+        )
+
     def __len__(self) -> int:
         return len(self.rewards)
 
@@ -62,15 +95,8 @@ class TransitionData:
     @property
     def info(self) -> DatasetInfo:
         """The dataset's description without its arrays (ids, env, reference scores, sizes)."""
-        return DatasetInfo(
-            dataset_id=self.dataset_id,
-            env_id=self.env_id,
-            env_spec=self.env_spec,
-            ref_min_score=self.ref_min_score,
-            ref_max_score=self.ref_max_score,
-            n_transitions=len(self),
-            n_episodes=self.num_episodes,
-        )
+        described = {name: getattr(self, name) for name in _DESCRIPTION}
+        return DatasetInfo(**described, n_transitions=len(self), n_episodes=self.num_episodes)
 
     def get_normalized_score(self, returns: float | np.ndarray) -> float | np.ndarray:
         """

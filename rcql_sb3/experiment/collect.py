@@ -5,6 +5,7 @@ D4RL reference scores (see ``rcql-collect``)."""
 from __future__ import annotations
 
 import pickle
+import shutil
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -43,19 +44,32 @@ def check_new_dataset(dataset_id: str, overwrite: bool) -> bool:
     return exists
 
 
-def dataset_summary(
+def write_new_dataset(
     dataset_id: str,
     episodes: Sequence[dict[str, np.ndarray]],
+    env: gym.Env,
     ref_min_score: float | None,
     ref_max_score: float | None,
-    compress: bool,
+    replace: bool = False,
+    compress: bool = False,
+    **metadata: Any,
 ) -> dict[str, Any]:
     """
-    Gzip the new dataset's data file if asked, and summarise it.
+    Write episodes as a new Minari dataset in the local root and summarise it.
 
+    :param replace: delete the dataset of the same id first (only now: a collection that failed
+        before this point keeps the old dataset)
+    :param compress: gzip its data file
+    :param metadata: ``algorithm_name``, ``author`` (default: rcql-sb3 collect) and ``description``
     :return: ``dataset_id``, ``path``, ``n_steps``, ``n_episodes``, ``mean_return``, ``ref_min_score``,
         ``ref_max_score``, ``normalized_score`` (of the behavior data; None without reference scores)
     """
+    if replace:
+        shutil.rmtree(dataset_path(dataset_id))
+    metadata["author"] = metadata.get("author") or "rcql-sb3 collect"
+    write_minari_dataset(
+        dataset_id, episodes, env, ref_min_score=ref_min_score, ref_max_score=ref_max_score, **metadata
+    )
     if compress:
         compress_minari_dataset(dataset_path(dataset_id))
     rewards = np.concatenate([ep["rewards"] for ep in episodes])
@@ -352,20 +366,14 @@ def collect_dataset(
     mode = "deterministic" if deterministic else "stochastic"
     mixture = ", ".join(f"{p.name}: {p.n_steps}" for p in behavior)
     algorithm_name = " + ".join(sorted({p.algo for p in behavior}))
-    if exists:  # only now: a collection that fails keeps the old dataset
-        import shutil
-
-        shutil.rmtree(dataset_path(dataset_id))
-    write_minari_dataset(
-        dataset_id,
-        episodes,
-        env,
-        ref_min_score=ref_min_score,
-        ref_max_score=ref_max_score,
+    metadata = dict(
         algorithm_name=f"{algorithm_name} ({mode} actions)",
-        author=author or "rcql-sb3 collect",
+        author=author,
         description=description
         or f"{env_id}, {n_steps_total} steps from [{mixture}]; actions {mode}; collected by rcql_sb3.collect",
     )
+    summary = write_new_dataset(
+        dataset_id, episodes, env, ref_min_score, ref_max_score, exists, compress, **metadata
+    )
     env.close()
-    return dataset_summary(dataset_id, episodes, ref_min_score, ref_max_score, compress)
+    return summary

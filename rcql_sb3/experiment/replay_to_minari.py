@@ -3,14 +3,12 @@ a Minari dataset (``rcql-collect --from-replay-buffer``)."""
 
 from __future__ import annotations
 
-import shutil
 from pathlib import Path
 from typing import Any
 
 import gymnasium as gym
 
-from rcql_sb3.data import dataset_path, write_minari_dataset
-from rcql_sb3.experiment.collect import check_new_dataset, dataset_summary, default_reference_scores
+from rcql_sb3.experiment.collect import check_new_dataset, default_reference_scores, write_new_dataset
 from rcql_sb3.experiment.errors import UserError
 
 
@@ -88,8 +86,7 @@ def convert_replay_buffer(
             raise UserError(f"{buffer_path} holds no complete transition to write")
 
         ref_min_score, ref_max_score = default_reference_scores(env_id, ref_min_score, ref_max_score, verbose)
-        if check_new_dataset(dataset_id, overwrite):
-            shutil.rmtree(dataset_path(dataset_id))
+        exists = check_new_dataset(dataset_id, overwrite)
         episodes = converted.episodes
         layout = "optimize_memory_usage" if buffer.optimize_memory_usage else "standard"
         notes = []
@@ -107,14 +104,9 @@ def convert_replay_buffer(
         if verbose >= 1:
             for note in notes:
                 print(f"note: {note} ({layout} layout)")
-        write_minari_dataset(
-            dataset_id,
-            episodes,
-            env,
-            ref_min_score=ref_min_score,
-            ref_max_score=ref_max_score,
+        metadata = dict(
             algorithm_name=f"SB3 replay buffer ({path.name})",
-            author=author or "rcql-sb3 collect",
+            author=author,
             description=description
             or (
                 f"{env_id}, {converted.n_transitions} transitions in {len(episodes)} episodes from the SB3 "
@@ -122,9 +114,11 @@ def convert_replay_buffer(
                 "converted by rcql_sb3.collect --from-replay-buffer"
             ),
         )
+        summary = write_new_dataset(
+            dataset_id, episodes, env, ref_min_score, ref_max_score, exists, compress, **metadata
+        )
     finally:
         env.close()
-    summary = dataset_summary(dataset_id, episodes, ref_min_score, ref_max_score, compress)
     summary.update(
         n_steps=converted.n_transitions,
         n_dropped=converted.n_dropped,
