@@ -15,8 +15,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
+from stable_baselines3.common.callbacks import BaseCallback
 
 from rcql_sb3.cli import sweep
+from rcql_sb3.experiment import run_training
 from rcql_sb3.experiment.grid import read_grid, run_name
 from rcql_sb3.experiment.runner import RayRun, run_on_ray
 from rcql_sb3.experiment.search import parse_search_space, retry_callback_class, sample_params
@@ -345,12 +347,44 @@ def test_a_killed_multi_seed_trial_is_retried_with_its_finished_seeds_kept(tiny_
         )
     )
     retry_callback_class()()(study, study.trials[0])  # what the heartbeat check does
+    # ... and had checkpointed seed 1 at step 10 before it died
+    checkpoints = tmp_path / "records" / "checkpoints" / "trial_000_s1"
+    with pytest.raises(KeyboardInterrupt):
+        run_training(
+            algo="cql",
+            dataset=tiny_dataset_id,
+            n_timesteps=20,
+            seed=1,
+            log_folder=tmp_path / "killed",
+            hyperparams={**TINY, "cql_alpha": 2.0, "init_from_behavior": False, "precision": "fp32"},
+            eval_freq=5,
+            eval_episodes=1,
+            verbose=0,
+            callbacks=[_KillAt(15)],
+            checkpoint_dir=checkpoints,
+            checkpoint_freq=10,
+        )
     assert sweep.main(argv) == 0
     retried = study.trials[1]
     assert retried.state == optuna.trial.TrialState.COMPLETE and retried.params["cql_alpha"] == 2.0
     assert not (tmp_path / "records" / "trial_001_s0.json").exists()  # seed 0 not run again
     seed1 = json.loads((tmp_path / "records" / "trial_001_s1.json").read_text())
+    assert seed1["resumed_from"] == 10 and seed1["timesteps"] == [5, 10, 15, 20]  # seed 1 went on
+    assert not checkpoints.exists()  # dropped once the record is written
     assert retried.value == pytest.approx((123.0 + seed1["last3_score"]) / 2)
+
+
+class _KillAt(BaseCallback):
+    """Stops the process at a step the way a kill does."""
+
+    def __init__(self, step: int) -> None:
+        super().__init__()
+        self.step = step
+
+    def _on_step(self) -> bool:
+        if self.model.num_timesteps == self.step:
+            raise KeyboardInterrupt
+        return True
 
 
 def test_conditional_search_space_entry_is_sampled_only_when_its_condition_holds():

@@ -276,6 +276,8 @@ def run_grid_cell(
     conf_file: str | None = None,
     device: str = "cpu",
     verbose: int = 0,
+    checkpoint_dir: str | Path | None = None,
+    checkpoint_freq: int = 10_000,
 ) -> dict[str, Any]:
     """
     One run of a grid (in a Ray worker): train, then summarise it in ``benchmarks/run_quality.py``'s
@@ -293,6 +295,8 @@ def run_grid_cell(
     :param conf_file: hyperparameter YAML (default ``zoo_configs/<algo>.yml``)
     :param device: torch device
     :param verbose: verbosity of the training run
+    :param checkpoint_dir: resumable checkpoints of the run (resumed from when it holds one)
+    :param checkpoint_freq: gradient steps between them
     :return: the record (``final_score`` is the last evaluation's mean normalized score)
     """
     result = run_training(
@@ -307,5 +311,7 @@ def run_grid_cell(
         eval_episodes=eval_episodes,
         device=device,
         verbose=verbose,
+        checkpoint_dir=checkpoint_dir,
+        checkpoint_freq=checkpoint_freq,
     )
     return run_record(result, label, algo, hyperparams)

@@ -105,6 +105,7 @@ def run_record(
         "hyperparams": result["hyperparams"],
         "train_time_s": result["train_time_s"],
         "steps_per_second": result["steps_per_second"],
+        "resumed_from": result.get("resumed_from"),
         "run_path": result["run_path"],
         "model_path": result["model_path"],
     }

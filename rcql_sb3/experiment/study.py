@@ -6,6 +6,7 @@ and :func:`run_optimize`, which runs a study this way or as a Ray Tune search
 from __future__ import annotations
 
 import os
+import shutil
 import sys
 import warnings
 from collections.abc import Mapping
@@ -61,6 +62,9 @@ class StudySettings:
     score: str = "final"
     # where each run of a trial writes its benchmark record (``trial_<n>_s<seed>.json``); None: nowhere
     records_dir: str | None = None
+    # with records_dir: every run of a multi-seed trial checkpoints this often into
+    # ``<records_dir>/checkpoints/trial_<first attempt>_s<seed>/``, so a retried trial resumes it
+    checkpoint_freq: int = 2000
 
     def make_storage(self) -> Any:
         """
@@ -131,9 +135,13 @@ class StudySettings:
         for number in history:
             scores.update(trials[number].user_attrs.get("seed_scores", {}))
         trial.set_user_attr("seed_scores", scores)
+        first_attempt = history[0] if history else trial.number
         for seed in self.seeds:
             if str(seed) in scores:
                 continue
+            checkpoint_dir = None
+            if self.records_dir is not None:
+                checkpoint_dir = Path(self.records_dir) / "checkpoints" / f"trial_{first_attempt:03d}_s{seed}"
             try:
                 record = run_grid_cell(
                     label=self.algo,
@@ -148,10 +156,14 @@ class StudySettings:
                     conf_file=self.conf_file,
                     device=self.device,
                     verbose=self.verbose,
+                    checkpoint_dir=checkpoint_dir,
+                    checkpoint_freq=self.checkpoint_freq,
                 )
             except FloatingPointError as e:
                 trial.set_user_attr("error", str(e))
                 raise optuna.TrialPruned(f"diverged: {e}") from e
+            if checkpoint_dir is not None:  # the record holds the finished run now
+                shutil.rmtree(checkpoint_dir, ignore_errors=True)
             value = record[f"{self.score}_score"]
             if value is None:
                 raise UserError(f"{self.dataset} has no reference scores: --seeds needs normalized scores")
