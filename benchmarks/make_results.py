@@ -217,6 +217,33 @@ def score_tables(runs: list[dict]) -> dict[str, dict[str, dict[str, list[float]]
     return table
 
 
+DIAGNOSTIC_KEYS = (
+    ("Q data", "q_data_mean"),
+    ("MC return", "mc_return_mean"),
+    ("Q − MC", "q_minus_mc_mean"),
+    ("Q policy", "q_policy_mean"),
+    ("k data", "k_data_mean"),
+    ("k policy", "k_policy_mean"),
+    ("w mean", "weight_mean"),
+    ("w max", "weight_max"),
+)
+
+
+def diagnostics_table(runs: list[dict], title: str, preamble: list[str]) -> list[str]:
+    """The end-of-training diagnostics of every run that has them (nothing when none has)."""
+    rows = sorted((r for r in runs if r.get("diagnostics")), key=lambda r: (r["task"], r["algo"], r["seed"]))
+    if not rows:
+        return []
+    heads = [h for h, _ in DIAGNOSTIC_KEYS]
+    lines = ["", title, ""] + preamble + ([""] if preamble else [])
+    lines += ["| dataset | algo | seed | " + " | ".join(heads) + " |", "|---|---|---|" + "---|" * len(heads)]
+    for r in rows:
+        d = r["diagnostics"]
+        cells = [f"{d[k]:.2f}" if k in d else "–" for _, k in DIAGNOSTIC_KEYS]
+        lines.append(f"| {r['task']} | {r['algo']} | {r['seed']} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def long_section(runs: list[dict], plots: Path) -> list[str]:
     """The 100k-step comparison: score tables, RCQL − CQL per seed, diagnostics, learning curves."""
     if not runs:
@@ -264,23 +291,7 @@ def long_section(runs: list[dict], plots: Path) -> list[str]:
         cells = [" / ".join(f"{d:+.1f}" for d in diff(stat)) for stat in ("final", "last3", "all")]
         verdict = "yes" if all(d >= MARGIN for d in diff("last3")) else "no"
         lines.append(f"| {task} | {', '.join(map(str, seeds))} | " + " | ".join(cells) + f" | {verdict} |")
-    diag = [r for r in runs if r.get("diagnostics")]
-    if diag:
-        lines += [
-            "",
-            "### Diagnostics at 100k (per run)",
-            "",
-            "| dataset | algo | seed | Q data | MC return | Q − MC | Q policy | k data | k policy | w mean | w max |",
-            "|---|---|---|---|---|---|---|---|---|---|---|",
-        ]
-        for r in sorted(diag, key=lambda r: (r["task"], r["algo"], r["seed"])):
-            d = r["diagnostics"]
-            cells = [
-                f"{d[k]:.2f}" if k in d else "–"
-                for k in ("q_data_mean", "mc_return_mean", "q_minus_mc_mean", "q_policy_mean")
-                + ("k_data_mean", "k_policy_mean", "weight_mean", "weight_max")
-            ]
-            lines.append(f"| {r['task']} | {r['algo']} | {r['seed']} | " + " | ".join(cells) + " |")
+    lines += diagnostics_table(runs, "### Diagnostics at 100k (per run)", [])
     lines += ["", "### Learning curves (100k; band: min to max over seeds)", ""]
     by_task = defaultdict(list)
     for r in runs:
@@ -420,29 +431,14 @@ def main() -> None:
             "evaluations on hopper.",
         ],
     )
-    diag_rows = [r for r in runs if r.get("diagnostics")]
-    if diag_rows:
-        lines += [
-            "",
-            "## Diagnostics at the end of training (per run)",
-            "",
+    lines += diagnostics_table(
+        runs,
+        "## Diagnostics at the end of training (per run)",
+        [
             "Q on dataset (s, a) vs the dataset's discounted Monte-Carlo return-to-go; k on data and on the",
             "policy's mean action; optimality weights over the dataset.",
-            "",
-            "| dataset | algo | seed | Q data | MC return | Q − MC | Q policy | k data | k policy | w mean | w max |",
-            "|---|---|---|---|---|---|---|---|---|---|---|",
-        ]
-        for r in sorted(diag_rows, key=lambda r: (r["task"], r["algo"], r["seed"])):
-            d = r["diagnostics"]
-
-            def g(key, d=d):
-                return f"{d[key]:.2f}" if key in d else "–"
-
-            lines.append(
-                f"| {r['task']} | {r['algo']} | {r['seed']} | {g('q_data_mean')} | {g('mc_return_mean')} | "
-                f"{g('q_minus_mc_mean')} | {g('q_policy_mean')} | {g('k_data_mean')} | {g('k_policy_mean')} | "
-                f"{g('weight_mean')} | {g('weight_max')} |"
-            )
+        ],
+    )
     lines += hyperparameters(runs, algos)
     lines += training_statistics(runs)
     lines += precision_comparison(table)

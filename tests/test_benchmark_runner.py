@@ -8,7 +8,7 @@ import sys
 from pathlib import Path
 
 import pytest
-from stable_baselines3.common.callbacks import BaseCallback
+from stopping import Kill
 
 from rcql_sb3.experiment import run_training
 
@@ -23,13 +23,6 @@ def run_quality():
     return module
 
 
-class Kill(BaseCallback):
-    def _on_step(self) -> bool:
-        if self.model.num_timesteps == 15:
-            raise KeyboardInterrupt
-        return True
-
-
 def test_rerunning_the_runner_resumes_a_stopped_run(run_quality, tiny_dataset_id, tmp_path, monkeypatch):
     results, logs = tmp_path / "results", tmp_path / "logs"
     name = f"bc__{run_quality.task_slug(tiny_dataset_id)}__s0"
@@ -42,7 +35,7 @@ def test_rerunning_the_runner_resumes_a_stopped_run(run_quality, tiny_dataset_id
             log_folder=logs / "bc",
             eval_freq=10,
             verbose=0,
-            callbacks=[Kill()],
+            callbacks=[Kill(15)],
             checkpoint_dir=results / "checkpoints" / name,
             checkpoint_freq=10,
         )

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch as th
-from stable_baselines3.common.callbacks import BaseCallback
+from stopping import Kill
 
 from rcql_sb3 import BC, RCQL
 from rcql_sb3.checkpoint import latest_checkpoint
@@ -32,19 +32,6 @@ VARIANTS = {
     "cql-warm": ("cql", {**TINY, "init_from_behavior": True}),
     "bc": ("bc", {"policy_kwargs": "dict(net_arch=[16, 16])", "batch_size": 16}),
 }
-
-
-class Kill(BaseCallback):
-    """Stops the process at a step the way a kill does: no saving, no evaluation at the end."""
-
-    def __init__(self, step: int) -> None:
-        super().__init__()
-        self.step = step
-
-    def _on_step(self) -> bool:
-        if self.model.num_timesteps == self.step:
-            raise KeyboardInterrupt
-        return True
 
 
 def train(variant: str, dataset: str, root: Path, **kwargs):

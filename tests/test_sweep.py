@@ -15,7 +15,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 import yaml
-from stable_baselines3.common.callbacks import BaseCallback
+from stopping import Kill
 
 from rcql_sb3.cli import sweep
 from rcql_sb3.experiment import run_training
@@ -360,7 +360,7 @@ def test_a_killed_multi_seed_trial_is_retried_with_its_finished_seeds_kept(tiny_
             eval_freq=5,
             eval_episodes=1,
             verbose=0,
-            callbacks=[_KillAt(15)],
+            callbacks=[Kill(15)],
             checkpoint_dir=checkpoints,
             checkpoint_freq=10,
         )
@@ -372,19 +372,6 @@ def test_a_killed_multi_seed_trial_is_retried_with_its_finished_seeds_kept(tiny_
     assert seed1["resumed_from"] == 10 and seed1["timesteps"] == [5, 10, 15, 20]  # seed 1 went on
     assert not checkpoints.exists()  # dropped once the record is written
     assert retried.value == pytest.approx((123.0 + seed1["last3_score"]) / 2)
-
-
-class _KillAt(BaseCallback):
-    """Stops the process at a step the way a kill does."""
-
-    def __init__(self, step: int) -> None:
-        super().__init__()
-        self.step = step
-
-    def _on_step(self) -> bool:
-        if self.model.num_timesteps == self.step:
-            raise KeyboardInterrupt
-        return True
 
 
 def test_conditional_search_space_entry_is_sampled_only_when_its_condition_holds():
