@@ -1,20 +1,28 @@
-"""Gradient steps per second of RCQL and CQL mode against a plain PyTorch CQL(H) step and the floor.
+"""Gradient steps per second of RCQL and CQL mode, eager and compiled, against a plain PyTorch CQL(H) step.
 
-For Hopper (11, 3) and HalfCheetah (17, 6) dimensions, batch 256, the default networks, in one run:
+For Hopper (11, 3) and HalfCheetah (17, 6) dimensions, batch 256, the default networks, at each thread
+count of ``--threads`` in one run:
 
-- ``rcql`` / ``cql``: ``RCQL._train_step`` (``cql`` = both switches off), fp32 and bf16;
 - ``plain``: a minimal CQL(H) step written here in plain PyTorch (two separate ``nn.Sequential``
-  critics with targets, the same proposals and shapes, observation repeated per sampled action);
+  critics with targets, the same proposals and shapes, observation repeated per sampled action), fp32;
+- ``cql-*`` / ``rcql-*``: ``RCQL._train_step`` (``cql`` = both switches off), fp32 and bf16, eager and
+  with ``compile=True`` (``-c``; ``-ma``: ``compile="max-autotune-no-cudagraphs"``);
 - ``floor``: the step's matrix-multiply FLOPs (from the network shapes and sample counts) divided by
   the GEMM throughput measured here at the same shapes.
 
-A profile of each step splits it into matrix products and the rest; ``bound_steps_per_s`` is the
-step's speed if every matrix product ran at the floor and the rest stayed as measured.
+The variants are timed in interleaved rounds (every variant a few steps per round, round after round),
+and each ratio is the median over rounds of the two rates measured in the same round, so that a change
+in the machine's load hits both sides of a ratio alike. On CPU at one thread the rates are also taken
+in process CPU time (``*_cpu``), which leaves out the time the process waited for a core that other
+work held. A profile of each step (CPU, first thread count) splits it into matrix products and the rest;
+``bound_steps_per_s`` is the step's speed if every matrix product ran at the floor and the rest stayed
+as measured.
 
 RCQL's figure includes the stored-Q refresh and the π_β' copy amortised over ``behavior_refit_freq``;
-the fraction of its step spent on behavior-policy work (π_ψ update, k, refresh) is reported.
+its extra work is its step time over CQL mode's (same precision and compilation), in the same rounds.
 
-    python benchmarks/bench_throughput.py --out benchmarks/results/throughput.json
+    python benchmarks/bench_throughput.py --threads 1 2 --out benchmarks/results/throughput.json
+    python benchmarks/bench_throughput.py --device cuda   # writes benchmarks/results/throughput_cuda.json
 """
 
 from __future__ import annotations
@@ -24,6 +32,7 @@ import json
 import math
 import os
 import platform
+import statistics
 import subprocess
 import time
 from pathlib import Path
@@ -39,6 +48,16 @@ DIMS = {"hopper": (11, 3), "halfcheetah": (17, 6)}
 HIDDEN = [256, 256]
 BATCH = 256
 N_SAMPLES = 10
+VARIANTS = (
+    "cql-fp32",
+    "cql-fp32-c",
+    "rcql-fp32",
+    "rcql-fp32-c",
+    "cql-bf16",
+    "cql-bf16-c",
+    "rcql-bf16",
+    "rcql-bf16-c",
+)
 
 
 def synthetic_dataset(obs_dim: int, act_dim: int, n: int = 100_000, seed: int = 0) -> dict[str, np.ndarray]:
@@ -83,16 +102,16 @@ def mlp(sizes: list[int]) -> nn.Sequential:
 class PlainCQL:
     """A textbook CQL(H) step: separate critics, obs repeated for every sampled action."""
 
-    def __init__(self, obs_dim: int, act_dim: int) -> None:
+    def __init__(self, obs_dim: int, act_dim: int, device: str = "cpu") -> None:
         self.obs_dim, self.act_dim = obs_dim, act_dim
-        self.actor = mlp([obs_dim, *HIDDEN, 2 * act_dim])
-        self.critics = [mlp([obs_dim + act_dim, *HIDDEN, 1]) for _ in range(2)]
-        self.targets = [mlp([obs_dim + act_dim, *HIDDEN, 1]) for _ in range(2)]
+        self.actor = mlp([obs_dim, *HIDDEN, 2 * act_dim]).to(device)
+        self.critics = [mlp([obs_dim + act_dim, *HIDDEN, 1]).to(device) for _ in range(2)]
+        self.targets = [mlp([obs_dim + act_dim, *HIDDEN, 1]).to(device) for _ in range(2)]
         for c, t in zip(self.critics, self.targets, strict=True):
             t.load_state_dict(c.state_dict())
         self.actor_opt = th.optim.Adam(self.actor.parameters(), lr=3e-5)
         self.critic_opt = th.optim.Adam([p for c in self.critics for p in c.parameters()], lr=3e-4)
-        self.log_alpha = th.zeros(1, requires_grad=True)
+        self.log_alpha = th.zeros(1, device=device, requires_grad=True)
         self.alpha_opt = th.optim.Adam([self.log_alpha], lr=3e-5)
 
     def policy(self, obs: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
@@ -117,7 +136,7 @@ class PlainCQL:
             target = rew + 0.99 * (1 - done) * th.min(*[self.q(t, next_obs, next_pi) for t in self.targets])
             obs_rep = obs.repeat_interleave(n, 0)
             next_rep = next_obs.repeat_interleave(n, 0)
-            rand = th.rand(b * n, self.act_dim) * 2 - 1
+            rand = th.rand(b * n, self.act_dim, device=obs.device) * 2 - 1
             cur, cur_logp = self.policy(obs_rep)
             nxt, nxt_logp = self.policy(next_rep)
         critic_loss = 0.0
@@ -161,7 +180,9 @@ def step_matmul_flops(obs_dim: int, act_dim: int, rcql: bool) -> float:
     return flops
 
 
-def gemm_seconds(obs_dim: int, act_dim: int, rcql: bool, dtype: th.dtype, repeats: int = 20) -> float:
+def gemm_seconds(
+    obs_dim: int, act_dim: int, rcql: bool, dtype: th.dtype, repeats: int = 10, device: str = "cpu"
+) -> float:
     """Time of the step's GEMMs alone at its shapes (forward shapes, ×3 for trained ones)."""
     pairs = BATCH * (3 * N_SAMPLES + 1)
     shapes = []
@@ -174,24 +195,25 @@ def gemm_seconds(obs_dim: int, act_dim: int, rcql: bool, dtype: th.dtype, repeat
     ):
         for a, b in zip(sizes[:-1], sizes[1:], strict=True):
             shapes.append((rows, a, b, count))
-    mats = [(th.randn(r, a, dtype=dtype), th.randn(a, b, dtype=dtype), c) for r, a, b, c in shapes]
+    mats = [
+        (th.randn(r, a, dtype=dtype, device=device), th.randn(a, b, dtype=dtype, device=device), c)
+        for r, a, b, c in shapes
+    ]
     for x, w, _ in mats:
         x @ w
+    synchronize(device)
     start = time.perf_counter()
     for _ in range(repeats):
         for x, w, c in mats:
             for _ in range(c):
                 x @ w
+    synchronize(device)
     return (time.perf_counter() - start) / repeats
 
 
-def time_steps(fn, warmup: int, steps: int) -> float:
-    for _ in range(warmup):
-        fn()
-    start = time.perf_counter()
-    for _ in range(steps):
-        fn()
-    return steps / (time.perf_counter() - start)
+def synchronize(device: str) -> None:
+    if device == "cuda":
+        th.cuda.synchronize()
 
 
 GEMM_OPS = ("aten::mm", "aten::bmm", "aten::baddbmm", "aten::addmm", "aten::addbmm")
@@ -210,215 +232,241 @@ def gemm_fraction(fn, steps: int) -> float:
     return gemm / total if total else float("nan")
 
 
-def bench_model(name: str, obs_dim: int, act_dim: int, dataset, steps: int, **kwargs) -> dict:
+def make_model(variant: str, obs_dim: int, act_dim: int, dataset, device: str) -> RCQL:
+    """A model of ``variant`` (``{cql|rcql}-{fp32|bf16}[-c|-ma]``) after pre-training (0 steps)."""
+    mode, precision, *compiled = variant.split("-")
+    switches = dict(relaxation=False, optimality_weighting=False) if mode == "cql" else {}
+    compile_option = {(): False, ("c",): True, ("ma",): "max-autotune-no-cudagraphs"}[tuple(compiled)]
     model = RCQL(
         "MlpPolicy",
         box_env(obs_dim, act_dim),
         dataset=dataset,
         behavior_pretrain_steps=0,
+        precision=precision,
+        compile=compile_option,
         seed=0,
-        device="cpu",
-        **kwargs,
+        device=device,
+        **switches,
     )
-    model.learn(1)  # pre-training (0 steps), stored Q, refit callback attached
-    buffer = model.replay_buffer
-    sps = time_steps(lambda: model._train_step(buffer.sample(BATCH)), warmup=5, steps=steps)
-    # The profile says how much of the step is matrix products; the rest (element-wise ops, dtype
-    # casts, reductions, optimiser, Python) would remain even if every GEMM ran at the floor.
-    frac = gemm_fraction(lambda: model._train_step(buffer.sample(BATCH)), steps=max(3, steps // 5))
-    result = {"name": name, "steps_per_s_train_step": sps, "gemm_fraction": frac}
-    if model.uses_behavior:
+    model.learn(0)  # pre-training (0 steps): stored Q, π_β' copy
+    return model
+
+
+def interleaved_rates(fns: dict, rounds: int, steps: int, device: str) -> tuple[dict, dict]:
+    """Steps/s of every function in each round, in wall-clock and in process CPU time."""
+    wall = {name: [] for name in fns}
+    cpu = {name: [] for name in fns}
+    for _ in range(rounds):
+        for name, fn in fns.items():
+            fn()  # the first call of a round is not timed (caches, the previous variant's memory)
+            synchronize(device)
+            cpu_start, start = time.process_time(), time.perf_counter()
+            for _ in range(steps):
+                fn()
+            synchronize(device)
+            wall[name].append(steps / (time.perf_counter() - start))
+            cpu[name].append(steps / (time.process_time() - cpu_start))
+    return wall, cpu
+
+
+def median_ratio(rates: dict, name: str, reference: str) -> float:
+    return statistics.median(a / b for a, b in zip(rates[name], rates[reference], strict=True))
+
+
+def extra_fraction(rates: dict, rcql: str, cql: str, amortised: float) -> float:
+    """Median over rounds of RCQL's step time (plus its amortised refresh) over CQL mode's, minus 1."""
+    return statistics.median(
+        (1.0 / r + amortised) * c - 1.0 for r, c in zip(rates[rcql], rates[cql], strict=True)
+    )
+
+
+def bench_task(task: str, variants: list[str], args, threads: int, profile: bool) -> list[dict]:
+    obs_dim, act_dim = DIMS[task]
+    device = args.device
+    data = synthetic_dataset(obs_dim, act_dim)
+    plain = PlainCQL(obs_dim, act_dim, device)
+    batch = [
+        th.as_tensor(data[k][:BATCH], device=device)
+        for k in ("observations", "actions", "rewards", "next_observations")
+    ]
+    done = th.zeros(BATCH, device=device)
+    fns = {"plain-fp32": lambda: plain.step(*batch, done)}
+    models, compile_s, refresh = {}, {}, {}
+    for variant in variants:
+        model = make_model(variant, obs_dim, act_dim, data, device)
+        buffer = model.replay_buffer
         start = time.perf_counter()
-        model._refit_callback.refit()
-        refresh = time.perf_counter() - start
-        amortised = refresh / model.behavior_refit_freq
-        step_s = 1.0 / sps + amortised
-        # behavior work inside the step: time the same step with the behavior parts switched off
-        relax, weight = model.relaxation, model.optimality_weighting
-        model.relaxation = model.optimality_weighting = False
-        sps_core = time_steps(lambda: model._train_step(buffer.sample(BATCH)), warmup=3, steps=steps)
-        model.relaxation, model.optimality_weighting = relax, weight
-        behavior_s = max(0.0, 1.0 / sps - 1.0 / sps_core) + amortised
-        result.update(
-            refresh_s=refresh,
-            refresh_transitions=buffer.size(),
-            steps_per_s=1.0 / step_s,
-            behavior_fraction=behavior_s / step_s,
+        model._train_step(buffer.sample(BATCH))  # a compiled variant compiles here
+        synchronize(device)
+        compile_s[variant] = time.perf_counter() - start
+        if model._compile_failed:
+            raise RuntimeError(f"{variant}: compilation failed, see the warning above")
+        if model.uses_behavior:
+            start = time.perf_counter()
+            model._refit_callback.refit()
+            synchronize(device)
+            refresh[variant] = time.perf_counter() - start
+        models[variant] = model
+        fns[variant] = lambda model=model, buffer=buffer: model._train_step(buffer.sample(BATCH))
+        print(f"{task:12s} {variant:12s} first step {compile_s[variant]:6.1f} s", flush=True)
+    wall, cpu = interleaved_rates(fns, args.rounds, args.steps, device)
+    use_cpu = device == "cpu" and threads == 1
+    rows = []
+    for name in fns:
+        mode, precision, *compiled = name.split("-")
+        row = {
+            "task": task,
+            "threads": threads,
+            "name": name,
+            "precision": precision,
+            "compiled": "-".join(compiled) or None,
+            "steps_per_s": statistics.median(wall[name]),
+            "ratio_vs_plain": median_ratio(wall, name, "plain-fp32"),
+            "rounds_steps_per_s": wall[name],
+        }
+        if use_cpu:
+            row["steps_per_s_cpu"] = statistics.median(cpu[name])
+            row["ratio_vs_plain_cpu"] = median_ratio(cpu, name, "plain-fp32")
+        if name in models:
+            row["first_step_s"] = compile_s[name]
+            eager = f"{mode}-{precision}"
+            if compiled and eager in fns:
+                row["ratio_vs_eager"] = median_ratio(wall, name, eager)
+                if use_cpu:
+                    row["ratio_vs_eager_cpu"] = median_ratio(cpu, name, eager)
+        if name in refresh:
+            model = models[name]
+            amortised = refresh[name] / model.behavior_refit_freq
+            row.update(refresh_s=refresh[name], refresh_transitions=model.replay_buffer.size())
+            cql = name.replace("rcql", "cql", 1)
+            if cql in fns:
+                row["extra_vs_cql"] = extra_fraction(wall, name, cql, amortised)
+                if use_cpu:
+                    row["extra_vs_cql_cpu"] = extra_fraction(cpu, name, cql, amortised)
+        if profile:
+            fn = fns[name]
+            is_rcql = mode == "rcql"
+            floor_s = gemm_seconds(
+                obs_dim, act_dim, is_rcql, {"fp32": th.float32, "bf16": th.bfloat16}[precision]
+            )
+            frac = gemm_fraction(fn, steps=2)
+            step_s = 1.0 / row.get("steps_per_s_cpu", row["steps_per_s"])
+            gemm_s = step_s * frac
+            # Upper bound on this step's speed with its matrix products at the measured floor (or as
+            # measured, where the step's own GEMM shapes already run faster than the floor's).
+            bound = 1.0 / (min(floor_s, gemm_s) + step_s - gemm_s)
+            plain_s = 1.0 / rows[0].get("steps_per_s_cpu", rows[0]["steps_per_s"]) if rows else step_s
+            row.update(
+                gemm_fraction=frac,
+                gemm_s=gemm_s,
+                non_gemm_s=step_s - gemm_s,
+                floor_gemm_s=floor_s,
+                gemm_efficiency=floor_s / gemm_s,
+                step_gflop=step_matmul_flops(obs_dim, act_dim, is_rcql) / 1e9,
+                bound_steps_per_s=bound,
+                bound_ratio_vs_plain=bound * plain_s,
+            )
+        rows.append(row)
+        line = f"{task:12s} {threads}t {name:12s} {row['steps_per_s']:6.2f} steps/s"
+        line += f"  x{row['ratio_vs_plain']:.2f}"
+        if use_cpu:
+            line += f"  (cpu time: {row['steps_per_s_cpu']:6.2f} steps/s  x{row['ratio_vs_plain_cpu']:.2f})"
+        if "ratio_vs_eager" in row:
+            line += f"  x{row.get('ratio_vs_eager_cpu', row['ratio_vs_eager']):.2f} vs eager"
+        if "extra_vs_cql" in row:
+            line += f"  extra vs CQL {100 * row.get('extra_vs_cql_cpu', row['extra_vs_cql']):.1f}%"
+        if profile:
+            line += (
+                f"\n{'':20s} GEMM {1e3 * row['gemm_s']:.1f} ms ({100 * row['gemm_efficiency']:.0f}% of floor"
+                f" speed) + other {1e3 * row['non_gemm_s']:.1f} ms; GEMMs at the floor: at most"
+                f" {row['bound_steps_per_s']:.1f} steps/s = x{row['bound_ratio_vs_plain']:.2f} vs plain"
+            )
+        print(line, flush=True)
+    for model in models.values():
+        del model
+    return rows
+
+
+def cpu_flags() -> list[str]:
+    try:
+        flags = next(
+            line for line in Path("/proc/cpuinfo").read_text().splitlines() if line.startswith("flags")
         )
-    else:
-        result["steps_per_s"] = sps
-    return result
+    except (OSError, StopIteration):
+        return []
+    return sorted(f for f in flags.split() if f.startswith(("avx512", "amx")))
 
 
-def critic_variants(
-    obs_dim: int, act_dim: int, variants, repeats: int = 10, first_call: bool = False
-) -> dict:
-    """
-    Time fwd+bwd of the fused critic on B·(3n+1) pairs, fp32 and bf16, for each ``(name, make_fn)``.
-
-    ``make_fn(critic)`` returns the function of ``(obs, actions)`` to time; it is called once per precision
-    (so a compiled variant is compiled afresh). With ``first_call`` the first call's time is reported too.
-    """
-    from rcql_sb3.policies import EnsembleCritic
-
-    critic = EnsembleCritic(
-        gym.spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32),
-        gym.spaces.Box(-1.0, 1.0, (act_dim,), np.float32),
-        net_arch=HIDDEN,
-        features_extractor=nn.Flatten(),
-        features_dim=obs_dim,
-    )
-    obs = th.randn(BATCH, obs_dim)
-    actions = th.rand(BATCH, 3 * N_SAMPLES + 1, act_dim) * 2 - 1
-    out = {}
-    for precision in ("fp32", "bf16"):
-        for name, make_fn in variants:
-            fn = make_fn(critic)
-
-            def step(fn=fn, precision=precision):
-                with th.autocast("cpu", dtype=th.bfloat16, enabled=precision == "bf16"):
-                    q = fn(obs, actions)
-                q.sum().backward()
-
-            if first_call:
-                start = time.perf_counter()
-                step()  # a compiled variant compiles here
-                out[f"{name}-{precision}-first-call-s"] = time.perf_counter() - start
-            out[f"{name}-{precision}-ms"] = 1e3 / time_steps(step, 3, repeats)
-    return out
-
-
-def first_layer_comparison(obs_dim: int, act_dim: int) -> dict:
-    """Concatenated first layer vs split (state part once per state)."""
-    return critic_variants(
-        obs_dim, act_dim, (("concat", lambda c: c.q_repeated), ("split", lambda c: c.q_repeated_split))
-    )
-
-
-def compile_comparison(obs_dim: int, act_dim: int) -> dict:
-    """Eager against ``torch.compile`` (compile time in the first call)."""
-    return critic_variants(
-        obs_dim,
-        act_dim,
-        (("eager", lambda c: c.q_repeated), ("compiled", lambda c: th.compile(c.q_repeated))),
-        first_call=True,
-    )
+def cpu_model() -> str | None:
+    try:
+        return next(
+            line.split(":", 1)[1].strip()
+            for line in Path("/proc/cpuinfo").read_text().splitlines()
+            if line.startswith("model name")
+        )
+    except (OSError, StopIteration):
+        return None
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
-    parser.add_argument("--out", default="benchmarks/results/throughput.json")
-    parser.add_argument("--steps", type=int, default=30, help="timed gradient steps per configuration")
+    parser.add_argument("--out", default=None, help="default: benchmarks/results/throughput[_cuda].json")
+    parser.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
+    parser.add_argument("--threads", type=int, nargs="+", default=[1], help="torch thread counts, in turn")
     parser.add_argument("--tasks", nargs="+", default=list(DIMS))
-    parser.add_argument("--threads", type=int, default=None, help="torch threads (default: torch's choice)")
-    parser.add_argument("--compile", action="store_true", help="also time the critic under torch.compile")
+    parser.add_argument("--variants", nargs="+", default=list(VARIANTS), help=f"of {VARIANTS} (and -ma)")
+    parser.add_argument(
+        "--variants-after-first", nargs="+", default=None, help="variants at the later thread counts"
+    )
+    parser.add_argument("--rounds", type=int, default=5, help="interleaved rounds")
+    parser.add_argument("--steps", type=int, default=3, help="timed steps per variant and round")
+    parser.add_argument(
+        "--note", default="", help="free text saved with the results (e.g. the machine's load)"
+    )
     args = parser.parse_args()
-    if args.threads:
-        th.set_num_threads(args.threads)
+    out = args.out or f"benchmarks/results/throughput{'_cuda' if args.device == 'cuda' else ''}.json"
     th.manual_seed(0)
     rows = []
-    first_layers = {}
-    compiled: dict[str, dict] = {}
-    for task in args.tasks:
-        obs_dim, act_dim = DIMS[task]
-        data = synthetic_dataset(obs_dim, act_dim)
-        plain = PlainCQL(obs_dim, act_dim)
-        batch = [
-            th.as_tensor(data[k][:BATCH]) for k in ("observations", "actions", "rewards", "next_observations")
-        ]
-        done = th.zeros(BATCH)
-        plain_sps = time_steps(
-            lambda plain=plain, batch=batch, done=done: plain.step(*batch, done), 3, args.steps
+    started = time.perf_counter()
+    for index, threads in enumerate(args.threads):
+        th.set_num_threads(threads)
+        variants = (
+            args.variants if index == 0 or args.variants_after_first is None else args.variants_after_first
         )
-        floors = {}
-        for precision, dtype in (("fp32", th.float32), ("bf16", th.bfloat16)):
-            for rcql in (False, True):
-                secs = gemm_seconds(obs_dim, act_dim, rcql, dtype)
-                floors[(precision, rcql)] = {
-                    "gemm_s": secs,
-                    "flops": step_matmul_flops(obs_dim, act_dim, rcql),
-                    "gflops_per_s": step_matmul_flops(obs_dim, act_dim, rcql) / secs / 1e9,
-                }
-        layer = first_layer_comparison(obs_dim, act_dim)
-        print(
-            f"{task:12s} critic first layer fwd+bwd (ms): "
-            + ", ".join(f"{k} {v:.1f}" for k, v in layer.items())
-        )
-        first_layers[task] = layer
-        if args.compile:
-            compiled[task] = compile_comparison(obs_dim, act_dim)
-            print(
-                f"{task:12s} critic fwd+bwd eager vs torch.compile: "
-                + ", ".join(f"{k} {v:.1f}" for k, v in compiled[task].items())
-            )
-        configs = [
-            ("cql-fp32", dict(relaxation=False, optimality_weighting=False, precision="fp32"), False, "fp32"),
-            ("cql-bf16", dict(relaxation=False, optimality_weighting=False, precision="bf16"), False, "bf16"),
-            ("rcql-fp32", dict(precision="fp32"), True, "fp32"),
-            ("rcql-bf16", dict(precision="bf16"), True, "bf16"),
-        ]
-        for name, kwargs, is_rcql, precision in configs:
-            res = bench_model(name, obs_dim, act_dim, data, args.steps, **kwargs)
-            floor = floors[(precision, is_rcql)]
-            step_s = 1.0 / res["steps_per_s"]
-            gemm_s = step_s * res["gemm_fraction"]
-            non_gemm_s = step_s - gemm_s
-            # Upper bound on this step's speed with its matrix products at the measured floor (or as
-            # measured, where the step's own GEMM shapes already run faster than the floor's).
-            bound_sps = 1.0 / (min(floor["gemm_s"], gemm_s) + non_gemm_s)
-            res.update(
-                gemm_s=gemm_s,
-                non_gemm_s=non_gemm_s,
-                gemm_efficiency=floor["gemm_s"] / gemm_s,
-                bound_steps_per_s=bound_sps,
-                bound_ratio_vs_plain=bound_sps / plain_sps,
-                task=task,
-                plain_fp32_steps_per_s=plain_sps,
-                floor_steps_per_s=1.0 / floor["gemm_s"],
-                step_gflop=floor["flops"] / 1e9,
-                gemm_gflops_per_s=floor["gflops_per_s"],
-                ratio_vs_plain=res["steps_per_s"] / plain_sps,
-                ratio_vs_floor=res["steps_per_s"] * floor["gemm_s"],
-            )
-            rows.append(res)
-            print(
-                f"{task:12s} {name:10s} {res['steps_per_s']:7.1f} steps/s  plain {plain_sps:6.1f}  "
-                f"x{res['ratio_vs_plain']:.2f} vs plain  {100 * res['ratio_vs_floor']:5.1f}% of floor "
-                f"({1.0 / floor['gemm_s']:.0f} steps/s, {floor['flops'] / 1e9:.2f} GFLOP)"
-                + (f"  behavior {100 * res['behavior_fraction']:.1f}%" if "behavior_fraction" in res else "")
-                + f"\n{'':23s} GEMM {1e3 * res['gemm_s']:.1f} ms"
-                f" ({100 * res['gemm_efficiency']:.0f}% of floor speed)"
-                f" + other {1e3 * res['non_gemm_s']:.1f} ms; GEMMs at the floor: at most"
-                f" {res['bound_steps_per_s']:.1f} steps/s = x{res['bound_ratio_vs_plain']:.2f} vs plain",
-                flush=True,
-            )
+        for task in args.tasks:
+            # Compiled kernels are specialised on the thread count: fresh models compile for each.
+            rows += bench_task(task, variants, args, threads, profile=index == 0 and args.device == "cpu")
     try:
         commit = subprocess.run(
             ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True
         ).stdout.strip()
     except OSError:
         commit = None
-    out = {
+    result = {
         "machine": {
             "platform": platform.platform(),
-            "processor": platform.processor(),
+            "cpu": cpu_model(),
+            "cpu_flags": cpu_flags(),
             "cpus": os.cpu_count(),
             "torch": th.__version__,
-            "threads": th.get_num_threads(),
+            "device": th.cuda.get_device_name() if args.device == "cuda" else "cpu",
+            "load_average_at_end": os.getloadavg(),
         },
+        "note": args.note,
         "commit": commit,
+        "wall_s": time.perf_counter() - started,
         "batch_size": BATCH,
         "n_action_samples": N_SAMPLES,
         "hidden": HIDDEN,
+        "rounds": args.rounds,
+        "steps_per_round": args.steps,
         "results": rows,
-        "critic_first_layer_ms": first_layers,
-        "critic_compile": compiled,
     }
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps(out, indent=2))
-    print(f"wrote {args.out}")
+    Path(out).parent.mkdir(parents=True, exist_ok=True)
+    Path(out).write_text(json.dumps(result, indent=2))
+    print(f"wrote {out} ({result['wall_s']:.0f} s)")
 
 
 if __name__ == "__main__":

@@ -12,11 +12,7 @@ from stable_baselines3.common.type_aliases import GymEnv, Schedule
 from stable_baselines3.common.utils import update_learning_rate
 
 from rcql_sb3.buffers import StaticReplayBuffer
-from rcql_sb3.offline import (
-    OfflineAlgorithmMixin,
-    TrainStats,
-    check_finite,
-)
+from rcql_sb3.offline import OfflineAlgorithmMixin, TrainStats
 from rcql_sb3.policies import BCPolicy, squashed_gaussian_log_prob
 
 
@@ -87,7 +83,7 @@ class BC(OfflineAlgorithmMixin, OffPolicyAlgorithm):
 
     def _setup_model(self) -> None:
         super()._setup_model()
-        self.train_stats = TrainStats()
+        self.train_stats = TrainStats("BC")
 
     def train(self, gradient_steps: int, batch_size: int = 256) -> None:
         """
@@ -106,13 +102,13 @@ class BC(OfflineAlgorithmMixin, OffPolicyAlgorithm):
             # NLL regresses atanh(a), which saturated data (PPO's clipped actions, TQC's near ±1)
             # blows up to ±5: its mean then sits between modes, and tanh of it acts badly.
             mse = (th.tanh(mean) - data.actions).pow(2).mean()
-            check_finite({"bc_loss": mse}, self.num_timesteps + 1, "BC")
             self.policy.optimizer.zero_grad()
             mse.backward()
             self.policy.optimizer.step()
             self._n_updates += 1
             nll = -squashed_gaussian_log_prob(mean.detach(), log_std.detach(), data.actions).mean()
-            self.train_stats.add({"bc_loss": mse, "nll": nll})
+            # checked for NaN/inf with the other statistics, at the logging interval (no sync per step)
+            self.train_stats.add({"bc_loss": mse, "nll": nll}, self.num_timesteps + 1)
 
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "dataset", "train_stats"]

@@ -23,50 +23,91 @@ SelfOffline = TypeVar("SelfOffline", bound="OfflineAlgorithmMixin")
 # How each logged training statistic is reduced over a logging interval.
 _REDUCE_MAX = {"weight_max"}
 
+# Gradient steps between the NaN/inf checks of the learn loop when logging is rarer (or off): each check
+# is one host synchronisation, so a non-finite loss stops training at most this many steps late.
+FINITE_CHECK_INTERVAL = 1000
+
 
 class TrainStats:
     """
-    Per-step training statistics kept as detached tensors until the logging interval.
+    Per-step training statistics, kept on the device until they are checked and reduced.
 
-    Reading a tensor's value (``.item()``) synchronises a GPU stream; collecting tensors and reducing
-    them once per interval keeps that to one synchronisation per interval.
+    :meth:`add` stacks one step's scalars into one tensor and synchronises nothing. :meth:`check` fetches
+    everything added since the last check in one transfer, stops training on the first NaN/inf (naming the
+    term and the step, see :func:`check_finite`) and folds the values into the interval's sums.
+    :meth:`reduce` checks and returns the interval's means. So a GPU stream synchronises once per check,
+    not once per step or per statistic.
+
+    :param algo: Name of the algorithm (or phase) for the error message.
     """
 
-    def __init__(self) -> None:
-        self._values: dict[str, list[th.Tensor]] = {}
+    def __init__(self, algo: str = "training") -> None:
+        self.algo = algo
+        self._pending: dict[tuple[str, ...], tuple[list[th.Tensor], list[int]]] = {}
+        self._sums: dict[str, float] = {}
+        self._counts: dict[str, int] = {}
+        self._maxima: dict[str, float] = {}
 
-    def add(self, stats: dict[str, th.Tensor]) -> None:
-        """:param stats: name -> scalar tensor of one gradient step."""
-        for key, value in stats.items():
-            self._values.setdefault(key, []).append(value.detach())
+    def add(self, stats: dict[str, th.Tensor], step: int) -> None:
+        """
+        :param stats: name -> scalar tensor of one gradient step.
+        :param step: The gradient step the values belong to (named in the error on a non-finite value).
+        """
+        keys = tuple(stats)
+        # A copy, not a view: outputs of a CUDA-graph replay are overwritten by the next replay.
+        row = th.stack([value.detach().float().reshape(()) for value in stats.values()])
+        rows, steps = self._pending.setdefault(keys, ([], []))
+        rows.append(row)
+        steps.append(step)
+
+    def check(self) -> None:
+        """
+        Fetch the values added since the last check and stop on the first non-finite one.
+
+        :raises FloatingPointError: naming the term(s), the first step with a non-finite value and the steps
+            checked.
+        """
+        for keys, (rows, steps) in self._pending.items():
+            values = th.stack(rows).cpu().numpy().astype(np.float64)
+            check_finite(dict(zip(keys, values.T, strict=True)), np.asarray(steps), self.algo)
+            for key, column in zip(keys, values.T, strict=True):
+                self._sums[key] = self._sums.get(key, 0.0) + float(column.sum())
+                self._counts[key] = self._counts.get(key, 0) + len(column)
+                self._maxima[key] = max(self._maxima.get(key, -np.inf), float(column.max()))
+        self._pending.clear()
 
     def reduce(self) -> dict[str, float]:
         """:return: name -> mean (max for ``*_max``) over the steps since the last call; then clears."""
-        out = {}
-        for key, values in self._values.items():
-            stacked = th.stack([v.float().reshape(()) for v in values])
-            out[key] = float(stacked.max() if key in _REDUCE_MAX else stacked.mean())
-        self._values.clear()
+        self.check()
+        out = {
+            key: self._maxima[key] if key in _REDUCE_MAX else self._sums[key] / self._counts[key]
+            for key in self._sums
+        }
+        self._sums.clear()
+        self._counts.clear()
+        self._maxima.clear()
         return out
 
 
-def check_finite(terms: dict[str, th.Tensor], step: int, algo: str) -> None:
+def check_finite(values: dict[str, np.ndarray], steps: np.ndarray, algo: str) -> None:
     """
-    Stop training on the first NaN/inf loss term, naming the step and the term.
+    Stop training on the first NaN/inf of values already fetched from the device, naming the term and step.
 
-    :param terms: name -> scalar loss tensor.
-    :param step: Current gradient step (``num_timesteps``).
+    :param values: name -> (n,) values of one term at the steps ``steps``.
+    :param steps: (n,) the gradient steps of the values (``num_timesteps`` of each update).
     :param algo: Algorithm name for the message.
-    :raises FloatingPointError: when a term is not finite.
+    :raises FloatingPointError: when a value is not finite.
     """
-    stacked = th.stack([t.detach().float().reshape(()) for t in terms.values()])
-    if bool(th.isfinite(stacked).all()):
+    finite = {name: np.isfinite(column) for name, column in values.items()}
+    if all(ok.all() for ok in finite.values()):
         return
-    bad = [name for name, t in terms.items() if not bool(th.isfinite(t.detach()).all())]
+    first = min(int(np.argmin(ok)) for ok in finite.values() if not ok.all())
+    bad = [name for name, ok in finite.items() if not ok[first]]
+    checked = f"step {steps[0]}" if len(steps) == 1 else f"steps {steps[0]}-{steps[-1]}"
     raise FloatingPointError(
-        f"{algo}: non-finite value in {', '.join(bad)} at gradient step {step}. "
-        "Check the dataset for extreme rewards/observations, lower the learning rates, "
-        "or use precision='fp32' if bf16 was on."
+        f"{algo}: non-finite value in {', '.join(bad)} at gradient step {steps[first]} (found when "
+        f"checking {checked}). Check the dataset for extreme rewards/observations, lower the learning "
+        "rates, or use precision='fp32' if bf16 was on."
     )
 
 
@@ -89,7 +130,7 @@ def build_static_buffer(
     observation_space: spaces.Space,
     action_space: spaces.Space,
     device: th.device,
-    cluster_size: int,
+    cluster_size: int | None,
     dataset_kwargs: dict[str, Any] | None,
 ) -> StaticReplayBuffer:
     """
@@ -99,7 +140,7 @@ def build_static_buffer(
     :param observation_space: The env's observation space (the dataset must match it).
     :param action_space: The env's action space (the dataset must match it).
     :param device: Torch device of the sampled tensors.
-    :param cluster_size: Maximum members per state cluster.
+    :param cluster_size: Maximum members per state cluster (None: no clustering, weights stay 1).
     :param dataset_kwargs: Extra arguments of ``StaticReplayBuffer.from_dataset`` (``download``, ...).
     """
     if isinstance(dataset, StaticReplayBuffer):
@@ -135,7 +176,7 @@ class OfflineAlgorithmMixin:
                 self.observation_space,
                 self.action_space,
                 self.device,
-                getattr(self, "cluster_size", 50),
+                self._buffer_cluster_size(),
                 self.dataset_kwargs,
             )
         self.replay_buffer = buffer if buffer is not None else NoBuffer()  # type: ignore[assignment]
@@ -145,6 +186,11 @@ class OfflineAlgorithmMixin:
         if buffer is not None:
             self.policy.set_obs_normalization(buffer.obs_mean, buffer.obs_std)
             self.dataset_info = dataset_info_dict(buffer.dataset_info)
+
+    def _buffer_cluster_size(self) -> int | None:
+        """Cluster size of the buffer's state clusters; None (the default) builds none: only the optimality
+        weights use them."""
+        return None
 
     def _on_offline_training_start(self) -> list[BaseCallback]:
         """Work done once before the first gradient step; returns the algorithm's own callbacks."""
@@ -185,6 +231,9 @@ class OfflineAlgorithmMixin:
             self._update_current_progress_remaining(self.num_timesteps, total_timesteps)
             self.train(gradient_steps=1, batch_size=self.batch_size)
             self.num_timesteps += 1
+            if self.num_timesteps % FINITE_CHECK_INTERVAL == 0:
+                # Before the callbacks use the networks (refit, evaluation): stop on a NaN/inf loss here.
+                self.train_stats.check()
             for internal in internal_callbacks:
                 internal.on_step()
             callback.update_locals(locals())
@@ -192,6 +241,7 @@ class OfflineAlgorithmMixin:
                 break
             if log_interval is not None and log_interval > 0 and self.num_timesteps % log_interval == 0:
                 self.dump_logs()
+        self.train_stats.check()
         if log_interval is not None and log_interval > 0 and self.num_timesteps % log_interval != 0:
             self.dump_logs()
         callback.on_training_end()

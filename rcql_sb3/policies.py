@@ -184,23 +184,30 @@ class EnsembleCritic(BaseModel):
                     critic.weights[layer_idx][j].copy_(linear.weight.T)
                     critic.biases[layer_idx][j, 0].copy_(linear.bias)
 
-    def _tail(self, hidden: th.Tensor) -> th.Tensor:
+    def _layer_parameters(self, frozen: bool) -> tuple[list[th.Tensor], list[th.Tensor]]:
+        if frozen:
+            return [w.detach() for w in self.weights], [b.detach() for b in self.biases]
+        return list(self.weights), list(self.biases)
+
+    def _tail(self, hidden: th.Tensor, weights: list[th.Tensor], biases: list[th.Tensor]) -> th.Tensor:
         """Hidden layers after the first and the float32 output layer; hidden is (n, M, h)."""
         hidden = self.activation(hidden)
-        for weight, bias in zip(self.weights[1:-1], self.biases[1:-1], strict=True):
+        for weight, bias in zip(weights[1:-1], biases[1:-1], strict=True):
             hidden = self.activation(th.baddbmm(bias, hidden, weight))
         with th.autocast(device_type=hidden.device.type, enabled=False):
-            return th.baddbmm(self.biases[-1], hidden.float(), self.weights[-1])
+            return th.baddbmm(biases[-1], hidden.float(), weights[-1])
 
-    def q_all(self, obs: PyTorchObs, actions: th.Tensor) -> th.Tensor:
+    def q_all(self, obs: PyTorchObs, actions: th.Tensor, frozen: bool = False) -> th.Tensor:
         """
         :param obs: (B, ...) observations.
         :param actions: (B, A) actions in [-1, 1].
+        :param frozen: Evaluate with the weights detached: gradients reach the actions only, not the
+            critics (the actor loss, so that one backward of all losses trains each network on its own).
         :return: (n_critics, B, 1) Q values.
         """
-        return self.q_repeated(obs, actions.unsqueeze(1))
+        return self.q_repeated(obs, actions.unsqueeze(1), frozen=frozen)
 
-    def q_repeated(self, obs: PyTorchObs, actions: th.Tensor) -> th.Tensor:
+    def q_repeated(self, obs: PyTorchObs, actions: th.Tensor, frozen: bool = False) -> th.Tensor:
         """
         Q values of M actions per state: every critic on all B·M pairs in one batched matmul per layer.
 
@@ -212,15 +219,17 @@ class EnsembleCritic(BaseModel):
 
         :param obs: (B, ...) observations.
         :param actions: (B, M, A) actions in [-1, 1].
+        :param frozen: Evaluate with the weights detached (see :meth:`q_all`).
         :return: (n_critics, B, M) Q values.
         """
         with th.set_grad_enabled(not self.share_features_extractor and th.is_grad_enabled()):
             features = self.extract_features(obs, self.features_extractor)
+        weights, biases = self._layer_parameters(frozen)
         batch, n_actions, _ = actions.shape
         pairs = th.cat([features.unsqueeze(1).expand(-1, n_actions, -1), actions], dim=-1)
         pairs = pairs.reshape(1, batch * n_actions, -1).expand(self.n_critics, -1, -1)
-        hidden = th.baddbmm(self.biases[0], pairs, self.weights[0])
-        return self._tail(hidden).view(self.n_critics, batch, n_actions)
+        hidden = th.baddbmm(biases[0], pairs, weights[0])
+        return self._tail(hidden, weights, biases).view(self.n_critics, batch, n_actions)
 
     def q_repeated_split(self, obs: PyTorchObs, actions: th.Tensor) -> th.Tensor:
         """:meth:`q_repeated` with the first layer split into state and action parts (for benchmarks)."""
@@ -230,7 +239,7 @@ class EnsembleCritic(BaseModel):
         state_part = th.matmul(features, w0[:, : self.features_dim])
         action_part = th.matmul(actions.reshape(batch * n_actions, -1), w0[:, self.features_dim :])
         hidden = action_part.view(self.n_critics, batch, n_actions, -1) + (state_part + b0).unsqueeze(2)
-        q = self._tail(hidden.view(self.n_critics, batch * n_actions, -1))
+        q = self._tail(hidden.view(self.n_critics, batch * n_actions, -1), *self._layer_parameters(False))
         return q.view(self.n_critics, batch, n_actions)
 
     def forward(self, obs: PyTorchObs, actions: th.Tensor) -> tuple[th.Tensor, ...]:
@@ -266,6 +275,8 @@ class RCQLPolicy(SACPolicy):
     - ``behavior_target``: the frozen copy π_β' used inside the relaxation factor k, refreshed
       every ``behavior_refit_freq`` steps by :class:`rcql_sb3.callbacks.BehaviorRefitCallback`.
 
+    Both are None with ``use_behavior=False`` (CQL mode, which never uses them).
+
     Every network standardises observations with the dataset statistics
     (:class:`NormalizedFlattenExtractor`), so ``predict`` takes raw env observations.
 
@@ -280,6 +291,7 @@ class RCQLPolicy(SACPolicy):
     :param optimizer_kwargs: Extra optimizer arguments (besides the learning rate).
     :param n_critics: Number of critics (2: the thesis's point is EDAC-level results with two).
     :param behavior_lr: Learning rate of the behavior policy π_ψ.
+    :param use_behavior: Build π_ψ, π_β' and π_ψ's optimizer (RCQL sets False in CQL mode).
     :param kwargs: Further ``SACPolicy`` arguments (gSDE is not supported).
     """
 
@@ -299,6 +311,7 @@ class RCQLPolicy(SACPolicy):
         optimizer_kwargs: dict[str, Any] | None = None,
         n_critics: int = 2,
         behavior_lr: float = 1e-4,
+        use_behavior: bool = True,
         **kwargs: Any,
     ) -> None:
         if kwargs.get("use_sde"):
@@ -306,6 +319,7 @@ class RCQLPolicy(SACPolicy):
                 "RCQL does not support gSDE (use_sde=True): the behavior density needs a Gaussian head."
             )
         self.behavior_lr = behavior_lr
+        self.use_behavior = use_behavior
         super().__init__(
             observation_space,
             action_space,
@@ -322,14 +336,25 @@ class RCQLPolicy(SACPolicy):
 
     def _build(self, lr_schedule: Schedule) -> None:
         super()._build(lr_schedule)
-        self.behavior = self.make_actor()
-        self.behavior.optimizer = self.optimizer_class(
-            self.behavior.parameters(), lr=self.behavior_lr, **self.optimizer_kwargs
+        self.behavior: Actor | None = None
+        self.behavior_target: Actor | None = None
+        if self.use_behavior:
+            self.behavior = self.make_behavior()
+            self.behavior_target = self.make_actor()
+            self.behavior_target.load_state_dict(self.behavior.state_dict())
+            self.behavior_target.set_training_mode(False)
+            self.behavior_target.requires_grad_(False)
+
+    def make_behavior(self) -> Actor:
+        """
+        A fresh behavior policy π_ψ (the actor's family and architecture) with its own optimizer, on
+        unit observation statistics (the caller sets the dataset's, see :meth:`set_obs_normalization`).
+        """
+        behavior = self.make_actor()
+        behavior.optimizer = self.optimizer_class(
+            behavior.parameters(), lr=self.behavior_lr, **self.optimizer_kwargs
         )
-        self.behavior_target = self.make_actor()
-        self.behavior_target.load_state_dict(self.behavior.state_dict())
-        self.behavior_target.set_training_mode(False)
-        self.behavior_target.requires_grad_(False)
+        return behavior
 
     def make_critic(self, features_extractor: BaseFeaturesExtractor | None = None) -> EnsembleCritic:
         critic_kwargs = self._update_features_extractor(self.critic_kwargs, features_extractor)
@@ -346,16 +371,19 @@ class RCQLPolicy(SACPolicy):
 
     def sync_behavior_target(self) -> None:
         """π_β' ← π_ψ (Alg. 1 lines 8–9)."""
+        if self.behavior is None:
+            raise RuntimeError("This policy was built with use_behavior=False: it has no π_ψ / π_β' to sync.")
         self.behavior_target.load_state_dict(self.behavior.state_dict())
 
     def _get_constructor_parameters(self) -> dict[str, Any]:
         data = super()._get_constructor_parameters()
-        data.update(behavior_lr=self.behavior_lr)
+        data.update(behavior_lr=self.behavior_lr, use_behavior=self.use_behavior)
         return data
 
     def set_training_mode(self, mode: bool) -> None:
         super().set_training_mode(mode)
-        self.behavior.set_training_mode(mode)
+        if self.behavior is not None:
+            self.behavior.set_training_mode(mode)
 
 
 MlpPolicy = RCQLPolicy

@@ -8,13 +8,18 @@ the README's algorithm section.
 from __future__ import annotations
 
 import contextlib
+import copy
 import math
+import time
+import types
+import warnings
 from typing import Any, ClassVar
 
 import numpy as np
 import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.save_util import load_from_zip_file
 from stable_baselines3.common.type_aliases import GymEnv
 from stable_baselines3.common.utils import polyak_update, update_learning_rate
 from stable_baselines3.sac import SAC
@@ -22,16 +27,22 @@ from stable_baselines3.sac import SAC
 from rcql_sb3.buffers import StaticReplayBuffer
 from rcql_sb3.callbacks import BehaviorRefitCallback, compute_stored_q
 from rcql_sb3.offline import (
+    FINITE_CHECK_INTERVAL,
     OfflineAlgorithmMixin,
     TrainStats,
     build_static_buffer,
-    check_finite,
     dataset_info_dict,
 )
-from rcql_sb3.policies import RCQLPolicy, sample_squashed_gaussian, squashed_gaussian_log_prob
+from rcql_sb3.policies import (
+    RCQLPolicy,
+    sample_squashed_gaussian,
+    set_obs_normalization,
+    squashed_gaussian_log_prob,
+)
 
 PRECISIONS = ("fp32", "bf16")
 PENALTY_FORMS = ("weighted", "logits_mean")
+COMPILE_MODES = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
 
 
 class RCQL(OfflineAlgorithmMixin, SAC):
@@ -91,6 +102,16 @@ class RCQL(OfflineAlgorithmMixin, SAC):
     :param backup_entropy: Subtract α_ent·log π in the Bellman target (SAC: yes; CORL's CQL: no).
     :param precision: ``"fp32"``, or ``"bf16"`` (autocast on CPU with AMX/AVX-512-bf16 and on CUDA;
         fp32 master weights, fp32 last critic layer and losses).
+    :param compile: Run each gradient step (every loss, the backward pass, the optimizer steps and the
+        target update) under ``torch.compile``: ``True`` uses inductor's default mode on CPU and CUDA
+        graphs on CUDA (``"reduce-overhead"``); a string is the ``torch.compile`` mode (one of
+        ``COMPILE_MODES``, e.g. ``"max-autotune-no-cudagraphs"``). The first step compiles (tens of
+        seconds; inductor's on-disk cache makes later runs faster) and logs ``train/compile_time_s``. If
+        compilation fails, training continues in eager mode from the state before that step, with one
+        warning. Compiled steps draw their random numbers with inductor's generator, so a compiled run is
+        not the eager run of the same seed bit for bit (``torch._inductor.config.fallback_random = True``
+        makes it so). Off by default: on this project's CPUs it gains little (``benchmarks/FINDINGS.md``
+        §5).
     :param dataset_kwargs: Extra arguments of ``StaticReplayBuffer.from_dataset``
         (e.g. ``download=True``, ``cache_dir=...``).
     :param stats_window_size: Window size for the rollout logging (SB3).
@@ -136,6 +157,7 @@ class RCQL(OfflineAlgorithmMixin, SAC):
         init_from_behavior: bool = False,
         backup_entropy: bool = False,
         precision: str = "fp32",
+        compile: bool | str = False,
         dataset_kwargs: dict[str, Any] | None = None,
         stats_window_size: int = 100,
         tensorboard_log: str | None = None,
@@ -147,6 +169,8 @@ class RCQL(OfflineAlgorithmMixin, SAC):
     ) -> None:
         if precision not in PRECISIONS:
             raise ValueError(f"precision must be one of {PRECISIONS}, got {precision!r}")
+        if not isinstance(compile, bool) and compile not in COMPILE_MODES:
+            raise ValueError(f"compile must be True, False or one of {COMPILE_MODES}, got {compile!r}")
         if n_action_samples < 1:
             raise ValueError(f"n_action_samples must be >= 1, got {n_action_samples}")
         if penalty_form not in PENALTY_FORMS:
@@ -178,6 +202,7 @@ class RCQL(OfflineAlgorithmMixin, SAC):
         self.init_from_behavior = init_from_behavior
         self.backup_entropy = backup_entropy
         self.precision = precision
+        self.compile = compile
         self._behavior_pretrained = False
         super().__init__(
             policy,
@@ -211,9 +236,15 @@ class RCQL(OfflineAlgorithmMixin, SAC):
         """Whether π_ψ / π_β' take part (CQL mode, both switches off, needs neither)."""
         return self.relaxation or self.optimality_weighting
 
+    def _buffer_cluster_size(self) -> int | None:
+        # Only the optimality weights use state clusters: CQL mode and relaxation-only runs build none.
+        return self.cluster_size if self.optimality_weighting else None
+
     def _setup_model(self) -> None:
         if issubclass(self.policy_class, RCQLPolicy):
             self.policy_kwargs["behavior_lr"] = self.behavior_lr
+            # CQL mode never uses π_ψ / π_β' (a warm start builds a temporary π_ψ, see pretrain_behavior)
+            self.policy_kwargs["use_behavior"] = self.uses_behavior
         super()._setup_model()
         # The entropy coefficient learns at the actor's rate, as in CORL.
         if self.ent_coef_optimizer is not None:
@@ -223,9 +254,17 @@ class RCQL(OfflineAlgorithmMixin, SAC):
         self._log_uniform_density = -action_dim * math.log(2.0)
         # "auto" starts from log ρ and is set from the data at the first π_β' sync (end of pre-training)
         fixed_c = self.relax_log_c is None or self.relax_log_c == "auto"
-        self._log_c = self._log_uniform_density if fixed_c else float(self.relax_log_c)
-        self.train_stats = TrainStats()
+        self._log_c_tensor = th.zeros((), device=self.device)
+        self._set_log_c(self._log_uniform_density if fixed_c else float(self.relax_log_c))
+        self.train_stats = TrainStats("RCQL")
         self._refit_callback: BehaviorRefitCallback | None = None
+        self._compiled_step: Any = None
+        self._compile_failed = False
+
+    def _set_log_c(self, value: float) -> None:
+        self._log_c = value
+        # The step reads C from this tensor, so a new C (relax_log_c="auto") needs no recompilation.
+        self._log_c_tensor.fill_(value)
 
     def set_dataset(self, dataset: Any) -> None:
         """
@@ -238,7 +277,7 @@ class RCQL(OfflineAlgorithmMixin, SAC):
             self.observation_space,
             self.action_space,
             self.device,
-            self.cluster_size,
+            self._buffer_cluster_size(),
             self.dataset_kwargs,
         )
         self.dataset_info = dataset_info_dict(self.replay_buffer.dataset_info)
@@ -268,11 +307,17 @@ class RCQL(OfflineAlgorithmMixin, SAC):
         the dataset's own next actions (π_ψ's action where the episode has no next step), so no
         out-of-distribution action is ever evaluated; the stored Q of every sample starts from it.
 
+        In CQL mode (``init_from_behavior=True``) π_ψ is a temporary network that only warm-starts the
+        actor: the model keeps no behavior networks.
+
         :param n_steps: Gradient steps (default ``behavior_pretrain_steps``).
         """
         assert self.replay_buffer is not None
         n_steps = self.behavior_pretrain_steps if n_steps is None else n_steps
         behavior = self.policy.behavior
+        if behavior is None:
+            behavior = self.policy.make_behavior()
+            set_obs_normalization(behavior, self.replay_buffer.obs_mean, self.replay_buffer.obs_std)
         sarsa = sarsa_target = None
         if self.optimality_weighting:
             sarsa = self.policy.make_critic()
@@ -284,8 +329,8 @@ class RCQL(OfflineAlgorithmMixin, SAC):
             sarsa_target.load_state_dict(sarsa.state_dict())
             sarsa_target.set_training_mode(False)
             sarsa_optimizer = self.policy.optimizer_class(sarsa.parameters(), lr=self.lr_schedule(1))
-        stats = TrainStats()
-        for _ in range(n_steps):
+        stats = TrainStats("RCQL pre-training")
+        for step in range(1, n_steps + 1):
             data = self.replay_buffer.sample(self.batch_size)
             with self._autocast():
                 mean, log_std, _ = behavior.get_action_dist_params(data.observations)
@@ -309,11 +354,13 @@ class RCQL(OfflineAlgorithmMixin, SAC):
                 sarsa_optimizer.step()
                 polyak_update(sarsa.parameters(), sarsa_target.parameters(), self.tau)
                 step_stats["sarsa_loss"] = sarsa_loss
-            check_finite(step_stats, 0, "RCQL pre-training")
-            stats.add(step_stats)
+            stats.add(step_stats, step)
+            if step % FINITE_CHECK_INTERVAL == 0:
+                stats.check()
         for key, value in stats.reduce().items():
             self.logger.record(f"pretrain/{key}", value)
-        self.sync_behavior_target()
+        if self.uses_behavior:
+            self.sync_behavior_target()
         if self.relaxation:
             self.logger.record("pretrain/relax_log_c", self._log_c)
         if sarsa_target is not None:
@@ -337,7 +384,7 @@ class RCQL(OfflineAlgorithmMixin, SAC):
         """
         self.policy.sync_behavior_target()
         if self.relax_log_c == "auto":
-            self._log_c = self.data_log_c(self.relax_c_quantile)
+            self._set_log_c(self.data_log_c(self.relax_c_quantile))
 
     @th.no_grad()
     def data_log_c(self, quantile: float, batch_size: int = 65536) -> float:
@@ -391,7 +438,7 @@ class RCQL(OfflineAlgorithmMixin, SAC):
             log_density = squashed_gaussian_log_prob(
                 mean.float().unsqueeze(1), log_std.float().unsqueeze(1), actions
             )
-            ratio = th.exp(th.clamp(log_density - self._log_c, max=0.0))
+            ratio = th.exp(th.clamp(log_density - self._log_c_tensor, max=0.0))
             return (1.0 - ratio).clamp(min=0.0).pow(self.relax_alpha)
 
     def critic_loss_terms(
@@ -522,17 +569,44 @@ class RCQL(OfflineAlgorithmMixin, SAC):
             self._train_step(self.replay_buffer.sample(batch_size))
 
     def _train_step(self, data: Any) -> dict[str, th.Tensor]:
+        update_target = (self._n_updates + 1) % self.target_update_interval == 0
+        # Outside the compiled functions: Dynamo would apply `grad = None` after the graph's backward.
+        for optimizer in self._optimizers().values():
+            optimizer.zero_grad()
+        if self.compile and not self._compile_failed:
+            stats = self._compiled_gradient_step(data, update_target)
+        else:
+            stats = self._backward(data)
+            self._optimize(update_target)
+        self._n_updates += 1
+        # On the device until the logging interval, where the NaN/inf check also runs (no sync per step).
+        self.train_stats.add(stats, self.num_timesteps + 1)
+        return stats
+
+    def _backward(self, data: Any) -> dict[str, th.Tensor]:
+        """
+        Every loss of the step from the same (pre-step) networks, and each network's gradient of its own.
+
+        Each loss reaches only its own network's parameters (the actor loss sees the critics frozen, the
+        critic loss sees the sampled actions without gradient, the entropy loss only log α_ent), so one
+        backward pass of their sum gives each network the gradient of its own loss.
+
+        Gradients accumulate: the caller clears them first.
+
+        :return: the step's statistics (detached).
+        """
         # One autocast region for every forward pass of the step: weights are cast to bf16 once per
         # step, not once per call. Q values and losses stay fp32 (see EnsembleCritic).
         with self._autocast():
-            losses, stats, k_ood, k_data, weights, nll = self._losses(data)
-        return self._optimize(losses, stats, k_ood, k_data, weights, nll)
+            losses, stats = self._losses(data)
+        sum(losses.values()).backward()
+        return {key: value.detach() for key, value in stats.items()}
 
-    def _losses(self, data: Any) -> tuple:
+    def _losses(self, data: Any) -> tuple[dict[str, th.Tensor], dict[str, th.Tensor]]:
         obs, actions, next_obs = data.observations, data.actions, data.next_observations
         batch, n = obs.shape[0], self.n_action_samples
         # Alg. 1 line 4: w from the stored Q of the batch vs. its cluster (computed by the buffer)
-        weights = data.weights if self.optimality_weighting else self._ones(batch)
+        weights = data.weights if self.optimality_weighting else th.ones(batch, 1, device=obs.device)
 
         mean, log_std, _ = self.actor.get_action_dist_params(obs)
         mean, log_std = mean.float(), log_std.float()
@@ -547,8 +621,9 @@ class RCQL(OfflineAlgorithmMixin, SAC):
             ent_coef = self.ent_coef_tensor
             ent_coef_loss = None
 
-        # --- actor, Eq. 16: E_s[α_ent·log π_φ(a|s) − min_j Q_θj(s, a)], a ~ π_φ(·|s)
-        q_pi = self.critic.q_all(obs, actions_pi).min(dim=0).values
+        # --- actor, Eq. 16: E_s[α_ent·log π_φ(a|s) − min_j Q_θj(s, a)], a ~ π_φ(·|s); the critics' weights
+        # are frozen here, so this loss trains the actor only
+        q_pi = self.critic.q_all(obs, actions_pi, frozen=True).min(dim=0).values
         actor_loss = (ent_coef * log_prob - q_pi).mean()
 
         # --- critic, Eq. 17
@@ -562,90 +637,157 @@ class RCQL(OfflineAlgorithmMixin, SAC):
             target_q = data.rewards + (1.0 - data.dones) * self.gamma * next_q
 
             # CQL(H) proposals: uniform, π_φ(·|s'), π_φ(·|s); all evaluated at s
-            random_actions = th.rand(batch, n, actions.shape[-1], device=self.device) * 2.0 - 1.0
+            random_actions = th.rand(batch, n, actions.shape[-1], device=obs.device) * 2.0 - 1.0
             next_pi_actions, next_pi_log_prob = sample_squashed_gaussian(next_mean, next_log_std, n)
             pi_actions, pi_log_prob = sample_squashed_gaussian(mean.detach(), log_std.detach(), n)
             sampled = th.cat([random_actions, next_pi_actions, pi_actions], dim=1)
-            log_proposal = th.cat([self._log_uniform_block(batch), next_pi_log_prob, pi_log_prob], dim=1)
+            log_uniform = th.full((batch, n), self._log_uniform_density, device=obs.device)
+            log_proposal = th.cat([log_uniform, next_pi_log_prob, pi_log_prob], dim=1)
 
         critic_terms, k_ood, k_data = self.compute_critic_loss(
             obs, actions, sampled, log_proposal, target_q, weights
         )
 
-        # --- behavior policy, Eq. 18: E_D[−w·log π_ψ(a|s)] (plain BC when weighting is off)
         losses = {"actor_loss": actor_loss, "critic_loss": critic_terms["critic_loss"]}
-        if ent_coef_loss is not None:
-            losses["ent_coef_loss"] = ent_coef_loss
-        nll = None
-        if self.uses_behavior:
-            b_mean, b_log_std, _ = self.policy.behavior.get_action_dist_params(obs)
-            nll = -squashed_gaussian_log_prob(b_mean.float(), b_log_std.float(), actions)
-            losses["behavior_loss"] = (weights.squeeze(-1) * nll).mean()
         stats = {
             **critic_terms,
             "actor_loss": actor_loss,
             "ent_coef": ent_coef.reshape(()),
             "entropy": -log_prob.mean(),
         }
-        return losses, stats, k_ood, k_data, weights, nll
-
-    def _ones(self, batch: int) -> th.Tensor:
-        if getattr(self, "_ones_cache", None) is None or self._ones_cache.shape[0] != batch:
-            self._ones_cache = th.ones(batch, 1, device=self.device)
-        return self._ones_cache
-
-    def _log_uniform_block(self, batch: int) -> th.Tensor:
-        """(B, n) constant log ρ of the uniform proposals, allocated once."""
-        shape = (batch, self.n_action_samples)
-        if getattr(self, "_log_uniform_cache", None) is None or self._log_uniform_cache.shape != shape:
-            self._log_uniform_cache = th.full(shape, self._log_uniform_density, device=self.device)
-        return self._log_uniform_cache
-
-    def _optimize(
-        self,
-        losses: dict[str, th.Tensor],
-        stats: dict[str, th.Tensor],
-        k_ood: th.Tensor,
-        k_data: th.Tensor,
-        weights: th.Tensor,
-        nll: th.Tensor | None,
-    ) -> dict[str, th.Tensor]:
-        check_finite(losses, self.num_timesteps + 1, "RCQL")
-        # The actor loss also reaches the critic's weights: those gradients are cleared before the
-        # critic's own backward, so every network steps on the losses of the same (pre-step) networks.
-        if "ent_coef_loss" in losses:
-            self.ent_coef_optimizer.zero_grad()
-            losses["ent_coef_loss"].backward()
-            self.ent_coef_optimizer.step()
-        self.actor.optimizer.zero_grad()
-        losses["actor_loss"].backward()
-        self.critic.optimizer.zero_grad()
-        losses["critic_loss"].backward()
-        self.actor.optimizer.step()
-        self.critic.optimizer.step()
-        if "behavior_loss" in losses:
-            self.policy.behavior.optimizer.zero_grad()
-            losses["behavior_loss"].backward()
-            self.policy.behavior.optimizer.step()
-
-        self._n_updates += 1
-        if self._n_updates % self.target_update_interval == 0:
-            polyak_update(self.critic.parameters(), self.critic_target.parameters(), self.tau)
-
-        if "ent_coef_loss" in losses:
-            stats["ent_coef_loss"] = losses["ent_coef_loss"]
+        if ent_coef_loss is not None:
+            losses["ent_coef_loss"] = stats["ent_coef_loss"] = ent_coef_loss
         if self.relaxation:
             stats["k_policy"] = k_ood.mean()
             stats["k_data"] = k_data.mean()
         else:
-            stats.pop("k_mu", None)
-        if nll is not None:
+            stats.pop("k_mu")
+
+        # --- behavior policy, Eq. 18: E_D[−w·log π_ψ(a|s)] (plain BC when weighting is off)
+        if self.uses_behavior:
+            b_mean, b_log_std, _ = self.policy.behavior.get_action_dist_params(obs)
+            nll = -squashed_gaussian_log_prob(b_mean.float(), b_log_std.float(), actions)
+            losses["behavior_loss"] = (weights.squeeze(-1) * nll).mean()
             stats["behavior_nll"] = nll.mean()
         if self.optimality_weighting:
             stats["weight_mean"] = weights.mean()
             stats["weight_max"] = weights.max()
-        self.train_stats.add(stats)
+        return losses, stats
+
+    def _optimizers(self) -> dict[str, th.optim.Optimizer]:
+        """The optimizer of each loss."""
+        optimizers = {"actor_loss": self.actor.optimizer, "critic_loss": self.critic.optimizer}
+        if self.ent_coef_optimizer is not None:
+            optimizers["ent_coef_loss"] = self.ent_coef_optimizer
+        if self.policy.behavior is not None:
+            optimizers["behavior_loss"] = self.policy.behavior.optimizer
+        return optimizers
+
+    def _optimize(self, update_target: bool) -> None:
+        """Every optimizer's step on the gradients of :meth:`_backward`, then the target critics' update."""
+        # A network whose loss the step did not compute has no gradients, and Adam leaves it unchanged.
+        for optimizer in self._optimizers().values():
+            optimizer.step()
+        if update_target:
+            # SB3's polyak_update, written out so that torch.compile traces it without .data
+            with th.no_grad():
+                for param, target in zip(
+                    self.critic.parameters(), self.critic_target.parameters(), strict=True
+                ):
+                    target.mul_(1.0 - self.tau).add_(param, alpha=self.tau)
+
+    # -------------------------------------------------------------- compilation
+
+    def _compiled_gradient_step(self, data: Any, update_target: bool) -> dict[str, th.Tensor]:
+        """
+        :meth:`_backward` and :meth:`_optimize` under ``torch.compile``; on failure, the eager step (with
+        one warning).
+        """
+        first_call = self._compiled_step is None
+        snapshot = None
+        try:
+            if first_call:
+                snapshot = self._training_state()
+                self._compiled_step = self._compile_gradient_step()
+                start = time.perf_counter()
+            backward, optimize = self._compiled_step
+            # Dynamo traces the backward pass into the losses' graph only with this flag (else a graph break).
+            with th._dynamo.config.patch(trace_autograd_ops=True):
+                stats = backward(data)
+            optimize(update_target)
+        except Exception as error:  # any failure of tracing, lowering or the C++/Triton build
+            self._compile_failed = True
+            self._compiled_step = None
+            if snapshot is not None:
+                # the compiled call may have run part of the step before failing: start it again
+                self._restore_training_state(snapshot)
+                redo = "repeats the failed step"
+            else:
+                redo = "continues from the state the failed step left"
+            message = str(error).strip().splitlines()[0] if str(error).strip() else ""
+            warnings.warn(
+                f"RCQL(compile=True): torch.compile failed ({type(error).__name__}: {message[:300]}); "
+                f"training {redo} in eager mode (same losses and updates, without the speed-up).",
+                RuntimeWarning,
+                stacklevel=2,
+            )
+            for optimizer in self._optimizers().values():
+                optimizer.zero_grad()
+            stats = self._backward(data)
+            self._optimize(update_target)
+            return stats
+        if first_call:
+            seconds = time.perf_counter() - start
+            self.logger.record("train/compile_time_s", seconds)
+            if self.verbose >= 1:
+                print(f"RCQL: compiled the gradient step in {seconds:.1f} s (first step included)")
         return stats
+
+    def _compile_gradient_step(self) -> tuple[Any, Any]:
+        """
+        The compiled (backward, optimize) pair. Two functions, called one after the other: the optimizers'
+        ``step`` breaks Dynamo's graph on purpose, and resuming after it inside the losses' frame fails.
+        """
+        mode = self.compile if isinstance(self.compile, str) else None
+        if mode is None and self.device.type == "cuda":
+            mode = "reduce-overhead"
+        if self.device.type == "cuda" and mode in ("reduce-overhead", "max-autotune"):
+            # Adam's step counters on the device: CUDA graphs capture no CPU tensors. Set here, after any
+            # load_state_dict (which restores the saved groups' flags).
+            for optimizer in self._optimizers().values():
+                for group in optimizer.param_groups:
+                    group["capturable"] = True
+        options = {} if mode is None else {"mode": mode}
+        return (
+            th.compile(_own_code(self._backward), **options),
+            th.compile(_own_code(self._optimize), **options),
+        )
+
+    def _training_state(self) -> dict[str, Any]:
+        """Copies of everything one gradient step changes (networks, optimizers, RNG)."""
+        return {
+            "policy": copy.deepcopy(self.policy.state_dict()),
+            "optimizers": {k: copy.deepcopy(o.state_dict()) for k, o in self._optimizers().items()},
+            "log_ent_coef": self.log_ent_coef.detach().clone()
+            if self.ent_coef_optimizer is not None
+            else None,
+            "rng": th.random.get_rng_state(),
+            "cuda_rng": th.cuda.get_rng_state_all() if self.device.type == "cuda" else None,
+        }
+
+    def _restore_training_state(self, state: dict[str, Any]) -> None:
+        self.policy.load_state_dict(state["policy"])
+        for name, optimizer in self._optimizers().items():
+            optimizer.load_state_dict(state["optimizers"][name])
+            for group in optimizer.param_groups:
+                for param in group["params"]:
+                    param.grad = None
+        if state["log_ent_coef"] is not None:
+            with th.no_grad():
+                self.log_ent_coef.copy_(state["log_ent_coef"])
+        th.random.set_rng_state(state["rng"])
+        if state["cuda_rng"] is not None:
+            th.cuda.set_rng_state_all(state["cuda_rng"])
 
     # --------------------------------------------------------------- save/load
 
@@ -655,10 +797,51 @@ class RCQL(OfflineAlgorithmMixin, SAC):
             "dataset",
             "train_stats",
             "_refit_callback",
-            "_ones_cache",
-            "_log_uniform_cache",
+            "_log_c_tensor",
+            "_compiled_step",
         ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         state_dicts, variables = super()._get_torch_save_params()
-        return [*state_dicts, "policy.behavior.optimizer"], variables
+        if self.policy.behavior is not None:
+            state_dicts = [*state_dicts, "policy.behavior.optimizer"]
+        return state_dicts, variables
+
+    def set_parameters(
+        self,
+        load_path_or_dict: str | dict[str, Any],
+        exact_match: bool = True,
+        device: th.device | str = "auto",
+    ) -> None:
+        """
+        SB3's ``set_parameters``; also loads CQL-mode models saved before CQL mode stopped building π_ψ and
+        π_β' (their behavior networks and optimizer are dropped).
+
+        :param load_path_or_dict: Path to a saved model, or a dict of state dicts (``get_parameters()``).
+        :param exact_match: Every object of ``_get_torch_save_params`` must be set (SB3).
+        :param device: Device on which the parameters are loaded.
+        """
+        params = load_path_or_dict
+        if not isinstance(params, dict):
+            _, params, _ = load_from_zip_file(load_path_or_dict, device=device, load_data=False)
+        if self.policy.behavior is None and "policy.behavior.optimizer" in params:
+            params = {k: v for k, v in params.items() if k != "policy.behavior.optimizer"}
+            params["policy"] = {
+                k: v
+                for k, v in params["policy"].items()
+                if not k.startswith(("behavior.", "behavior_target."))
+            }
+        super().set_parameters(params, exact_match=exact_match, device=device)
+
+
+def _own_code(method: types.MethodType) -> types.MethodType:
+    """
+    ``method`` with a copy of its code object. Dynamo keeps one cache of compiled graphs per code object:
+    with the class's own, every model of the process (a sweep, a benchmark) would add its graphs to one
+    list, guard-checked at every call and capped by ``torch._dynamo.config.recompile_limit``.
+    """
+    func = method.__func__
+    copied = types.FunctionType(
+        func.__code__.replace(), func.__globals__, func.__name__, func.__defaults__, func.__closure__
+    )
+    return types.MethodType(copied, method.__self__)

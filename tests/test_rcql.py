@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import math
 import zipfile
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -19,8 +20,12 @@ from stable_baselines3.common.callbacks import (
 from stable_baselines3.common.logger import configure
 from torch import nn
 
+import rcql_sb3
 from rcql_sb3 import BC, RCQL
+from rcql_sb3.offline import TrainStats
 from rcql_sb3.policies import EnsembleCritic, squashed_gaussian_log_prob
+
+DATA = Path(__file__).parent / "data"
 
 SMALL = dict(
     batch_size=32,
@@ -444,20 +449,114 @@ def test_relax_log_c_rejects_unknown_strings(env, tiny_dataset_id):
         make(env, tiny_dataset_id, relax_log_c="auto", relax_c_quantile=1.0)
 
 
-def test_cql_mode_warm_start_copies_a_bc_actor(env, tiny_dataset_id):
-    """CQL with init_from_behavior: the actor starts from π_ψ after BC pre-training; critics start fresh."""
-    cold = make(env, tiny_dataset_id, relaxation=False, optimality_weighting=False)
+def test_cql_mode_warm_start_copies_a_bc_actor(env, tiny_dataset_id, monkeypatch):
+    """CQL with init_from_behavior: the actor starts from a BC-trained π_ψ built only for that (the model
+    keeps no behavior networks); the critics start fresh."""
     warm = make(env, tiny_dataset_id, relaxation=False, optimality_weighting=False, init_from_behavior=True)
+    assert warm.policy.behavior is None and warm.policy.behavior_target is None
+    built = []
+    make_behavior = warm.policy.make_behavior
+    monkeypatch.setattr(warm.policy, "make_behavior", lambda: built.append(make_behavior()) or built[-1])
+    actor_before = {k: v.clone() for k, v in warm.actor.state_dict().items()}
     critic_before = {k: v.clone() for k, v in warm.critic.state_dict().items()}
-    warm.learn(1)
-    cold.learn(1)
-    assert warm._behavior_pretrained and not cold._behavior_pretrained
-    # one gradient step after the copy: the actor is still close to π_ψ, far from a fresh actor
-    behavior = warm.policy.behavior.state_dict()
-    actor = warm.actor.state_dict()
-    gap_warm = sum(float((actor[k] - behavior[k]).abs().max()) for k in behavior)
-    gap_cold = sum(float((cold.actor.state_dict()[k] - behavior[k]).abs().max()) for k in behavior)
-    assert gap_warm < 0.05 * gap_cold
-    # critics not taken from a SARSA fit (CQL mode fits none): they moved by one step only
-    moved = max(float((warm.critic.state_dict()[k] - v).abs().max()) for k, v in critic_before.items())
-    assert moved < 0.01
+    warm.learn(0)  # pre-training only
+    assert warm._behavior_pretrained and len(built) == 1
+    behavior, actor = built[0].state_dict(), warm.actor.state_dict()
+    assert all(th.equal(actor[k], v) for k, v in behavior.items())
+    assert not all(th.equal(actor[k], v) for k, v in actor_before.items())
+    assert all(th.equal(warm.critic.state_dict()[k], v) for k, v in critic_before.items())
+    assert warm.policy.behavior is None
+    warm.learn(2, reset_num_timesteps=False)  # no second pre-training
+    assert len(built) == 1
+
+
+def test_cql_mode_builds_no_clusters_and_no_behavior_networks(env, tiny_dataset_id, tmp_path, monkeypatch):
+    import rcql_sb3.buffers
+
+    monkeypatch.setattr(
+        rcql_sb3.buffers, "cluster_states", lambda *a, **k: pytest.fail("CQL mode must not cluster states")
+    )
+    model = make(env, tiny_dataset_id, relaxation=False, optimality_weighting=False)
+    assert model.replay_buffer.cluster_size is None
+    assert model.policy.behavior is None and model.policy.behavior_target is None
+    assert not any(key.startswith("behavior") for key in model.policy.state_dict())
+    model.learn(5)
+    obs = np.stack([env.observation_space.sample() for _ in range(3)])
+    actions, _ = model.predict(obs, deterministic=True)
+    model.save(tmp_path / "cql.zip")
+    with zipfile.ZipFile(tmp_path / "cql.zip") as archive:
+        assert "policy.behavior.optimizer.pth" not in archive.namelist()
+    loaded = RCQL.load(tmp_path / "cql.zip", env=env, device="cpu")
+    assert loaded.policy.behavior is None
+    np.testing.assert_allclose(loaded.predict(obs, deterministic=True)[0], actions, atol=1e-6)
+    resumed = RCQL.load(tmp_path / "cql.zip", env=env, device="cpu", dataset=tiny_dataset_id)
+    resumed.learn(3, reset_num_timesteps=False)
+    assert resumed.num_timesteps == 8
+    # BC uses no clusters either
+    BC("MlpPolicy", env, dataset=tiny_dataset_id, batch_size=32, seed=0, device="cpu").learn(2)
+
+
+@pytest.mark.parametrize("name", ["cql", "rcql"])
+def test_models_saved_before_cql_mode_dropped_its_behavior_networks_load(env, tiny_dataset_id, name):
+    """tests/data/*_885e598.zip: tiny models saved by commit 885e598, whose CQL mode still built π_ψ, π_β'."""
+    expected = np.load(DATA / "old_models_885e598.npz")
+    model = RCQL.load(DATA / f"{name}_885e598.zip", env=env, device="cpu")
+    actions, _ = model.predict(expected["probe_obs"], deterministic=True)
+    np.testing.assert_allclose(actions, expected[f"{name}_actions"], atol=1e-6)
+    assert (model.policy.behavior is None) == (name == "cql")
+    resumed = RCQL.load(DATA / f"{name}_885e598.zip", env=env, device="cpu", dataset=tiny_dataset_id)
+    resumed.learn(12, reset_num_timesteps=False)
+    assert resumed.num_timesteps == 10 + 12
+
+
+def test_train_step_reads_no_value_back_from_the_device(env, tiny_dataset_id, monkeypatch):
+    """No host sync per step: no code of this package reads a tensor's value inside a gradient step (the
+    NaN/inf check runs on the values fetched at the logging interval)."""
+    import sys
+
+    model = make(env, tiny_dataset_id)
+    model.learn(2)
+    package = str(Path(rcql_sb3.__file__).parent)
+    reads = []
+    for method in ("item", "tolist", "numpy", "cpu", "__bool__", "__float__", "__int__"):
+        original = getattr(th.Tensor, method)
+
+        def counting(self, *args, _original=original, _method=method, **kwargs):
+            if sys._getframe(1).f_code.co_filename.startswith(package):
+                reads.append(_method)
+            return _original(self, *args, **kwargs)
+
+        monkeypatch.setattr(th.Tensor, method, counting)
+    model.train(gradient_steps=5, batch_size=model.batch_size)
+    assert reads == []
+    monkeypatch.undo()
+    model.train_stats.check()  # the values are there, and finite
+
+
+def test_train_stats_check_names_term_and_first_bad_step():
+    stats = TrainStats("RCQL")
+    for step in range(1, 11):
+        loss = th.tensor(float("nan") if step >= 7 else 1.0)
+        stats.add({"actor_loss": th.tensor(0.5), "critic_loss": loss}, step)
+    with pytest.raises(FloatingPointError, match=r"RCQL: .*critic_loss at gradient step 7 .*steps 1-10"):
+        stats.check()
+    stats = TrainStats()
+    for step in range(1, 5):
+        stats.add({"weight_max": th.tensor(float(step)), "q_data": th.tensor(float(step))}, step)
+        if step == 2:
+            stats.check()  # folds into the interval's sums without ending the interval
+    assert stats.reduce() == {"weight_max": 4.0, "q_data": 2.5}
+    assert stats.reduce() == {}
+
+
+def test_non_finite_pretraining_and_bc_losses_are_named(env, tiny_dataset_id):
+    model = make(env, tiny_dataset_id)
+    with th.no_grad():
+        model.policy.behavior.mu.weight.fill_(float("nan"))
+    with pytest.raises(FloatingPointError, match=r"RCQL pre-training: .*behavior_nll.* at gradient step 1 "):
+        model.learn(1)
+    bc = BC("MlpPolicy", env, dataset=tiny_dataset_id, batch_size=32, seed=0, device="cpu")
+    with th.no_grad():
+        bc.policy.actor.mu.weight.fill_(float("nan"))
+    with pytest.raises(FloatingPointError, match=r"BC: non-finite value in bc_loss.* at gradient step 1 "):
+        bc.learn(3)
