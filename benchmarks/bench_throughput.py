@@ -387,6 +387,39 @@ def bench_task(task: str, variants: list[str], args, threads: int, profile: bool
     return rows
 
 
+def first_layer_comparison(obs_dim: int, act_dim: int, repeats: int = 5) -> dict:
+    """
+    Fwd+bwd of the fused critic on B·(3n+1) pairs (fp32, bf16), first layer concatenated (as built) or
+    split into a state part once per state and an action part per pair (``q_repeated_split``).
+    """
+    from rcql_sb3.policies import EnsembleCritic
+
+    critic = EnsembleCritic(
+        gym.spaces.Box(-np.inf, np.inf, (obs_dim,), np.float32),
+        gym.spaces.Box(-1.0, 1.0, (act_dim,), np.float32),
+        net_arch=HIDDEN,
+        features_extractor=nn.Flatten(),
+        features_dim=obs_dim,
+    )
+    obs = th.randn(BATCH, obs_dim)
+    actions = th.rand(BATCH, 3 * N_SAMPLES + 1, act_dim) * 2 - 1
+    out = {}
+    for precision in ("fp32", "bf16"):
+        for name, fn in (("concat", critic.q_repeated), ("split", critic.q_repeated_split)):
+
+            def step(fn=fn, precision=precision):
+                with th.autocast("cpu", dtype=th.bfloat16, enabled=precision == "bf16"):
+                    q = fn(obs, actions)
+                q.sum().backward()
+
+            step()
+            start = time.perf_counter()
+            for _ in range(repeats):
+                step()
+            out[f"{name}-{precision}-ms"] = 1e3 * (time.perf_counter() - start) / repeats
+    return out
+
+
 def cpu_flags() -> list[str]:
     try:
         flags = next(
@@ -429,6 +462,7 @@ def main() -> None:
     out = args.out or f"benchmarks/results/throughput{'_cuda' if args.device == 'cuda' else ''}.json"
     th.manual_seed(0)
     rows = []
+    first_layers = {}
     started = time.perf_counter()
     for index, threads in enumerate(args.threads):
         th.set_num_threads(threads)
@@ -438,6 +472,9 @@ def main() -> None:
         for task in args.tasks:
             # Compiled kernels are specialised on the thread count: fresh models compile for each.
             rows += bench_task(task, variants, args, threads, profile=index == 0 and args.device == "cpu")
+            if args.first_layer and index == 0 and args.device == "cpu":
+                first_layers[task] = first_layer_comparison(*DIMS[task])
+                print(f"{task:12s} critic fwd+bwd (ms): {first_layers[task]}", flush=True)
     try:
         commit = subprocess.run(
             ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True
@@ -464,6 +501,8 @@ def main() -> None:
         "steps_per_round": args.steps,
         "results": rows,
     }
+    if first_layers:
+        result["critic_first_layer_ms"] = first_layers
     Path(out).parent.mkdir(parents=True, exist_ok=True)
     Path(out).write_text(json.dumps(result, indent=2))
     print(f"wrote {out} ({result['wall_s']:.0f} s)")

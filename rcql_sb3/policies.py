@@ -214,7 +214,7 @@ class EnsembleCritic(BaseModel):
         The state features are repeated per action and concatenated with the actions before the
         first layer. Splitting that layer instead (state part once per state, action part per pair,
         then a broadcast add) was measured slower on CPU in fp32 and bf16 (``benchmarks/
-        bench_throughput.py``, ``critic_first_layer``): the broadcast add and its reduction in the
+        bench_throughput.py --first-layer``): the broadcast add and its reduction in the
         backward pass cost more than the K = |S| + |A| columns of the GEMM they save.
 
         :param obs: (B, ...) observations.

@@ -711,10 +711,14 @@ class RCQL(OfflineAlgorithmMixin, SAC):
                 self._compiled_step = self._compile_gradient_step()
                 start = time.perf_counter()
             backward, optimize = self._compiled_step
-            # Dynamo traces the backward pass into the losses' graph only with this flag (else a graph break).
-            with th._dynamo.config.patch(trace_autograd_ops=True):
+            # Dynamo traces the backward pass into the losses' graph only with trace_autograd_ops (else a
+            # graph break). The frames of Optimizer.step are shared by every optimizer of the process and
+            # compiled once per optimizer (four per model): past recompile_limit Dynamo would run them
+            # eagerly, so the limit is raised for these calls.
+            limit = max(th._dynamo.config.recompile_limit, 64)
+            with th._dynamo.config.patch(trace_autograd_ops=True, recompile_limit=limit):
                 stats = backward(data)
-            optimize(update_target)
+                optimize(update_target)
         except Exception as error:  # any failure of tracing, lowering or the C++/Triton build
             self._compile_failed = True
             self._compiled_step = None

@@ -148,3 +148,10 @@ def test_compile_failure_falls_back_to_eager_with_one_warning(env, monkeypatch, 
     # the eager run, bit for bit: the failed step was started again from the state before it
     for key, value in eager.policy.state_dict().items():
         assert th.equal(value, model.policy.state_dict()[key]), key
+
+
+def test_compile_takes_a_bool_or_a_torch_compile_mode(env):
+    with pytest.raises(ValueError, match="compile must be True, False or one of"):
+        RCQL("MlpPolicy", env, dataset=tiny_data(), compile="fastest", **TINY)
+    model = RCQL("MlpPolicy", env, dataset=tiny_data(), compile="max-autotune-no-cudagraphs", **TINY)
+    assert model.compile == "max-autotune-no-cudagraphs"

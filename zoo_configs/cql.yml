@@ -23,6 +23,10 @@ default: &cql-default
   relaxation: false
   optimality_weighting: false
   precision: fp32
+  # torch.compile the whole gradient step (true, or a torch.compile mode such as
+  # max-autotune-no-cudagraphs); off: on this project's CPUs it gains 0-10% for a 1-3 minute compile
+  # (benchmarks/FINDINGS.md section 5); try it on a GPU (CUDA graphs)
+  compile: false
 
 # the shipped dataset, with the same budget as rcql.yml's entry
 rcql/hopper/medium-v0:

@@ -34,6 +34,10 @@ default: &rcql-default
   behavior_refit_freq: 1000
   behavior_pretrain_steps: 10000
   precision: fp32
+  # torch.compile the whole gradient step (true, or a torch.compile mode such as
+  # max-autotune-no-cudagraphs); off: on this project's CPUs it gains 0-10% for a 1-3 minute compile
+  # (benchmarks/FINDINGS.md section 5); try it on a GPU (CUDA graphs)
+  compile: false
 
 # The dataset shipped with the package (30k SAC transitions): the README's main job (`make demo`),
 # sized to train in about 4 minutes on one CPU core: 2x256 networks, 4 sampled actions per proposal,
