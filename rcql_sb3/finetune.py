@@ -136,6 +136,17 @@ class FinetuneMixin:
                 f"statistics): the model has none. Load it with {cls_name}.load(path, env=env, "
                 "dataset=...) or call set_dataset(...)."
             )
+        switched_on = [
+            name
+            for name, value in (("relaxation", relaxation), ("optimality_weighting", optimality_weighting))
+            if value and not getattr(self, name)
+        ]
+        if switched_on and getattr(self.policy, "behavior", True) is None:
+            raise ValueError(
+                f"finetune({'=True, '.join(switched_on)}=True) needs the behavior networks π_ψ/π_β', and "
+                f"this {cls_name} was trained in CQL mode (relaxation and optimality_weighting off), which "
+                "builds none: fine-tune it with both off, or train an RCQL model offline first."
+            )
         n_envs = self.n_envs if env is None else (env.num_envs if isinstance(env, VecEnv) else 1)
         if self.online_buffer is not None and self.online_buffer.n_envs != n_envs:
             raise ValueError(

@@ -22,6 +22,7 @@ from typing import Any
 
 __all__ = [
     "HYPERPARAMETERS",
+    "COMPILE_MODES",
     "PENALTY_FORMS",
     "PRECISIONS",
     "Hyperparameter",
@@ -34,6 +35,8 @@ __all__ = [
 
 PRECISIONS = ("fp32", "bf16")
 PENALTY_FORMS = ("weighted", "logits_mean")
+# torch.compile modes that RCQL(compile=...) accepts besides True/False
+COMPILE_MODES = ("default", "reduce-overhead", "max-autotune", "max-autotune-no-cudagraphs")
 
 
 class HyperparameterError(ValueError):
@@ -56,8 +59,8 @@ class Hyperparameter:
     :param high: Upper bound of a number (None: unbounded).
     :param low_open: The lower bound itself is excluded.
     :param high_open: The upper bound itself is excluded.
-    :param choices: For ``str``: the allowed values; for a number: strings allowed besides numbers
-        (``"auto"``).
+    :param choices: For ``str``: the allowed values; for a number or a bool: strings allowed besides
+        them (``"auto"``, a ``torch.compile`` mode).
     :param pattern: A regular expression that further allowed strings match in full, with how to
         say it (``(r"auto_...", "'auto_<initial value>'")``).
     :param nullable: None is allowed.
@@ -82,7 +85,7 @@ class Hyperparameter:
     def allowed(self) -> str:
         """:return: what the value may be, in words (``"a number in (0, 1]"``)."""
         if self.kind is bool:
-            parts = ["True or False"]
+            parts = ["True", "False", *(repr(c) for c in self.choices)] if self.choices else ["True or False"]
         elif self.kind is str and self.choices:
             parts = ["one of " + ", ".join(repr(c) for c in self.choices)]
         elif self.kind is str:
@@ -217,7 +220,7 @@ HYPERPARAMETERS: dict[str, Hyperparameter] = {
         Hyperparameter("init_from_behavior", bool),
         Hyperparameter("backup_entropy", bool),
         Hyperparameter("precision", str, choices=PRECISIONS),
-        Hyperparameter("compile", bool),
+        Hyperparameter("compile", bool, choices=COMPILE_MODES),
     )
 }
 

@@ -194,6 +194,17 @@ def test_penalty_kept_scaled_or_off(tiny_dataset_id):
     th.testing.assert_close(losses["critic_loss"], stats["bellman_error"])
 
 
+def test_cql_mode_model_cannot_switch_the_relaxation_on_online(tiny_dataset_id):
+    model = make(hopper(), tiny_dataset_id, **CQL)
+    model.learn(3)
+    env = StepCounter(hopper())
+    with pytest.raises(ValueError, match=r"finetune\(relaxation=True\) needs the behavior networks"):
+        model.finetune(5, env=env, relaxation=True)
+    assert env.n_steps == 0 and not model.relaxation  # nothing changed before the error
+    model.finetune(5, env=env)  # both switches off: fine-tunes as CQL
+    assert env.n_steps == 5
+
+
 def test_save_load_mid_finetuning_continues(tiny_dataset_id, tmp_path):
     model = make(hopper(), tiny_dataset_id)
     model.learn(5)
