@@ -13,6 +13,7 @@ memory, node lost). A job that raises fails the same way again, so it is not run
 and the other jobs go on. A later call skips the jobs whose ``.json`` exists; when the jobs left are
 exactly the unfinished and errored trials of the previous call's experiment (a stopped or failed
 sweep, unchanged), it continues that experiment with ``Tuner.restore(..., resume_errored=True)``.
+Ctrl-C stops the sweep with ``KeyboardInterrupt`` (:func:`fit`).
 """
 
 from __future__ import annotations
@@ -205,6 +206,23 @@ def _run_trial(
     tune.report({"record": record})
 
 
+def fit(tuner: Any) -> Any:
+    """
+    ``tuner.fit()``, where Ctrl-C raises ``KeyboardInterrupt`` as everywhere else in the tools (Tune's
+    own handler would end the run and return, leaving unfinished trials to tell from failed ones); the
+    experiment state Tune saved as it went lets the next call restore it.
+    """
+    previous = os.environ.get("TUNE_DISABLE_SIGINT_HANDLER")
+    os.environ["TUNE_DISABLE_SIGINT_HANDLER"] = "1"
+    try:
+        return tuner.fit()
+    finally:
+        if previous is None:
+            os.environ.pop("TUNE_DISABLE_SIGINT_HANDLER")
+        else:
+            os.environ["TUNE_DISABLE_SIGINT_HANDLER"] = previous
+
+
 def _pending_trials(experiment: Path) -> set[str] | None:
     """:return: the job names of a stored experiment's trials that did not finish, or None (none stored)."""
     from ray import tune
@@ -306,7 +324,7 @@ def run_on_ray(
             tuner = tune.Tuner(
                 trainable,
                 param_space={"name": tune.grid_search([run.name for run in todo])},
-                tune_config=tune.TuneConfig(reuse_actors=False),
+                tune_config=tune.TuneConfig(reuse_actors=False),  # every job in a fresh process
                 run_config=tune.RunConfig(
                     name=experiment.name,
                     storage_path=str(experiment.parent),
@@ -316,7 +334,7 @@ def run_on_ray(
             )
         cpus = ray.cluster_resources().get("CPU", 0)
         _log(f"submitted {len(todo)} run(s) to Ray Tune ({cpus:g} CPUs)", verbose)
-        results = tuner.fit()
+        results = fit(tuner)
     finally:
         if started:
             ray.shutdown()
@@ -336,12 +354,8 @@ def run_on_ray(
             report.failed[name] = describe_error(result.error)
             (results_dir / f"{name}.failed.txt").write_text(f"{name}\n{_ANSI.sub('', str(result.error))}\n")
             _log(f"FAILED {name}: {report.failed[name]}", verbose)
-    cancelled = [r.name for r in todo if r.name not in report.finished and r.name not in report.failed]
-    if cancelled:  # Tune stops on Ctrl-C and returns: the unfinished trials wait in the experiment
-        for name in cancelled:
-            report.failed[name] = "cancelled (interrupted)"
-        _log(f"interrupted: {len(cancelled)} run(s) cancelled; run the same command again to resume", 1)
-        raise KeyboardInterrupt
+    for name in sorted(pending - set(report.finished) - set(report.failed)):  # no record, no error
+        report.failed[name] = f"ended without a record (see the Tune experiment in {experiment})"
     return report
 
 

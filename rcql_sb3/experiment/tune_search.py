@@ -28,7 +28,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 
 from rcql_sb3.experiment.errors import USER_ERRORS, UserError
 from rcql_sb3.experiment.records import jsonable
-from rcql_sb3.experiment.runner import default_env_vars, import_ray, init_ray, setup_worker
+from rcql_sb3.experiment.runner import default_env_vars, fit, import_ray, init_ray, setup_worker
 from rcql_sb3.experiment.search import DefineByRun, counted_trials, import_optuna, trial_score
 
 if TYPE_CHECKING:
@@ -261,6 +261,7 @@ def run_tune_study(settings: StudySettings, n_trials: int, options: Mapping[str,
                     scheduler=_scheduler(settings),
                     num_samples=n_trials,
                     max_concurrent_trials=n_jobs,
+                    # a pruned trial's training thread must not live on in a reused process
                     reuse_actors=False,
                 ),
                 run_config=tune.RunConfig(
@@ -271,15 +272,12 @@ def run_tune_study(settings: StudySettings, n_trials: int, options: Mapping[str,
                     verbose=0,
                 ),
             )
-        results = tuner.fit()
+        fit(tuner)
     finally:
         if started:
             ray.shutdown()
     if stopper.error is not None:
         raise UserError(stopper.error)
-    if results.num_terminated + results.num_errors < len(results):  # Tune stops on Ctrl-C and returns
-        print(f"interrupted: run the same command again to continue the search in {experiment}")
-        raise KeyboardInterrupt
     (experiment / "finished").touch()
     if storage is None:
         return search._ot_study  # the in-memory study lives in the searcher (OptunaSearch has no getter)
