@@ -2,7 +2,7 @@
 
 The Ray tests share one local instance (``num_cpus=2``, the CI machine's cores) started once for the
 module: starting Ray costs seconds. Every training run is tiny (20-30 gradient steps, 16-unit nets,
-one short evaluation episode), so the whole file takes well under a minute on 2 cores.
+one short evaluation episode); most of the time goes to Tune starting a worker process per run.
 """
 
 from __future__ import annotations
