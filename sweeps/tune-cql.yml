@@ -10,6 +10,7 @@ n_evaluations: 10
 eval_episodes: 10
 hyperparams:
   precision: fp32  # as sweeps/tune-rcql.yml (see there)
+  compile: true  # as sweeps/tune-rcql.yml (see there)
 search_space:
   cql_alpha: {type: float, low: 0.5, high: 20.0, log: true}
   init_from_behavior: [false, true]

@@ -22,6 +22,10 @@ hyperparams:
   # emulated and a step takes twice as long as in fp32 (FINDINGS section 7); quality is within noise
   # either way at 10k steps (section 4). The 100k grid uses the same precision.
   precision: fp32
+  # the compiled step (issue 15): the same losses and updates (tests/test_compile.py), ×1.12 (RCQL) and
+  # ×1.30 (CQL mode) the eager step's speed on Hopper at one thread (FINDINGS section 5). From trial 1
+  # of each study on; the default trials' seed 0 (trial 0) ran eager. Each record's hyperparams say which.
+  compile: true
 search_space:
   relax_log_c: [null, 0.0, 2.0, 4.0, auto]
   relax_c_quantile: {type: float, low: 0.1, high: 0.9, when: {relax_log_c: auto}}
