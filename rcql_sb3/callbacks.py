@@ -2,27 +2,7 @@
 
 from __future__ import annotations
 
-from typing import Any
-
-import numpy as np
-import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
-
-
-@th.no_grad()
-def compute_stored_q(critic_target: Any, replay_buffer: Any, batch_size: int = 65536) -> np.ndarray:
-    """
-    min_j Q̄_j(s_i, a_i) for every transition of the dataset, in large no-grad batches.
-
-    :param critic_target: An ensemble critic with ``q_all(obs, actions) -> (n_critics, B, 1)``.
-    :param replay_buffer: A :class:`rcql_sb3.buffers.StaticReplayBuffer`.
-    :param batch_size: Transitions per forward pass.
-    :return: (N,) float32 array.
-    """
-    q = np.empty(replay_buffer.size(), dtype=np.float32)
-    for index, obs, actions in replay_buffer.iter_batches(batch_size):
-        q[index] = critic_target.q_all(obs, actions).min(dim=0).values.squeeze(-1).float().cpu().numpy()
-    return q
 
 
 class BehaviorRefitCallback(BaseCallback):

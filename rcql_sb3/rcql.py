@@ -13,7 +13,7 @@ import math
 import time
 import types
 import warnings
-from typing import Any, ClassVar
+from typing import Any, ClassVar, NamedTuple
 
 import numpy as np
 import torch as th
@@ -25,7 +25,7 @@ from stable_baselines3.common.utils import configure_logger, polyak_update, upda
 from stable_baselines3.sac import SAC
 
 from rcql_sb3.buffers import StaticReplayBuffer
-from rcql_sb3.callbacks import BehaviorRefitCallback, compute_stored_q
+from rcql_sb3.callbacks import BehaviorRefitCallback
 from rcql_sb3.data import DatasetInfo
 from rcql_sb3.finetune import FinetuneMixin
 from rcql_sb3.offline import FINITE_CHECK_INTERVAL, OfflineAlgorithmMixin, TrainStats, build_static_buffer
@@ -36,6 +36,17 @@ from rcql_sb3.policies import (
     set_obs_normalization,
     squashed_gaussian_log_prob,
 )
+
+
+class CriticLoss(NamedTuple):
+    """What :meth:`RCQL.compute_critic_loss` returns."""
+
+    #: named loss terms of Eq. 17 (``critic_loss`` is the one to minimise), see ``critic_loss_terms``
+    terms: dict[str, th.Tensor]
+    #: (B, M) relaxation factors k of the sampled actions
+    k_sampled: th.Tensor
+    #: (B, 1) relaxation factor k of the data action
+    k_data: th.Tensor
 
 
 class RCQL(OfflineAlgorithmMixin, FinetuneMixin, SAC):
@@ -431,7 +442,10 @@ class RCQL(OfflineAlgorithmMixin, FinetuneMixin, SAC):
         critic = self.critic_target if critic is None else critic
         was_training = self.policy.training
         self.policy.set_training_mode(False)
-        q = compute_stored_q(critic, buffer, batch_size)
+        q = np.empty(buffer.size(), dtype=np.float32)
+        with th.no_grad():
+            for index, obs, actions in buffer.iter_batches(batch_size):
+                q[index] = critic.q_all(obs, actions).min(dim=0).values.squeeze(-1).float().cpu().numpy()
         self.policy.set_training_mode(was_training)
         buffer.set_stored_q(q, temperature=self.weight_temperature, clip=self.weight_clip)
         return q
@@ -538,7 +552,7 @@ class RCQL(OfflineAlgorithmMixin, FinetuneMixin, SAC):
         log_proposal: th.Tensor,
         target_q: th.Tensor,
         weights: th.Tensor,
-    ) -> tuple[dict[str, th.Tensor], th.Tensor, th.Tensor]:
+    ) -> CriticLoss:
         """
         The critic loss of Eq. 17 for given sampled actions (deterministic given its inputs).
 
@@ -548,7 +562,7 @@ class RCQL(OfflineAlgorithmMixin, FinetuneMixin, SAC):
         :param log_proposal: (B, M) log μ(a) of each proposal.
         :param target_q: (B, 1) Bellman target y.
         :param weights: (B, 1) optimality weights w (ones when weighting is off).
-        :return: (named loss terms, k of the sampled actions (B, M), k of the data actions (B, 1)).
+        :return: the named loss terms and the relaxation factors k of the sampled and the data actions.
         """
         all_actions = th.cat([sampled_actions, actions.unsqueeze(1)], dim=1)
         k = self.relaxation_factor(observations, all_actions)
@@ -565,13 +579,18 @@ class RCQL(OfflineAlgorithmMixin, FinetuneMixin, SAC):
             target_q=target_q,
             weights=weights,
         )
-        return terms, k_ood, k_data
+        return CriticLoss(terms, k_ood, k_data)
 
     # ------------------------------------------------------------------- train
 
     def train(self, gradient_steps: int, batch_size: int = 256) -> None:
         """
-        ``gradient_steps`` RCQL updates (Alg. 1 lines 4–7), all losses from the same networks.
+        ``gradient_steps`` RCQL updates (Alg. 1 lines 4–7), each in the order of SB3's ``SAC.train``: sample
+        a batch, compute every loss from the same (pre-step) networks (:meth:`_losses`: entropy
+        coefficient, actor Eq. 16, critic Eq. 17, behavior policy Eq. 18), one backward pass, each
+        optimizer's step, the target critics' Polyak update, the statistics recorded under ``train/``.
+        The behavior refit and the stored-Q refresh (Alg. 1 lines 8–9) run between steps, in
+        :class:`~rcql_sb3.callbacks.BehaviorRefitCallback`.
 
         :param gradient_steps: Number of updates.
         :param batch_size: Transitions per update.
@@ -584,6 +603,12 @@ class RCQL(OfflineAlgorithmMixin, FinetuneMixin, SAC):
             self._train_step(self.replay_buffer.sample(batch_size))
 
     def _train_step(self, data: Any) -> dict[str, th.Tensor]:
+        """
+        One update on the batch ``data``: losses and backward, optimizer steps, target update, statistics.
+
+        :param data: A batch of the buffer (``StaticReplayBuffer.sample``).
+        :return: the step's statistics (detached tensors, on the device).
+        """
         update_target = (self._n_updates + 1) % self.target_update_interval == 0
         # Outside the compiled functions: Dynamo would apply `grad = None` after the graph's backward.
         for optimizer in self._optimizers().values():
@@ -622,6 +647,10 @@ class RCQL(OfflineAlgorithmMixin, FinetuneMixin, SAC):
         return {key: value.detach() for key, value in stats.items()}
 
     def _losses(self, data: Any) -> tuple[dict[str, th.Tensor], dict[str, th.Tensor]]:
+        """
+        :param data: A batch of the buffer.
+        :return: (the loss of each optimizer, keyed as :meth:`_optimizers`; the step's named statistics).
+        """
         obs, actions, next_obs = data.observations, data.actions, data.next_observations
         batch, n = obs.shape[0], self.n_action_samples
         # Alg. 1 line 4: w from the stored Q of the batch vs. its cluster (computed by the buffer)
@@ -663,9 +692,8 @@ class RCQL(OfflineAlgorithmMixin, FinetuneMixin, SAC):
             log_uniform = th.full((batch, n), self._log_uniform_density, device=obs.device)
             log_proposal = th.cat([log_uniform, next_pi_log_prob, pi_log_prob], dim=1)
 
-        critic_terms, k_ood, k_data = self.compute_critic_loss(
-            obs, actions, sampled, log_proposal, target_q, weights
-        )
+        critic = self.compute_critic_loss(obs, actions, sampled, log_proposal, target_q, weights)
+        critic_terms = critic.terms
 
         losses = {"actor_loss": actor_loss, "critic_loss": critic_terms["critic_loss"]}
         stats = {
@@ -677,8 +705,8 @@ class RCQL(OfflineAlgorithmMixin, FinetuneMixin, SAC):
         if ent_coef_loss is not None:
             losses["ent_coef_loss"] = stats["ent_coef_loss"] = ent_coef_loss
         if self.relaxation:
-            stats["k_policy"] = k_ood.mean()
-            stats["k_data"] = k_data.mean()
+            stats["k_policy"] = critic.k_sampled.mean()
+            stats["k_data"] = critic.k_data.mean()
         else:
             stats.pop("k_mu")
 
