@@ -8,11 +8,7 @@ the README's algorithm section.
 from __future__ import annotations
 
 import contextlib
-import copy
 import math
-import time
-import types
-import warnings
 from typing import Any, ClassVar, NamedTuple
 
 import numpy as np
@@ -21,19 +17,21 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.save_util import load_from_zip_file
 from stable_baselines3.common.type_aliases import GymEnv
-from stable_baselines3.common.utils import configure_logger, polyak_update, update_learning_rate
+from stable_baselines3.common.utils import update_learning_rate
 from stable_baselines3.sac import SAC
 
+from rcql_sb3.behavior import BehaviorMixin
 from rcql_sb3.buffers import StaticReplayBuffer
 from rcql_sb3.callbacks import BehaviorRefitCallback
+from rcql_sb3.compiled import CompiledStepMixin
 from rcql_sb3.data import DatasetInfo
 from rcql_sb3.finetune import FinetuneMixin
+from rcql_sb3.losses import critic_loss_terms
 from rcql_sb3.offline import FINITE_CHECK_INTERVAL, OfflineAlgorithmMixin, TrainStats, build_static_buffer
 from rcql_sb3.params import check_action_space, check_hyperparams
 from rcql_sb3.policies import (
     RCQLPolicy,
     sample_squashed_gaussian,
-    set_obs_normalization,
     squashed_gaussian_log_prob,
 )
 
@@ -41,7 +39,7 @@ from rcql_sb3.policies import (
 class CriticLoss(NamedTuple):
     """What :meth:`RCQL.compute_critic_loss` returns."""
 
-    #: named loss terms of Eq. 17 (``critic_loss`` is the one to minimise), see ``critic_loss_terms``
+    #: named loss terms of Eq. 17 (``critic_loss`` is the one to minimise), see ``losses.critic_loss_terms``
     terms: dict[str, th.Tensor]
     #: (B, M) relaxation factors k of the sampled actions
     k_sampled: th.Tensor
@@ -49,7 +47,7 @@ class CriticLoss(NamedTuple):
     k_data: th.Tensor
 
 
-class RCQL(OfflineAlgorithmMixin, FinetuneMixin, SAC):
+class RCQL(OfflineAlgorithmMixin, FinetuneMixin, BehaviorMixin, CompiledStepMixin, SAC):
     """
     Relaxed Conservative Q-Learning: offline SAC with a relaxed CQL(H) penalty, a compensation term
     and optimality-weighted critic and behavior updates (thesis Alg. 1, Eq. 16–18).
@@ -94,7 +92,7 @@ class RCQL(OfflineAlgorithmMixin, FinetuneMixin, SAC):
         and the compensation takes E_π[k] under that same soft-max, so push-down and push-up masses
         are equal; ``"logits_mean"``: k multiplies Q inside the log-sum-exp and E_π[k] is the plain
         mean over the proposals (the SPEC's first reading; measured to let Q and the Bellman error
-        grow, see ``critic_loss_terms``). Both are exactly CQL(H) when k ≡ 1.
+        grow, see :func:`rcql_sb3.losses.critic_loss_terms`). Both are exactly CQL(H) when k ≡ 1.
     :param optimality_weighting: Weight critic and behavior updates by w; False ⇒ w ≡ 1.
     :param weight_temperature: τ of w_i = exp(q_i/τ) / mean_{j∈C(i)} exp(q_j/τ), in units of Q.
     :param weight_clip: Upper clip of w (None: no clip).
@@ -295,161 +293,6 @@ class RCQL(OfflineAlgorithmMixin, FinetuneMixin, SAC):
             self._refit_callback.refit()
         return [self._refit_callback] if self.uses_behavior else []
 
-    # ------------------------------------------------------------ pre-training
-
-    def pretrain_behavior(
-        self, n_steps: int | None = None, progress_bar: bool = False, log_interval: int | None = None
-    ) -> None:
-        """
-        Alg. 1 "Require" and lines 1–2: BC pre-training of π_ψ and the initial stored Q.
-
-        π_ψ is trained by plain BC (w ≡ 1). [reading] Q^{π_β} is fitted in the same phase by SARSA on
-        the dataset's own next actions (π_ψ's action where the episode has no next step), so no
-        out-of-distribution action is ever evaluated; the stored Q of every sample starts from it.
-        ``learn`` calls it before its first step; it may also be called on its own before ``learn``.
-
-        In CQL mode (``init_from_behavior=True``) π_ψ is a temporary network that only warm-starts the
-        actor: the model keeps no behavior networks.
-
-        :param n_steps: Gradient steps (default ``behavior_pretrain_steps``).
-        :param progress_bar: Show a progress bar of these steps (tqdm + rich, as SB3's).
-        :param log_interval: Dump the ``pretrain/`` statistics every this many steps (default: a tenth
-            of ``n_steps``, at most 1000).
-        """
-        if self.replay_buffer is None:
-            raise ValueError(
-                "RCQL has no dataset to pre-train on: pass dataset=... or call set_dataset first."
-            )
-        if getattr(self, "_logger", None) is None:  # learn() configures SB3's logger; on its own: stdout
-            self._logger = configure_logger(self.verbose)
-        n_steps = self.behavior_pretrain_steps if n_steps is None else n_steps
-        log_interval = log_interval or max(1, min(1000, n_steps // 10))
-        bar = None
-        if progress_bar:
-            from stable_baselines3.common.callbacks import tqdm  # tqdm.rich, with SB3's warning filter
-
-            bar = tqdm(total=n_steps, desc="pre-training")
-        start = time.time()
-        behavior = self.policy.behavior
-        if behavior is None:
-            behavior = self.policy.make_behavior()
-            set_obs_normalization(behavior, self.replay_buffer.obs_mean, self.replay_buffer.obs_std)
-        sarsa = sarsa_target = None
-        if self.optimality_weighting:
-            sarsa = self.policy.make_critic()
-            sarsa_target = self.policy.make_critic()
-            for critic in (sarsa, sarsa_target):
-                critic.features_extractor.set_statistics(
-                    self.replay_buffer.obs_mean, self.replay_buffer.obs_std
-                )
-            sarsa_target.load_state_dict(sarsa.state_dict())
-            sarsa_target.set_training_mode(False)
-            sarsa_optimizer = self.policy.optimizer_class(sarsa.parameters(), lr=self.lr_schedule(1))
-        stats = TrainStats("RCQL pre-training")
-        for step in range(1, n_steps + 1):
-            data = self.replay_buffer.sample(self.batch_size)
-            with self._autocast():
-                mean, log_std, _ = behavior.get_action_dist_params(data.observations)
-            nll = -squashed_gaussian_log_prob(mean, log_std, data.actions).mean()
-            behavior.optimizer.zero_grad()
-            nll.backward()
-            behavior.optimizer.step()
-            step_stats = {"behavior_nll": nll}
-            if sarsa is not None:
-                with th.no_grad(), self._autocast():
-                    next_mean, next_log_std, _ = behavior.get_action_dist_params(data.next_observations)
-                    pi_next, _ = sample_squashed_gaussian(next_mean, next_log_std)
-                    next_actions = th.where(data.next_action_mask > 0, data.next_actions, pi_next)
-                    next_q = sarsa_target.q_all(data.next_observations, next_actions).min(dim=0).values
-                    target = data.rewards + (1.0 - data.dones) * self.gamma * next_q
-                with self._autocast():
-                    q = sarsa.q_all(data.observations, data.actions)
-                sarsa_loss = 0.5 * (q - target).pow(2).mean(dim=(1, 2)).sum()
-                sarsa_optimizer.zero_grad()
-                sarsa_loss.backward()
-                sarsa_optimizer.step()
-                polyak_update(sarsa.parameters(), sarsa_target.parameters(), self.tau)
-                step_stats["sarsa_loss"] = sarsa_loss
-            stats.add(step_stats, step)  # reduce() below checks for NaN/inf at least every 1000 steps
-            if bar is not None:
-                bar.update(1)
-            if step % log_interval == 0 or step == n_steps:
-                for key, value in stats.reduce().items():
-                    self.logger.record(f"pretrain/{key}", value)
-                self.logger.record("pretrain/steps", step)
-                self.logger.record("pretrain/time_elapsed", int(time.time() - start), exclude="tensorboard")
-                if step < n_steps:  # the last row also gets the stored Q below
-                    self.logger.dump(step=step)
-        if bar is not None:
-            bar.close()
-        if self.uses_behavior:
-            self.sync_behavior_target()
-        if self.relaxation:
-            self.logger.record("pretrain/relax_log_c", self._log_c)
-        if sarsa_target is not None:
-            q = self.refresh_stored_q(sarsa_target)
-            self.logger.record("pretrain/stored_q_mean", float(q.mean()))
-        if n_steps > 0:  # at the pre-training step: TensorBoard's pretrain/ curves are over those steps
-            self.logger.dump(step=n_steps)
-        if self.init_from_behavior:
-            self.actor.load_state_dict(behavior.state_dict())
-            if sarsa is not None:
-                self.critic.load_state_dict(sarsa.state_dict())
-                self.critic_target.load_state_dict(sarsa_target.state_dict())
-        self._behavior_pretrained = True
-
-    @property
-    def log_c(self) -> float:
-        """log C of the relaxation factor in use (derived from the data with ``relax_log_c="auto"``)."""
-        return self._log_c
-
-    def sync_behavior_target(self) -> None:
-        """
-        π_β' ← π_ψ (Alg. 1 line 9); with ``relax_log_c="auto"`` also log C from the new π_β'.
-        """
-        self.policy.sync_behavior_target()
-        if self.relax_log_c == "auto":
-            self._set_log_c(self.data_log_c(self.relax_c_quantile))
-
-    @th.no_grad()
-    def data_log_c(self, quantile: float, batch_size: int = 65536) -> float:
-        """
-        The ``quantile`` of log π_β'(a|s) over every (s, a) of the dataset (``relax_log_c="auto"``).
-
-        :param quantile: q in (0, 1).
-        :param batch_size: Transitions per forward pass.
-        :return: log C such that a share q of the dataset's actions has π_β'(a|s) < C.
-        """
-        assert self.replay_buffer is not None
-        behavior = self.policy.behavior_target
-        log_density = th.empty(self.replay_buffer.size())
-        for index, obs, actions in self.replay_buffer.iter_batches(batch_size):
-            mean, log_std, _ = behavior.get_action_dist_params(obs)
-            log_density[index] = squashed_gaussian_log_prob(mean.float(), log_std.float(), actions).cpu()
-        return float(th.quantile(log_density, quantile))
-
-    def refresh_stored_q(self, critic: Any = None, batch_size: int = 65536) -> np.ndarray:
-        """
-        Alg. 1 line 2 / Sec. 3.3: store min_j Q_j(s_i, a_i) for every dataset sample, from which the
-        buffer recomputes the optimality weights w.
-
-        :param critic: The ensemble to evaluate (default: the target critics Q̄).
-        :param batch_size: Transitions per forward pass.
-        :return: (N,) the stored Q values.
-        """
-        buffer = self.offline_buffer  # the dataset, also while fine-tuning on a mixed buffer
-        assert buffer is not None
-        critic = self.critic_target if critic is None else critic
-        was_training = self.policy.training
-        self.policy.set_training_mode(False)
-        q = np.empty(buffer.size(), dtype=np.float32)
-        with th.no_grad():
-            for index, obs, actions in buffer.iter_batches(batch_size):
-                q[index] = critic.q_all(obs, actions).min(dim=0).values.squeeze(-1).float().cpu().numpy()
-        self.policy.set_training_mode(was_training)
-        buffer.set_stored_q(q, temperature=self.weight_temperature, clip=self.weight_clip)
-        return q
-
     # ------------------------------------------------------------------ losses
 
     def relaxation_factor(self, observations: th.Tensor, actions: th.Tensor) -> th.Tensor:
@@ -469,80 +312,6 @@ class RCQL(OfflineAlgorithmMixin, FinetuneMixin, SAC):
             )
             ratio = th.exp(th.clamp(log_density - self._log_c_tensor, max=0.0))
             return (1.0 - ratio).clamp(min=0.0).pow(self.relax_alpha)
-
-    def critic_loss_terms(
-        self,
-        q_data: th.Tensor,
-        q_ood: th.Tensor,
-        log_proposal: th.Tensor,
-        k_ood: th.Tensor,
-        k_data: th.Tensor,
-        target_q: th.Tensor,
-        weights: th.Tensor,
-    ) -> dict[str, th.Tensor]:
-        """
-        Eq. 17 for every critic, summed over critics, averaged over the batch.
-
-            η·w·( E_p[k·Q(s,a)] + H_p − k_D·Q(s,a_D) )       relaxed CQL(H) penalty
-          − η·w·( E_p[k] − k_D )·Q(s,a_D)                     compensation (Eq. 13)
-          + ½·w·( Q(s,a_D) − y )²                             weighted Bellman error
-
-        [reading] ``penalty_form="weighted"`` (default). CQL(H) pushes Q down under p =
-        softmax_a(Q(s,a) − log μ(a)) over the importance-sampled proposals, the maximiser of
-        E_p[Q] + H(p); Eq. 17's E_{a~π}[k·Q] is taken with π := p, so each sampled action's share p_a of
-        the push-down is scaled by k_a, and its value is written as LSE + E_p[(k − 1)·Q] (H_p above:
-        LSE − E_p[Q], detached p) so that k ≡ 1 gives CQL(H)'s value exactly. The compensation's E_π[k]
-        is taken under the same p, so the mass pushed down, E_p[k], equals the mass pushed up on
-        Q(s, a_D), k_D + (E_p[k] − k_D), for every state: Eq. 13's balance. Where the policy's own
-        actions dominate p and lie where π_β' is dense (k ≈ 0), neither push acts, which is the
-        relaxation the thesis intends.
-
-        ``penalty_form="logits_mean"`` (the SPEC's first reading) puts k inside the log-sum-exp,
-        LSE_a[k·Q − log μ], and takes E_μ[k] as the plain mean over the proposals. k then also removes
-        Q from the logits of dense actions, so the soft-max mass moves to the uniform proposals far
-        from the data while Q(s, a_D) is pushed up by η·E_μ[k] with nothing pushed down near it; on
-        bench/hopper/medium-v0 (w ≡ 1) its Bellman error grew 2.6 → 10 → 18 over 1,500 steps where
-        CQL's stayed ≈ 2–5 (benchmarks/RESULTS.md, "RCQL diagnosis"). With k ≡ 1 both forms have
-        E[k] = 1 exactly, zero compensation and CQL(H)'s loss.
-
-        :param q_data: (n_critics, B, 1) Q(s, a_D).
-        :param q_ood: (n_critics, B, M) Q(s, a) of the sampled actions.
-        :param log_proposal: (B, M) log μ(a) of each sampled action under its proposal.
-        :param k_ood: (B, M) relaxation factors of the sampled actions.
-        :param k_data: (B, 1) relaxation factor of the data action.
-        :param target_q: (B, 1) Bellman target y.
-        :param weights: (B, 1) optimality weights w.
-        :return: named loss terms (``critic_loss`` is the one to minimise).
-        """
-        if self.penalty_form == "weighted":
-            # p: CQL(H)'s soft-max over the importance-sampled proposals (the maximiser of E_p[Q] + H(p)),
-            # the π of Eq. 17's E_{a~π}[k·Q]. The value is CQL(H)'s log-sum-exp plus E_p[(k − 1)·Q],
-            # whose gradient is p·k per action: exactly CQL(H)'s when k ≡ 1.
-            logits = q_ood - log_proposal
-            lse = th.logsumexp(logits, dim=-1, keepdim=True)
-            with th.no_grad():
-                soft = th.softmax(logits, dim=-1)
-                # E_p[k]; a ratio of identical sums when k ≡ 1, hence exactly 1.0 there
-                k_mu = (soft * k_ood).sum(dim=-1, keepdim=True) / soft.sum(dim=-1, keepdim=True)
-            pushed_down = lse + (soft * (k_ood - 1.0) * q_ood).sum(dim=-1, keepdim=True)
-        else:  # "logits_mean": k inside the log-sum-exp, E_μ[k] as the plain mean over the proposals
-            logits = k_ood * q_ood - log_proposal
-            lse = th.logsumexp(logits, dim=-1, keepdim=True)
-            pushed_down = lse
-            k_mu = k_ood.detach().mean(dim=-1, keepdim=True).expand_as(q_data)
-        penalty = pushed_down - k_data * q_data
-        compensation = -(k_mu - k_data) * q_data
-        bellman = 0.5 * (q_data - target_q).pow(2)
-        per_sample = self.cql_alpha * weights * (penalty + compensation) + weights * bellman
-        return {
-            "critic_loss": per_sample.mean(dim=(1, 2)).sum(),
-            "cql_penalty": penalty.mean(),
-            "compensation": compensation.mean(),
-            "bellman_error": (2.0 * bellman).mean(),
-            "q_data": q_data.mean(),
-            "q_ood_lse": lse.mean(),
-            "k_mu": k_mu.mean(),
-        }
 
     def compute_critic_loss(
         self,
@@ -570,7 +339,7 @@ class RCQL(OfflineAlgorithmMixin, FinetuneMixin, SAC):
         # One batched call: every critic on the M sampled actions and the data action of each state.
         with self._autocast():
             q = self.critic.q_repeated(observations, all_actions)
-        terms = self.critic_loss_terms(
+        terms = critic_loss_terms(
             q_data=q[:, :, -1:],
             q_ood=q[:, :, :-1],
             log_proposal=log_proposal,
@@ -578,6 +347,8 @@ class RCQL(OfflineAlgorithmMixin, FinetuneMixin, SAC):
             k_data=k_data,
             target_q=target_q,
             weights=weights,
+            cql_alpha=self.cql_alpha,
+            penalty_form=self.penalty_form,
         )
         return CriticLoss(terms, k_ood, k_data)
 
@@ -750,103 +521,6 @@ class RCQL(OfflineAlgorithmMixin, FinetuneMixin, SAC):
                 ):
                     target.mul_(1.0 - self.tau).add_(param, alpha=self.tau)
 
-    # -------------------------------------------------------------- compilation
-
-    def _compiled_gradient_step(self, data: Any, update_target: bool) -> dict[str, th.Tensor]:
-        """
-        :meth:`_backward` and :meth:`_optimize` under ``torch.compile``; on failure, the eager step (with
-        one warning).
-        """
-        first_call = self._compiled_step is None
-        snapshot = None
-        try:
-            if first_call:
-                snapshot = self._training_state()
-                self._compiled_step = self._compile_gradient_step()
-                start = time.perf_counter()
-            backward, optimize = self._compiled_step
-            # Dynamo traces the backward pass into the losses' graph only with trace_autograd_ops (else a
-            # graph break). The frames of Optimizer.step are shared by every optimizer of the process and
-            # compiled once per optimizer (four per model): past recompile_limit Dynamo would run them
-            # eagerly, so the limit is raised for these calls.
-            limit = max(th._dynamo.config.recompile_limit, 64)
-            with th._dynamo.config.patch(trace_autograd_ops=True, recompile_limit=limit):
-                stats = backward(data)
-                optimize(update_target)
-        except Exception as error:  # any failure of tracing, lowering or the C++/Triton build
-            self._compile_failed = True
-            self._compiled_step = None
-            if snapshot is not None:
-                # the compiled call may have run part of the step before failing: start it again
-                self._restore_training_state(snapshot)
-                redo = "repeats the failed step"
-            else:
-                redo = "continues from the state the failed step left"
-            message = str(error).strip().splitlines()[0] if str(error).strip() else ""
-            warnings.warn(
-                f"RCQL(compile=True): torch.compile failed ({type(error).__name__}: {message[:300]}); "
-                f"training {redo} in eager mode (same losses and updates, without the speed-up).",
-                RuntimeWarning,
-                stacklevel=2,
-            )
-            for optimizer in self._optimizers().values():
-                optimizer.zero_grad()
-            stats = self._backward(data)
-            self._optimize(update_target)
-            return stats
-        if first_call:
-            seconds = time.perf_counter() - start
-            self.logger.record("train/compile_time_s", seconds)
-            if self.verbose >= 1:
-                print(f"RCQL: compiled the gradient step in {seconds:.1f} s (first step included)")
-        return stats
-
-    def _compile_gradient_step(self) -> tuple[Any, Any]:
-        """
-        The compiled (backward, optimize) pair. Two functions, called one after the other: the optimizers'
-        ``step`` breaks Dynamo's graph on purpose, and resuming after it inside the losses' frame fails.
-        """
-        mode = self.compile if isinstance(self.compile, str) else None
-        if mode is None and self.device.type == "cuda":
-            mode = "reduce-overhead"
-        if self.device.type == "cuda" and mode in ("reduce-overhead", "max-autotune"):
-            # Adam's step counters on the device: CUDA graphs capture no CPU tensors. Set here, after any
-            # load_state_dict (which restores the saved groups' flags).
-            for optimizer in self._optimizers().values():
-                for group in optimizer.param_groups:
-                    group["capturable"] = True
-        options = {} if mode is None else {"mode": mode}
-        return (
-            th.compile(_own_code(self._backward), **options),
-            th.compile(_own_code(self._optimize), **options),
-        )
-
-    def _training_state(self) -> dict[str, Any]:
-        """Copies of everything one gradient step changes (networks, optimizers, RNG)."""
-        return {
-            "policy": copy.deepcopy(self.policy.state_dict()),
-            "optimizers": {k: copy.deepcopy(o.state_dict()) for k, o in self._optimizers().items()},
-            "log_ent_coef": self.log_ent_coef.detach().clone()
-            if self.ent_coef_optimizer is not None
-            else None,
-            "rng": th.random.get_rng_state(),
-            "cuda_rng": th.cuda.get_rng_state_all() if self.device.type == "cuda" else None,
-        }
-
-    def _restore_training_state(self, state: dict[str, Any]) -> None:
-        self.policy.load_state_dict(state["policy"])
-        for name, optimizer in self._optimizers().items():
-            optimizer.load_state_dict(state["optimizers"][name])
-            for group in optimizer.param_groups:
-                for param in group["params"]:
-                    param.grad = None
-        if state["log_ent_coef"] is not None:
-            with th.no_grad():
-                self.log_ent_coef.copy_(state["log_ent_coef"])
-        th.random.set_rng_state(state["rng"])
-        if state["cuda_rng"] is not None:
-            th.cuda.set_rng_state_all(state["cuda_rng"])
-
     # --------------------------------------------------------------- save/load
 
     def _excluded_save_params(self) -> list[str]:
@@ -890,16 +564,3 @@ class RCQL(OfflineAlgorithmMixin, FinetuneMixin, SAC):
                 if not k.startswith(("behavior.", "behavior_target."))
             }
         super().set_parameters(params, exact_match=exact_match, device=device)
-
-
-def _own_code(method: types.MethodType) -> types.MethodType:
-    """
-    ``method`` with a copy of its code object. Dynamo keeps one cache of compiled graphs per code object:
-    with the class's own, every model of the process (a sweep, a benchmark) would add its graphs to one
-    list, guard-checked at every call and capped by ``torch._dynamo.config.recompile_limit``.
-    """
-    func = method.__func__
-    copied = types.FunctionType(
-        func.__code__.replace(), func.__globals__, func.__name__, func.__defaults__, func.__closure__
-    )
-    return types.MethodType(copied, method.__self__)

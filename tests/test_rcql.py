@@ -22,6 +22,7 @@ from torch import nn
 
 import rcql_sb3
 from rcql_sb3 import BC, RCQL
+from rcql_sb3.losses import critic_loss_terms
 from rcql_sb3.offline import TrainStats
 from rcql_sb3.policies import EnsembleCritic, squashed_gaussian_log_prob
 
@@ -173,7 +174,8 @@ def test_weighted_penalty_gradient_is_k_times_softmax_and_masses_balance(env, ti
     k_ood = th.rand(batch, m, generator=g)
     k_data = th.rand(batch, 1, generator=g)
     target = q_data.detach().clone()  # Bellman term has zero gradient here
-    terms = model.critic_loss_terms(q_data, q_ood, log_proposal, k_ood, k_data, target, th.ones(batch, 1))
+    ones = th.ones(batch, 1)
+    terms = critic_loss_terms(q_data, q_ood, log_proposal, k_ood, k_data, target, ones, model.cql_alpha)
     terms["critic_loss"].backward()
     soft = th.softmax(q_ood.detach() - log_proposal, dim=-1)
     assert th.allclose(q_ood.grad, 2.0 * soft * k_ood / batch, atol=1e-6)
@@ -182,8 +184,8 @@ def test_weighted_penalty_gradient_is_k_times_softmax_and_masses_balance(env, ti
     # k = 0 everywhere: no penalty gradient at all, only Bellman (zero here)
     q_ood.grad = q_data.grad = None
     zeros = th.zeros_like(k_ood)
-    model.critic_loss_terms(
-        q_data, q_ood, log_proposal, zeros, th.zeros_like(k_data), target, th.ones(batch, 1)
+    critic_loss_terms(
+        q_data, q_ood, log_proposal, zeros, th.zeros_like(k_data), target, ones, model.cql_alpha
     )["critic_loss"].backward()
     assert q_ood.grad.abs().max() < 1e-6 and q_data.grad.abs().max() < 1e-6
 
