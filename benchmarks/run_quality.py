@@ -17,8 +17,11 @@ last checkpoint. To carry unfinished runs to a fresh checkout, commit the checkp
 The 100k-step comparison (issue 14), one runner per core:
 
     nohup python benchmarks/run_quality.py --minari-path ../shared/minari --budget 100000 \
-        --eval-freq 5000 --precision bf16 --results benchmarks/results/long \
+        --eval-freq 5000 --precision fp32 --compile --results benchmarks/results/long \
         --tasks bench/hopper/medium-v0 bench/hopper/random-v0 --algos cql rcql rcql-untuned bc &
+
+(fp32: on the Xeon of this round bf16 is emulated and 2.6x slower, FINDINGS section 7; the bf16 twin of
+issue 15 is ``--algos rcql-bf16 --tasks bench/hopper/medium-v0 --seeds 0``, which keeps its bf16.)
 
 ``python benchmarks/make_results.py`` turns the result files into ``benchmarks/RESULTS.md``.
 """
@@ -204,6 +207,7 @@ def run_one(
     precision: str | None = None,
     checkpoint_dir: Path | None = None,
     checkpoint_freq: int = 10_000,
+    compile: bool = False,
 ) -> dict:
     from rcql_sb3.experiment import resolve_hyperparams, run_training
 
@@ -213,8 +217,11 @@ def run_one(
         _, entry = resolve_hyperparams(conf_algo, overrides.pop("config_key"))
         overrides = {**entry, **overrides}
         overrides.pop("n_timesteps", None)
-    if precision is not None and conf_algo != "bc":
+    # --precision for every CQL/RCQL run but those named for their precision (rcql-bf16)
+    if precision is not None and conf_algo != "bc" and "precision" not in ALGOS[algo][1]:
         overrides["precision"] = precision
+    if compile and conf_algo != "bc":  # the same updates (tests/test_compile.py), a faster step
+        overrides["compile"] = True
     start = time.time()
     result = run_training(
         algo=conf_algo,
@@ -312,6 +319,11 @@ def main() -> None:
         "--precision", choices=["fp32", "bf16"], default=None, help="precision of every CQL/RCQL run"
     )
     parser.add_argument(
+        "--compile",
+        action="store_true",
+        help="CQL/RCQL runs with compile=True (the compiled step: same updates, 1.1-1.3x faster on CPU)",
+    )
+    parser.add_argument(
         "--checkpoint-freq", type=int, default=10_000, help="gradient steps between resumable checkpoints"
     )
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
@@ -375,6 +387,7 @@ def main() -> None:
                 precision=args.precision,
                 checkpoint_dir=(out_dir / "checkpoints" / name).resolve(),
                 checkpoint_freq=args.checkpoint_freq,
+                compile=args.compile,
             )
             runs.append(RayRun(name, kwargs))
         report = run_on_ray(
@@ -414,6 +427,7 @@ def main() -> None:
                 args.precision,
                 checkpoint_dir,
                 args.checkpoint_freq,
+                args.compile,
             )
         except Exception:
             # a failed run is reported and retried next time; the others go on

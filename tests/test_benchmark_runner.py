@@ -49,3 +49,22 @@ def test_rerunning_the_runner_resumes_a_stopped_run(run_quality, tiny_dataset_id
     record = json.loads((results / f"{name}.json").read_text())
     assert record["resumed_from"] == 10 and record["timesteps"] == [10, 20]
     assert not (results / "checkpoints" / name).exists() and not (results / f"{name}.lock").exists()
+
+
+def test_precision_and_compile_reach_the_runs_they_name(run_quality, tmp_path, monkeypatch):
+    seen = {}
+
+    def fake_run_training(algo, hyperparams, log_folder, **kwargs):
+        seen[Path(log_folder).name] = dict(hyperparams)
+        raise RuntimeError("stop here")  # only the resolved hyperparameters matter
+
+    monkeypatch.setattr("rcql_sb3.experiment.run_training", fake_run_training)
+    for algo in ("rcql", "rcql-bf16", "bc"):
+        with pytest.raises(RuntimeError, match="stop here"):
+            run_quality.run_one(
+                algo, "t", 0, 10, tmp_path, tmp_path / "logs", "cpu", precision="fp32", compile=True
+            )
+    assert seen["rcql"]["precision"] == "fp32" and seen["rcql"]["compile"] is True
+    # the bf16 twin keeps its precision under a grid-wide --precision fp32
+    assert seen["rcql-bf16"]["precision"] == "bf16" and seen["rcql-bf16"]["compile"] is True
+    assert "precision" not in seen["bc"] and "compile" not in seen["bc"]
