@@ -129,12 +129,11 @@ def summarise(record: dict) -> dict:
     }
 
 
-def print_table(results: Path) -> None:
-    """Mean ± std over seeds of every algorithm's curve, with dip and final score."""
+def finetune_table(results: Path) -> list[str]:
+    """Markdown table: mean ± std over seeds of every algorithm's curve, with dip and final score."""
     records = [json.loads(p.read_text()) for p in sorted(results.glob("*__s*.json"))]
     if not records:
-        print(f"no results in {results}")
-        return
+        return []
     steps = records[0]["env_steps"]
     header = ["algo", "seeds", *(f"{s // 1000}k" if s >= 1000 else str(s) for s in steps), "dip", "final"]
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
@@ -151,7 +150,13 @@ def print_table(results: Path) -> None:
             + " | ".join(cells)
             + f" | {dips.mean():.1f} ± {dips.std():.1f} | {finals.mean():.1f} ± {finals.std():.1f} |"
         )
-    print("\n".join(lines))
+    return lines
+
+
+def print_table(results: Path) -> None:
+    """Print :func:`finetune_table` of the result files."""
+    lines = finetune_table(results)
+    print("\n".join(lines) if lines else f"no results in {results}")
 
 
 def main() -> None:

@@ -348,6 +348,26 @@ def tuning_section(db: Path) -> list[str]:
     return lines
 
 
+def finetune_section(results: Path) -> list[str]:
+    """Offline → online fine-tuning (``benchmarks/bench_finetune.py``): curves, dip at the switch, final."""
+    from bench_finetune import finetune_table  # a sibling script: benchmarks/ is on sys.path
+
+    table = finetune_table(results) if results.is_dir() else []
+    if not table:
+        return []
+    return [
+        "",
+        "## Offline → online fine-tuning (issue 18)",
+        "",
+        f"`benchmarks/bench_finetune.py` ({results}/*.json): CQL and RCQL trained offline on the dataset, then",
+        "fine-tuned online (one gradient step per env step, half-offline batches), against SAC from scratch",
+        "for the same env steps. Columns: env steps online (0 = the offline model at the switch), D4RL",
+        "normalized score, mean ± std over seeds; dip = lowest online score − score at the switch.",
+        "",
+        *table,
+    ]
+
+
 def dataset_order(table: dict) -> list[str]:
     """The datasets of ``table`` in BENCH.md's order, unknown ones last."""
     return sorted(table, key=lambda t: list(BEHAVIOR_SCORE).index(t) if t in BEHAVIOR_SCORE else 99)
@@ -378,6 +398,7 @@ def main() -> None:
     parser.add_argument("--penalty-diagnosis", default="benchmarks/results/penalty_diagnosis.json")
     parser.add_argument("--long-results", default="benchmarks/results/long")
     parser.add_argument("--tuning", default="benchmarks/results/tuning/studies.db")
+    parser.add_argument("--finetune-results", default="benchmarks/results/finetune")
     args = parser.parse_args()
     runs = [r for r in load(Path(args.results)) if r.get("normalized_scores")]
     out = Path(args.out)
@@ -452,6 +473,7 @@ def main() -> None:
     long_runs = [r for r in load(long_dir) if r.get("normalized_scores")] if long_dir.is_dir() else []
     lines += long_section(long_runs, plots)
     lines += tuning_section(Path(args.tuning))
+    lines += finetune_section(Path(args.finetune_results))
     out.write_text("\n".join(lines) + "\n")
     print(f"wrote {out} ({len(runs)} runs)")
 
