@@ -451,4 +451,7 @@ def main() -> None:
 
 
 if __name__ == "__main__":
+    # --compile: inductor builds its kernels in a pool of one process per core by default, which would
+    # take the other run's core for the length of the compile
+    os.environ.setdefault("TORCHINDUCTOR_COMPILE_THREADS", "1")
     main()

@@ -142,4 +142,7 @@ def main() -> int:
 
 if __name__ == "__main__":
     os.environ.setdefault("OMP_NUM_THREADS", "1")
+    # compile=True: inductor builds its kernels in a pool of one process per core by default, which
+    # would take the other run's core for the length of the compile
+    os.environ.setdefault("TORCHINDUCTOR_COMPILE_THREADS", "1")
     sys.exit(main())
