@@ -184,6 +184,10 @@ class FinetuneMixin:
             )
 
         self._online_phase = True
+        stats = self.train_stats
+        offline_names = stats.algo, stats.step_unit
+        # a NaN/inf online is reported at the env step (num_timesteps) whose update produced it
+        stats.algo, stats.step_unit = f"{cls_name} fine-tuning", "env step"
         try:
             # SB3's own loop; _setup_learn (below) swaps the mixed buffer in once the logger exists.
             OffPolicyAlgorithm.learn(
@@ -195,7 +199,9 @@ class FinetuneMixin:
                 reset_num_timesteps=reset_num_timesteps,
                 progress_bar=progress_bar,
             )
+            stats.check()  # SB3's loop logs per episode: the last updates may not have been checked
         finally:
+            stats.algo, stats.step_unit = offline_names
             self._online_phase = False
             if isinstance(self.replay_buffer, MixedReplayBuffer):
                 self.replay_buffer = self.replay_buffer.offline

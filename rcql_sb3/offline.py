@@ -43,10 +43,13 @@ class TrainStats:
     not once per step or per statistic.
 
     :param algo: Name of the algorithm (or phase) for the error message.
+    :param step_unit: What the steps passed to :meth:`add` count, for the message (``"env step"`` while
+        fine-tuning online).
     """
 
-    def __init__(self, algo: str = "training") -> None:
+    def __init__(self, algo: str = "training", step_unit: str = "gradient step") -> None:
         self.algo = algo
+        self.step_unit = step_unit
         self._pending: dict[tuple[str, ...], tuple[list[th.Tensor], list[int]]] = {}
         self._sums: dict[str, float] = {}
         self._counts: dict[str, int] = {}
@@ -73,7 +76,8 @@ class TrainStats:
         """
         for keys, (rows, steps) in self._pending.items():
             values = th.stack(rows).cpu().numpy().astype(np.float64)
-            check_finite(dict(zip(keys, values.T, strict=True)), np.asarray(steps), self.algo)
+            values_of = dict(zip(keys, values.T, strict=True))
+            check_finite(values_of, np.asarray(steps), self.algo, self.step_unit)
             for key, column in zip(keys, values.T, strict=True):
                 self._sums[key] = self._sums.get(key, 0.0) + float(column.sum())
                 self._counts[key] = self._counts.get(key, 0) + len(column)
@@ -93,13 +97,16 @@ class TrainStats:
         return out
 
 
-def check_finite(values: dict[str, np.ndarray], steps: np.ndarray, algo: str) -> None:
+def check_finite(
+    values: dict[str, np.ndarray], steps: np.ndarray, algo: str, step_unit: str = "gradient step"
+) -> None:
     """
     Stop training on the first NaN/inf of values already fetched from the device, naming the term and step.
 
     :param values: name -> (n,) values of one term at the steps ``steps``.
-    :param steps: (n,) the gradient steps of the values (``num_timesteps`` of each update).
+    :param steps: (n,) the steps of the values (``num_timesteps`` of each update).
     :param algo: Algorithm name for the message.
+    :param step_unit: What ``steps`` count (``"gradient step"``, ``"env step"``).
     :raises FloatingPointError: when a value is not finite.
     """
     finite = {name: np.isfinite(column) for name, column in values.items()}
@@ -109,7 +116,7 @@ def check_finite(values: dict[str, np.ndarray], steps: np.ndarray, algo: str) ->
     bad = [name for name, ok in finite.items() if not ok[first]]
     checked = f"step {steps[0]}" if len(steps) == 1 else f"steps {steps[0]}-{steps[-1]}"
     raise FloatingPointError(
-        f"{algo}: non-finite value in {', '.join(bad)} at gradient step {steps[first]} (found when "
+        f"{algo}: non-finite value in {', '.join(bad)} at {step_unit} {steps[first]} (found when "
         f"checking {checked}). Check the dataset for extreme rewards/observations, lower the learning "
         "rates, or use precision='fp32' if bf16 was on."
     )

@@ -391,7 +391,8 @@ class RCQL(OfflineAlgorithmMixin, FinetuneMixin, BehaviorMixin, CompiledStepMixi
             self._optimize(update_target)
         self._n_updates += 1
         # On the device until the logging interval, where the NaN/inf check also runs (no sync per step).
-        self.train_stats.add(stats, self.num_timesteps + 1)
+        # offline: the gradient step this update completes; online: the env step it follows
+        self.train_stats.add(stats, self.num_timesteps if self._online_phase else self.num_timesteps + 1)
         if self._online_phase and self._n_updates % FINITE_CHECK_INTERVAL == 0:
             # SB3's online loop logs per episodes (or never): check here so a NaN stops fine-tuning soon
             # and the pending statistics stay bounded.

@@ -205,6 +205,19 @@ def test_cql_mode_model_cannot_switch_the_relaxation_on_online(tiny_dataset_id):
     assert env.n_steps == 5
 
 
+def test_a_non_finite_loss_online_is_named_at_its_env_step(tiny_dataset_id):
+    model = make(hopper(), tiny_dataset_id, **CQL)
+    model.learn(3)
+    with th.no_grad():
+        model.critic.weights[-1].fill_(float("nan"))
+    # one env step, one update: SB3's loop would log only after episodes, the end of finetune checks
+    with pytest.raises(
+        FloatingPointError, match=r"^RCQL fine-tuning: non-finite value in .*critic_loss.* at env step 4 "
+    ):
+        model.finetune(1, reset_num_timesteps=False)
+    assert model.train_stats.algo == "RCQL" and model.train_stats.step_unit == "gradient step"
+
+
 def test_save_load_mid_finetuning_continues(tiny_dataset_id, tmp_path):
     model = make(hopper(), tiny_dataset_id)
     model.learn(5)
