@@ -36,7 +36,8 @@ class TrainStats:
     """
     Per-step training statistics, kept on the device until they are checked and reduced.
 
-    :meth:`add` stacks one step's scalars into one tensor and synchronises nothing. :meth:`check` fetches
+    :meth:`add` stacks one step's scalars into one tensor and synchronises nothing (but every
+    ``FINITE_CHECK_INTERVAL``-th row, which checks). :meth:`check` fetches
     everything added since the last check in one transfer, stops training on the first NaN/inf (naming the
     term and the step, see :func:`check_finite`) and folds the values into the interval's sums.
     :meth:`reduce` checks and returns the interval's means. So a GPU stream synchronises once per check,
@@ -51,6 +52,7 @@ class TrainStats:
         self.algo = algo
         self.step_unit = step_unit
         self._pending: dict[tuple[str, ...], tuple[list[th.Tensor], list[int]]] = {}
+        self._n_pending = 0
         self._sums: dict[str, float] = {}
         self._counts: dict[str, int] = {}
         self._maxima: dict[str, float] = {}
@@ -66,6 +68,11 @@ class TrainStats:
         rows, steps = self._pending.setdefault(keys, ([], []))
         rows.append(row)
         steps.append(step)
+        self._n_pending += 1
+        if self._n_pending >= FINITE_CHECK_INTERVAL:
+            # a loop that logs rarely (SB3's online loop logs per episode) still stops on a NaN within
+            # this many steps, and the pending rows stay bounded
+            self.check()
 
     def check(self) -> None:
         """
@@ -83,6 +90,7 @@ class TrainStats:
                 self._counts[key] = self._counts.get(key, 0) + len(column)
                 self._maxima[key] = max(self._maxima.get(key, -np.inf), float(column.max()))
         self._pending.clear()
+        self._n_pending = 0
 
     def reduce(self) -> dict[str, float]:
         """:return: name -> mean (max for ``*_max``) over the steps since the last call; then clears."""

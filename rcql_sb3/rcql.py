@@ -27,7 +27,7 @@ from rcql_sb3.compiled import CompiledStepMixin
 from rcql_sb3.data import DatasetInfo
 from rcql_sb3.finetune import FinetuneMixin
 from rcql_sb3.losses import critic_loss_terms
-from rcql_sb3.offline import FINITE_CHECK_INTERVAL, OfflineAlgorithmMixin, TrainStats, build_static_buffer
+from rcql_sb3.offline import OfflineAlgorithmMixin, TrainStats, build_static_buffer
 from rcql_sb3.params import check_action_space, check_hyperparams
 from rcql_sb3.policies import (
     RCQLPolicy,
@@ -393,10 +393,6 @@ class RCQL(OfflineAlgorithmMixin, FinetuneMixin, BehaviorMixin, CompiledStepMixi
         # On the device until the logging interval, where the NaN/inf check also runs (no sync per step).
         # offline: the gradient step this update completes; online: the env step it follows
         self.train_stats.add(stats, self.num_timesteps if self._online_phase else self.num_timesteps + 1)
-        if self._online_phase and self._n_updates % FINITE_CHECK_INTERVAL == 0:
-            # SB3's online loop logs per episodes (or never): check here so a NaN stops fine-tuning soon
-            # and the pending statistics stay bounded.
-            self.train_stats.check()
         return stats
 
     def _backward(self, data: Any) -> dict[str, th.Tensor]:

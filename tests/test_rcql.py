@@ -602,3 +602,13 @@ def test_non_finite_pretraining_and_bc_losses_are_named(env, tiny_dataset_id):
         bc.policy.actor.mu.weight.fill_(float("nan"))
     with pytest.raises(FloatingPointError, match=r"BC: non-finite value in bc_loss.* at gradient step 1 "):
         bc.learn(3)
+
+
+def test_train_stats_check_themselves_every_finite_check_interval_rows():
+    from rcql_sb3.offline import FINITE_CHECK_INTERVAL
+
+    stats = TrainStats("RCQL fine-tuning", step_unit="env step")
+    for step in range(1, FINITE_CHECK_INTERVAL):
+        stats.add({"critic_loss": th.tensor(float("nan") if step == 5 else 1.0)}, step)
+    with pytest.raises(FloatingPointError, match=r"critic_loss at env step 5 .*steps 1-1000"):
+        stats.add({"critic_loss": th.tensor(1.0)}, FINITE_CHECK_INTERVAL)  # the bound: no reduce needed
