@@ -15,6 +15,12 @@ The studies live in ``benchmarks/results/tuning/studies.db`` (sqlite, committed)
 session) leaves a trial without heartbeat: the next worker marks it failed and reruns it with the same
 parameters, reusing the seeds it had finished. ``python benchmarks/run_tuning.py --report`` prints
 each study's trials and best values.
+
+Once a study has its trials, ``python benchmarks/run_tuning.py --write-zoo`` writes its best trial's
+values into ``zoo_configs/<algo>.yml`` under the study's dataset and the HalfCheetah dataset of the same
+tier (``ZOO_TARGETS``), with a comment naming the study, the trial and its score: the entries the 100k
+comparison (``run_quality.py --algos cql rcql``) then runs. Studies short of ``--trials`` complete
+trials are left out, and say so.
 """
 
 from __future__ import annotations
@@ -28,6 +34,14 @@ HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 DATASETS = ["bench/hopper/medium-v0", "bench/hopper/random-v0"]
 ALGOS = ["rcql", "cql"]
+# Where --write-zoo puts a study's best values: its own dataset, and HalfCheetah's of the same tier. The
+# comparison tunes on the two Hopper tiers only (issue 14); HalfCheetah takes the same tier's values, as
+# the thesis picks C per kind of data.
+ZOO_TARGETS = {
+    "bench/hopper/medium-v0": ["bench/hopper/medium-v0", "bench/halfcheetah/medium-v0"],
+    "bench/hopper/random-v0": ["bench/hopper/random-v0", "bench/halfcheetah/random-v0"],
+}
+TUNED_MARK = "# tuned:"
 
 
 def study_name(algo: str, dataset: str) -> str:
@@ -86,6 +100,101 @@ def report(storage: str) -> None:
                 )
 
 
+def yaml_value(value) -> str:
+    """A search value as YAML: floats to four significant digits (the search's resolution is coarser)."""
+    import yaml
+
+    if isinstance(value, float):
+        value = float(f"{value:.4g}")
+    return yaml.safe_dump(value, default_flow_style=True).strip().removesuffix("...").strip()
+
+
+def replace_entry(
+    text: str, key: str, anchor: str, comment: str, params: dict, searched: tuple[str, ...] = ()
+) -> str:
+    """
+    ``text`` (a zoo config) with the top-level entry ``key`` set to ``<<: *anchor`` plus ``params``.
+
+    The entry's other overrides are kept, its previous tuned values (any of ``searched``) and comment
+    replaced; an entry that is missing is appended.
+
+    :param text: the YAML file's text
+    :param key: the entry (a dataset id)
+    :param anchor: the YAML anchor of the file's default entry (``rcql-default``)
+    :param comment: one line saying where the values come from
+    :param params: the tuned hyperparameters
+    :param searched: every hyperparameter the study searched (a value of an earlier best is dropped)
+    :return: the new text
+    """
+    lines = text.splitlines()
+    head = f"{key}:"
+    start = next((i for i, line in enumerate(lines) if line.rstrip() == head), None)
+    if start is None:
+        kept, start, end = [], len(lines), len(lines)
+    else:
+        end = start + 1
+        while end < len(lines) and lines[end].startswith(" "):
+            end += 1
+        kept = [
+            line
+            for line in lines[start + 1 : end]
+            if not line.strip().startswith(TUNED_MARK)
+            and line.strip() != f"<<: *{anchor}"
+            and line.strip().split(":", 1)[0] not in {*params, *searched}
+        ]
+    block = [head, f"  {TUNED_MARK} {comment}", f"  <<: *{anchor}"]
+    block += [f"  {name}: {yaml_value(value)}" for name, value in params.items()] + kept
+    return "\n".join(lines[:start] + block + lines[end:]) + "\n"
+
+
+def write_zoo(storage: str, trials: int, zoo: Path) -> list[str]:
+    """
+    Write every full study's best values into ``zoo/<algo>.yml`` (see ``ZOO_TARGETS``).
+
+    :param storage: the studies' Optuna storage URL
+    :param trials: complete trials a study needs before its values are written
+    :param zoo: the folder of the zoo configs
+    :return: one line per study saying what was written, or why not
+    """
+    import optuna
+    import yaml
+
+    said = []
+    for dataset in DATASETS:
+        for algo in ALGOS:
+            name = study_name(algo, dataset)
+            study = load_study(storage, name)
+            done = (
+                []
+                if study is None
+                else study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))
+            )
+            if len(done) < trials:
+                said.append(f"{name}: {len(done)} of {trials} trials complete, nothing written")
+                continue
+            best = max(done, key=lambda t: t.value)
+            values = [t.value for t in done]
+            comment = (
+                f"Optuna study {name} (benchmarks/results/tuning/studies.db), trial #{best.number}, the "
+                f"best last-3 score of {len(done)} trials: {best.value:.1f} "
+                f"(all: {min(values):.1f} to {max(values):.1f})"
+            )
+            path = zoo / f"{algo}.yml"
+            text = path.read_text()
+            searched = tuple(sorted({p for t in study.get_trials(deepcopy=False) for p in t.params}))
+            for key in ZOO_TARGETS[dataset]:
+                text = replace_entry(text, key, f"{algo}-default", comment, best.params, searched)
+            yaml.safe_load(text)  # a file that no longer parses is not written
+            partial = path.with_suffix(".yml.partial")
+            partial.write_text(text)
+            partial.replace(path)
+            targets = ", ".join(ZOO_TARGETS[dataset])
+            said.append(
+                f"{name}: trial #{best.number} ({best.value:.1f}) -> {path} [{targets}]: {best.params}"
+            )
+    return said
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -99,12 +208,23 @@ def main() -> int:
     parser.add_argument("--threads", type=int, default=1, help="torch threads of this worker")
     parser.add_argument("--max-trials-here", type=int, default=None, help="stop this worker after N trials")
     parser.add_argument("--report", action="store_true", help="print the studies and exit")
+    parser.add_argument(
+        "--write-zoo",
+        action="store_true",
+        help="write each full study's best values into zoo_configs/ and exit",
+    )
+    parser.add_argument(
+        "--zoo", default=str(ROOT / "zoo_configs"), help="the zoo configs' folder (--write-zoo)"
+    )
     args = parser.parse_args()
     results = Path(args.results).resolve()
     results.mkdir(parents=True, exist_ok=True)
     storage = f"sqlite:///{results / 'studies.db'}"
     if args.report:
         report(storage)
+        return 0
+    if args.write_zoo:
+        print("\n".join(write_zoo(storage, args.trials, Path(args.zoo))))
         return 0
     import torch as th
 
