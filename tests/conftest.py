@@ -17,6 +17,8 @@ Fixtures (all session-scoped, built once per test session, in a temporary direct
   so tests may modify it.
 - ``tiny_episodes``: the raw episodes of ``tiny_dataset_id`` (list of dicts, the input of
   ``write_minari_dataset``); tests must not modify them.
+- ``benchmark_script``: ``benchmark_script("run_quality")`` imports ``benchmarks/run_quality.py``
+  (the benchmarks are scripts, not a package) as a fresh module.
 
 An autouse session fixture also points ``RCQL_SB3_CACHE_DIR`` at a temporary directory, so the
 cluster cache of the tests never touches ``~/.cache``, and another runs the session in a temporary
@@ -28,7 +30,9 @@ land in the checkout.
 from __future__ import annotations
 
 import copy
+import importlib.util
 import os
+from pathlib import Path
 
 import gymnasium as gym
 import numpy as np
@@ -171,3 +175,15 @@ def tiny_d4rl_mapping(tiny_dataset_id, tiny_episodes):
     mapping = episodes_to_d4rl(copy.deepcopy(tiny_episodes))
     mapping.update(env_id="Hopper-v5", ref_min_score=HOPPER_REF_MIN, ref_max_score=HOPPER_REF_MAX)
     return mapping
+
+
+@pytest.fixture
+def benchmark_script():
+    def load(name: str):
+        path = Path(__file__).resolve().parents[1] / "benchmarks" / f"{name}.py"
+        spec = importlib.util.spec_from_file_location(name, path)
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+        return module
+
+    return load

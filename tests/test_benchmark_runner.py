@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
 import sys
 from pathlib import Path
@@ -12,15 +11,10 @@ from stopping import Kill
 
 from rcql_sb3.experiment import run_training
 
-RUNNER = Path(__file__).resolve().parents[1] / "benchmarks" / "run_quality.py"
-
 
 @pytest.fixture()
-def run_quality():
-    spec = importlib.util.spec_from_file_location("run_quality", RUNNER)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+def run_quality(benchmark_script):
+    return benchmark_script("run_quality")
 
 
 def test_rerunning_the_runner_resumes_a_stopped_run(run_quality, tiny_dataset_id, tmp_path, monkeypatch):

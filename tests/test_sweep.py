@@ -396,10 +396,8 @@ def test_conditional_search_space_entry_is_sampled_only_when_its_condition_holds
     assert set(fixed) == {"relax_c_quantile"}
 
 
-def test_run_tuning_runs_the_study_rcql_sweep_runs(tmp_path, monkeypatch):
+def test_run_tuning_runs_the_study_rcql_sweep_runs(tmp_path, monkeypatch, benchmark_script):
     """benchmarks/run_tuning.py calls the experiment layer, not the CLI: the same study settings."""
-    import importlib.util
-
     from rcql_sb3.experiment import study as study_module
 
     seen = []
@@ -407,10 +405,7 @@ def test_run_tuning_runs_the_study_rcql_sweep_runs(tmp_path, monkeypatch):
         study_module, "optimize_grid", lambda settings, *a, **k: seen.append((settings, a, k))
     )
     monkeypatch.setattr(sweep, "optimize_grid", lambda settings, *a, **k: seen.append((settings, a, k)))
-    runner = Path(__file__).resolve().parents[1] / "benchmarks" / "run_tuning.py"
-    spec = importlib.util.spec_from_file_location("run_tuning", runner)
-    run_tuning = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(run_tuning)
+    run_tuning = benchmark_script("run_tuning")
     results, logs = tmp_path / "results", tmp_path / "logs"
     argv = ["run_tuning.py", "--results", str(results), "--logs", str(logs), "--max-trials-here", "1"]
     monkeypatch.setattr(sys, "argv", argv)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import importlib.util
 import shutil
 from pathlib import Path
 
@@ -14,7 +13,6 @@ from optuna.distributions import CategoricalDistribution, FloatDistribution
 from rcql_sb3.experiment.config import resolve_hyperparams
 
 ROOT = Path(__file__).resolve().parents[1]
-RUNNER = ROOT / "benchmarks" / "run_tuning.py"
 RCQL_SPACE = {
     "relax_log_c": CategoricalDistribution([None, 0.0, 2.0, 4.0, "auto"]),
     "relax_c_quantile": FloatDistribution(0.1, 0.9),
@@ -24,11 +22,8 @@ RCQL_SPACE = {
 
 
 @pytest.fixture()
-def run_tuning():
-    spec = importlib.util.spec_from_file_location("run_tuning", RUNNER)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+def run_tuning(benchmark_script):
+    return benchmark_script("run_tuning")
 
 
 def add_trial(study: optuna.Study, value: float, **params) -> None:
