@@ -336,6 +336,11 @@ def tuning_section(db: Path) -> list[str]:
                 f"Best: trial {best.number}, {best.value:.1f} ({best.params}); values {values.min():.1f} to "
                 f"{values.max():.1f}, median {np.median(values):.1f}."
             )
+            # whether the study is still moving (issue 14: "more if the study is still moving")
+            running_best = np.maximum.accumulate([t.value for t in sorted(complete, key=lambda t: t.number)])
+            lines.append(
+                f"Best so far after each complete trial: {', '.join(f'{v:.1f}' for v in running_best)}."
+            )
         lines += ["", "| trial | state | value | seed 0 | seed 1 | parameters |", "|---|---|---|---|---|---|"]
         for t in trials:
             seeds = t.user_attrs.get("seed_scores", {})
