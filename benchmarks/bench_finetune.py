@@ -23,12 +23,13 @@ import argparse
 import json
 import os
 import platform
-import subprocess
 import time
 from pathlib import Path
 
 import numpy as np
 import torch as th
+
+from rcql_sb3.experiment.records import git_commit
 
 ALGOS = ("cql", "rcql", "sac")
 
@@ -197,9 +198,7 @@ def main() -> None:
         return
     th.set_num_threads(args.threads)
     results.mkdir(parents=True, exist_ok=True)
-    commit = subprocess.run(
-        ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True
-    ).stdout.strip()
+    commit = git_commit()  # the checkout of the rcql_sb3 that runs
     machine = {"platform": platform.platform(), "cpus": os.cpu_count(), "torch": th.__version__}
     for seed in args.seeds:
         for algo in args.algos:

@@ -109,6 +109,8 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--out", default=str(HERE / "results" / "layout.json"))
     args = parser.parse_args()
+    from rcql_sb3.experiment.records import git_commit
+
     load_at_start = os.getloadavg()
     rows = {(v, name): [] for v in args.variants for name in LAYOUTS}
     started = time.perf_counter()
@@ -134,9 +136,7 @@ def main() -> None:
                 "rounds": rounds,
             }
         )
-    commit = subprocess.run(
-        ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True, cwd=HERE
-    ).stdout.strip()
+    commit = git_commit()  # the checkout of the rcql_sb3 that runs
     with open("/proc/cpuinfo") as f:
         cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), None)
     record = {

@@ -33,7 +33,6 @@ import math
 import os
 import platform
 import statistics
-import subprocess
 import time
 from pathlib import Path
 
@@ -43,6 +42,7 @@ import torch as th
 from torch import nn
 
 from rcql_sb3 import RCQL
+from rcql_sb3.experiment.records import git_commit
 
 DIMS = {"hopper": (11, 3), "halfcheetah": (17, 6)}
 HIDDEN = [256, 256]
@@ -475,12 +475,7 @@ def main() -> None:
             if args.first_layer and index == 0 and args.device == "cpu":
                 first_layers[task] = first_layer_comparison(*DIMS[task])
                 print(f"{task:12s} critic fwd+bwd (ms): {first_layers[task]}", flush=True)
-    try:
-        commit = subprocess.run(
-            ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True
-        ).stdout.strip()
-    except OSError:
-        commit = None
+    commit = git_commit()  # the checkout of the rcql_sb3 that runs
     result = {
         "machine": {
             "platform": platform.platform(),

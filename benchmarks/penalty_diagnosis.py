@@ -17,11 +17,12 @@ import argparse
 import json
 import os
 import platform
-import subprocess
 from pathlib import Path
 
 import torch as th
 from run_quality import train_curves  # benchmarks/ is on sys.path when run as a script
+
+from rcql_sb3.experiment.records import git_commit
 
 # variant -> (zoo_configs algorithm, overrides)
 VARIANTS = {
@@ -83,12 +84,12 @@ def main() -> None:
             )
             rows = read_progress(root)
         results[variant] = {"algo": algo, "overrides": overrides, "rows": rows}
-    commit = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True).stdout
+    commit = git_commit()  # the checkout of the rcql_sb3 that runs
     record = {
         "dataset": args.dataset,
         "steps": args.steps,
         "seed": args.seed,
-        "commit": commit.strip(),
+        "commit": commit,
         "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "torch": th.__version__},
         "variants": results,
     }

@@ -33,13 +33,14 @@ import json
 import os
 import platform
 import shutil
-import subprocess
 import time
 import traceback
 from pathlib import Path
 
 import numpy as np
 import torch as th
+
+from rcql_sb3.experiment.records import git_commit
 
 # random-v0 is D4RL's recipe (an untrained SAC policy); uniform-v0 the uniform-action tier that was
 # random-v0 before 2026-12-14 (the results made on it then are relabelled uniform-v0). On uniform
@@ -364,9 +365,7 @@ def main() -> None:
     out_dir = Path(args.results)
     out_dir.mkdir(parents=True, exist_ok=True)
     machine = {"platform": platform.platform(), "cpus": os.cpu_count(), "torch": th.__version__}
-    commit = subprocess.run(
-        ["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True
-    ).stdout.strip()
+    commit = git_commit()  # the checkout of the rcql_sb3 that runs
     if args.ray or args.ray_address:
         from rcql_sb3.experiment.runner import RayRun, print_report, run_on_ray
 

@@ -62,3 +62,20 @@ def test_precision_and_compile_reach_the_runs_they_name(run_quality, tmp_path, m
     # the bf16 twin keeps its precision under a grid-wide --precision fp32
     assert seen["rcql-bf16"]["precision"] == "bf16" and seen["rcql-bf16"]["compile"] is True
     assert "precision" not in seen["bc"] and "compile" not in seen["bc"]
+
+
+def test_records_name_the_commit_of_the_code_that_runs_not_of_the_working_directory(tmp_path, monkeypatch):
+    import subprocess
+
+    import rcql_sb3
+    from rcql_sb3.experiment.records import git_commit
+
+    checkout = Path(rcql_sb3.__file__).resolve().parents[1]
+    head = subprocess.run(
+        ["git", "-C", str(checkout), "rev-parse", "--short", "HEAD"], capture_output=True, text=True
+    )
+    if head.returncode != 0:
+        pytest.skip("rcql_sb3 is not in a git checkout here (an installed package)")
+    monkeypatch.chdir(tmp_path)  # a long run started elsewhere, with this package on PYTHONPATH
+    commit = git_commit()
+    assert commit in (head.stdout.strip(), head.stdout.strip() + "-dirty")

@@ -27,14 +27,27 @@ def machine_info() -> dict[str, Any]:
 
 
 def git_commit() -> str | None:
-    """:return: the short commit of the working directory's checkout (None outside git)."""
+    """
+    The commit of the code that runs: the git checkout holding this ``rcql_sb3`` package, not the
+    working directory's (a long run started from one checkout with the package of a frozen worktree on
+    ``PYTHONPATH`` records the worktree's commit). ``-dirty`` is appended when the package's tracked
+    files differ from that commit.
+
+    :return: the short commit, or None when the package is not in a git checkout (a pip install).
+    """
     import subprocess
 
+    package = Path(__file__).resolve().parents[1]
+    git = ["git", "-C", str(package.parent)]
     try:
-        out = subprocess.run(["git", "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
+        out = subprocess.run([*git, "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
+        if out.returncode != 0 or not out.stdout.strip():
+            return None
+        status = [*git, "status", "--porcelain", "--untracked-files=no", "--", package.name]
+        changed = subprocess.run(status, capture_output=True, text=True)
     except OSError:
         return None
-    return out.stdout.strip() or None
+    return out.stdout.strip() + ("-dirty" if changed.stdout.strip() else "")
 
 
 def jsonable(value: Any) -> Any:
