@@ -109,6 +109,8 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--out", default=str(HERE / "results" / "layout.json"))
     args = parser.parse_args()
+    from bench_throughput import cpu_model  # benchmarks/ is on sys.path when run as a script
+
     from rcql_sb3.experiment.records import git_commit
 
     load_at_start = os.getloadavg()
@@ -136,14 +138,11 @@ def main() -> None:
                 "rounds": rounds,
             }
         )
-    commit = git_commit()  # the checkout of the rcql_sb3 that runs
-    with open("/proc/cpuinfo") as f:
-        cpu = next((line.split(":", 1)[1].strip() for line in f if line.startswith("model name")), None)
     record = {
         "task": args.task,
         "seconds": args.seconds,
-        "commit": commit,
-        "cpu": cpu,
+        "commit": git_commit(),  # the checkout of the rcql_sb3 that runs
+        "cpu": cpu_model(),
         "cpus": os.cpu_count(),
         "load_average_at_start": load_at_start,
         "wall_s": time.perf_counter() - started,
