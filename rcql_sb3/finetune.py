@@ -25,6 +25,7 @@ from stable_baselines3.common.save_util import load_from_pkl, save_to_pkl
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
 from stable_baselines3.common.vec_env import VecEnv, unwrap_vec_normalize
 
+from rcql_sb3.allocator import retain_freed_memory
 from rcql_sb3.buffers import StaticReplayBuffer
 from rcql_sb3.online_buffers import MixedReplayBuffer, check_offline_fraction
 
@@ -183,6 +184,7 @@ class FinetuneMixin:
                 handle_timeout_termination=True,
             )
 
+        retain_freed_memory()  # see rcql_sb3/allocator.py
         self._online_phase = True
         stats = self.train_stats
         offline_names = stats.algo, stats.step_unit

@@ -19,6 +19,7 @@ from gymnasium import spaces
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.type_aliases import MaybeCallback
 
+from rcql_sb3.allocator import retain_freed_memory
 from rcql_sb3.buffers import StaticReplayBuffer
 from rcql_sb3.data import DatasetInfo
 
@@ -254,6 +255,7 @@ class OfflineAlgorithmMixin:
         total_timesteps, callback = self._setup_learn(
             total_timesteps, callback, reset_num_timesteps, tb_log_name or type(self).__name__, progress_bar
         )
+        retain_freed_memory()  # every step reuses the last one's pages (rcql_sb3/allocator.py)
         # Pre-training first: it shows its own progress bar, and rich shows one live bar at a time.
         internal_callbacks = self._on_offline_training_start(progress_bar)
         callback.on_training_start(locals(), globals())
