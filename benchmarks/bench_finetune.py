@@ -22,14 +22,13 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import time
 from pathlib import Path
 
 import numpy as np
 import torch as th
 
-from rcql_sb3.experiment.records import git_commit
+from rcql_sb3.experiment.records import git_commit, machine_info
 
 ALGOS = ("cql", "rcql", "sac")
 
@@ -199,7 +198,7 @@ def main() -> None:
     th.set_num_threads(args.threads)
     results.mkdir(parents=True, exist_ok=True)
     commit = git_commit()  # the checkout of the rcql_sb3 that runs
-    machine = {"platform": platform.platform(), "cpus": os.cpu_count(), "torch": th.__version__}
+    machine = machine_info()
     for seed in args.seeds:
         for algo in args.algos:
             path = results / f"{algo}__s{seed}.json"

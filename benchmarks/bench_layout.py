@@ -109,9 +109,7 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--out", default=str(HERE / "results" / "layout.json"))
     args = parser.parse_args()
-    from bench_throughput import cpu_model  # benchmarks/ is on sys.path when run as a script
-
-    from rcql_sb3.experiment.records import git_commit
+    from rcql_sb3.experiment.records import cpu_model, git_commit
 
     load_at_start = os.getloadavg()
     rows = {(v, name): [] for v in args.variants for name in LAYOUTS}

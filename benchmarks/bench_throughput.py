@@ -42,7 +42,7 @@ import torch as th
 from torch import nn
 
 from rcql_sb3 import RCQL
-from rcql_sb3.experiment.records import git_commit
+from rcql_sb3.experiment.records import cpu_flags, cpu_model, git_commit
 
 DIMS = {"hopper": (11, 3), "halfcheetah": (17, 6)}
 HIDDEN = [256, 256]
@@ -418,27 +418,6 @@ def first_layer_comparison(obs_dim: int, act_dim: int, repeats: int = 5) -> dict
                 step()
             out[f"{name}-{precision}-ms"] = 1e3 * (time.perf_counter() - start) / repeats
     return out
-
-
-def cpu_flags() -> list[str]:
-    try:
-        flags = next(
-            line for line in Path("/proc/cpuinfo").read_text().splitlines() if line.startswith("flags")
-        )
-    except (OSError, StopIteration):
-        return []
-    return sorted(f for f in flags.split() if f.startswith(("avx512", "amx")))
-
-
-def cpu_model() -> str | None:
-    try:
-        return next(
-            line.split(":", 1)[1].strip()
-            for line in Path("/proc/cpuinfo").read_text().splitlines()
-            if line.startswith("model name")
-        )
-    except (OSError, StopIteration):
-        return None
 
 
 def main() -> None:

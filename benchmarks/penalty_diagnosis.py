@@ -16,13 +16,12 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 from pathlib import Path
 
 import torch as th
 from run_quality import train_curves  # benchmarks/ is on sys.path when run as a script
 
-from rcql_sb3.experiment.records import git_commit
+from rcql_sb3.experiment.records import git_commit, machine_info
 
 # variant -> (zoo_configs algorithm, overrides)
 VARIANTS = {
@@ -90,7 +89,7 @@ def main() -> None:
         "steps": args.steps,
         "seed": args.seed,
         "commit": commit,
-        "machine": {"platform": platform.platform(), "cpus": os.cpu_count(), "torch": th.__version__},
+        "machine": machine_info(),
         "variants": results,
     }
     out = Path(args.out)

@@ -40,7 +40,7 @@ from pathlib import Path
 import numpy as np
 import torch as th
 
-from rcql_sb3.experiment.records import git_commit
+from rcql_sb3.experiment.records import git_commit, machine_info
 
 # random-v0 is D4RL's recipe (an untrained SAC policy); uniform-v0 the uniform-action tier that was
 # random-v0 before 2026-12-14 (the results made on it then are relabelled uniform-v0). On uniform
@@ -364,7 +364,7 @@ def main() -> None:
     th.set_num_threads(args.threads)
     out_dir = Path(args.results)
     out_dir.mkdir(parents=True, exist_ok=True)
-    machine = {"platform": platform.platform(), "cpus": os.cpu_count(), "torch": th.__version__}
+    machine = machine_info()
     commit = git_commit()  # the checkout of the rcql_sb3 that runs
     if args.ray or args.ray_address:
         from rcql_sb3.experiment.runner import RayRun, print_report, run_on_ray

@@ -4,10 +4,12 @@ glibc malloc settings for the training loop.
 A CQL step allocates and frees the same few large activations every step ((n_critics, B·M, 256)
 float32: 16 MB at batch 256 with M = 31 actions per state). With glibc's default settings those
 blocks are handed back to the kernel when freed (``mmap``'d or trimmed from the top of the heap)
-and mapped afresh at the next step, so every step pays ~12–15k page faults, each zeroing a fresh
-4 KiB page: 6–20% of a one-thread CPU step (``benchmarks/bench_allocator.py``). Raising the mmap
-threshold and the trim threshold keeps freed blocks in the heap for the next step. It changes when
-memory goes back to the operating system, never what is computed.
+and mapped afresh at the next step, so every step pays 12–21k page faults, each zeroing a fresh
+4 KiB page. Raising the mmap threshold and the trim threshold keeps freed blocks in the heap for the
+next step: one thread, Hopper and HalfCheetah dims, CQL and RCQL, eager and compiled, the step ran
+×1.10–×1.42 as fast in CPU time (median ×1.2) for at most 27 MiB more peak memory
+(``benchmarks/bench_allocator.py``, results/allocator.json). It changes when memory goes back to the
+operating system, never what is computed.
 """
 
 from __future__ import annotations

@@ -10,6 +10,7 @@ import pytest
 from stopping import Kill
 
 from rcql_sb3.experiment import run_training
+from rcql_sb3.experiment.records import machine_info
 
 
 @pytest.fixture()
@@ -43,6 +44,9 @@ def test_rerunning_the_runner_resumes_a_stopped_run(run_quality, tiny_dataset_id
     record = json.loads((results / f"{name}.json").read_text())
     assert record["resumed_from"] == 10 and record["timesteps"] == [10, 20]
     assert not (results / "checkpoints" / name).exists() and not (results / f"{name}.lock").exists()
+    # where it ran, with the CPU model: rates differ between machines of one kind
+    assert record["machine"] == {**machine_info(), "hostname": record["machine"]["hostname"]}
+    assert set(record["machine"]) >= {"platform", "cpus", "cpu", "torch", "hostname"}
 
 
 def test_precision_and_compile_reach_the_runs_they_name(run_quality, tmp_path, monkeypatch):

@@ -425,3 +425,38 @@ def test_run_tuning_runs_the_study_rcql_sweep_runs(tmp_path, monkeypatch, benchm
     assert b_kwargs["max_trials"] == c_kwargs["max_trials"] == 8
     assert b_kwargs["enqueue_defaults"] is c_kwargs["enqueue_defaults"] is True
     assert c_kwargs.get("n_jobs", 1) == 1 and c_kwargs.get("ray_address") is None
+
+
+def test_a_retry_takes_a_seed_whose_record_was_written_but_whose_score_was_not_stored(
+    tiny_dataset_id, tmp_path
+):
+    """Stopped between writing seed 0's record and storing its score: the retry reads the record."""
+    optuna = pytest.importorskip("optuna")
+    argv = _multi_seed_argv(tiny_dataset_id, tmp_path, "--n-trials", "1")
+    storage = f"sqlite:///{tmp_path / 'study.db'}"
+    study = optuna.create_study(study_name="multi", storage=storage, direction="maximize")
+    params = {"cql_alpha": 2.0, "init_from_behavior": False}
+    study.add_trial(
+        optuna.trial.create_trial(
+            state=optuna.trial.TrialState.FAIL,
+            params=params,
+            distributions={
+                "cql_alpha": optuna.distributions.FloatDistribution(0.5, 20.0, log=True),
+                "init_from_behavior": optuna.distributions.CategoricalDistribution([False, True]),
+            },
+        )
+    )
+    retry_callback_class()()(study, study.trials[0])
+    records = tmp_path / "records"
+    records.mkdir()
+    (records / "trial_000_s0.json").write_text(json.dumps({"params": params, "last3_score": 77.0}))
+    # a record of other parameters under the same name is not taken for this trial's seed 1
+    (records / "trial_000_s1.json").write_text(
+        json.dumps({"params": {**params, "cql_alpha": 3.0}, "last3_score": 1000.0})
+    )
+    assert sweep.main(argv) == 0
+    retried = study.trials[1]
+    assert not (records / "trial_001_s0.json").exists()  # seed 0 not run again
+    seed1 = json.loads((records / "trial_001_s1.json").read_text())
+    assert retried.user_attrs["seed_scores"] == {"0": 77.0, "1": seed1["last3_score"]}
+    assert retried.value == pytest.approx((77.0 + seed1["last3_score"]) / 2)

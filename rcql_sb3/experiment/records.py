@@ -14,13 +14,40 @@ from typing import Any
 import numpy as np
 
 
+def cpu_model() -> str | None:
+    """:return: the CPU's model name from ``/proc/cpuinfo`` (None where there is none)."""
+    try:
+        return next(
+            line.split(":", 1)[1].strip()
+            for line in Path("/proc/cpuinfo").read_text().splitlines()
+            if line.startswith("model name")
+        )
+    except (OSError, StopIteration):
+        return None
+
+
+def cpu_flags() -> list[str]:
+    """:return: the CPU's AVX-512 and AMX flags (which say whether bf16 has hardware support)."""
+    try:
+        flags = next(
+            line for line in Path("/proc/cpuinfo").read_text().splitlines() if line.startswith("flags")
+        )
+    except (OSError, StopIteration):
+        return []
+    return sorted(f for f in flags.split() if f.startswith(("avx512", "amx")))
+
+
 def machine_info() -> dict[str, Any]:
-    """:return: where a run ran, in the keys of ``benchmarks/run_quality.py`` (plus the host name)."""
+    """
+    :return: where a run ran: platform, CPU count, torch, host name and the CPU model (steps/s
+        differ between machines of one kind: the VMs of this project have been 2.0 and 2.6 GHz Xeons).
+    """
     import torch as th
 
     return {
         "platform": platform.platform(),
         "cpus": os.cpu_count(),
+        "cpu": cpu_model(),
         "torch": th.__version__,
         "hostname": socket.gethostname(),
     }

@@ -5,6 +5,7 @@ and :func:`run_optimize`, which runs a study this way or as a Ray Tune search
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import sys
@@ -119,6 +120,24 @@ class StudySettings:
             study.sampler = make_sampler(seed + n_existing)
         return study
 
+    def _recorded_scores(self, number: int, params: dict[str, Any]) -> dict[str, float]:
+        """
+        Seed scores of trial ``number`` read from its records (a process stopped after writing a
+        seed's record and before storing its score in the study leaves only the record).
+        """
+        if self.records_dir is None:
+            return {}
+        found = {}
+        for seed in self.seeds:
+            path = Path(self.records_dir) / f"trial_{number:03d}_s{seed}.json"
+            if not path.is_file():
+                continue
+            record = json.loads(path.read_text())
+            value = record.get(f"{self.score}_score")
+            if record.get("params") == params and value is not None:
+                found[str(seed)] = float(value)
+        return found
+
     def multi_seed_objective(self, trial: Any) -> float:
         """
         One trial of several seeds: a run per seed with the sampled hyperparameters, each written as a
@@ -134,6 +153,8 @@ class StudySettings:
             history = retry_callback_class().retry_history(trials[trial.number])
         for number in history:
             scores.update(trials[number].user_attrs.get("seed_scores", {}))
+            for seed, value in self._recorded_scores(number, trial.params).items():
+                scores.setdefault(seed, value)
         trial.set_user_attr("seed_scores", scores)
         first_attempt = history[0] if history else trial.number
         for seed in self.seeds:
@@ -162,8 +183,6 @@ class StudySettings:
             except FloatingPointError as e:
                 trial.set_user_attr("error", str(e))
                 raise optuna.TrialPruned(f"diverged: {e}") from e
-            if checkpoint_dir is not None:  # the record holds the finished run now
-                shutil.rmtree(checkpoint_dir, ignore_errors=True)
             value = record[f"{self.score}_score"]
             if value is None:
                 raise UserError(f"{self.dataset} has no reference scores: --seeds needs normalized scores")
@@ -179,6 +198,8 @@ class StudySettings:
             scores[str(seed)] = float(value)
             trial.set_user_attr("seed_scores", scores)
             trial.set_user_attr("hyperparams", jsonable(record["hyperparams"]))
+            if checkpoint_dir is not None:  # last: until the score is stored, a retry resumes from it
+                shutil.rmtree(checkpoint_dir, ignore_errors=True)
         return float(sum(scores[str(seed)] for seed in self.seeds) / len(self.seeds))
 
     def optimize(self, n_trials: int, sampler_seed: int | None = None, study: Any = None) -> int:
