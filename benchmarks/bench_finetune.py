@@ -54,6 +54,7 @@ def run_offline_online(algo: str, args: argparse.Namespace, seed: int) -> dict:
         seed=seed,
         log_folder=str(Path(args.logs) / f"{algo}__s{seed}"),
         hyperparams=parse_params(args.hyperparams),
+        conf_file=Path(args.zoo) / f"{algo}.yml" if args.zoo else None,
         eval_freq=args.eval_freq,
         eval_episodes=args.eval_episodes,
         device=args.device,
@@ -184,6 +185,9 @@ def main() -> None:
         help="overrides of the zoo_configs entry for cql and rcql (e.g. for a smoke run)",
     )
     parser.add_argument("--results", default="benchmarks/results/finetune")
+    parser.add_argument(
+        "--zoo", default=None, help="folder of the <algo>.yml configs (default: the package's zoo_configs/)"
+    )
     parser.add_argument("--logs", default="logs/bench_finetune")
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (one run per core)")

@@ -79,6 +79,29 @@ RESTRICTED = {
 MAIN_ALGOS = ["cql", "rcql", "bc"]
 
 
+def boot_id() -> str:
+    """:return: this boot's id (a lock from another boot or machine with the same host name is stale)."""
+    try:
+        return Path("/proc/sys/kernel/random/boot_id").read_text().strip()
+    except OSError:
+        return "-"
+
+
+def lock_holder_alive(lock: Path) -> bool:
+    """:return: whether ``lock`` exists and names a live process of this machine and boot."""
+    try:
+        pid, host, boot = (lock.read_text().split() + ["", "", ""])[:3]
+    except OSError:
+        return False
+    if host != platform.node() or boot not in (boot_id(), "") or not pid.isdigit():
+        return False
+    try:
+        os.kill(int(pid), 0)
+    except OSError:
+        return False
+    return True
+
+
 def claim(lock: Path) -> bool:
     """
     Claim a run for this process: several runners can share one results folder. A lock left by a
@@ -86,19 +109,15 @@ def claim(lock: Path) -> bool:
 
     :return: whether this process now holds the lock
     """
+    mine = f"{os.getpid()} {platform.node()} {boot_id()}\n"
     try:
         with lock.open("x") as f:
-            f.write(f"{os.getpid()} {platform.node()}\n")
+            f.write(mine)
         return True
     except FileExistsError:
-        pid, _, host = lock.read_text().strip().partition(" ")
-        try:
-            alive = host == platform.node() and pid.isdigit() and (os.kill(int(pid), 0) is None)
-        except OSError:
-            alive = False
-        if alive:
+        if lock_holder_alive(lock):
             return False
-        lock.write_text(f"{os.getpid()} {platform.node()}\n")
+        lock.write_text(mine)
         return True
 
 
@@ -209,13 +228,15 @@ def run_one(
     checkpoint_dir: Path | None = None,
     checkpoint_freq: int = 10_000,
     compile: bool = False,
+    zoo: Path | None = None,
 ) -> dict:
     from rcql_sb3.experiment import resolve_hyperparams, run_training
 
     conf_algo, overrides = ALGOS[algo]
+    conf_file = None if zoo is None else Path(zoo) / f"{conf_algo}.yml"
     overrides = dict(overrides)
     if "config_key" in overrides:  # every value of another entry of the config file
-        _, entry = resolve_hyperparams(conf_algo, overrides.pop("config_key"))
+        _, entry = resolve_hyperparams(conf_algo, overrides.pop("config_key"), conf_file=conf_file)
         overrides = {**entry, **overrides}
         overrides.pop("n_timesteps", None)
     # --precision for every CQL/RCQL run but those named for their precision (rcql-bf16)
@@ -231,6 +252,7 @@ def run_one(
         seed=seed,
         log_folder=str(log_dir / algo),
         hyperparams=overrides,
+        conf_file=conf_file,
         eval_freq=eval_freq or max(1, budget // 10),
         eval_episodes=10,
         device=device,
@@ -331,6 +353,12 @@ def main() -> None:
     parser.add_argument("--tasks", nargs="+", default=TASKS)
     parser.add_argument("--algos", nargs="+", default=[*MAIN_ALGOS, *RESTRICTED])
     parser.add_argument("--results", default="benchmarks/results/quality")
+    parser.add_argument(
+        "--zoo",
+        default=None,
+        help="folder of the <algo>.yml configs (default: the package's zoo_configs/; a worker running a "
+        "frozen checkout reads the tuned values written into the main one)",
+    )
     parser.add_argument("--logs", default="logs/benchmarks")
     parser.add_argument("--device", default="cpu")
     parser.add_argument(
@@ -387,6 +415,7 @@ def main() -> None:
                 checkpoint_dir=(out_dir / "checkpoints" / name).resolve(),
                 checkpoint_freq=args.checkpoint_freq,
                 compile=args.compile,
+                zoo=Path(args.zoo).resolve() if args.zoo else None,
             )
             runs.append(RayRun(name, kwargs))
         report = run_on_ray(
@@ -427,6 +456,7 @@ def main() -> None:
                 checkpoint_dir,
                 args.checkpoint_freq,
                 args.compile,
+                Path(args.zoo) if args.zoo else None,
             )
         except Exception:
             # a failed run is reported and retried next time; the others go on

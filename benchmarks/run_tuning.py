@@ -20,7 +20,7 @@ Once a study has its trials, ``python benchmarks/run_tuning.py --write-zoo`` wri
 values into ``zoo_configs/<algo>.yml`` under the study's dataset and the HalfCheetah dataset of the same
 tier (``ZOO_TARGETS``), with a comment naming the study, the trial and its score: the entries the 100k
 comparison (``run_quality.py --algos cql rcql``) then runs. Studies short of ``--trials`` complete
-trials are left out, and say so.
+trials (a diverged trial counts as one) are left out, and say so.
 """
 
 from __future__ import annotations
@@ -164,13 +164,13 @@ def write_zoo(storage: str, trials: int, zoo: Path) -> list[str]:
         for algo in ALGOS:
             name = study_name(algo, dataset)
             study = load_study(storage, name)
-            done = (
-                []
-                if study is None
-                else study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))
-            )
-            if len(done) < trials:
-                said.append(f"{name}: {len(done)} of {trials} trials complete, nothing written")
+            states = optuna.trial.TrialState
+            done = [] if study is None else study.get_trials(deepcopy=False, states=(states.COMPLETE,))
+            # a trial that diverged (pruned) is one of the study's trials, with no value to pick
+            pruned = [] if study is None else study.get_trials(deepcopy=False, states=(states.PRUNED,))
+            if len(done) + len(pruned) < trials or not done:
+                diverged = f" (+{len(pruned)} diverged)" if pruned else ""
+                said.append(f"{name}: {len(done)}{diverged} of {trials} trials complete, nothing written")
                 continue
             best = max(done, key=lambda t: t.value)
             values = [t.value for t in done]

@@ -83,3 +83,27 @@ def test_records_name_the_commit_of_the_code_that_runs_not_of_the_working_direct
     monkeypatch.chdir(tmp_path)  # a long run started elsewhere, with this package on PYTHONPATH
     commit = git_commit()
     assert commit in (head.stdout.strip(), head.stdout.strip() + "-dirty")
+
+
+def test_zoo_names_the_configs_every_run_reads(run_quality, tmp_path, monkeypatch):
+    """--zoo DIR (a worker of a frozen checkout reading the main one's tuned values), untuned run too."""
+    import shutil
+
+    seen = {}
+
+    def fake_run_training(algo, hyperparams, log_folder, conf_file=None, **kwargs):
+        seen[Path(log_folder).name] = (conf_file, dict(hyperparams))
+        raise RuntimeError("stop here")
+
+    zoo = tmp_path / "zoo"
+    shutil.copytree(Path(__file__).resolve().parents[1] / "zoo_configs", zoo)
+    text = (zoo / "rcql.yml").read_text().replace("weight_temperature: 10.0", "weight_temperature: 7.5", 1)
+    assert text != (zoo / "rcql.yml").read_text()
+    (zoo / "rcql.yml").write_text(text)
+    monkeypatch.setattr("rcql_sb3.experiment.run_training", fake_run_training)
+    for algo in ("cql", "rcql-untuned"):
+        with pytest.raises(RuntimeError, match="stop here"):
+            run_quality.run_one(algo, "t", 0, 10, tmp_path, tmp_path / "logs", "cpu", zoo=zoo)
+    assert seen["cql"][0] == zoo / "cql.yml" and seen["rcql-untuned"][0] == zoo / "rcql.yml"
+    # the untuned run's values are the --zoo file's default entry
+    assert seen["rcql-untuned"][1]["weight_temperature"] == 7.5

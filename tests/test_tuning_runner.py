@@ -87,3 +87,21 @@ def test_an_entry_the_file_lacks_is_appended(run_tuning):
     config = yaml.safe_load(new)
     assert config["bench/hopper/random-v0"] == {"relax_alpha": 2.0}
     assert config["other"] == {"relax_alpha": 1.0}
+
+
+def test_a_diverged_trial_counts_towards_a_full_study(run_tuning, zoo, tmp_path):
+    storage = f"sqlite:///{tmp_path / 'studies.db'}"
+    study = optuna.create_study(study_name="rcql-hopper-medium", storage=storage, direction="maximize")
+    add_trial(study, 30.0, relax_log_c=None, relax_alpha=1.0, init_from_behavior=False)
+    assert "rcql-hopper-medium: 1 of 2 trials complete, nothing written" in run_tuning.write_zoo(
+        storage, trials=2, zoo=zoo
+    )
+    study.add_trial(
+        optuna.trial.create_trial(
+            state=optuna.trial.TrialState.PRUNED,
+            params={"relax_alpha": 4.0},
+            distributions={"relax_alpha": RCQL_SPACE["relax_alpha"]},
+        )
+    )
+    said = run_tuning.write_zoo(storage, trials=2, zoo=zoo)
+    assert any(line.startswith("rcql-hopper-medium: trial #0 (30.0) ->") for line in said)

@@ -1,0 +1,239 @@
+"""The long runs of issues 14, 15 and 18 as one queue: what a core should run next, in the issues' order.
+
+Start one worker per core in a session's first minutes; each runs one piece of work at a time (a
+tuning trial, a 100k run, a fine-tuning run) as a child process, then asks the queue again, so both
+workers share the queue and a stopped session loses only the steps since each run's last checkpoint:
+
+    OMP_NUM_THREADS=1 nohup python benchmarks/campaign.py --minari-path ../shared/minari \\
+        > logs/campaign-1.log 2>&1 &                          # and again for the second core
+
+(From a frozen worktree, so that edits to the main checkout do not reach running workers: run
+``<worktree>/benchmarks/campaign.py --root <main checkout>`` with ``PYTHONPATH=<worktree>``.)
+
+The queue, first ready job first (``--dry-run`` prints what would run next and why the rest waits):
+
+1. the tuning studies (``run_tuning.py``: 4 studies × 8 trials of 10k steps, seeds 0–1);
+2. ``run_tuning.py --write-zoo`` whenever a study is full (atomic, the same text from either worker);
+3. the 100k comparison (``run_quality.py --budget 100000 --eval-freq 5000``, fp32, compiled,
+   checkpointed every 5,000 steps, into ``benchmarks/results/long``): CQL and RCQL on hopper-medium and
+   hopper-random, seeds 0 and 1; the untuned RCQL on hopper-medium; CQL and RCQL on halfcheetah-medium
+   and halfcheetah-random; BC on all four. A CQL or RCQL run waits until ``zoo_configs/`` holds its
+   algorithm's tuned values for its dataset (a ``# tuned:`` entry): never a 100k run on untuned values;
+4. issue 15's 100k bf16 twin of RCQL on hopper-medium, seed 0 (tuned values, as its fp32 run);
+5. issue 18's offline → online benchmark (``bench_finetune.py``, CQL and RCQL, seeds 0–1).
+
+A worker with nothing ready (the other worker is running the last trial of a study that the next
+runs wait for) sleeps and asks again; it exits when every job is done or held by a live worker.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import subprocess
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+ROOT = HERE.parent
+sys.path.insert(0, str(HERE))
+
+from run_quality import claim, lock_holder_alive, task_slug  # noqa: E402
+from run_tuning import TUNED_MARK, pick_study, write_zoo  # noqa: E402
+
+HOPPER = ["bench/hopper/medium-v0", "bench/hopper/random-v0"]
+HALFCHEETAH = ["bench/halfcheetah/medium-v0", "bench/halfcheetah/random-v0"]
+SEEDS = [0, 1]
+LONG = dict(budget=100_000, eval_freq=5_000, checkpoint_freq=5_000)
+# the config of each run_quality algorithm whose tuned entry a run waits for (None: waits for nothing)
+TUNED_CONFIG = {"cql": "cql", "rcql": "rcql", "rcql-bf16": "rcql", "rcql-untuned": None, "bc": None}
+
+
+@dataclass(frozen=True)
+class Cell:
+    """One run of the queue."""
+
+    kind: str  # "tuning", "long" or "finetune"
+    algo: str = ""
+    task: str = ""
+    seed: int = 0
+
+    @property
+    def name(self) -> str:
+        if self.kind == "tuning":
+            return "a tuning trial"
+        if self.kind == "finetune":
+            return f"finetune {self.algo} seed {self.seed}"
+        return f"{self.algo} {self.task} seed {self.seed}"
+
+
+def long_cells() -> list[Cell]:
+    """Issue 14's 100k runs, then issue 15's twin, in the order they are worth having."""
+    order = [(algo, task) for task in HOPPER for algo in ("cql", "rcql")]
+    order += [("rcql-untuned", "bench/hopper/medium-v0")]
+    order += [(algo, task) for task in HALFCHEETAH for algo in ("cql", "rcql")]
+    order += [("bc", task) for task in HOPPER + HALFCHEETAH]
+    cells = [Cell("long", algo, task, seed) for algo, task in order for seed in SEEDS]
+    return [*cells, Cell("long", "rcql-bf16", "bench/hopper/medium-v0", 0)]
+
+
+def finetune_cells() -> list[Cell]:
+    task = "bench/hopper/medium-v0"
+    return [Cell("finetune", algo, task, seed) for seed in SEEDS for algo in ("cql", "rcql")]
+
+
+def is_tuned(zoo: Path, config: str, task: str) -> bool:
+    """Whether ``zoo/<config>.yml``'s entry for ``task`` holds a study's values (``# tuned:``)."""
+    lines = (zoo / f"{config}.yml").read_text().splitlines()
+    try:
+        start = lines.index(f"{task}:")
+    except ValueError:
+        return False
+    for line in lines[start + 1 :]:
+        if not line.startswith(" "):
+            return False
+        if line.strip().startswith(TUNED_MARK):
+            return True
+    return False
+
+
+@dataclass
+class Queue:
+    """
+    Where the queue's state lives: ``root`` is the checkout that holds the studies, the result
+    folders, the logs and the zoo configs (the main one, also when the code runs from a frozen one).
+    """
+
+    root: Path = ROOT
+    trials: int = 8
+    waiting: list[str] = field(default_factory=list)
+
+    @property
+    def tuning(self) -> Path:
+        return self.root / "benchmarks" / "results" / "tuning"
+
+    @property
+    def long(self) -> Path:
+        return self.root / "benchmarks" / "results" / "long"
+
+    @property
+    def finetune(self) -> Path:
+        return self.root / "benchmarks" / "results" / "finetune"
+
+    @property
+    def zoo(self) -> Path:
+        return self.root / "zoo_configs"
+
+    @property
+    def logs(self) -> Path:
+        return self.root / "logs"
+
+    @property
+    def storage(self) -> str:
+        return f"sqlite:///{self.tuning.resolve() / 'studies.db'}"
+
+    def record(self, cell: Cell) -> Path:
+        if cell.kind == "finetune":
+            return self.finetune / f"{cell.algo}__s{cell.seed}.json"
+        return self.long / f"{cell.algo}__{task_slug(cell.task)}__s{cell.seed}.json"
+
+    def next_cell(self) -> Cell | None:
+        """:return: the first cell that is ready, not done and not held by a live worker (None: none)."""
+        self.waiting = []
+        if pick_study(self.storage, self.trials) is not None:
+            return Cell("tuning")
+        for line in write_zoo(self.storage, self.trials, self.zoo):
+            if "->" not in line:
+                self.waiting.append(f"tuning: {line}")
+        for cell in long_cells() + finetune_cells():
+            path = self.record(cell)
+            if path.exists():
+                continue
+            if lock_holder_alive(path.with_suffix(".lock")):
+                self.waiting.append(f"{cell.name}: running in another worker")
+                continue
+            config = cell.algo if cell.kind == "finetune" else TUNED_CONFIG[cell.algo]
+            if config is not None and not is_tuned(self.zoo, config, cell.task):
+                self.waiting.append(f"{cell.name}: waits for {config}'s tuned values on {cell.task}")
+                continue
+            return cell
+        return None
+
+    def command(self, cell: Cell, minari_path: str | None) -> list[str]:
+        """:return: the child process's command line: the scripts of this checkout, the state of ``root``."""
+        minari = ["--minari-path", minari_path] if minari_path else []
+        if cell.kind == "tuning":
+            return [
+                sys.executable, str(HERE / "run_tuning.py"), *minari, "--max-trials-here", "1",
+                "--results", str(self.tuning), "--logs", str(self.logs / "tuning"),
+            ]  # fmt: skip
+        if cell.kind == "finetune":
+            return [
+                sys.executable, str(HERE / "bench_finetune.py"), *minari, "--algos", cell.algo,
+                "--seeds", str(cell.seed), "--results", str(self.finetune), "--zoo", str(self.zoo),
+                "--logs", str(self.logs / "bench_finetune"),
+            ]  # fmt: skip
+        return [
+            sys.executable, str(HERE / "run_quality.py"), *minari, "--tasks", cell.task, "--algos", cell.algo,
+            "--seeds", str(cell.seed), "--budget", str(LONG["budget"]), "--eval-freq", str(LONG["eval_freq"]),
+            "--checkpoint-freq", str(LONG["checkpoint_freq"]), "--precision", "fp32", "--compile",
+            "--results", str(self.long), "--logs", str(self.logs / "long"), "--zoo", str(self.zoo),
+            "--max-runs", "1",
+        ]  # fmt: skip
+
+
+def run_cell(queue: Queue, cell: Cell, minari_path: str | None) -> int:
+    """Run one cell as a child process (the finetune runner has no locks of its own: one is taken here)."""
+    lock = queue.record(cell).with_suffix(".lock") if cell.kind == "finetune" else None
+    if lock is not None:
+        lock.parent.mkdir(parents=True, exist_ok=True)
+        if not claim(lock):
+            return 0
+    try:
+        env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", TORCHINDUCTOR_COMPILE_THREADS="1")
+        return subprocess.run(queue.command(cell, minari_path), cwd=ROOT, env=env, check=False).returncode
+    finally:
+        if lock is not None:
+            lock.unlink(missing_ok=True)
+
+
+def main() -> int:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    parser.add_argument("--minari-path", default=None, help="folder holding bench/... (../shared/minari)")
+    parser.add_argument("--dry-run", action="store_true", help="print the next cell and what waits; exit")
+    parser.add_argument("--idle-seconds", type=float, default=120.0, help="wait between asks (none ready)")
+    parser.add_argument(
+        "--root",
+        default=str(ROOT),
+        help="the checkout holding benchmarks/results, logs and zoo_configs (default: this one; a worker "
+        "run from a frozen worktree names the main checkout)",
+    )
+    args = parser.parse_args()
+    minari_path = str(Path(args.minari_path).resolve()) if args.minari_path else None
+    queue = Queue(root=Path(args.root).resolve())
+    while True:
+        cell = queue.next_cell()
+        if args.dry_run:
+            print(f"next: {cell.name if cell else 'nothing ready'}")
+            print("\n".join(f"  {line}" for line in queue.waiting))
+            return 0
+        if cell is None:
+            if not any("running in another worker" in w or "waits for" in w for w in queue.waiting):
+                print("the queue is done", flush=True)
+                return 0
+            print(f"[{time.strftime('%H:%M:%S')}] nothing ready: {queue.waiting[:3]}", flush=True)
+            time.sleep(args.idle_seconds)
+            continue
+        print(f"[{time.strftime('%H:%M:%S')}] {cell.name}", flush=True)
+        code = run_cell(queue, cell, minari_path)
+        if code:
+            print(f"[{time.strftime('%H:%M:%S')}] {cell.name}: exit code {code}", flush=True)
+            time.sleep(args.idle_seconds)  # a failing cell is retried, not spun on
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,110 @@
+"""benchmarks/campaign.py: the queue hands out the first ready cell, never a 100k run on untuned values."""
+
+from __future__ import annotations
+
+import os
+import platform
+import shutil
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+@pytest.fixture()
+def campaign(benchmark_script):
+    return benchmark_script("campaign")
+
+
+@pytest.fixture()
+def run_quality(benchmark_script):
+    return benchmark_script("run_quality")
+
+
+@pytest.fixture()
+def queue(campaign, tmp_path, monkeypatch):
+    shutil.copytree(ROOT / "zoo_configs", tmp_path / "zoo_configs")
+    for folder in ("tuning", "long", "finetune"):
+        (tmp_path / "benchmarks" / "results" / folder).mkdir(parents=True)
+    # the studies are full and no study's values are written unless a test writes them
+    monkeypatch.setattr(campaign, "pick_study", lambda storage, trials: None)
+    said = ["a study: 3 of 8 trials complete, nothing written"]
+    monkeypatch.setattr(campaign, "write_zoo", lambda storage, trials, zoo: said)
+    return campaign.Queue(root=tmp_path)
+
+
+def tune(queue, algo: str, task: str) -> None:
+    """Write a study's values for ``task`` into the queue's zoo config, as run_tuning --write-zoo does."""
+    from run_tuning import replace_entry  # benchmarks/ is on sys.path once campaign.py is loaded
+
+    path = queue.zoo / f"{algo}.yml"
+    text = replace_entry(path.read_text(), task, f"{algo}-default", "a test study", {"cql_alpha": 3.0})
+    path.write_text(text)
+
+
+def test_tuning_trials_come_first(campaign, queue, monkeypatch):
+    monkeypatch.setattr(campaign, "pick_study", lambda storage, trials: ("rcql", "bench/hopper/medium-v0"))
+    cell = queue.next_cell()
+    assert cell.kind == "tuning"
+    command = queue.command(cell, "/data/minari")
+    assert command[1].endswith("benchmarks/run_tuning.py") and "--max-trials-here" in command
+    assert command[command.index("--results") + 1] == str(queue.tuning)  # the root's studies
+
+
+def test_untuned_cql_and_rcql_runs_wait_and_the_rest_goes_on(campaign, queue):
+    cell = queue.next_cell()
+    # the untuned RCQL run needs no study: it is the first cell that is ready
+    assert (cell.algo, cell.task, cell.seed) == ("rcql-untuned", "bench/hopper/medium-v0", 0)
+    assert "cql bench/hopper/medium-v0 seed 0: waits for cql's tuned values on bench/hopper/medium-v0" in (
+        queue.waiting
+    )
+    assert not campaign.is_tuned(queue.zoo, "cql", "bench/hopper/medium-v0")
+
+
+def test_tuned_runs_go_in_order_skipping_done_and_running_ones(campaign, queue, run_quality):
+    for algo in ("cql", "rcql"):
+        tune(queue, algo, "bench/hopper/medium-v0")
+    assert campaign.is_tuned(queue.zoo, "cql", "bench/hopper/medium-v0")
+    assert not campaign.is_tuned(queue.zoo, "cql", "bench/hopper/random-v0")
+    cell = queue.next_cell()
+    assert (cell.kind, cell.algo, cell.task, cell.seed) == ("long", "cql", "bench/hopper/medium-v0", 0)
+    queue.record(cell).write_text("{}")  # done
+    cell = queue.next_cell()
+    assert (cell.algo, cell.seed) == ("cql", 1)
+    # held by a live worker of this machine (this test's own process)
+    queue.record(cell).with_suffix(".lock").write_text(
+        f"{os.getpid()} {platform.node()} {run_quality.boot_id()}\n"
+    )
+    cell = queue.next_cell()
+    assert (cell.algo, cell.task, cell.seed) == ("rcql", "bench/hopper/medium-v0", 0)
+    assert "cql bench/hopper/medium-v0 seed 1: running in another worker" in queue.waiting
+    command = queue.command(cell, None)
+    assert command[1].endswith("benchmarks/run_quality.py")
+    for flag, value in [
+        ("--budget", "100000"), ("--eval-freq", "5000"), ("--precision", "fp32"), ("--max-runs", "1"),
+        ("--zoo", str(queue.zoo)), ("--results", str(queue.long)), ("--algos", "rcql"),
+    ]:  # fmt: skip
+        assert command[command.index(flag) + 1] == value
+
+
+def test_a_lock_of_another_boot_or_a_dead_process_is_stale(run_quality, tmp_path):
+    lock = tmp_path / "run.lock"
+    alive = run_quality.lock_holder_alive
+    assert not alive(lock)  # none
+    lock.write_text(f"{os.getpid()} {platform.node()} another-boot\n")
+    assert not alive(lock)
+    lock.write_text(f"{os.getpid()} {platform.node()}\n")  # written before locks named the boot
+    assert alive(lock)
+    lock.write_text(f"999999999 {platform.node()} {run_quality.boot_id()}\n")
+    assert not alive(lock)
+    assert run_quality.claim(lock) and alive(lock)
+
+
+def test_the_queue_ends_with_the_twin_and_the_finetuning_runs(campaign):
+    cells = campaign.long_cells() + campaign.finetune_cells()
+    names = [c.name for c in cells]
+    assert names[:2] == ["cql bench/hopper/medium-v0 seed 0", "cql bench/hopper/medium-v0 seed 1"]
+    assert len(cells) == len(set(names)) == 2 * (4 * 2 + 1 + 4) + 1 + 4
+    assert names[-5] == "rcql-bf16 bench/hopper/medium-v0 seed 0"
+    assert all(c.kind == "finetune" for c in cells[-4:])
