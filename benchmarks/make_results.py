@@ -252,15 +252,17 @@ def long_section(runs: list[dict], plots: Path) -> list[str]:
     algos = [a for a in ALGO_ORDER if any(a in table[t] for t in table)]
     budgets = sorted({r["budget"] for r in runs})
     precisions = sorted({str(r["hyperparams"].get("precision", "fp32")) for r in runs if r["config"] != "bc"})
+    precision_flag = f" --precision {'/'.join(precisions)}" if precisions else ""
     lines = [
         "",
         "## 100k-step comparison (issue 14)",
         "",
-        f"`benchmarks/run_quality.py --budget {budgets[-1]} --eval-freq 5000 --precision bf16 --results "
-        "benchmarks/results/long`: evaluation every 5,000 steps, 10 episodes; CQL and RCQL with the tuned",
+        f"`benchmarks/run_quality.py --budget {budgets[-1]} --eval-freq 5000{precision_flag} "
+        "--results benchmarks/results/long` (queued by `benchmarks/campaign.py`): evaluation every 5,000",
+        "steps, 10 episodes; CQL and RCQL with the tuned",
         "values of `zoo_configs/` (studies below), `rcql-untuned` with the config's `default` entry; mean ±",
         f"std over seeds (n per cell). Budgets: {', '.join(map(str, budgets))}; CQL/RCQL precision:",
-        f"{', '.join(precisions)}; commits: {', '.join(sorted({r.get('commit') or '?' for r in runs}))}.",
+        f"{', '.join(precisions) or 'no CQL/RCQL run yet'}; commits: {', '.join(sorted({r.get('commit') or '?' for r in runs}))}.",
     ]
     lines += score_table(table, algos, "final", "### Final evaluation (100k)", [])
     lines += score_table(table, algos, "last3", "### Mean of the last three evaluations (100k)", [])

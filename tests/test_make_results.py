@@ -1,0 +1,82 @@
+"""benchmarks/make_results.py: the 100k section's per-seed verdict, its curves, the tuning section."""
+
+from __future__ import annotations
+
+import optuna
+import pytest
+from optuna.distributions import CategoricalDistribution, FloatDistribution
+
+TASK = "bench/hopper/medium-v0"
+
+
+@pytest.fixture()
+def make_results(benchmark_script):
+    pytest.importorskip("matplotlib")
+    return benchmark_script("make_results")
+
+
+def record(algo: str, seed: int, scores: list[float], **extra) -> dict:
+    return {
+        "algo": algo,
+        "config": "bc" if algo == "bc" else "rcql",
+        "task": TASK,
+        "seed": seed,
+        "budget": 100_000,
+        "timesteps": [5000 * (i + 1) for i in range(len(scores))],
+        "normalized_scores": scores,
+        "final_score": scores[-1],
+        "last3_score": sum(scores[-3:]) / 3,
+        "hyperparams": {"precision": "fp32"},
+        "commit": "abc1234",
+        **extra,
+    }
+
+
+def verdict_row(lines: list[str]) -> str:
+    return next(line for line in lines if line.startswith(f"| {TASK} | 0, 1 |"))
+
+
+def test_long_section_says_beats_only_when_every_seed_is_ten_points_up(make_results, tmp_path):
+    runs = [
+        record("cql", 0, [10.0, 20.0, 30.0, 40.0]),
+        record("cql", 1, [10.0, 20.0, 30.0, 40.0]),
+        record("rcql", 0, [10.0, 40.0, 45.0, 50.0]),  # last-3 45 vs 30: +15
+        record("rcql", 1, [10.0, 30.0, 40.0, 50.0], diagnostics={"q_data_mean": 1.5}),  # 40 vs 30: +10
+        record("bc", 0, [5.0, 5.0, 5.0, 5.0]),
+    ]
+    lines = make_results.long_section(runs, tmp_path)
+    row = verdict_row(lines)
+    assert row.endswith("| yes |") and "+15.0 / +10.0" in row
+    assert (tmp_path / "long-hopper-medium-v0.png").stat().st_size > 0
+    assert any("--precision fp32" in line for line in lines)
+    assert any(line.startswith(f"| {TASK} | rcql | 1 | 1.50 |") for line in lines)  # diagnostics
+    runs[3] = record("rcql", 1, [10.0, 30.0, 40.0, 49.0])  # +9.7 in seed 1: not both seeds
+    assert verdict_row(make_results.long_section(runs, tmp_path)).endswith("| no |")
+
+
+def test_tuning_section_lists_each_study_and_its_best_so_far(make_results, tmp_path):
+    db = tmp_path / "studies.db"
+    study = optuna.create_study(
+        study_name="cql-hopper-medium", storage=f"sqlite:///{db}", direction="maximize"
+    )
+    space = {
+        "cql_alpha": FloatDistribution(0.5, 20.0, log=True),
+        "init_from_behavior": CategoricalDistribution([False, True]),
+    }
+    for value, alpha, seeds in [
+        (48.6, 5.0, {"0": 62.6, "1": 34.6}),
+        (35.3, 2.5, {"0": 31.6, "1": 39.0}),
+        (50.0, 3.0, {"0": 50.0, "1": 50.0}),
+    ]:
+        study.add_trial(
+            optuna.trial.create_trial(
+                params={"cql_alpha": alpha, "init_from_behavior": False},
+                distributions=space,
+                value=value,
+                user_attrs={"seed_scores": seeds},
+            )
+        )
+    text = "\n".join(make_results.tuning_section(db))
+    assert "### cql-hopper-medium" in text and "Trials: 3 complete" in text
+    assert "Best so far after each complete trial: 48.6, 48.6, 50.0." in text
+    assert "| 0 | complete | 48.6 | 62.6 | 34.6 |" in text
