@@ -99,9 +99,7 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--out", default=str(HERE / "results" / "allocator.json"))
     args = parser.parse_args()
-    from bench_throughput import cpu_model  # benchmarks/ is on sys.path when run as a script
-
-    from rcql_sb3.experiment.records import git_commit
+    from rcql_sb3.experiment.records import write_timing_record
 
     load_at_start = os.getloadavg()
     started = time.perf_counter()
@@ -142,18 +140,9 @@ def main() -> None:
                 f" {row['wall_ratio']:7.3f} {row['cpu_ratio']:6.3f}"
                 f" {median(base, 'max_rss_mib'):5.0f}→{median(new, 'max_rss_mib'):5.0f}"
             )
-    record = {
-        "steps": args.steps,
-        "rounds": args.rounds,
-        "threads": 1,
-        "commit": git_commit(),
-        "cpu": cpu_model(),
-        "cpus": os.cpu_count(),
-        "load_average_at_start": load_at_start,
-        "wall_s": time.perf_counter() - started,
-        "results": results,
-    }
-    Path(args.out).write_text(json.dumps(record, indent=2))
+    record = write_timing_record(
+        args.out, results, started, load_at_start, steps=args.steps, rounds=args.rounds, threads=1
+    )
     print(f"wrote {args.out} ({record['wall_s']:.0f} s); steps/s in the table are CPU-time rates")
 
 

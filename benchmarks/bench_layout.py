@@ -109,7 +109,7 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=2)
     parser.add_argument("--out", default=str(HERE / "results" / "layout.json"))
     args = parser.parse_args()
-    from rcql_sb3.experiment.records import cpu_model, git_commit
+    from rcql_sb3.experiment.records import write_timing_record
 
     load_at_start = os.getloadavg()
     rows = {(v, name): [] for v in args.variants for name in LAYOUTS}
@@ -136,17 +136,9 @@ def main() -> None:
                 "rounds": rounds,
             }
         )
-    record = {
-        "task": args.task,
-        "seconds": args.seconds,
-        "commit": git_commit(),  # the checkout of the rcql_sb3 that runs
-        "cpu": cpu_model(),
-        "cpus": os.cpu_count(),
-        "load_average_at_start": load_at_start,
-        "wall_s": time.perf_counter() - started,
-        "results": results,
-    }
-    Path(args.out).write_text(json.dumps(record, indent=2))
+    record = write_timing_record(
+        args.out, results, started, load_at_start, task=args.task, seconds=args.seconds
+    )
     print(f"wrote {args.out} ({record['wall_s']:.0f} s)")
 
 

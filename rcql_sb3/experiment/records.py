@@ -161,3 +161,31 @@ def run_record(
                     last3_score=float(np.mean(scores[-3:])),
                 )
     return record
+
+
+def write_timing_record(
+    path: str | Path, results: list[dict], started: float, load_at_start: tuple[float, ...], **settings: Any
+) -> dict[str, Any]:
+    """
+    Write a timing benchmark's JSON (``benchmarks/bench_*.py``): its settings, where it ran, how long.
+
+    :param path: the JSON file
+    :param results: the benchmark's rows
+    :param started: ``time.perf_counter()`` at the benchmark's start
+    :param load_at_start: ``os.getloadavg()`` at the start (timings beside other runs are noisier)
+    :param settings: the benchmark's own settings (steps, rounds, task, ...)
+    :return: the record written
+    """
+    import time
+
+    record = {
+        **settings,
+        "commit": git_commit(),  # the checkout of the rcql_sb3 that runs
+        "cpu": cpu_model(),
+        "cpus": os.cpu_count(),
+        "load_average_at_start": list(load_at_start),
+        "wall_s": time.perf_counter() - started,
+        "results": results,
+    }
+    Path(path).write_text(json.dumps(record, indent=2))
+    return record
