@@ -435,6 +435,11 @@ def main() -> None:
     parser.add_argument("--rounds", type=int, default=5, help="interleaved rounds")
     parser.add_argument("--steps", type=int, default=3, help="timed steps per variant and round")
     parser.add_argument(
+        "--first-layer",
+        action="store_true",
+        help="also time the critic with its first layer split into state and action parts (CPU)",
+    )
+    parser.add_argument(
         "--note", default="", help="free text saved with the results (e.g. the machine's load)"
     )
     args = parser.parse_args()
