@@ -24,6 +24,12 @@ The queue, first ready job first (``--dry-run`` prints what would run next and w
 
 A worker with nothing ready (the other worker is running the last trial of a study that the next
 runs wait for) sleeps and asks again; it exits when every job is done or held by a live worker.
+
+Stopping at a session's end: kill each worker's process group (``kill -- -<pgid>``: the worker and
+its run) right after its run wrote a checkpoint (``benchmarks/results/*/checkpoints/*/step-N``,
+complete once ``meta.json`` is there), then commit the results with the checkpoints, which git
+ignores otherwise: ``git add -f benchmarks/results/*/checkpoints``. The next session's workers
+resume them; a trial whose process died is rerun after Optuna's heartbeat grace (3 minutes).
 """
 
 from __future__ import annotations
