@@ -31,7 +31,6 @@ from __future__ import annotations
 import argparse
 import json
 import os
-import platform
 import shutil
 import time
 import traceback
@@ -40,6 +39,7 @@ from pathlib import Path
 import numpy as np
 import torch as th
 
+from rcql_sb3.experiment.process import process_token, token_alive
 from rcql_sb3.experiment.records import git_commit, machine_info
 
 # random-v0 is D4RL's recipe (an untrained SAC policy); uniform-v0 the uniform-action tier that was
@@ -79,27 +79,12 @@ RESTRICTED = {
 MAIN_ALGOS = ["cql", "rcql", "bc"]
 
 
-def boot_id() -> str:
-    """:return: this boot's id (a lock from another boot or machine with the same host name is stale)."""
-    try:
-        return Path("/proc/sys/kernel/random/boot_id").read_text().strip()
-    except OSError:
-        return "-"
-
-
 def lock_holder_alive(lock: Path) -> bool:
     """:return: whether ``lock`` exists and names a live process of this machine and boot."""
     try:
-        pid, host, boot = (lock.read_text().split() + ["", "", ""])[:3]
+        return bool(token_alive(lock.read_text()))
     except OSError:
         return False
-    if host != platform.node() or boot not in (boot_id(), "") or not pid.isdigit():
-        return False
-    try:
-        os.kill(int(pid), 0)
-    except OSError:
-        return False
-    return True
 
 
 def claim(lock: Path) -> bool:
@@ -109,7 +94,7 @@ def claim(lock: Path) -> bool:
 
     :return: whether this process now holds the lock
     """
-    mine = f"{os.getpid()} {platform.node()} {boot_id()}\n"
+    mine = process_token() + "\n"
     try:
         with lock.open("x") as f:
             f.write(mine)

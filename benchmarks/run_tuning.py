@@ -66,7 +66,7 @@ def pick_study(storage: str, trials: int) -> tuple[str, str] | None:
         counts = {}
         for algo in ALGOS:
             study = load_study(storage, study_name(algo, dataset))
-            counts[algo] = 0 if study is None else counted_trials(study)
+            counts[algo] = 0 if study is None else counted_trials(study, owned=True)
         open_algos = [a for a in ALGOS if counts[a] < trials]
         if open_algos:
             algo = min(open_algos, key=lambda a: counts[a])

@@ -9,6 +9,8 @@ from pathlib import Path
 
 import pytest
 
+from rcql_sb3.experiment.process import boot_id
+
 ROOT = Path(__file__).resolve().parents[1]
 
 
@@ -73,9 +75,7 @@ def test_tuned_runs_go_in_order_skipping_done_and_running_ones(campaign, queue, 
     cell = queue.next_cell()
     assert (cell.algo, cell.seed) == ("cql", 1)
     # held by a live worker of this machine (this test's own process)
-    queue.record(cell).with_suffix(".lock").write_text(
-        f"{os.getpid()} {platform.node()} {run_quality.boot_id()}\n"
-    )
+    queue.record(cell).with_suffix(".lock").write_text(f"{os.getpid()} {platform.node()} {boot_id()}\n")
     cell = queue.next_cell()
     assert (cell.algo, cell.task, cell.seed) == ("rcql", "bench/hopper/medium-v0", 0)
     assert "cql bench/hopper/medium-v0 seed 1: running in another worker" in queue.waiting
@@ -96,7 +96,7 @@ def test_a_lock_of_another_boot_or_a_dead_process_is_stale(run_quality, tmp_path
     assert not alive(lock)
     lock.write_text(f"{os.getpid()} {platform.node()}\n")  # written before locks named the boot
     assert alive(lock)
-    lock.write_text(f"999999999 {platform.node()} {run_quality.boot_id()}\n")
+    lock.write_text(f"999999999 {platform.node()} {boot_id()}\n")
     assert not alive(lock)
     assert run_quality.claim(lock) and alive(lock)
 

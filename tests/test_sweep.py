@@ -460,3 +460,33 @@ def test_a_retry_takes_a_seed_whose_record_was_written_but_whose_score_was_not_s
     seed1 = json.loads((records / "trial_001_s1.json").read_text())
     assert retried.user_attrs["seed_scores"] == {"0": 77.0, "1": seed1["last3_score"]}
     assert retried.value == pytest.approx((77.0 + seed1["last3_score"]) / 2)
+
+
+def test_a_trial_whose_worker_died_before_its_first_heartbeat_is_failed_and_retried(tmp_path):
+    """Optuna's stale check skips running trials without a heartbeat; the worker token finds them."""
+    optuna = pytest.importorskip("optuna")
+    import platform
+
+    from rcql_sb3.experiment.process import boot_id, process_token
+    from rcql_sb3.experiment.search import WORKER_ATTR, counted_trials, fail_dead_trials
+
+    storage = optuna.storages.RDBStorage(
+        f"sqlite:///{tmp_path / 'study.db'}",
+        heartbeat_interval=60,
+        grace_period=180,
+        heartbeat_stale_trial_callback=retry_callback_class()(max_retry=3),
+    )
+    study = optuna.create_study(study_name="s", storage=storage, direction="maximize")
+    dist = optuna.distributions.FloatDistribution(0.5, 20.0, log=True)
+    dead, alive, silent = (study.ask({"cql_alpha": dist}) for _ in range(3))
+    dead.set_user_attr(WORKER_ATTR, f"999999999 {platform.node()} {boot_id()}")
+    alive.set_user_attr(WORKER_ATTR, process_token())
+    assert counted_trials(study, owned=True) == 2  # the dead one failed, a retry of it waits
+    states = {t.number: t.state for t in study.get_trials()}
+    assert states[dead.number] == optuna.trial.TrialState.FAIL
+    assert states[alive.number] == states[silent.number] == optuna.trial.TrialState.RUNNING
+    retry = study.get_trials(states=(optuna.trial.TrialState.WAITING,))
+    assert [t.params for t in retry] == [{"cql_alpha": dead.params["cql_alpha"]}]
+    # one that never named its process: failed once it is older than the grace period
+    assert fail_dead_trials(study, grace_s=0) == [silent.number]
+    assert study.get_trials()[alive.number].state == optuna.trial.TrialState.RUNNING

@@ -7,11 +7,13 @@ from __future__ import annotations
 
 import warnings
 from collections.abc import Mapping
+from datetime import datetime
 from typing import Any
 
 import yaml
 
 from rcql_sb3.experiment.errors import UserError
+from rcql_sb3.experiment.process import token_alive
 
 OPTUNA_HINT = 'pip install "rcql-sb3[optuna]"'
 
@@ -149,8 +151,55 @@ def retry_callback_class() -> type:
     )
 
 
-def counted_trials(study: Any) -> int:
+#: The user attribute in which a trial names the process running it (:func:`process_token`).
+WORKER_ATTR = "worker"
+
+
+def fail_dead_trials(study: Any, grace_s: float | None = None) -> list[int]:
     """
+    Fail the running trials whose process is gone, where the heartbeats cannot tell: a trial that
+    names (``WORKER_ATTR``) a dead process of this machine, or one that has named no process
+    ``grace_s`` seconds after it started (its worker died between asking for it and running it, so it
+    never sent a heartbeat, and Optuna's stale-trial check skips trials without one). Each is retried
+    like a trial whose heartbeat stopped (the storage's stale-trial callback). Only for studies whose
+    objective names its process (the multi-seed objective); trials of other hosts are left to the
+    heartbeats.
+
+    :param grace_s: seconds a trial may run without naming its process (default: the storage's
+        heartbeat grace period, else 180)
+    :return: the numbers of the trials failed
+    """
+    optuna = import_optuna()
+    storage = study._storage
+    if grace_s is None:
+        grace_s = getattr(storage, "grace_period", None) or 180.0
+    now = datetime.now()
+    failed = []
+    for trial in study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.RUNNING,)):
+        owner = trial.user_attrs.get(WORKER_ATTR)
+        if owner is None:
+            started = trial.datetime_start
+            dead = started is not None and (now - started).total_seconds() > grace_s
+        else:
+            dead = token_alive(owner) is False
+        if not dead:
+            continue
+        try:
+            storage.set_trial_state_values(trial._trial_id, state=optuna.trial.TrialState.FAIL)
+        except RuntimeError:  # finished meanwhile
+            continue
+        failed.append(trial.number)
+        callback = getattr(storage, "get_heartbeat_stale_trial_callback", lambda: None)()
+        if callback is not None:
+            callback(study, study._storage.get_trial(trial._trial_id))
+    return failed
+
+
+def counted_trials(study: Any, owned: bool = False) -> int:
+    """
+    :param owned: the study's trials name their process (:data:`WORKER_ATTR`): a trial whose process
+        died is found without waiting for its heartbeat, also one that died before its first heartbeat
+        (:func:`fail_dead_trials`)
     :return: trials of the study that count towards ``--max-trials``: finished (complete or pruned)
         and running ones, after marking those whose process died as failed (they are retried)
     """
@@ -158,6 +207,8 @@ def counted_trials(study: Any) -> int:
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
         optuna.storages.fail_stale_trials(study)
+        if owned:
+            fail_dead_trials(study)
     states = (
         optuna.trial.TrialState.COMPLETE,
         optuna.trial.TrialState.PRUNED,

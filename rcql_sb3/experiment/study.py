@@ -19,10 +19,12 @@ from rcql_sb3.experiment.algos import ALGOS, get_algo_class
 from rcql_sb3.experiment.config import resolve_hyperparams, task_name
 from rcql_sb3.experiment.errors import UserError
 from rcql_sb3.experiment.grid import Grid, run_grid_cell
+from rcql_sb3.experiment.process import process_token
 from rcql_sb3.experiment.records import git_commit, jsonable, machine_info, write_record
 from rcql_sb3.experiment.runner import RayRun, import_ray, install_shipped_datasets, run_on_ray
 from rcql_sb3.experiment.search import (
     SEARCH_SPACES,
+    WORKER_ATTR,
     best_params_block,
     condition_of,
     counted_trials,
@@ -145,6 +147,7 @@ class StudySettings:
         was killed) reuses the seeds that its earlier attempts finished.
         """
         optuna = import_optuna()
+        trial.set_user_attr(WORKER_ATTR, process_token())  # first: see search.fail_dead_trials
         hyperparams = {**self.fixed, **sample_params(trial, self.space, self.fixed)}
         scores: dict[str, float] = {}
         trials = {t.number: t for t in trial.study.get_trials(deepcopy=False)}
@@ -313,7 +316,7 @@ def run_optimize(
     if enqueue_defaults:
         study.enqueue_trial(default_params(settings), skip_if_exists=True)
     if max_trials is not None:
-        n_trials = min(n_trials, max(0, max_trials - counted_trials(study)))
+        n_trials = min(n_trials, max(0, max_trials - counted_trials(study, owned=True)))
         print(f"study '{settings.study_name}': {n_trials} trial(s) to run towards --max-trials {max_trials}")
     if n_trials == 0:
         pass
