@@ -31,7 +31,6 @@ import argparse
 import json
 import math
 import os
-import platform
 import statistics
 import time
 from pathlib import Path
@@ -42,7 +41,7 @@ import torch as th
 from torch import nn
 
 from rcql_sb3 import RCQL
-from rcql_sb3.experiment.records import cpu_flags, cpu_model, git_commit
+from rcql_sb3.experiment.records import cpu_flags, git_commit, machine_info
 
 DIMS = {"hopper": (11, 3), "halfcheetah": (17, 6)}
 HIDDEN = [256, 256]
@@ -462,11 +461,8 @@ def main() -> None:
     commit = git_commit()  # the checkout of the rcql_sb3 that runs
     result = {
         "machine": {
-            "platform": platform.platform(),
-            "cpu": cpu_model(),
+            **machine_info(),
             "cpu_flags": cpu_flags(),
-            "cpus": os.cpu_count(),
-            "torch": th.__version__,
             "device": th.cuda.get_device_name() if args.device == "cuda" else "cpu",
             "load_average_at_end": os.getloadavg(),
         },

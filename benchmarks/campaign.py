@@ -47,7 +47,7 @@ ROOT = HERE.parent
 sys.path.insert(0, str(HERE))
 
 from run_quality import claim, lock_holder_alive, task_slug  # noqa: E402
-from run_tuning import TUNED_MARK, pick_study, write_zoo  # noqa: E402
+from run_tuning import TUNED_MARK, entry_span, pick_study, write_zoo  # noqa: E402
 
 HOPPER = ["bench/hopper/medium-v0", "bench/hopper/random-v0"]
 HALFCHEETAH = ["bench/halfcheetah/medium-v0", "bench/halfcheetah/random-v0"]
@@ -93,16 +93,10 @@ def finetune_cells() -> list[Cell]:
 def is_tuned(zoo: Path, config: str, task: str) -> bool:
     """Whether ``zoo/<config>.yml``'s entry for ``task`` holds a study's values (``# tuned:``)."""
     lines = (zoo / f"{config}.yml").read_text().splitlines()
-    try:
-        start = lines.index(f"{task}:")
-    except ValueError:
-        return False
-    for line in lines[start + 1 :]:
-        if not line.startswith(" "):
-            return False
-        if line.strip().startswith(TUNED_MARK):
-            return True
-    return False
+    span = entry_span(lines, task)
+    return span is not None and any(
+        line.strip().startswith(TUNED_MARK) for line in lines[span[0] + 1 : span[1]]
+    )
 
 
 @dataclass
@@ -114,7 +108,10 @@ class Queue:
 
     root: Path = ROOT
     trials: int = 8
+    #: why the cells skipped by the last :meth:`next_cell` wait (held elsewhere, or not tuned yet)
     waiting: list[str] = field(default_factory=list)
+    #: the studies whose values are not written yet, as ``write_zoo`` says it
+    studies: list[str] = field(default_factory=list)
 
     @property
     def tuning(self) -> Path:
@@ -147,12 +144,11 @@ class Queue:
 
     def next_cell(self) -> Cell | None:
         """:return: the first cell that is ready, not done and not held by a live worker (None: none)."""
-        self.waiting = []
+        self.waiting, self.studies = [], []
         if pick_study(self.storage, self.trials) is not None:
             return Cell("tuning")
-        for line in write_zoo(self.storage, self.trials, self.zoo):
-            if "->" not in line:
-                self.waiting.append(f"tuning: {line}")
+        # a study that filled meanwhile gets its values written; the others say how far they are
+        self.studies = [line for line in write_zoo(self.storage, self.trials, self.zoo) if "->" not in line]
         for cell in long_cells() + finetune_cells():
             path = self.record(cell)
             if path.exists():
@@ -225,10 +221,12 @@ def main() -> int:
         cell = queue.next_cell()
         if args.dry_run:
             print(f"next: {cell.name if cell else 'nothing ready'}")
-            print("\n".join(f"  {line}" for line in queue.waiting))
+            print(
+                "\n".join(f"  {line}" for line in [*(f"tuning: {s}" for s in queue.studies), *queue.waiting])
+            )
             return 0
         if cell is None:
-            if not any("running in another worker" in w or "waits for" in w for w in queue.waiting):
+            if not queue.waiting:
                 print("the queue is done", flush=True)
                 return 0
             print(f"[{time.strftime('%H:%M:%S')}] nothing ready: {queue.waiting[:3]}", flush=True)

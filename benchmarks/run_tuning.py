@@ -109,6 +109,17 @@ def yaml_value(value) -> str:
     return yaml.safe_dump(value, default_flow_style=True).strip().removesuffix("...").strip()
 
 
+def entry_span(lines: list[str], key: str) -> tuple[int, int] | None:
+    """:return: (first, end) of the top-level entry ``key`` in a zoo config's lines (end exclusive)."""
+    start = next((i for i, line in enumerate(lines) if line.rstrip() == f"{key}:"), None)
+    if start is None:
+        return None
+    end = start + 1
+    while end < len(lines) and lines[end].startswith(" "):
+        end += 1
+    return start, end
+
+
 def replace_entry(
     text: str, key: str, anchor: str, comment: str, params: dict, searched: tuple[str, ...] = ()
 ) -> str:
@@ -128,13 +139,11 @@ def replace_entry(
     """
     lines = text.splitlines()
     head = f"{key}:"
-    start = next((i for i, line in enumerate(lines) if line.rstrip() == head), None)
-    if start is None:
+    span = entry_span(lines, key)
+    if span is None:
         kept, start, end = [], len(lines), len(lines)
     else:
-        end = start + 1
-        while end < len(lines) and lines[end].startswith(" "):
-            end += 1
+        start, end = span
         kept = [
             line
             for line in lines[start + 1 : end]

@@ -7,6 +7,7 @@ import json
 import os
 import platform
 import socket
+import time
 from collections.abc import Mapping
 from pathlib import Path
 from typing import Any
@@ -176,8 +177,6 @@ def write_timing_record(
     :param settings: the benchmark's own settings (steps, rounds, task, ...)
     :return: the record written
     """
-    import time
-
     record = {
         **settings,
         "commit": git_commit(),  # the checkout of the rcql_sb3 that runs

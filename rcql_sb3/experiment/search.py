@@ -191,7 +191,7 @@ def fail_dead_trials(study: Any, grace_s: float | None = None) -> list[int]:
         failed.append(trial.number)
         callback = getattr(storage, "get_heartbeat_stale_trial_callback", lambda: None)()
         if callback is not None:
-            callback(study, study._storage.get_trial(trial._trial_id))
+            callback(study, storage.get_trial(trial._trial_id))
     return failed
 
 

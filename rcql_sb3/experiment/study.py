@@ -36,6 +36,11 @@ from rcql_sb3.experiment.search import (
 )
 
 
+def record_name(trial_number: int, seed: int) -> str:
+    """:return: the file name (without ``.json``) of a trial's record of one seed."""
+    return f"trial_{trial_number:03d}_s{seed}"
+
+
 @dataclass
 class StudySettings:
     """Everything a process (the driver or a Ray worker) needs to join a study and run trials."""
@@ -131,7 +136,7 @@ class StudySettings:
             return {}
         found = {}
         for seed in self.seeds:
-            path = Path(self.records_dir) / f"trial_{number:03d}_s{seed}.json"
+            path = Path(self.records_dir) / f"{record_name(number, seed)}.json"
             if not path.is_file():
                 continue
             record = json.loads(path.read_text())
@@ -165,7 +170,7 @@ class StudySettings:
                 continue
             checkpoint_dir = None
             if self.records_dir is not None:
-                checkpoint_dir = Path(self.records_dir) / "checkpoints" / f"trial_{first_attempt:03d}_s{seed}"
+                checkpoint_dir = Path(self.records_dir) / "checkpoints" / record_name(first_attempt, seed)
             try:
                 record = run_grid_cell(
                     label=self.algo,
@@ -197,7 +202,7 @@ class StudySettings:
                     machine=machine_info(),
                     commit=git_commit(),
                 )
-                write_record(self.records_dir, f"trial_{trial.number:03d}_s{seed}", record)
+                write_record(self.records_dir, record_name(trial.number, seed), record)
             scores[str(seed)] = float(value)
             trial.set_user_attr("seed_scores", scores)
             trial.set_user_attr("hyperparams", jsonable(record["hyperparams"]))
