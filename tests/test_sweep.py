@@ -490,3 +490,23 @@ def test_a_trial_whose_worker_died_before_its_first_heartbeat_is_failed_and_retr
     # one that never named its process: failed once it is older than the grace period
     assert fail_dead_trials(study, grace_s=0) == [silent.number]
     assert study.get_trials()[alive.number].state == optuna.trial.TrialState.RUNNING
+
+
+def test_a_dead_trial_of_a_study_loaded_without_heartbeats_is_retried(tmp_path):
+    """run_tuning.pick_study loads studies from a plain URL: a dead trial found there still gets its retry."""
+    optuna = pytest.importorskip("optuna")
+    import platform
+
+    from rcql_sb3.experiment.process import boot_id
+    from rcql_sb3.experiment.search import WORKER_ATTR, counted_trials
+
+    url = f"sqlite:///{tmp_path / 'study.db'}"
+    study = optuna.create_study(study_name="s", storage=url, direction="maximize")
+    dist = optuna.distributions.FloatDistribution(0.5, 20.0, log=True)
+    dead = study.ask({"cql_alpha": dist})
+    dead.set_user_attr(WORKER_ATTR, f"999999999 {platform.node()} {boot_id()}")
+    plain = optuna.load_study(study_name="s", storage=url)
+    assert counted_trials(plain, owned=True) == 0
+    (retry,) = plain.get_trials(states=(optuna.trial.TrialState.WAITING,))
+    assert retry.params == dead.params
+    assert retry.system_attrs["failed_trial"] == dead.number

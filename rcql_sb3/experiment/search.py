@@ -143,6 +143,10 @@ def trial_score(evaluation: Any) -> float:
     return float(evaluation.last_mean_reward)
 
 
+#: How often a trial whose process died is retried (Optuna's ``max_retry``).
+MAX_RETRY = 3
+
+
 def retry_callback_class() -> type:
     """:return: Optuna's callback that re-enqueues a trial whose heartbeat stopped (renamed in 4.9)."""
     optuna = import_optuna()
@@ -190,8 +194,9 @@ def fail_dead_trials(study: Any, grace_s: float | None = None) -> list[int]:
             continue
         failed.append(trial.number)
         callback = getattr(storage, "get_heartbeat_stale_trial_callback", lambda: None)()
-        if callback is not None:
-            callback(study, storage.get_trial(trial._trial_id))
+        if callback is None:  # a study loaded from a plain URL (run_tuning.pick_study): retry it the same
+            callback = retry_callback_class()(max_retry=MAX_RETRY)
+        callback(study, storage.get_trial(trial._trial_id))
     return failed
 
 

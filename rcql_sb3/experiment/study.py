@@ -23,6 +23,7 @@ from rcql_sb3.experiment.process import process_token
 from rcql_sb3.experiment.records import git_commit, jsonable, machine_info, write_record
 from rcql_sb3.experiment.runner import RayRun, import_ray, install_shipped_datasets, run_on_ray
 from rcql_sb3.experiment.search import (
+    MAX_RETRY,
     SEARCH_SPACES,
     WORKER_ATTR,
     best_params_block,
@@ -86,9 +87,9 @@ class StudySettings:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
             if hasattr(optuna.storages, "RetryHeartbeatStaleTrialCallback"):  # optuna >= 4.9
-                retry = {"heartbeat_stale_trial_callback": retry_callback_class()(max_retry=3)}
+                retry = {"heartbeat_stale_trial_callback": retry_callback_class()(max_retry=MAX_RETRY)}
             else:
-                retry = {"failed_trial_callback": retry_callback_class()(max_retry=3)}
+                retry = {"failed_trial_callback": retry_callback_class()(max_retry=MAX_RETRY)}
             return optuna.storages.RDBStorage(self.storage, heartbeat_interval=60, grace_period=180, **retry)
 
     def make_study(self, sampler_seed: int | None = None) -> Any:
