@@ -10,7 +10,8 @@ workers share the queue and a stopped session loses only the steps since each ru
 (From a frozen worktree, so that edits to the main checkout do not reach running workers: run
 ``<worktree>/benchmarks/campaign.py --root <main checkout>`` with ``PYTHONPATH=<worktree>``.)
 
-The queue, first ready job first (``--dry-run`` prints what would run next and why the rest waits):
+The queue, first ready job first (``--dry-run`` prints what would run next and why the rest waits, and
+changes nothing):
 
 1. the tuning studies (``run_tuning.py``: 4 studies × 8 trials of 10k steps, seeds 0–1);
 2. ``run_tuning.py --write-zoo`` whenever a study is full (atomic, the same text from either worker);
@@ -142,13 +143,17 @@ class Queue:
             return self.finetune / f"{cell.algo}__s{cell.seed}.json"
         return self.long / f"{cell.algo}__{task_slug(cell.task)}__s{cell.seed}.json"
 
-    def next_cell(self) -> Cell | None:
-        """:return: the first cell that is ready, not done and not held by a live worker (None: none)."""
+    def next_cell(self, dry_run: bool = False) -> Cell | None:
+        """
+        :param dry_run: change nothing: no dead trial failed (and retried), no study's values written
+        :return: the first cell that is ready, not done and not held by a live worker (None: none)
+        """
         self.waiting, self.studies = [], []
-        if pick_study(self.storage, self.trials) is not None:
+        if pick_study(self.storage, self.trials, settle=not dry_run) is not None:
             return Cell("tuning")
         # a study that filled meanwhile gets its values written; the others say how far they are
-        self.studies = [line for line in write_zoo(self.storage, self.trials, self.zoo) if "->" not in line]
+        said = write_zoo(self.storage, self.trials, self.zoo, write=not dry_run)
+        self.studies = [line for line in said if "->" not in line]
         for cell in long_cells() + finetune_cells():
             path = self.record(cell)
             if path.exists():
@@ -218,7 +223,7 @@ def main() -> int:
     minari_path = str(Path(args.minari_path).resolve()) if args.minari_path else None
     queue = Queue(root=Path(args.root).resolve())
     while True:
-        cell = queue.next_cell()
+        cell = queue.next_cell(dry_run=args.dry_run)
         if args.dry_run:
             print(f"next: {cell.name if cell else 'nothing ready'}")
             print(

@@ -58,15 +58,18 @@ def load_study(storage: str, name: str):
         return None
 
 
-def pick_study(storage: str, trials: int) -> tuple[str, str] | None:
-    """:return: (algo, dataset) of the next trial to run, or None when every study is full."""
+def pick_study(storage: str, trials: int, settle: bool = True) -> tuple[str, str] | None:
+    """
+    :param settle: fail (and so retry) the trials whose worker died before counting; False only reads
+    :return: (algo, dataset) of the next trial to run, or None when every study is full
+    """
     from rcql_sb3.experiment.search import counted_trials
 
     for dataset in DATASETS:
         counts = {}
         for algo in ALGOS:
             study = load_study(storage, study_name(algo, dataset))
-            counts[algo] = 0 if study is None else counted_trials(study, owned=True)
+            counts[algo] = 0 if study is None else counted_trials(study, owned=True, settle=settle)
         open_algos = [a for a in ALGOS if counts[a] < trials]
         if open_algos:
             algo = min(open_algos, key=lambda a: counts[a])
@@ -156,13 +159,14 @@ def replace_entry(
     return "\n".join(lines[:start] + block + lines[end:]) + "\n"
 
 
-def write_zoo(storage: str, trials: int, zoo: Path) -> list[str]:
+def write_zoo(storage: str, trials: int, zoo: Path, write: bool = True) -> list[str]:
     """
     Write every full study's best values into ``zoo/<algo>.yml`` (see ``ZOO_TARGETS``).
 
     :param storage: the studies' Optuna storage URL
     :param trials: complete trials a study needs before its values are written
     :param zoo: the folder of the zoo configs
+    :param write: False: only say what would be written
     :return: one line per study saying what was written, or why not
     """
     import optuna
@@ -194,9 +198,10 @@ def write_zoo(storage: str, trials: int, zoo: Path) -> list[str]:
             for key in ZOO_TARGETS[dataset]:
                 text = replace_entry(text, key, f"{algo}-default", comment, best.params, searched)
             yaml.safe_load(text)  # a file that no longer parses is not written
-            partial = path.with_suffix(".yml.partial")
-            partial.write_text(text)
-            partial.replace(path)
+            if write:
+                partial = path.with_suffix(".yml.partial")
+                partial.write_text(text)
+                partial.replace(path)
             targets = ", ".join(ZOO_TARGETS[dataset])
             said.append(
                 f"{name}: trial #{best.number} ({best.value:.1f}) -> {path} [{targets}]: {best.params}"

@@ -30,9 +30,9 @@ def queue(campaign, tmp_path, monkeypatch):
     for folder in ("tuning", "long", "finetune"):
         (tmp_path / "benchmarks" / "results" / folder).mkdir(parents=True)
     # the studies are full and no study's values are written unless a test writes them
-    monkeypatch.setattr(campaign, "pick_study", lambda storage, trials: None)
+    monkeypatch.setattr(campaign, "pick_study", lambda storage, trials, settle: None)
     said = ["a study: 3 of 8 trials complete, nothing written"]
-    monkeypatch.setattr(campaign, "write_zoo", lambda storage, trials, zoo: said)
+    monkeypatch.setattr(campaign, "write_zoo", lambda storage, trials, zoo, write: said)
     return campaign.Queue(root=tmp_path)
 
 
@@ -46,7 +46,9 @@ def tune(queue, algo: str, task: str) -> None:
 
 
 def test_tuning_trials_come_first(campaign, queue, monkeypatch):
-    monkeypatch.setattr(campaign, "pick_study", lambda storage, trials: ("rcql", "bench/hopper/medium-v0"))
+    monkeypatch.setattr(
+        campaign, "pick_study", lambda storage, trials, settle: ("rcql", "bench/hopper/medium-v0")
+    )
     cell = queue.next_cell()
     assert cell.kind == "tuning"
     command = queue.command(cell, "/data/minari")
@@ -108,3 +110,35 @@ def test_the_queue_ends_with_the_twin_and_the_finetuning_runs(campaign):
     assert len(cells) == len(set(names)) == 2 * (4 * 2 + 1 + 4) + 1 + 4
     assert names[-5] == "rcql-bf16 bench/hopper/medium-v0 seed 0"
     assert all(c.kind == "finetune" for c in cells[-4:])
+
+
+def test_a_dry_run_changes_neither_the_studies_nor_the_zoo_configs(campaign, tmp_path):
+    """``--dry-run`` only reads: a dead trial stays as it is, a full study's values are not written."""
+    optuna = pytest.importorskip("optuna")
+    shutil.copytree(ROOT / "zoo_configs", tmp_path / "zoo_configs")
+    (tmp_path / "benchmarks" / "results" / "tuning").mkdir(parents=True)
+    queue = campaign.Queue(root=tmp_path, trials=2)
+    optuna.logging.set_verbosity(optuna.logging.WARNING)
+    dist = {"cql_alpha": optuna.distributions.FloatDistribution(0.5, 20.0, log=True)}
+    full = optuna.create_study(study_name="cql-hopper-medium", storage=queue.storage, direction="maximize")
+    for value in (40.0, 50.0):
+        full.add_trial(
+            optuna.trial.create_trial(params={"cql_alpha": value / 10}, distributions=dist, value=value)
+        )
+    # rcql-hopper-medium: one trial, whose worker died; the study still needs another
+    study = optuna.create_study(study_name="rcql-hopper-medium", storage=queue.storage, direction="maximize")
+    dead = study.ask(dist)
+    dead.set_user_attr("worker", f"999999999 {platform.node()} {boot_id()}")
+    zoo_before = (queue.zoo / "cql.yml").read_text()
+
+    assert queue.next_cell(dry_run=True).kind == "tuning"
+    assert [t.state.name for t in study.get_trials()] == ["RUNNING"]
+    said = campaign.write_zoo(queue.storage, queue.trials, queue.zoo, write=False)
+    assert any(line.startswith("cql-hopper-medium: trial #1 (50.0) ->") for line in said)
+    assert (queue.zoo / "cql.yml").read_text() == zoo_before
+
+    # the real ask settles the dead trial (failed, its retry waits) and writes the full study's values
+    assert queue.next_cell().kind == "tuning"
+    assert [t.state.name for t in study.get_trials()] == ["FAIL", "WAITING"]
+    campaign.write_zoo(queue.storage, queue.trials, queue.zoo)
+    assert campaign.is_tuned(queue.zoo, "cql", "bench/hopper/medium-v0")

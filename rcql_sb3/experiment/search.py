@@ -200,19 +200,22 @@ def fail_dead_trials(study: Any, grace_s: float | None = None) -> list[int]:
     return failed
 
 
-def counted_trials(study: Any, owned: bool = False) -> int:
+def counted_trials(study: Any, owned: bool = False, settle: bool = True) -> int:
     """
     :param owned: the study's trials name their process (:data:`WORKER_ATTR`): a trial whose process
         died is found without waiting for its heartbeat, also one that died before its first heartbeat
         (:func:`fail_dead_trials`)
+    :param settle: first mark the trials whose process died as failed (they are retried); False only
+        reads the study (a dead trial still counts as running)
     :return: trials of the study that count towards ``--max-trials``: finished (complete or pruned)
-        and running ones, after marking those whose process died as failed (they are retried)
+        and running ones
     """
     optuna = import_optuna()
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
-        optuna.storages.fail_stale_trials(study)
-        if owned:
+        if settle:
+            optuna.storages.fail_stale_trials(study)
+        if settle and owned:
             fail_dead_trials(study)
     states = (
         optuna.trial.TrialState.COMPLETE,
