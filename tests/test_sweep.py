@@ -20,6 +20,7 @@ from stopping import Kill
 from rcql_sb3.cli import sweep
 from rcql_sb3.experiment import run_training
 from rcql_sb3.experiment.grid import read_grid, run_name
+from rcql_sb3.experiment.records import git_commit
 from rcql_sb3.experiment.runner import RayRun, run_on_ray
 from rcql_sb3.experiment.search import parse_search_space, retry_callback_class, sample_params
 
@@ -170,6 +171,7 @@ def test_grid_of_four_runs_on_local_ray(local_ray, tiny_dataset_id, tmp_path, ca
     assert record["budget"] == 20 and record["timesteps"] == [10, 20]
     assert record["final_score"] == record["normalized_scores"][-1]
     assert record["hyperparams"]["batch_size"] == 16 and record["machine"]["cpus"] >= 1
+    assert record["commit"] == git_commit()  # the code that ran, as every benchmark record names it
     assert Path(record["model_path"]).is_file()
     cql = json.loads((results / f"cql__{task}__s0.json").read_text())
     assert cql["hyperparams"]["relaxation"] is False

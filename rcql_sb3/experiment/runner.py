@@ -32,7 +32,7 @@ from pathlib import Path
 from typing import Any
 
 from rcql_sb3.experiment.errors import UserError
-from rcql_sb3.experiment.records import jsonable, machine_info, write_record
+from rcql_sb3.experiment.records import git_commit, jsonable, machine_info, write_record
 
 RAY_HINT = 'pip install "rcql-sb3[ray]"'
 # Ray colours the tracebacks it forwards; the .failed.txt files are for reading in an editor.
@@ -196,6 +196,7 @@ def _run_trial(
     record.setdefault("name", name)
     record.setdefault("wall_time_s", time.time() - start)
     record.setdefault("machine", machine_info())
+    record.setdefault("commit", git_commit())
     record.update(extra)
     record = jsonable(record)
     if results_dir is not None:
