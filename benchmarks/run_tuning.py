@@ -177,10 +177,10 @@ def write_zoo(storage: str, trials: int, zoo: Path, write: bool = True) -> list[
         for algo in ALGOS:
             name = study_name(algo, dataset)
             study = load_study(storage, name)
-            states = optuna.trial.TrialState
-            done = [] if study is None else study.get_trials(deepcopy=False, states=(states.COMPLETE,))
+            every = [] if study is None else study.get_trials(deepcopy=False)
+            done = [t for t in every if t.state == optuna.trial.TrialState.COMPLETE]
             # a trial that diverged (pruned) is one of the study's trials, with no value to pick
-            pruned = [] if study is None else study.get_trials(deepcopy=False, states=(states.PRUNED,))
+            pruned = [t for t in every if t.state == optuna.trial.TrialState.PRUNED]
             if len(done) + len(pruned) < trials or not done:
                 diverged = f" (+{len(pruned)} diverged)" if pruned else ""
                 said.append(f"{name}: {len(done)}{diverged} of {trials} trials complete, nothing written")
@@ -194,7 +194,7 @@ def write_zoo(storage: str, trials: int, zoo: Path, write: bool = True) -> list[
             )
             path = zoo / f"{algo}.yml"
             text = path.read_text()
-            searched = tuple(sorted({p for t in study.get_trials(deepcopy=False) for p in t.params}))
+            searched = tuple(sorted({p for t in every for p in t.params}))
             for key in ZOO_TARGETS[dataset]:
                 text = replace_entry(text, key, f"{algo}-default", comment, best.params, searched)
             yaml.safe_load(text)  # a file that no longer parses is not written
