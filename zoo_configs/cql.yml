@@ -50,7 +50,10 @@ rcql/hopper/medium-v0:
 bench/hopper/random-v0:
   <<: *cql-default
 bench/hopper/medium-v0:
+  # tuned: Optuna study cql-hopper-medium (benchmarks/results/tuning/studies.db), trial #1, the best last-3 score of 8 trials: 48.6 (all: 16.9 to 48.6)
   <<: *cql-default
+  cql_alpha: 5.0
+  init_from_behavior: false
 bench/hopper/medium-expert-v0:
   <<: *cql-default
 bench/hopper/expert-v0:
@@ -58,7 +61,10 @@ bench/hopper/expert-v0:
 bench/halfcheetah/random-v0:
   <<: *cql-default
 bench/halfcheetah/medium-v0:
+  # tuned: Optuna study cql-hopper-medium (benchmarks/results/tuning/studies.db), trial #1, the best last-3 score of 8 trials: 48.6 (all: 16.9 to 48.6)
   <<: *cql-default
+  cql_alpha: 5.0
+  init_from_behavior: false
 bench/halfcheetah/medium-expert-v0:
   <<: *cql-default
 bench/halfcheetah/expert-v0:

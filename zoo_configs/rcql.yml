@@ -70,7 +70,12 @@ rcql/hopper/medium-v0:
 bench/hopper/random-v0:
   <<: *rcql-default
 bench/hopper/medium-v0:
+  # tuned: Optuna study rcql-hopper-medium (benchmarks/results/tuning/studies.db), trial #7, the best last-3 score of 8 trials: 55.2 (all: 34.0 to 55.2)
   <<: *rcql-default
+  relax_alpha: 0.4626
+  relax_log_c: 2.0
+  weight_temperature: 34.03
+  init_from_behavior: false
 bench/hopper/medium-expert-v0:
   <<: *rcql-default
 bench/hopper/expert-v0:
@@ -80,7 +85,12 @@ bench/hopper/expert-v0:
 bench/halfcheetah/random-v0:
   <<: *rcql-default
 bench/halfcheetah/medium-v0:
+  # tuned: Optuna study rcql-hopper-medium (benchmarks/results/tuning/studies.db), trial #7, the best last-3 score of 8 trials: 55.2 (all: 34.0 to 55.2)
   <<: *rcql-default
+  relax_alpha: 0.4626
+  relax_log_c: 2.0
+  weight_temperature: 34.03
+  init_from_behavior: false
 bench/halfcheetah/medium-expert-v0:
   <<: *rcql-default
 bench/halfcheetah/expert-v0:
