@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import statistics
 import sys
 from pathlib import Path
 
@@ -91,15 +92,21 @@ def report(storage: str) -> None:
             print(f"{name}:")
             for t in study.get_trials(deepcopy=False):
                 value = "" if t.value is None else f"{t.value:7.2f}"
-                seeds = t.user_attrs.get("seed_scores", {})
-                print(f"  #{t.number:<3} {t.state.name:<8} {value:>7}  seeds {seeds}  {t.params}")
+                seeds = {k: round(v, 2) for k, v in t.user_attrs.get("seed_scores", {}).items()}
+                line = f"  #{t.number:<3} {t.state.name:<8} {value:>7}  seeds {seeds}  {t.params}"
+                if "failed_trial" in t.system_attrs:  # Optuna reruns a dead trial under a new number
+                    line += f"  (retry of #{t.system_attrs['failed_trial']})"
+                if "fail_note" in t.user_attrs:
+                    line += f"  [{t.user_attrs['fail_note']}]"
+                print(line)
             done = study.get_trials(deepcopy=False, states=(optuna.trial.TrialState.COMPLETE,))
             if done:
                 best = max(done, key=lambda t: t.value)
-                values = sorted(t.value for t in done)
+                values = [t.value for t in done]
                 print(
-                    f"  best #{best.number} {best.value:.2f} of {len(done)} complete "
-                    f"(range {values[0]:.2f} .. {values[-1]:.2f}): {best.params}"
+                    f"  best #{best.number} {best.value:.2f} of {len(done)} complete (median "
+                    f"{statistics.median(values):.2f}, range {min(values):.2f} .. {max(values):.2f}): "
+                    f"{best.params}"
                 )
 
 

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import os
 import platform
-import shutil
 from pathlib import Path
 
 import pytest
@@ -12,6 +11,14 @@ import pytest
 from rcql_sb3.experiment.process import boot_id
 
 ROOT = Path(__file__).resolve().parents[1]
+
+
+def untuned_zoo(folder: Path) -> None:
+    """The shipped zoo configs with no entry marked tuned (the queue's state before any study is full)."""
+    folder.mkdir(parents=True)
+    for path in (ROOT / "zoo_configs").glob("*.yml"):
+        lines = path.read_text().splitlines(keepends=True)
+        (folder / path.name).write_text("".join(x for x in lines if not x.strip().startswith("# tuned:")))
 
 
 @pytest.fixture()
@@ -26,7 +33,7 @@ def run_quality(benchmark_script):
 
 @pytest.fixture()
 def queue(campaign, tmp_path, monkeypatch):
-    shutil.copytree(ROOT / "zoo_configs", tmp_path / "zoo_configs")
+    untuned_zoo(tmp_path / "zoo_configs")
     for folder in ("tuning", "long", "finetune"):
         (tmp_path / "benchmarks" / "results" / folder).mkdir(parents=True)
     # the studies are full and no study's values are written unless a test writes them
@@ -115,7 +122,7 @@ def test_the_queue_ends_with_the_twin_and_the_finetuning_runs(campaign):
 def test_a_dry_run_changes_neither_the_studies_nor_the_zoo_configs(campaign, tmp_path):
     """``--dry-run`` only reads: a dead trial stays as it is, a full study's values are not written."""
     optuna = pytest.importorskip("optuna")
-    shutil.copytree(ROOT / "zoo_configs", tmp_path / "zoo_configs")
+    untuned_zoo(tmp_path / "zoo_configs")
     (tmp_path / "benchmarks" / "results" / "tuning").mkdir(parents=True)
     queue = campaign.Queue(root=tmp_path, trials=2)
     optuna.logging.set_verbosity(optuna.logging.WARNING)

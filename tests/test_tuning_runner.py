@@ -52,6 +52,10 @@ def test_write_zoo_puts_the_best_trial_under_both_tiers_and_leaves_the_rest(run_
     )
     add_trial(study, 41.0, relax_log_c=2.0, relax_alpha=2.0, init_from_behavior=False)
     before = (zoo / "rcql.yml").read_text()
+    kept = {
+        dataset: resolve_hyperparams("rcql", dataset, conf_file=zoo / "rcql.yml")[1]["weight_temperature"]
+        for dataset in ("bench/hopper/medium-v0", "bench/halfcheetah/medium-v0")
+    }
 
     said = run_tuning.write_zoo(storage, trials=3, zoo=zoo)
 
@@ -62,7 +66,7 @@ def test_write_zoo_puts_the_best_trial_under_both_tiers_and_leaves_the_rest(run_
         _, hp = resolve_hyperparams("rcql", dataset, conf_file=zoo / "rcql.yml")
         assert hp["relax_log_c"] == "auto" and hp["relax_c_quantile"] == 0.3333
         assert hp["relax_alpha"] == 0.8374 and hp["init_from_behavior"] is True
-        assert hp["weight_temperature"] == 10.0  # not searched here: the default entry's value
+        assert hp["weight_temperature"] == kept[dataset]  # not searched here: the entry's value as it was
     text = (zoo / "rcql.yml").read_text()
     assert text.count("# tuned: Optuna study rcql-hopper-medium") == 2 and "trial #1" in text
     # every other entry as it was
@@ -105,3 +109,30 @@ def test_a_diverged_trial_counts_towards_a_full_study(run_tuning, zoo, tmp_path)
     )
     said = run_tuning.write_zoo(storage, trials=2, zoo=zoo)
     assert any(line.startswith("rcql-hopper-medium: trial #0 (30.0) ->") for line in said)
+
+
+def test_the_report_names_retries_and_hand_notes_and_the_median(run_tuning, tmp_path, capsys):
+    storage = f"sqlite:///{tmp_path / 'studies.db'}"
+    study = optuna.create_study(study_name="cql-hopper-medium", storage=storage, direction="maximize")
+    alpha = {"cql_alpha": FloatDistribution(0.5, 20.0, log=True)}
+    study.add_trial(
+        optuna.trial.create_trial(
+            params={"cql_alpha": 5.0}, distributions=alpha, state=optuna.trial.TrialState.FAIL,
+            user_attrs={"fail_note": "failed by hand"},
+        )
+    )  # fmt: skip
+    for value, extra in [(40.0, {"failed_trial": 0}), (30.0, {}), (20.0, {})]:
+        study.add_trial(
+            optuna.trial.create_trial(
+                params={"cql_alpha": 5.0}, distributions=alpha, value=value, system_attrs=extra
+            )
+        )
+
+    run_tuning.report(storage)
+
+    out = capsys.readouterr().out.splitlines()
+    lines = out[out.index("cql-hopper-medium:") :]
+    assert lines[1].startswith("  #0 ") and lines[1].endswith("[failed by hand]")
+    assert lines[2].endswith("(retry of #0)") and "retry" not in lines[3]
+    assert "best #1 40.00 of 3 complete (median 30.00, range 20.00 .. 40.00)" in lines[5]
+    assert "rcql-hopper-random: not started" in out
