@@ -51,6 +51,7 @@ _EVAL_ATTRS = (
     "evaluations_length",
     "evaluations_successes",
     "evaluations_normalized",
+    "evaluations_x_positions",
     "best_mean_reward",
     "last_mean_reward",
     "best_normalized_score",

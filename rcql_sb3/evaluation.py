@@ -153,7 +153,8 @@ def _has_monitor(env: gym.Env) -> bool:
 def save_evaluations(callback: EvalCallback) -> None:
     """
     Write an evaluation callback's history to its ``evaluations.npz``: SB3's arrays, ``successes`` when
-    recorded and ``normalized_scores`` when it has them (a :class:`NormalizedEvalCallback`).
+    recorded, and ``normalized_scores`` and ``x_positions`` when it has them (a
+    :class:`NormalizedEvalCallback`).
 
     :param callback: the callback (nothing is written without a ``log_path`` or an evaluation)
     """
@@ -164,6 +165,10 @@ def save_evaluations(callback: EvalCallback) -> None:
         kwargs["normalized_scores"] = callback.evaluations_normalized
     if callback.evaluations_successes:
         kwargs["successes"] = callback.evaluations_successes
+    x_positions = getattr(callback, "evaluations_x_positions", None)
+    # one row per evaluation or none (a run resumed from a checkpoint older than this key has fewer)
+    if x_positions and len(x_positions) == len(callback.evaluations_timesteps):
+        kwargs["x_positions"] = x_positions
     np.savez(
         callback.log_path,
         timesteps=callback.evaluations_timesteps,
@@ -183,6 +188,11 @@ class NormalizedEvalCallback(EvalCallback):
 
     - ``eval/normalized_score`` in the logger (and TensorBoard), in the same row as ``eval/mean_reward``,
     - ``normalized_scores`` in ``evaluations.npz``, shaped like ``results``, when reference scores are known.
+    - ``x_positions`` in ``evaluations.npz`` (shaped like ``results``) and ``eval/mean_x_position`` in the
+      logger, when the env's step info has ``x_position`` (MuJoCo's locomotion envs): where each
+      episode ended, i.e. how far the body moved from its start (up to the reset noise). On Hopper a
+      policy that balances in place for a whole episode scores ~31 normalized with x ≈ 0; this tells
+      it from one that hops forward.
 
     It extends ``EvalCallback`` through its hooks: the per-step callback that ``evaluate_policy`` calls
     (``_log_success_callback``) sees each episode end, so the score is recorded once the last episode
@@ -244,7 +254,9 @@ class NormalizedEvalCallback(EvalCallback):
         self.evaluate_at_end = evaluate_at_end
         self._last_eval_timestep: int | None = None
         self._episode_returns: list[float] = []
+        self._episode_x_positions: list[float] = []
         self.evaluations_normalized: list[list[float]] = []
+        self.evaluations_x_positions: list[list[float]] = []
         self.last_normalized_score = float("nan")
         self.best_normalized_score = -np.inf
 
@@ -260,17 +272,27 @@ class NormalizedEvalCallback(EvalCallback):
 
     def _log_success_callback(self, locals_: dict[str, Any], globals_: dict[str, Any]) -> None:
         super()._log_success_callback(locals_, globals_)
-        if not (locals_["done"] and self.has_reference_scores):
+        if not locals_["done"]:
             return
+        info = locals_["info"]
         # the return evaluate_policy counts for this episode (Monitor's, when the env has one)
         if locals_["is_monitor_wrapped"]:
-            if "episode" not in locals_["info"]:
+            if "episode" not in info:
                 return  # an inner reset (e.g. Atari lives) that evaluate_policy does not count either
-            episode_return = float(locals_["info"]["episode"]["r"])
+            episode_return = float(info["episode"]["r"])
         else:
             episode_return = float(locals_["current_rewards"][locals_["i"]])
         self._episode_returns.append(episode_return)
-        if len(self._episode_returns) == self.n_eval_episodes:  # the last one: EvalCallback's row follows
+        if "x_position" in info:
+            self._episode_x_positions.append(float(info["x_position"]))
+        if len(self._episode_returns) < self.n_eval_episodes:
+            return
+        # the last episode: EvalCallback's logger row follows
+        if len(self._episode_x_positions) == self.n_eval_episodes:
+            self.logger.record("eval/mean_x_position", float(np.mean(self._episode_x_positions)))
+            if self.log_path is not None:
+                self.evaluations_x_positions.append(list(self._episode_x_positions))
+        if self.has_reference_scores:
             scores = normalized_score(self._episode_returns, self.ref_min_score, self.ref_max_score)
             self.last_normalized_score = float(np.mean(scores))
             self.logger.record("eval/normalized_score", self.last_normalized_score)
@@ -280,7 +302,7 @@ class NormalizedEvalCallback(EvalCallback):
     def _on_step(self) -> bool:
         if not (self.eval_freq > 0 and self.n_calls % self.eval_freq == 0):
             return True
-        self._episode_returns = []
+        self._episode_returns, self._episode_x_positions = [], []
         best_before = self.best_mean_reward
         continue_training = super()._on_step()
         self._last_eval_timestep = self.num_timesteps
@@ -289,6 +311,7 @@ class NormalizedEvalCallback(EvalCallback):
                 self.best_normalized_score = self.last_normalized_score
             if self.verbose >= 1:
                 print(f"Normalized score: {self.last_normalized_score:.1f}")
+        if self.has_reference_scores or self.evaluations_x_positions:
             save_evaluations(self)
         return continue_training
 

@@ -122,3 +122,36 @@ def test_evaluate_model_summary(pendulum_model):
     )
     assert result["returns"].shape == (3,) and np.all(result["lengths"] == 10)
     assert result["mean_normalized_score"] == pytest.approx(100.0 + result["mean_return"])
+
+
+class _Walker(gym.Wrapper):
+    """Pendulum whose step info says where a body would be (as MuJoCo's locomotion envs do)."""
+
+    def reset(self, **kwargs):
+        self.x = 0.0
+        return self.env.reset(**kwargs)
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self.x += 0.5
+        return obs, reward, terminated, truncated, {**info, "x_position": self.x}
+
+
+def test_eval_callback_records_where_each_episode_ended(tmp_path, pendulum_model):
+    """``x_positions`` (and ``eval/mean_x_position``) tell a policy that stands still from one that moves."""
+    callback = NormalizedEvalCallback(
+        _Walker(gym.make("Pendulum-v1", max_episode_steps=6)),
+        ref_min_score=-1500.0,
+        ref_max_score=0.0,
+        n_eval_episodes=2,
+        eval_freq=4,
+        log_path=str(tmp_path),
+        verbose=0,
+    )
+    pendulum_model.set_logger(configure(str(tmp_path / "log"), ["csv"]))
+    pendulum_model.learn(8, callback=callback)
+    with np.load(tmp_path / "evaluations.npz") as data:
+        np.testing.assert_allclose(data["x_positions"], [[3.0, 3.0], [3.0, 3.0]])  # 6 steps of 0.5
+        assert data["normalized_scores"].shape == data["results"].shape == (2, 2)
+    with open(tmp_path / "log" / "progress.csv") as f:
+        assert "eval/mean_x_position" in f.readline().strip().split(",")

@@ -139,6 +139,7 @@ def run_record(
         "budget": result["n_timesteps"],
         "timesteps": [],
         "mean_returns": [],
+        "mean_episode_lengths": [],
         "normalized_scores": None,
         "final_score": None,
         "last3_score": None,
@@ -154,6 +155,9 @@ def run_record(
         with np.load(result["evaluations_path"]) as evaluations:
             record["timesteps"] = evaluations["timesteps"].tolist()
             record["mean_returns"] = evaluations["results"].mean(axis=1).tolist()
+            record["mean_episode_lengths"] = evaluations["ep_lengths"].mean(axis=1).tolist()
+            if "x_positions" in evaluations:  # how far the body got (MuJoCo locomotion)
+                record["mean_x_positions"] = evaluations["x_positions"].mean(axis=1).tolist()
             if "normalized_scores" in evaluations:
                 scores = evaluations["normalized_scores"].mean(axis=1)
                 record.update(
