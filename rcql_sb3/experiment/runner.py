@@ -196,8 +196,9 @@ def _run_trial(
     record.setdefault("name", name)
     record.setdefault("wall_time_s", time.time() - start)
     record.setdefault("machine", machine_info())
-    record.setdefault("commit", git_commit())
     record.update(extra)
+    if "commit" not in record:  # the caller's (run_quality's, taken at its start) else this checkout's
+        record["commit"] = git_commit()
     record = jsonable(record)
     if results_dir is not None:
         try:

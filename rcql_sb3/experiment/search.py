@@ -165,7 +165,8 @@ def fail_dead_trials(study: Any, grace_s: float | None = None) -> list[int]:
     names (``WORKER_ATTR``) a dead process of this machine, or one that has named no process
     ``grace_s`` seconds after it started (its worker died between asking for it and running it, so it
     never sent a heartbeat, and Optuna's stale-trial check skips trials without one). Each is retried
-    like a trial whose heartbeat stopped (the storage's stale-trial callback). Only for studies whose
+    like a trial whose heartbeat stopped: by the storage's stale-trial callback, or by Optuna's retry
+    callback (``MAX_RETRY``) where the study was loaded without one. Only for studies whose
     objective names its process (the multi-seed objective); trials of other hosts are left to the
     heartbeats.
 
@@ -215,8 +216,8 @@ def counted_trials(study: Any, owned: bool = False, settle: bool = True) -> int:
         warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
         if settle:
             optuna.storages.fail_stale_trials(study)
-        if settle and owned:
-            fail_dead_trials(study)
+            if owned:
+                fail_dead_trials(study)
     states = (
         optuna.trial.TrialState.COMPLETE,
         optuna.trial.TrialState.PRUNED,
