@@ -17,9 +17,10 @@ changes nothing):
 2. ``run_tuning.py --write-zoo`` whenever a study is full (atomic, the same text from either worker);
 3. the 100k comparison (``run_quality.py --budget 100000 --eval-freq 5000``, fp32, compiled,
    checkpointed every 5,000 steps, into ``benchmarks/results/long``): CQL and RCQL on hopper-medium and
-   hopper-random, seeds 0 and 1; the untuned RCQL on hopper-medium; CQL and RCQL on halfcheetah-medium
-   and halfcheetah-random; BC on all four. A CQL or RCQL run waits until ``zoo_configs/`` holds its
-   algorithm's tuned values for its dataset (a ``# tuned:`` entry): never a 100k run on untuned values;
+   hopper-random, seeds 0 and 1 (CQL and RCQL of a seed side by side); the untuned RCQL on
+   hopper-medium; CQL and RCQL on halfcheetah-medium and halfcheetah-random; BC on all four. A CQL
+   or RCQL run waits until ``zoo_configs/`` holds its algorithm's tuned values for its dataset (a
+   ``# tuned:`` entry): never a 100k run on untuned values;
 4. issue 15's 100k bf16 twin of RCQL on hopper-medium, seed 0 (tuned values, as its fp32 run);
 5. issue 18's offline → online benchmark (``bench_finetune.py``, CQL and RCQL, seeds 0–1).
 
@@ -77,12 +78,18 @@ class Cell:
 
 
 def long_cells() -> list[Cell]:
-    """Issue 14's 100k runs, then issue 15's twin, in the order they are worth having."""
-    order = [(algo, task) for task in HOPPER for algo in ("cql", "rcql")]
-    order += [("rcql-untuned", "bench/hopper/medium-v0")]
-    order += [(algo, task) for task in HALFCHEETAH for algo in ("cql", "rcql")]
-    order += [("bc", task) for task in HOPPER + HALFCHEETAH]
-    cells = [Cell("long", algo, task, seed) for algo, task in order for seed in SEEDS]
+    """
+    Issue 14's 100k runs, then issue 15's twin, in the order they are worth having. CQL and RCQL
+    alternate seed by seed, so that the two workers run a matched pair side by side (the same load on
+    the machine for both, comparable steps/s) and a grid stopped half-way leaves pairs, not one
+    algorithm's seeds.
+    """
+    cells = [Cell("long", algo, task, seed) for task in HOPPER for seed in SEEDS for algo in ("cql", "rcql")]
+    cells += [Cell("long", "rcql-untuned", "bench/hopper/medium-v0", seed) for seed in SEEDS]
+    cells += [
+        Cell("long", algo, task, seed) for task in HALFCHEETAH for seed in SEEDS for algo in ("cql", "rcql")
+    ]
+    cells += [Cell("long", "bc", task, seed) for task in HOPPER + HALFCHEETAH for seed in SEEDS]
     return [*cells, Cell("long", "rcql-bf16", "bench/hopper/medium-v0", 0)]
 
 

@@ -82,17 +82,17 @@ def test_tuned_runs_go_in_order_skipping_done_and_running_ones(campaign, queue, 
     assert (cell.kind, cell.algo, cell.task, cell.seed) == ("long", "cql", "bench/hopper/medium-v0", 0)
     queue.record(cell).write_text("{}")  # done
     cell = queue.next_cell()
-    assert (cell.algo, cell.seed) == ("cql", 1)
+    assert (cell.algo, cell.seed) == ("rcql", 0)  # seed 0's pair before seed 1
     # held by a live worker of this machine (this test's own process)
     queue.record(cell).with_suffix(".lock").write_text(f"{os.getpid()} {platform.node()} {boot_id()}\n")
     cell = queue.next_cell()
-    assert (cell.algo, cell.task, cell.seed) == ("rcql", "bench/hopper/medium-v0", 0)
-    assert "cql bench/hopper/medium-v0 seed 1: running in another worker" in queue.waiting
+    assert (cell.algo, cell.task, cell.seed) == ("cql", "bench/hopper/medium-v0", 1)
+    assert "rcql bench/hopper/medium-v0 seed 0: running in another worker" in queue.waiting
     command = queue.command(cell, None)
     assert command[1].endswith("benchmarks/run_quality.py")
     for flag, value in [
         ("--budget", "100000"), ("--eval-freq", "5000"), ("--precision", "fp32"), ("--max-runs", "1"),
-        ("--zoo", str(queue.zoo)), ("--results", str(queue.long)), ("--algos", "rcql"),
+        ("--zoo", str(queue.zoo)), ("--results", str(queue.long)), ("--algos", "cql"), ("--seeds", "1"),
     ]:  # fmt: skip
         assert command[command.index(flag) + 1] == value
 
@@ -113,7 +113,9 @@ def test_a_lock_of_another_boot_or_a_dead_process_is_stale(run_quality, tmp_path
 def test_the_queue_ends_with_the_twin_and_the_finetuning_runs(campaign):
     cells = campaign.long_cells() + campaign.finetune_cells()
     names = [c.name for c in cells]
-    assert names[:2] == ["cql bench/hopper/medium-v0 seed 0", "cql bench/hopper/medium-v0 seed 1"]
+    assert names[:4] == [
+        f"{algo} bench/hopper/medium-v0 seed {seed}" for seed in (0, 1) for algo in ("cql", "rcql")
+    ]
     assert len(cells) == len(set(names)) == 2 * (4 * 2 + 1 + 4) + 1 + 4
     assert names[-5] == "rcql-bf16 bench/hopper/medium-v0 seed 0"
     assert all(c.kind == "finetune" for c in cells[-4:])
