@@ -244,6 +244,38 @@ def diagnostics_table(runs: list[dict], title: str, preamble: list[str]) -> list
     return lines
 
 
+def gait_table(runs: list[dict]) -> list[str]:
+    """
+    Episode length and where the body ended at each run's last evaluation: on hopper a whole episode
+    of standing still scores 31.7 (FINDINGS §8), so a score is read beside how far the hopper got.
+    Nothing when no run recorded ``mean_x_positions`` (runs older than evaluations that kept them).
+    """
+    rows = sorted(
+        (r for r in runs if r.get("mean_x_positions")), key=lambda r: (r["task"], r["algo"], r["seed"])
+    )
+    if not rows:
+        return []
+    lines = [
+        "",
+        "### Where the episodes ended (last evaluation, 100k)",
+        "",
+        "Mean over the evaluation's episodes of the episode length and of the final `x_position`",
+        "(metres from the start, MuJoCo's step info). A hopper episode of 1,000 steps that ends near x = 0",
+        "is a policy that balances in place: 31.7 normalized on hopper from the alive bonus alone.",
+        "",
+        "| dataset | algo | seed | final score | episode length | x position |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lengths = r.get("mean_episode_lengths") or []
+        length = f"{lengths[-1]:.0f}" if lengths else "–"
+        lines.append(
+            f"| {r['task']} | {r['algo']} | {r['seed']} | {r['final_score']:.1f} | {length} | "
+            f"{r['mean_x_positions'][-1]:.2f} |"
+        )
+    return lines
+
+
 def long_section(runs: list[dict], plots: Path) -> list[str]:
     """The 100k-step comparison: score tables, RCQL − CQL per seed, diagnostics, learning curves."""
     if not runs:
@@ -294,6 +326,7 @@ def long_section(runs: list[dict], plots: Path) -> list[str]:
         verdict = "yes" if all(d >= MARGIN for d in diff("last3")) else "no"
         lines.append(f"| {task} | {', '.join(map(str, seeds))} | " + " | ".join(cells) + f" | {verdict} |")
     lines += diagnostics_table(runs, "### Diagnostics at 100k (per run)", [])
+    lines += gait_table(runs)
     lines += ["", "### Learning curves (100k; band: min to max over seeds)", ""]
     by_task = defaultdict(list)
     for r in runs:

@@ -54,6 +54,15 @@ def test_long_section_says_beats_only_when_every_seed_is_ten_points_up(make_resu
     assert verdict_row(make_results.long_section(runs, tmp_path)).endswith("| no |")
 
 
+def test_long_section_tells_standing_from_hopping_where_runs_recorded_positions(make_results, tmp_path):
+    runs = [record("cql", 0, [10.0, 31.7]), record("rcql", 0, [10.0, 40.0])]
+    assert not any("x position" in line for line in make_results.long_section(runs, tmp_path))
+    runs[0].update(mean_episode_lengths=[40.0, 1000.0], mean_x_positions=[0.5, 0.09])
+    lines = make_results.long_section(runs, tmp_path)
+    assert f"| {TASK} | cql | 0 | 31.7 | 1000 | 0.09 |" in lines
+    assert not any(line.startswith(f"| {TASK} | rcql | 0 | 40.0 |") for line in lines)  # none recorded
+
+
 def test_tuning_section_lists_each_study_and_its_best_so_far(make_results, tmp_path):
     db = tmp_path / "studies.db"
     study = optuna.create_study(
