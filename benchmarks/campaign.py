@@ -56,6 +56,8 @@ HALFCHEETAH = ["bench/halfcheetah/medium-v0", "bench/halfcheetah/random-v0"]
 SEEDS = [0, 1]
 LONG = dict(budget=100_000, eval_freq=5_000, checkpoint_freq=5_000)
 # the config of each run_quality algorithm whose tuned entry a run waits for (None: waits for nothing)
+# failed runs of a 100k or fine-tuning cell after which a worker leaves it for the next session's
+MAX_FAILURES = 2
 TUNED_CONFIG = {"cql": "cql", "rcql": "rcql", "rcql-bf16": "rcql", "rcql-untuned": None, "bc": None}
 
 
@@ -120,6 +122,10 @@ class Queue:
     waiting: list[str] = field(default_factory=list)
     #: the studies whose values are not written yet, as ``write_zoo`` says it
     studies: list[str] = field(default_factory=list)
+    #: failed runs of this worker per cell; a cell that failed ``MAX_FAILURES`` times is left alone
+    failures: dict[Cell, int] = field(default_factory=dict)
+    #: the cells left alone after failing, as the last :meth:`next_cell` found them
+    parked: list[str] = field(default_factory=list)
 
     @property
     def tuning(self) -> Path:
@@ -155,7 +161,7 @@ class Queue:
         :param dry_run: change nothing: no dead trial failed (and retried), no study's values written
         :return: the first cell that is ready, not done and not held by a live worker (None: none)
         """
-        self.waiting, self.studies = [], []
+        self.waiting, self.studies, self.parked = [], [], []
         if pick_study(self.storage, self.trials, settle=not dry_run) is not None:
             return Cell("tuning")
         # a study that filled meanwhile gets its values written; the others say how far they are
@@ -164,6 +170,11 @@ class Queue:
         for cell in long_cells() + finetune_cells():
             path = self.record(cell)
             if path.exists():
+                continue
+            if self.failures.get(cell, 0) >= MAX_FAILURES:
+                # a failure that repeats (the run's traceback is in <record>.failed.txt) would take the
+                # core for nothing; a new worker tries it again
+                self.parked.append(f"{cell.name}: failed {self.failures[cell]} times in this worker")
                 continue
             if lock_holder_alive(path.with_suffix(".lock")):
                 self.waiting.append(f"{cell.name}: running in another worker")
@@ -239,8 +250,9 @@ def main() -> int:
             return 0
         if cell is None:
             if not queue.waiting:
-                print("the queue is done", flush=True)
-                return 0
+                left = f"; left alone after failing: {queue.parked}" if queue.parked else ""
+                print(f"the queue is done{left}", flush=True)
+                return 1 if queue.parked else 0
             print(f"[{time.strftime('%H:%M:%S')}] nothing ready: {queue.waiting[:3]}", flush=True)
             time.sleep(args.idle_seconds)
             continue
@@ -248,6 +260,8 @@ def main() -> int:
         code = run_cell(queue, cell, minari_path)
         if code:
             print(f"[{time.strftime('%H:%M:%S')}] {cell.name}: exit code {code}", flush=True)
+            if cell.kind != "tuning":  # a study's failed trial is failed and retried by Optuna
+                queue.failures[cell] = queue.failures.get(cell, 0) + 1
             time.sleep(args.idle_seconds)  # a failing cell is retried, not spun on
 
 

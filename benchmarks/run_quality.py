@@ -35,6 +35,7 @@ import shutil
 import time
 import traceback
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch as th
@@ -200,6 +201,17 @@ def train_curves(run_path: str | Path, keys: list[str] = TRAIN_CURVE_KEYS) -> di
     return curves if curves["step"] else {}
 
 
+def episode_ends(evaluations: Any) -> dict[str, list[float]]:
+    """
+    Per evaluation, the mean episode length and, where the env reports it, the mean ``x_position``
+    the episodes ended at (how a hopper score near 31.7 tells standing from hopping, FINDINGS §8).
+    """
+    ends = {"mean_episode_lengths": evaluations["ep_lengths"].mean(axis=1).tolist()}
+    if "x_positions" in evaluations:
+        ends["mean_x_positions"] = evaluations["x_positions"].mean(axis=1).tolist()
+    return ends
+
+
 def run_one(
     algo: str,
     task: str,
@@ -263,13 +275,19 @@ def run_one(
             k: (v if isinstance(v, (int, float, str, bool, type(None))) else str(v))
             for k, v in result["hyperparams"].items()
         },
+        "resolved_hyperparams": result["resolved_hyperparams"],
         "train_time_s": result["train_time_s"],
         "wall_time_s": time.time() - start,
         "steps_per_second": result["steps_per_second"],
         # train time and steps/s add up every stretch of a resumed run (wall_time_s is the last one's)
         "resumed_from": result["resumed_from"],
+        "stretches": result.get("stretches"),
+        "eval_freq": eval_freq or max(1, budget // 10),
+        "eval_episodes": 10,
+        "checkpoint_freq": checkpoint_freq if checkpoint_dir is not None else None,
         "run_path": str(result["run_path"]),
     }
+    record.update(episode_ends(evaluations))
     record["train_curves"] = train_curves(result["run_path"])
     try:
         record["diagnostics"] = diagnostics(result["model_path"], conf_algo, task)
@@ -291,6 +309,11 @@ def backfill(results: Path) -> None:
             print(f"{path.name}: skipping {run_path}: it failed ({run_failure(run_path)})")
             continue
         changed = []
+        npz = run_path / "evaluations.npz"
+        if "mean_episode_lengths" not in record and npz.is_file():
+            with np.load(npz) as evaluations:
+                record.update(episode_ends(evaluations))
+            changed.append("episode ends")
         if "train_curves" not in record:
             record["train_curves"] = train_curves(run_path)
             changed.append("train_curves")
@@ -414,7 +437,7 @@ def main() -> None:
         )
         print_report(report, len(runs))
         raise SystemExit(1 if report.failed else 0)
-    done = 0
+    done = failed = 0
     for algo, task, seed in grid(args.seeds, args.tasks, args.algos):
         path = out_dir / f"{algo}__{task_slug(task)}__s{seed}.json"
         if path.exists():
@@ -448,6 +471,7 @@ def main() -> None:
             (out_dir / f"{path.stem}.failed.txt").write_text(traceback.format_exc())
             print(traceback.format_exc(), flush=True)
             lock.unlink(missing_ok=True)
+            failed += 1
             continue
         record.update(machine=machine, commit=commit)
         tmp = path.with_suffix(".tmp")
@@ -462,6 +486,8 @@ def main() -> None:
             f"{record['steps_per_second']:.1f} steps/s",
             flush=True,
         )
+    if failed:  # a caller (benchmarks/campaign.py) must see it: the grid's other runs went on
+        raise SystemExit(f"{failed} run(s) failed: see {out_dir}/*.failed.txt")
 
 
 if __name__ == "__main__":

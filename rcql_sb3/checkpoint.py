@@ -234,7 +234,9 @@ class TrainingCheckpointCallback(BaseCallback):
         self.eval_callback = eval_callback
         self.meta = dict(meta or {})
 
-    def _on_training_start(self) -> None:
+    def _init_callback(self) -> None:
+        # learn() sets the callbacks up before any pre-training of the behavior policy: the clock starts
+        # here, so that a stretch's train_time_s counts that pre-training as run_training's does
         self._start = time.perf_counter()
 
     def _on_step(self) -> bool:

@@ -43,6 +43,14 @@ def test_rerunning_the_runner_resumes_a_stopped_run(run_quality, tiny_dataset_id
     run_quality.main()
     record = json.loads((results / f"{name}.json").read_text())
     assert record["resumed_from"] == 10 and record["timesteps"] == [10, 20]
+    assert [s["from_step"] for s in record["stretches"]] == [0, 10]  # each with its code's commit
+    assert len(record["mean_episode_lengths"]) == 2  # where the episodes ended, beside the scores
+    # every constructor argument, the class's defaults included, not only the config entry's
+    resolved = record["resolved_hyperparams"]
+    assert resolved["learning_rate"] == record["hyperparams"]["learning_rate"]  # the entry's
+    assert resolved["stats_window_size"] == 100 and "stats_window_size" not in record["hyperparams"]
+    assert not {"dataset", "seed", "device"} & set(resolved)  # the run's, recorded as such
+    assert (record["eval_freq"], record["checkpoint_freq"]) == (10, 10)
     assert not (results / "checkpoints" / name).exists() and not (results / f"{name}.lock").exists()
     # where it ran, with the CPU model: rates differ between machines of one kind
     assert record["machine"] == {**machine_info(), "hostname": record["machine"]["hostname"]}
@@ -107,3 +115,20 @@ def test_zoo_names_the_configs_every_run_reads(run_quality, tmp_path, monkeypatc
     assert seen["cql"][0] == zoo / "cql.yml" and seen["rcql-untuned"][0] == zoo / "rcql.yml"
     # the untuned run's values are the --zoo file's default entry
     assert seen["rcql-untuned"][1]["weight_temperature"] == 7.5
+
+
+def test_a_failed_run_makes_the_runner_exit_non_zero(run_quality, tmp_path, monkeypatch):
+    """Its caller (benchmarks/campaign.py) counts failures: a run that fails every time is left alone."""
+
+    def failing_run_one(*args, **kwargs):
+        raise RuntimeError("diverged")
+
+    monkeypatch.setattr(run_quality, "run_one", failing_run_one)
+    results = tmp_path / "results"
+    argv = ["run_quality.py", "--tasks", "bench/hopper/medium-v0", "--algos", "bc", "--seeds", "0",
+            "--results", str(results)]  # fmt: skip
+    monkeypatch.setattr(sys, "argv", argv)
+    with pytest.raises(SystemExit, match="1 run"):
+        run_quality.main()
+    assert "diverged" in (results / "bc__hopper-medium-v0__s0.failed.txt").read_text()
+    assert not (results / "bc__hopper-medium-v0__s0.lock").exists()

@@ -97,6 +97,16 @@ def test_tuned_runs_go_in_order_skipping_done_and_running_ones(campaign, queue, 
         assert command[command.index(flag) + 1] == value
 
 
+def test_a_cell_that_keeps_failing_is_left_alone_and_the_queue_goes_on(campaign, queue):
+    first = queue.next_cell()  # the untuned RCQL run (the others wait for tuned values)
+    queue.failures[first] = campaign.MAX_FAILURES - 1
+    assert queue.next_cell() == first  # one more try
+    queue.failures[first] = campaign.MAX_FAILURES
+    cell = queue.next_cell()
+    assert cell != first and (cell.algo, cell.seed) == (first.algo, 1)
+    assert queue.parked == [f"{first.name}: failed {campaign.MAX_FAILURES} times in this worker"]
+
+
 def test_a_lock_of_another_boot_or_a_dead_process_is_stale(run_quality, tmp_path):
     lock = tmp_path / "run.lock"
     alive = run_quality.lock_holder_alive

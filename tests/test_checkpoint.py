@@ -112,11 +112,56 @@ def test_stop_and_resume_equals_an_uninterrupted_run(variant, lose_run_folder, t
     assert (Path(resumed["run_path"]) / "best_model.zip").is_file()
 
 
-def test_a_finished_checkpoint_or_two_sources_are_refused(tiny_dataset_id, tmp_path):
+def test_a_run_stopped_after_its_last_checkpoint_is_finished_without_training(tiny_dataset_id, tmp_path):
+    """A stop between the last checkpoint and the saved model (or the caller's record) loses nothing."""
+    th.set_num_threads(1)
+    whole = train("rcql", tiny_dataset_id, tmp_path / "whole")
+    assert latest_checkpoint(tmp_path / "whole" / "checkpoints").step == 30
+    Path(whole["model_path"]).unlink()  # stopped before the model was saved
+    finished = train("rcql", tiny_dataset_id, tmp_path / "whole")
+    assert finished["resumed_from"] == 30 and finished["model_path"] == whole["model_path"]
+    a = parameters(finished["model_path"], "rcql")
+    b = parameters(str(tmp_path / "whole" / "checkpoints" / "step-30" / "model.zip"), "rcql")
+    assert all(th.equal(a[key], b[key]) for key in a)
+    assert finished["last_normalized_score"] == whole["last_normalized_score"]
+    with np.load(finished["evaluations_path"]) as evaluations:
+        assert evaluations["timesteps"].tolist() == [10, 20, 30]
+    assert [s["from_step"] for s in finished["stretches"]] == [0, 30]
+
+
+def test_a_checkpoint_resumed_under_other_hyperparameters_is_refused(tiny_dataset_id, tmp_path):
+    with pytest.raises(KeyboardInterrupt):
+        train("cql-warm", tiny_dataset_id, tmp_path, callbacks=[Kill(15)])
+    algo, params = VARIANTS["cql-warm"]
+    with pytest.raises(CLIError, match=r"other hyperparameters .*cql_alpha: 5\.0 -> 2\.0\)"):
+        run_training(
+            algo=algo,
+            dataset=tiny_dataset_id,
+            n_timesteps=30,
+            log_folder=tmp_path / "logs",
+            hyperparams={**params, "cql_alpha": 2.0},  # e.g. a config entry rewritten meanwhile
+            eval_freq=10,
+            verbose=0,
+            checkpoint_dir=tmp_path / "checkpoints",
+            checkpoint_freq=10,
+        )
+    assert latest_checkpoint(tmp_path / "checkpoints").step == 10  # left as it was
+
+
+def test_a_checkpoint_past_the_end_or_two_sources_are_refused(tiny_dataset_id, tmp_path):
     result = train("bc", tiny_dataset_id, tmp_path)
     assert latest_checkpoint(tmp_path / "checkpoints").step == 30
-    with pytest.raises(CLIError, match="nothing to resume"):
-        train("bc", tiny_dataset_id, tmp_path)
+    with pytest.raises(CLIError, match="past the end of this 20-step run"):
+        run_training(
+            algo="bc",
+            dataset=tiny_dataset_id,
+            n_timesteps=20,
+            log_folder=tmp_path / "logs",
+            hyperparams=dict(VARIANTS["bc"][1]),
+            eval_freq=0,
+            verbose=0,
+            checkpoint_dir=tmp_path / "checkpoints",
+        )
     (tmp_path / "more").mkdir()
     shutil.copytree(tmp_path / "checkpoints", tmp_path / "more" / "checkpoints")
     with pytest.raises(CLIError, match="drop --trained-agent"):

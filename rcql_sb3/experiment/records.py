@@ -145,9 +145,11 @@ def run_record(
         "last3_score": None,
         "best_score": result["best_normalized_score"],
         "hyperparams": result["hyperparams"],
+        "resolved_hyperparams": result.get("resolved_hyperparams"),
         "train_time_s": result["train_time_s"],
         "steps_per_second": result["steps_per_second"],
         "resumed_from": result.get("resumed_from"),
+        "stretches": result.get("stretches"),
         "run_path": result["run_path"],
         "model_path": result["model_path"],
     }

@@ -120,14 +120,72 @@ def find_resume(
         raise UserError(
             f"{checkpoint_dir} holds a checkpoint to resume: drop --trained-agent, or the checkpoint"
         )
-    if resume is not None and resume.step >= n_timesteps:
+    # a checkpoint at the run's last step is resumed too: a stop between it and the saved model or
+    # the caller's record would otherwise leave a run that can be neither resumed nor finished
+    if resume is not None and resume.step > n_timesteps:
         raise UserError(
-            f"the checkpoint in {checkpoint_dir} is at step {resume.step}, the end of this "
+            f"the checkpoint in {checkpoint_dir} is at step {resume.step}, past the end of this "
             f"{n_timesteps}-step run: nothing to resume (delete the folder to train again)"
         )
     if checkpoint_dir is not None and checkpoint_freq < 1:
         raise UserError(f"--checkpoint-freq must be >= 1, got {checkpoint_freq}")
     return resume
+
+
+#: what a resumed run may set otherwise than its checkpoint: the compiled step makes the same updates
+#: (tests/test_compile.py), a longer run continues the same one, the fine-tuning phase comes after
+RESUME_MAY_CHANGE = frozenset({"compile", "n_timesteps", "finetune"})
+
+
+def _comparable(hyperparams: dict[str, Any]) -> dict[str, Any]:
+    """``hyperparams`` as a checkpoint's JSON meta keeps them (non-JSON values by their text)."""
+    return {
+        k: v if isinstance(v, (int, float, str, bool, type(None))) else str(v) for k, v in hyperparams.items()
+    }
+
+
+#: constructor arguments the run sets itself (its dataset, seed, device, logging), not hyperparameters
+RUN_ARGS = frozenset({"dataset", "seed", "device", "verbose", "tensorboard_log"})
+
+
+def resolved_hyperparams(spec: RunSpec) -> dict[str, Any]:
+    """
+    Every constructor argument the run's model gets: the config entry's values over the class's
+    defaults (the entry names only what it sets), as JSON keeps them (non-JSON values by their text).
+    """
+    import inspect
+
+    signature = inspect.signature(get_algo_class(spec.class_name).__init__).parameters
+    values = {
+        name: param.default
+        for name, param in signature.items()
+        if param.default is not inspect.Parameter.empty and not name.startswith("_") and name not in RUN_ARGS
+    }
+    return _comparable({**values, **spec.algo_kwargs, "policy": spec.policy})
+
+
+def check_resume_matches(resume: TrainingCheckpoint, spec: RunSpec) -> None:
+    """
+    Refuse to resume a checkpoint under other hyperparameters than it was trained with (a config
+    entry edited, or rewritten by a study, while the run was stopped): the run would silently be two.
+    Checkpoints written before the meta kept the hyperparameters are not checked, nor the keys of
+    :data:`RESUME_MAY_CHANGE`.
+    """
+    saved = resume.meta.get("hyperparams")
+    if saved is None:
+        return
+    now = _comparable(spec.hyperparams)
+    changed = sorted(
+        k
+        for k in (set(saved) | set(now)) - RESUME_MAY_CHANGE
+        if saved.get(k, "<unset>") != now.get(k, "<unset>")
+    )
+    if changed:
+        diffs = ", ".join(f"{k}: {saved.get(k, '<unset>')!r} -> {now.get(k, '<unset>')!r}" for k in changed)
+        raise UserError(
+            f"the checkpoint in {resume.path.parent} was trained with other hyperparameters than this "
+            f"run resolves to ({diffs}): restore the config entry, or delete the folder to train again"
+        )
 
 
 def build_model(
@@ -174,6 +232,17 @@ def build_model(
         raise
 
 
+def stretches(resume: TrainingCheckpoint | None) -> list[dict[str, Any]]:
+    """
+    The stretches of a run, as its checkpoints keep them: for each, the step it started from and the
+    commit of the code that ran it (a long run resumed by later sessions may span several commits).
+    """
+    from rcql_sb3.experiment.records import git_commit
+
+    earlier = list(resume.meta.get("stretches", [])) if resume is not None else []
+    return [*earlier, {"from_step": resume.step if resume is not None else 0, "commit": git_commit()}]
+
+
 def make_callbacks(
     spec: RunSpec,
     run_path: Path,
@@ -216,6 +285,8 @@ def make_callbacks(
             "dataset": spec.dataset,
             "seed": spec.seed,
             "n_timesteps": spec.n_timesteps,
+            "hyperparams": _comparable(spec.hyperparams),
+            "stretches": stretches(resume),
         }
         prior = resume.meta.get("train_time_s", 0.0) if resume is not None else 0.0
         callback_list.append(
@@ -283,12 +354,14 @@ def run_training(
     :param callback_after_eval: an SB3 callback the evaluation calls after each evaluation (its
         ``parent`` is the :class:`rcql_sb3.evaluation.NormalizedEvalCallback`), e.g. a search's reporter
     :return: ``algo``, ``dataset``, ``env_id``, ``seed``, ``run_path``, ``model_path``,
-        ``best_model_path`` (or None), ``evaluations_path`` (or None), ``config_path``, ``hyperparams``,
+        ``best_model_path`` (or None), ``evaluations_path`` (or None), ``config_path``, ``hyperparams``
+        (the config entry with the overrides), ``resolved_hyperparams`` (:func:`resolved_hyperparams`),
         ``n_timesteps``, ``train_time_s``, ``steps_per_second``, ``ref_min_score``, ``ref_max_score``,
         ``last_mean_return``, ``last_normalized_score``, ``best_mean_return``, ``best_normalized_score``
         (the evaluation values are None without evaluation or reference scores), ``resumed_from``
-        (the checkpoint's step, or None), and ``finetune``: None, or the fine-tuning phase's results
-        (:func:`rcql_sb3.experiment.finetune.run_finetune`)
+        (the checkpoint's step, or None), ``stretches`` (with ``checkpoint_dir``: each stretch's first
+        step and commit, see :func:`stretches`; else None), and ``finetune``: None, or the
+        fine-tuning phase's results (:func:`rcql_sb3.experiment.finetune.run_finetune`)
     """
     from stable_baselines3.common.monitor import Monitor
 
@@ -310,6 +383,8 @@ def run_training(
         )
     spec = resolve_run(algo, dataset, env_id, seed, conf_file, hyperparams, n_timesteps, finetune_steps)
     resume = find_resume(checkpoint_dir, checkpoint_freq, spec.n_timesteps, trained_agent)
+    if resume is not None:
+        check_resume_matches(resume, spec)
     model = build_model(spec, train_env, data, device, trained_agent, resume)
     run_path = make_run_folder(log_folder, spec, resume.meta["run_name"] if resume is not None else None)
     # from here on a failure leaves the folder marked FAILED (rcql-evaluate and rcql-plot skip it)
@@ -337,13 +412,22 @@ def run_training(
                 print(f"Resuming from the checkpoint at step {resume.step}: {resume.path}")
 
         start = time.perf_counter()
-        model.learn(
-            spec.n_timesteps - (resume.step if resume is not None else 0),
-            callback=callback_list,
-            log_interval=log_interval,
-            reset_num_timesteps=trained_agent is None and resume is None,
-            progress_bar=progress,
-        )
+        steps_left = spec.n_timesteps - (resume.step if resume is not None else 0)
+        if steps_left > 0:
+            model.learn(
+                steps_left,
+                callback=callback_list,
+                log_interval=log_interval,
+                reset_num_timesteps=trained_agent is None and resume is None,
+                progress_bar=progress,
+            )
+        else:  # stopped after its last checkpoint: what is left is to save and report
+            if eval_callback is not None:  # learn() would have: the summary reads its reference scores
+                eval_callback.init_callback(model)
+            if verbose >= 1:
+                print(
+                    f"The checkpoint is at the run's last step ({resume.step}): finishing it without training"
+                )
         # a resumed run counts the time of its earlier stretches too (up to their last checkpoint)
         train_time = time.perf_counter() - start + (resume.meta.get("train_time_s", 0.0) if resume else 0.0)
         model_path = run_path / f"{spec.task}.zip"
@@ -358,10 +442,12 @@ def run_training(
             "model_path": str(model_path),
             "config_path": str(config_path),
             "hyperparams": spec.hyperparams,
+            "resolved_hyperparams": resolved_hyperparams(spec),
             "n_timesteps": spec.n_timesteps,
             "train_time_s": train_time,
             "steps_per_second": spec.n_timesteps / train_time if train_time > 0 else float("nan"),
             "resumed_from": resume.step if resume is not None else None,
+            "stretches": stretches(resume) if checkpoint_dir is not None else None,
             "ref_min_score": model.dataset_info.ref_min_score,
             "ref_max_score": model.dataset_info.ref_max_score,
         }
