@@ -14,7 +14,13 @@ the table of all result files is printed at the end (``--table-only`` prints it 
 
     python benchmarks/bench_finetune.py --minari-path ../shared/minari
 
-The dip is the lowest online score minus the score at the switch (env step 0); negative is a dip.
+The offline phase checkpoints every ``--eval-freq`` gradient steps into ``<results>/checkpoints/`` and a
+rerun resumes it; the online phase keeps no checkpoints, so a run stopped there fine-tunes again from
+its offline model (at most one online phase lost).
+
+The change at the switch, per run: the first online evaluation minus the offline model's at the switch
+(env step 0), and the lowest online score minus it (the deepest dip, biased low: the minimum of several
+noisy evaluations); negative is a dip. SAC has no offline model, so no switch: its columns are "–".
 """
 
 from __future__ import annotations
@@ -22,6 +28,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import time
 from pathlib import Path
 
@@ -59,6 +66,8 @@ def run_offline_online(algo: str, args: argparse.Namespace, seed: int) -> dict:
         eval_episodes=args.eval_episodes,
         device=args.device,
         verbose=0,
+        checkpoint_dir=checkpoint_dir(args, algo, seed),
+        checkpoint_freq=args.eval_freq,
         finetune_steps=args.online_steps,
     )
     offline_t, offline_scores, offline_returns = scores_of(Path(result["evaluations_path"]))
@@ -70,11 +79,21 @@ def run_offline_online(algo: str, args: argparse.Namespace, seed: int) -> dict:
         "mean_returns": [offline_returns[-1], *online_returns],
         "offline_train_time_s": result["train_time_s"],
         "online_train_time_s": result["finetune"]["train_time_s"],
+        "offline_steps_per_second": result["steps_per_second"],
+        "online_steps_per_second": args.online_steps / result["finetune"]["train_time_s"],
+        "resumed_from": result["resumed_from"],
+        "stretches": result["stretches"],
         "hyperparams": {
             k: (v if isinstance(v, (int, float, str, bool, type(None))) else str(v))
             for k, v in result["hyperparams"].items()
         },
+        "resolved_hyperparams": result["resolved_hyperparams"],
     }
+
+
+def checkpoint_dir(args: argparse.Namespace, algo: str, seed: int) -> Path:
+    """Where a run's offline phase checkpoints (deleted once its record is written)."""
+    return Path(args.results) / "checkpoints" / f"{algo}__s{seed}"
 
 
 def run_sac(args: argparse.Namespace, seed: int) -> dict:
@@ -108,49 +127,84 @@ def run_sac(args: argparse.Namespace, seed: int) -> dict:
     )
     began = time.perf_counter()
     model.learn(args.online_steps, callback=callback)
+    online_time = time.perf_counter() - began
     online_t, online_scores, online_returns = scores_of(log_path / "evaluations.npz")
+    import stable_baselines3
+
     return {
         "env_steps": [0, *online_t],
         "normalized_scores": [start["mean_normalized_score"], *online_scores],
         "mean_returns": [start["mean_return"], *online_returns],
-        "online_train_time_s": time.perf_counter() - began,
+        "online_train_time_s": online_time,
+        "online_steps_per_second": args.online_steps / online_time,
+        # SB3's SAC defaults, as it ran (the CQL/RCQL records keep their resolved values alike)
+        "resolved_hyperparams": {
+            "learning_rate": model.learning_rate,
+            "batch_size": model.batch_size,
+            "buffer_size": model.buffer_size,
+            "learning_starts": model.learning_starts,
+            "tau": model.tau,
+            "gamma": model.gamma,
+            "train_freq": str(model.train_freq),
+            "gradient_steps": model.gradient_steps,
+            "ent_coef": str(model.ent_coef),
+            "net_arch": str(model.policy_kwargs.get("net_arch", "SB3 default: [256, 256]")),
+        },
+        "stable_baselines3": stable_baselines3.__version__,
     }
 
 
 def summarise(record: dict) -> dict:
-    """Switch score, dip (lowest online score minus it, and where), final score."""
+    """
+    The score at the switch (env step 0), the change to the first online evaluation, the deepest dip
+    (lowest online score minus the switch's, and where), the mean online score and the final one. SAC
+    has no switch: its change and dip are None.
+    """
     scores = record["normalized_scores"]
     online = scores[1:]
     low = int(np.argmin(online)) + 1
+    switched = record["algo"] != "sac"
     return {
         "switch_score": scores[0],
-        "dip": float(min(online) - scores[0]),
-        "dip_env_step": record["env_steps"][low],
+        "first_change": float(online[0] - scores[0]) if switched else None,
+        "dip": float(min(online) - scores[0]) if switched else None,
+        "dip_env_step": record["env_steps"][low] if switched else None,
+        "online_mean": float(np.mean(online)),
         "final_score": scores[-1],
     }
 
 
 def finetune_table(results: Path) -> list[str]:
-    """Markdown table: mean ± std over seeds of every algorithm's curve, with dip and final score."""
+    """
+    Markdown table: mean ± std over seeds of every algorithm's curve, the change at the switch (to the
+    first online evaluation, and to the lowest), the mean online score and the final one.
+    """
     records = [json.loads(p.read_text()) for p in sorted(results.glob("*__s*.json"))]
     if not records:
         return []
     steps = records[0]["env_steps"]
-    header = ["algo", "seeds", *(f"{s // 1000}k" if s >= 1000 else str(s) for s in steps), "dip", "final"]
+    header = [
+        "algo", "seeds", *(f"{s // 1000}k" if s >= 1000 else str(s) for s in steps),
+        "first online − switch", "lowest − switch", "mean online", "final",
+    ]  # fmt: skip
     lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+
+    def cell(values: list[float | None]) -> str:
+        if any(v is None for v in values):
+            return "–"
+        return f"{np.mean(values):.1f} ± {np.std(values):.1f}"
+
     for algo in ALGOS:
         own = [r for r in records if r["algo"] == algo and r["env_steps"] == steps]
         if not own:
             continue
         curves = np.array([r["normalized_scores"] for r in own])
-        cells = [f"{m:.1f} ± {s:.1f}" for m, s in zip(curves.mean(0), curves.std(0), strict=True)]
-        dips = np.array([r["summary"]["dip"] for r in own])
-        finals = curves[:, -1]
-        lines.append(
-            f"| {algo} | {len(own)} | "
-            + " | ".join(cells)
-            + f" | {dips.mean():.1f} ± {dips.std():.1f} | {finals.mean():.1f} ± {finals.std():.1f} |"
-        )
+        summaries = [summarise(r) for r in own]  # from the curve: records of older runs alike
+        cells = [cell(list(column)) for column in curves.T]
+        cells += [
+            cell([s[k] for s in summaries]) for k in ("first_change", "dip", "online_mean", "final_score")
+        ]
+        lines.append(f"| {algo} | {len(own)} | " + " | ".join(cells) + " |")
     return lines
 
 
@@ -228,9 +282,11 @@ def main() -> None:
             tmp = path.with_suffix(".tmp")
             tmp.write_text(json.dumps(record, indent=2))
             tmp.replace(path)
+            shutil.rmtree(checkpoint_dir(args, algo, seed), ignore_errors=True)  # the record holds it now
             s = record["summary"]
+            dip = "" if s["dip"] is None else f", dip {s['dip']:.1f} at {s['dip_env_step']}"
             print(
-                f"{path.name}: switch {s['switch_score']:.1f}, dip {s['dip']:.1f} at {s['dip_env_step']}, "
+                f"{path.name}: switch {s['switch_score']:.1f}{dip}, mean online {s['online_mean']:.1f}, "
                 f"final {s['final_score']:.1f} ({record['wall_time_s']:.0f} s)"
             )
     print_table(results)

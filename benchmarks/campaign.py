@@ -22,7 +22,8 @@ changes nothing):
    or RCQL run waits until ``zoo_configs/`` holds its algorithm's tuned values for its dataset (a
    ``# tuned:`` entry): never a 100k run on untuned values;
 4. issue 15's 100k bf16 twin of RCQL on hopper-medium, seed 0 (tuned values, as its fp32 run);
-5. issue 18's offline → online benchmark (``bench_finetune.py``, CQL and RCQL, seeds 0–1).
+5. issue 18's offline → online benchmark (``bench_finetune.py``, CQL and RCQL, seeds 0–1; its offline
+   phase resumes from checkpoints, its online phase starts again when stopped).
 
 A worker with nothing ready (the other worker is running the last trial of a study that the next
 runs wait for) sleeps and asks again; it exits when every job is done or held by a live worker.

@@ -402,7 +402,10 @@ def finetune_section(results: Path) -> list[str]:
         f"`benchmarks/bench_finetune.py` ({results}/*.json): CQL and RCQL trained offline on the dataset, then",
         "fine-tuned online (one gradient step per env step, half-offline batches), against SAC from scratch",
         "for the same env steps. Columns: env steps online (0 = the offline model at the switch), D4RL",
-        "normalized score, mean ± std over seeds; dip = lowest online score − score at the switch.",
+        "normalized score, mean ± std over seeds; the change at the switch: the first online evaluation,",
+        "and the lowest (the deepest dip, biased low as the minimum of noisy evaluations), minus the score",
+        "at the switch (SAC has none: –). 5 episodes per evaluation; SAC runs SB3's defaults (2×256,",
+        "batch 256, 100 random steps first, its own learning rates and entropy in the backup).",
         "",
         *table,
     ]

@@ -146,10 +146,11 @@ class BehaviorMixin:
         :param batch_size: Transitions per forward pass.
         :return: log C such that a share q of the dataset's actions has π_β'(a|s) < C.
         """
-        assert self.replay_buffer is not None
+        buffer = self.offline_buffer  # the dataset, also while fine-tuning on a mixed buffer
+        assert buffer is not None
         behavior = self.policy.behavior_target
-        log_density = th.empty(self.replay_buffer.size())
-        for index, obs, actions in self.replay_buffer.iter_batches(batch_size):
+        log_density = th.empty(buffer.size())
+        for index, obs, actions in buffer.iter_batches(batch_size):
             mean, log_std, _ = behavior.get_action_dist_params(obs)
             log_density[index] = squashed_gaussian_log_prob(mean.float(), log_std.float(), actions).cpu()
         return float(th.quantile(log_density, quantile))

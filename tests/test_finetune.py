@@ -180,6 +180,15 @@ def test_refits_continue_online_and_can_be_switched_off(tiny_dataset_id, monkeyp
     assert "behavior_nll" not in model.train_stats.reduce()
 
 
+def test_the_data_relative_c_is_rederived_from_the_dataset_while_finetuning(tiny_dataset_id):
+    model = make(hopper(), tiny_dataset_id, relax_log_c="auto", behavior_refit_freq=8)
+    model.learn(5)
+    size = model.replay_buffer.size()
+    model.finetune(8)  # a refit at env step 8 takes C's quantile over the dataset's actions only
+    assert model.offline_buffer.size() == size
+    assert model.log_c == pytest.approx(model.data_log_c(model.relax_c_quantile))
+
+
 def test_penalty_kept_scaled_or_off(tiny_dataset_id):
     model = make(hopper(), tiny_dataset_id, **CQL)
     model.finetune(5)
@@ -393,6 +402,34 @@ def test_rcql_train_finetune_steps(tiny_dataset_id, tmp_path, capsys):
     assert not (tmp_path / "bad").exists()
     with pytest.raises(CLIError, match="mapping"):
         resolve_finetune("cql", {"finetune": [1]}, 5)
+
+
+def test_a_run_stopped_while_finetuning_finetunes_again_from_its_offline_checkpoint(
+    tiny_dataset_id, tmp_path
+):
+    def run() -> dict:
+        return train.run_training(
+            "cql",
+            tiny_dataset_id,
+            n_timesteps=6,
+            log_folder=tmp_path / "logs",
+            hyperparams=train.parse_params(TINY),
+            eval_freq=0,
+            verbose=0,
+            checkpoint_dir=tmp_path / "checkpoints",
+            checkpoint_freq=3,
+            finetune_steps=4,
+        )
+
+    first = run()
+    # stopped during its fine-tuning: the offline checkpoint at step 6 is the run's last
+    Path(first["finetune"]["model_path"]).unlink()
+    again = run()
+    assert again["resumed_from"] == 6 and again["run_path"] == first["run_path"]
+    assert Path(again["finetune"]["model_path"]).is_file()
+    assert RCQL.load(again["finetune"]["model_path"]).num_timesteps == 4
+    kept = Path(first["run_path"]) / "finetune.stopped-1"
+    assert kept.is_dir() and not (kept / Path(first["finetune"]["model_path"]).name).exists()
 
 
 def test_a_sac_replay_buffer_loads_as_online_data(tiny_dataset_id, tmp_path):

@@ -461,11 +461,21 @@ def run_training(
                 print(f"Evaluations: {result['evaluations_path']}, best model: {result['best_model_path']}")
         result["finetune"] = None
         if spec.finetune_steps > 0:
+            finetune_path = run_path / "finetune"
+            if resume is not None and finetune_path.exists():
+                # the fine-tuning of a stopped run starts again from the offline model (it keeps no
+                # checkpoints of its own); what the stopped one wrote is kept beside it
+                n = 1
+                while finetune_path.with_name(f"finetune.stopped-{n}").exists():
+                    n += 1
+                finetune_path.rename(finetune_path.with_name(f"finetune.stopped-{n}"))
+                if verbose >= 1:
+                    print(f"Fine-tuning again from the offline model; the stopped one: finetune.stopped-{n}")
             result["finetune"] = run_finetune(
                 model,
                 spec.finetune_steps,
                 spec.finetune_kwargs,
-                run_path / "finetune",
+                finetune_path,
                 spec.task,
                 make_eval_env=make_eval_env,
                 make_logger=lambda path: make_logger(path, tensorboard_log, f"{spec.task}_finetune", verbose),
