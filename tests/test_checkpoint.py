@@ -30,6 +30,8 @@ VARIANTS = {
     "rcql": ("rcql", {**TINY, "relax_log_c": "auto"}),
     "rcql-bf16": ("rcql", {**TINY, "precision": "bf16"}),
     "cql-warm": ("cql", {**TINY, "init_from_behavior": True}),
+    # the 100k runs' step: the compiled graph is built again for the loaded model (one case: it compiles)
+    "cql-compiled": ("cql", {**TINY, "compile": True}),
     "bc": ("bc", {"policy_kwargs": "dict(net_arch=[16, 16])", "batch_size": 16}),
 }
 
@@ -55,11 +57,15 @@ def train(variant: str, dataset: str, root: Path, **kwargs):
 
 
 def progress(run_path: str) -> list[dict[str, str]]:
-    """The rows of progress.csv without the wall-clock columns."""
+    """The rows of progress.csv without the wall-clock columns (time/, and the compile time)."""
     with open(Path(run_path) / "progress.csv", newline="") as f:
         rows = list(csv.DictReader(f))
     return [
-        {k: v for k, v in row.items() if not k.startswith("time/") or k == "time/total_timesteps"}
+        {
+            k: v
+            for k, v in row.items()
+            if (not k.startswith("time/") or k == "time/total_timesteps") and k != "train/compile_time_s"
+        }
         for row in rows
     ]
 
@@ -73,8 +79,13 @@ def parameters(model_path: str, variant: str) -> dict[str, th.Tensor]:
     return state
 
 
-@pytest.mark.parametrize("variant", list(VARIANTS))
-@pytest.mark.parametrize("lose_run_folder", [False, True])
+@pytest.mark.parametrize(
+    "variant,lose_run_folder",
+    [
+        *((v, lose) for v in VARIANTS if v != "cql-compiled" for lose in (False, True)),
+        ("cql-compiled", False),
+    ],
+)
 def test_stop_and_resume_equals_an_uninterrupted_run(variant, lose_run_folder, tiny_dataset_id, tmp_path):
     th.set_num_threads(1)  # one thread: CPU kernels are then deterministic, so equality is exact
     whole = train(variant, tiny_dataset_id, tmp_path / "whole")
