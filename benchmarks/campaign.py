@@ -28,17 +28,22 @@ changes nothing):
 A worker with nothing ready (the other worker is running the last trial of a study that the next
 runs wait for) sleeps and asks again; it exits when every job is done or held by a live worker.
 
-Stopping at a session's end: kill each worker's process group (``kill -- -<pgid>``: the worker and
-its run) right after its run wrote a checkpoint (``benchmarks/results/*/checkpoints/*/step-N``,
-complete once ``meta.json`` is there), then commit the results with the checkpoints, which git
-ignores otherwise: ``git add -f benchmarks/results/*/checkpoints``. The next session's workers
-resume them; a trial whose process died is rerun after Optuna's heartbeat grace (3 minutes).
+Stopping at a session's end: ``python benchmarks/campaign.py --stop`` kills each worker's process
+group (the worker and its run; workers start their own with ``setsid``) right after its run wrote its
+next checkpoint (``benchmarks/results/**/checkpoints/*/step-N``, complete once ``meta.json`` is there;
+the meta names the writing process), a worker with no run at once, and any worker after ``--max-wait``
+seconds (Linux: it reads ``/proc``). Then commit the results with the checkpoints, which git ignores
+otherwise: ``git add -f -A benchmarks/results/long/checkpoints benchmarks/results/tuning/*/checkpoints
+benchmarks/results/finetune/checkpoints``. The next session's workers resume them; a trial whose
+process died is failed and retried at once.
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -225,12 +230,121 @@ def run_cell(queue: Queue, cell: Cell, minari_path: str | None) -> int:
             lock.unlink(missing_ok=True)
 
 
+def process_table() -> dict[int, tuple[int, int]]:
+    """:return: pid → (parent pid, process group id) of every live process, from ``/proc`` (Linux)."""
+    table = {}
+    for stat in Path("/proc").glob("[0-9]*/stat"):
+        try:
+            # the command name (field 2) may hold spaces: the fields after its closing paren are fixed
+            fields = stat.read_text().rsplit(")", 1)[1].split()
+            table[int(stat.parent.name)] = (int(fields[1]), int(fields[2]))
+        except (OSError, IndexError, ValueError):
+            continue
+    return table
+
+
+def descendants(pid: int, table: dict[int, tuple[int, int]]) -> set[int]:
+    """:return: ``pid`` and every process below it."""
+    found, frontier = {pid}, [pid]
+    while frontier:
+        parent = frontier.pop()
+        children = [p for p, (ppid, _) in table.items() if ppid == parent and p not in found]
+        found.update(children)
+        frontier.extend(children)
+    return found
+
+
+def workers(root: Path) -> list[int]:
+    """
+    :return: the pids of this machine's campaign workers on ``root`` (their ``--root``, else the
+        checkout of their script); a ``--stop`` or ``--dry-run`` is none
+    """
+    found = []
+    for cmdline in Path("/proc").glob("[0-9]*/cmdline"):
+        try:
+            argv = [a for a in cmdline.read_bytes().decode(errors="replace").split("\0") if a]
+            script = next(a for a in argv if a.endswith("campaign.py"))
+        except (OSError, StopIteration):
+            continue
+        if {"--stop", "--dry-run"} & set(argv):
+            continue
+        cwd = cmdline.parent / "cwd"
+        try:
+            base = Path(os.readlink(cwd))
+        except OSError:
+            continue
+        theirs = argv[argv.index("--root") + 1] if "--root" in argv[:-1] else (base / script).parent.parent
+        if (base / theirs).resolve() == root.resolve():
+            found.append(int(cmdline.parent.name))
+    return sorted(found)
+
+
+def checkpoint_writers(results: Path, since: float) -> set[int]:
+    """:return: the pids that wrote a complete checkpoint under ``results`` after ``since`` (epoch s)."""
+    pids = set()
+    for meta in results.glob("**/checkpoints/*/step-*/meta.json"):
+        try:
+            if meta.stat().st_mtime > since:
+                pids.add(int(json.loads(meta.read_text()).get("pid", -1)))
+        except (OSError, ValueError):
+            continue  # replaced or removed meanwhile: a newer one follows
+    return pids
+
+
+def kill(worker: int, members: set[int], table: dict[int, tuple[int, int]]) -> None:
+    """SIGTERM a worker and its runs: its process group when it leads one (``setsid``), else each."""
+    leads = table.get(worker, (0, 0))[1] == worker
+    for pid in [worker] if leads else sorted(members, reverse=True):
+        try:
+            (os.killpg if leads else os.kill)(pid, signal.SIGTERM)
+        except ProcessLookupError:
+            pass
+
+
+def stop_workers(queue: Queue, max_wait: float, poll: float = 5.0, pids: list[int] | None = None) -> None:
+    """
+    SIGTERM each worker and its runs right after one of its runs writes a checkpoint; a worker that
+    runs nothing (idle, or between cells) at once; every one after ``max_wait`` seconds.
+
+    :param pids: the workers (default: :func:`workers` of ``queue.root``)
+    """
+    start = time.time()
+    todo = set(workers(queue.root) if pids is None else pids)
+    results = queue.root / "benchmarks" / "results"
+    print(
+        f"[{time.strftime('%H:%M:%S')}] stopping workers {sorted(todo)} at their next checkpoint", flush=True
+    )
+    while todo:
+        table, wrote = process_table(), checkpoint_writers(results, start)
+        for worker in sorted(todo):
+            members = descendants(worker, table) if worker in table else set()
+            why = None
+            if len(members) <= 1:
+                why = "no run going"
+            elif members & wrote:
+                why = "its run wrote a checkpoint"
+            elif time.time() - start > max_wait:
+                why = f"no checkpoint in {max_wait:.0f} s"
+            if why is not None:
+                print(f"[{time.strftime('%H:%M:%S')}] worker {worker}: {why}: stopping", flush=True)
+                kill(worker, members, table)
+                todo.discard(worker)
+        if todo:
+            time.sleep(poll)
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     parser.add_argument("--minari-path", default=None, help="folder holding bench/... (../shared/minari)")
     parser.add_argument("--dry-run", action="store_true", help="print the next cell and what waits; exit")
+    parser.add_argument(
+        "--stop",
+        action="store_true",
+        help="stop this machine's workers, each right after its run's next checkpoint (see above); exit",
+    )
+    parser.add_argument("--max-wait", type=float, default=1500.0, help="with --stop: stop anyway after this")
     parser.add_argument("--idle-seconds", type=float, default=120.0, help="wait between asks (none ready)")
     parser.add_argument(
         "--root",
@@ -241,6 +355,9 @@ def main() -> int:
     args = parser.parse_args()
     minari_path = str(Path(args.minari_path).resolve()) if args.minari_path else None
     queue = Queue(root=Path(args.root).resolve())
+    if args.stop:
+        stop_workers(queue, args.max_wait)
+        return 0
     while True:
         cell = queue.next_cell(dry_run=args.dry_run)
         if args.dry_run:

@@ -272,7 +272,8 @@ class TrainingCheckpointCallback(BaseCallback):
                 shutil.copyfile(best, tmp / BEST_MODEL_FILE)
         th.save(state, tmp / STATE_FILE)
         train_time = self.prior_train_time + time.perf_counter() - self._start
-        meta = {**self.meta, "step": step, "train_time_s": train_time}
+        # the writer's pid: what a stop waits for (benchmarks/campaign.py --stop) before killing it
+        meta = {**self.meta, "step": step, "train_time_s": train_time, "pid": os.getpid()}
         (tmp / META_FILE).write_text(json.dumps(meta, indent=2))
         shutil.rmtree(final, ignore_errors=True)
         os.replace(tmp, final)

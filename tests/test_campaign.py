@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import os
 import platform
 from pathlib import Path
@@ -161,3 +162,59 @@ def test_a_dry_run_changes_neither_the_studies_nor_the_zoo_configs(campaign, tmp
     assert [t.state.name for t in study.get_trials()] == ["FAIL", "WAITING"]
     campaign.write_zoo(queue.storage, queue.trials, queue.zoo)
     assert campaign.is_tuned(queue.zoo, "cql", "bench/hopper/medium-v0")
+
+
+WORKER = """
+import json, os, subprocess, sys, time
+from pathlib import Path
+# a run that writes a complete checkpoint after a moment, then trains on (the stop must not wait for more)
+run = '''
+import json, os, time
+from pathlib import Path
+time.sleep(2.0)
+step = Path(%r) / "benchmarks/results/long/checkpoints/cql__hopper-medium-v0__s0/step-5000"
+step.mkdir(parents=True)
+(step / "meta.json").write_text(json.dumps({"step": 5000, "pid": os.getpid()}))
+time.sleep(120)
+'''
+if sys.argv[1] == "busy":
+    subprocess.run([sys.executable, "-c", run % sys.argv[3]])
+else:
+    time.sleep(120)
+"""
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="the stop reads /proc (Linux)")
+def test_stop_kills_a_worker_right_after_its_run_checkpoints_and_an_idle_one_at_once(campaign, tmp_path):
+    import subprocess
+    import sys
+    import time
+
+    script = tmp_path / "benchmarks" / "campaign.py"  # a stand-in worker, found by its script's name
+    script.parent.mkdir(parents=True)
+    script.write_text(WORKER)
+    root = tmp_path / "main"
+    busy, idle = (
+        subprocess.Popen(
+            [sys.executable, str(script), kind, "--root", str(root)], cwd=tmp_path, start_new_session=True
+        )
+        for kind in ("busy", "idle")
+    )
+    try:
+        time.sleep(1.0)  # the busy one has started its run
+        assert campaign.workers(root) == sorted([busy.pid, idle.pid])  # this machine's others are not
+        began = time.time()
+        campaign.stop_workers(campaign.Queue(root=root), max_wait=60, poll=0.1)
+        assert time.time() - began < 30
+        assert busy.wait(10) == -15 and idle.wait(10) == -15  # SIGTERM
+        meta = root / "benchmarks/results/long/checkpoints/cql__hopper-medium-v0__s0/step-5000/meta.json"
+        assert meta.is_file()  # the busy one was stopped after its checkpoint
+        run = json.loads(meta.read_text())["pid"]
+        for _ in range(50):  # its run went with it (reaped by init once its worker is gone)
+            if run not in campaign.process_table():
+                break
+            time.sleep(0.1)
+        assert run not in campaign.process_table()
+    finally:
+        for p in (busy, idle):
+            p.kill()
