@@ -201,6 +201,16 @@ def train_curves(run_path: str | Path, keys: list[str] = TRAIN_CURVE_KEYS) -> di
     return curves if curves["step"] else {}
 
 
+def class_defaults(algo: str) -> dict[str, Any]:
+    """:return: the defaults of the constructor arguments of ``algo``'s class (rcql/cql: RCQL, bc: BC)."""
+    import inspect
+
+    from rcql_sb3.experiment.algos import get_algo_class
+
+    signature = inspect.signature(get_algo_class("bc" if algo == "bc" else "rcql").__init__).parameters
+    return {k: p.default for k, p in signature.items() if p.default is not inspect.Parameter.empty}
+
+
 def episode_ends(evaluations: Any) -> dict[str, list[float]]:
     """
     Per evaluation, the mean episode length and, where the env reports it, the mean ``x_position``
@@ -234,7 +244,12 @@ def run_one(
     overrides = dict(overrides)
     if "config_key" in overrides:  # every value of another entry of the config file
         _, entry = resolve_hyperparams(conf_algo, overrides.pop("config_key"), conf_file=conf_file)
-        overrides = {**entry, **overrides}
+        # ... and nothing of the task's own entry: a key only it sets (e.g. a tuned one the other
+        # entry leaves to the class) gets the class's default
+        _, own = resolve_hyperparams(conf_algo, task, conf_file=conf_file)
+        defaults = class_defaults(conf_algo)
+        unset = {k: defaults[k] for k in own if k not in entry and k in defaults}
+        overrides = {**unset, **entry, **overrides}
         overrides.pop("n_timesteps", None)
     # --precision for every CQL/RCQL run but those named for their precision (rcql-bf16)
     if precision is not None and conf_algo != "bc" and "precision" not in ALGOS[algo][1]:

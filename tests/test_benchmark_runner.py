@@ -107,14 +107,19 @@ def test_zoo_names_the_configs_every_run_reads(run_quality, tmp_path, monkeypatc
     shutil.copytree(Path(__file__).resolve().parents[1] / "zoo_configs", zoo)
     text = (zoo / "rcql.yml").read_text().replace("weight_temperature: 10.0", "weight_temperature: 7.5", 1)
     assert text != (zoo / "rcql.yml").read_text()
+    # the task's own entry sets a key the default entry leaves to the class
+    text += "\nt:\n  relax_c_quantile: 0.3\n  weight_temperature: 50.0\n"
     (zoo / "rcql.yml").write_text(text)
     monkeypatch.setattr("rcql_sb3.experiment.run_training", fake_run_training)
     for algo in ("cql", "rcql-untuned"):
         with pytest.raises(RuntimeError, match="stop here"):
             run_quality.run_one(algo, "t", 0, 10, tmp_path, tmp_path / "logs", "cpu", zoo=zoo)
     assert seen["cql"][0] == zoo / "cql.yml" and seen["rcql-untuned"][0] == zoo / "rcql.yml"
-    # the untuned run's values are the --zoo file's default entry
+    # the untuned run's values are the --zoo file's default entry, and the class's where it is silent
     assert seen["rcql-untuned"][1]["weight_temperature"] == 7.5
+    assert (
+        seen["rcql-untuned"][1]["relax_c_quantile"] == run_quality.class_defaults("rcql")["relax_c_quantile"]
+    )
 
 
 def test_a_failed_run_makes_the_runner_exit_non_zero(run_quality, tmp_path, monkeypatch):
