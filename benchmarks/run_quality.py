@@ -463,6 +463,9 @@ def main() -> None:
         if not claim(lock):
             print(f"skipping {path.stem}: claimed by the live runner in {lock}", flush=True)
             continue
+        if path.exists():  # finished by another runner between the check above and the claim
+            lock.unlink(missing_ok=True)
+            continue
         checkpoint_dir = out_dir / "checkpoints" / path.stem
         print(f"[{time.strftime('%H:%M:%S')}] {algo} {task} seed {seed} budget {args.budget}", flush=True)
         try:
