@@ -430,6 +430,9 @@ def test_a_run_stopped_while_finetuning_finetunes_again_from_its_offline_checkpo
     assert RCQL.load(again["finetune"]["model_path"]).num_timesteps == 4
     kept = Path(first["run_path"]) / "finetune.stopped-1"
     assert kept.is_dir() and not (kept / Path(first["finetune"]["model_path"]).name).exists()
+    with pytest.raises(CLIError, match="finished, its fine-tuning too"):  # the same command once more
+        run()
+    assert not (Path(first["run_path"]) / "FAILED").exists()  # and the finished run is left as it was
 
 
 def test_a_sac_replay_buffer_loads_as_online_data(tiny_dataset_id, tmp_path):

@@ -387,6 +387,12 @@ def run_training(
         check_resume_matches(resume, spec)
     model = build_model(spec, train_env, data, device, trained_agent, resume)
     run_path = make_run_folder(log_folder, spec, resume.meta["run_name"] if resume is not None else None)
+    finished = run_path / "finetune" / f"{spec.task}.zip"
+    if resume is not None and spec.finetune_steps > 0 and finished.is_file():
+        raise UserError(
+            f"{run_path} is finished, its fine-tuning too ({finished}): nothing to resume (delete "
+            f"{checkpoint_dir} to train again)"
+        )
     # from here on a failure leaves the folder marked FAILED (rcql-evaluate and rcql-plot skip it)
     with marks_failure(run_path):
         config_path = write_run_config(run_path, spec, cli_args)
