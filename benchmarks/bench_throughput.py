@@ -442,6 +442,11 @@ def main() -> None:
         "--note", default="", help="free text saved with the results (e.g. the machine's load)"
     )
     args = parser.parse_args()
+    if args.device == "cuda" and not th.cuda.is_available():
+        parser.error(
+            f"--device cuda: torch {th.__version__} sees no CUDA device (built with CUDA: "
+            f"{th.version.cuda or 'no'}); run it on a machine with an NVIDIA GPU and torch's CUDA build"
+        )
     out = args.out or f"benchmarks/results/throughput{'_cuda' if args.device == 'cuda' else ''}.json"
     th.manual_seed(0)
     rows = []
