@@ -205,6 +205,9 @@ def finetune_table(results: Path) -> list[str]:
             cell([s[k] for s in summaries]) for k in ("first_change", "dip", "online_mean", "final_score")
         ]
         lines.append(f"| {algo} | {len(own)} | " + " | ".join(cells) + " |")
+    other = sorted(f"{r['algo']}__s{r['seed']}" for r in records if r["env_steps"] != steps)
+    if other:  # another protocol: a table of their own, not averaged in here
+        lines += ["", f"Not in this table (evaluated at other env steps): {', '.join(other)}."]
     return lines
 
 
