@@ -194,3 +194,12 @@ def test_an_incomplete_checkpoint_folder_is_ignored(tmp_path):
     (tmp_path / "step-10" / "model.zip").write_bytes(b"")
     assert latest_checkpoint(tmp_path) is None
     assert latest_checkpoint(tmp_path / "missing") is None
+
+
+def test_a_checkpoint_written_before_stretches_were_kept_names_its_first_stretch_unknown(tmp_path):
+    from rcql_sb3.checkpoint import TrainingCheckpoint
+    from rcql_sb3.experiment.run import stretches
+
+    old = TrainingCheckpoint(tmp_path / "step-2000", 2000, {"step": 2000})
+    assert [s["from_step"] for s in stretches(old)] == [0, 2000] and stretches(old)[0]["commit"] is None
+    assert [s["from_step"] for s in stretches(None)] == [0]

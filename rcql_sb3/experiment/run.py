@@ -240,6 +240,8 @@ def stretches(resume: TrainingCheckpoint | None) -> list[dict[str, Any]]:
     from rcql_sb3.experiment.records import git_commit
 
     earlier = list(resume.meta.get("stretches", [])) if resume is not None else []
+    if resume is not None and not earlier:  # a checkpoint from before stretches were kept
+        earlier = [{"from_step": 0, "commit": None}]
     return [*earlier, {"from_step": resume.step if resume is not None else 0, "commit": git_commit()}]
 
 
