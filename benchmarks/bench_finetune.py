@@ -35,7 +35,7 @@ from pathlib import Path
 import numpy as np
 import torch as th
 
-from rcql_sb3.experiment.records import git_commit, machine_info
+from rcql_sb3.experiment.records import git_commit, json_values, machine_info
 
 ALGOS = ("cql", "rcql", "sac")
 
@@ -83,10 +83,7 @@ def run_offline_online(algo: str, args: argparse.Namespace, seed: int) -> dict:
         "online_steps_per_second": args.online_steps / result["finetune"]["train_time_s"],
         "resumed_from": result["resumed_from"],
         "stretches": result["stretches"],
-        "hyperparams": {
-            k: (v if isinstance(v, (int, float, str, bool, type(None))) else str(v))
-            for k, v in result["hyperparams"].items()
-        },
+        "hyperparams": json_values(result["hyperparams"]),
         "resolved_hyperparams": result["resolved_hyperparams"],
     }
 

@@ -301,15 +301,13 @@ def kill(worker: int, members: set[int], table: dict[int, tuple[int, int]]) -> N
             pass
 
 
-def stop_workers(queue: Queue, max_wait: float, poll: float = 5.0, pids: list[int] | None = None) -> None:
+def stop_workers(queue: Queue, max_wait: float, poll: float = 5.0) -> None:
     """
-    SIGTERM each worker and its runs right after one of its runs writes a checkpoint; a worker that
-    runs nothing (idle, or between cells) at once; every one after ``max_wait`` seconds.
-
-    :param pids: the workers (default: :func:`workers` of ``queue.root``)
+    SIGTERM each worker of ``queue.root`` and its runs right after one of its runs writes a checkpoint;
+    a worker that runs nothing (idle, or between cells) at once; every one after ``max_wait`` seconds.
     """
     start = time.time()
-    todo = set(workers(queue.root) if pids is None else pids)
+    todo = set(workers(queue.root))
     results = queue.root / "benchmarks" / "results"
     print(
         f"[{time.strftime('%H:%M:%S')}] stopping workers {sorted(todo)} at their next checkpoint", flush=True

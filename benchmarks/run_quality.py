@@ -35,13 +35,13 @@ import shutil
 import time
 import traceback
 from pathlib import Path
-from typing import Any
 
 import numpy as np
 import torch as th
 
+from rcql_sb3.experiment.algos import constructor_defaults
 from rcql_sb3.experiment.process import process_token, token_alive
-from rcql_sb3.experiment.records import git_commit, machine_info
+from rcql_sb3.experiment.records import episode_ends, git_commit, json_values, machine_info
 
 # random-v0 is D4RL's recipe (an untrained SAC policy); uniform-v0 the uniform-action tier that was
 # random-v0 before 2026-12-14 (the results made on it then are relabelled uniform-v0). On uniform
@@ -201,27 +201,6 @@ def train_curves(run_path: str | Path, keys: list[str] = TRAIN_CURVE_KEYS) -> di
     return curves if curves["step"] else {}
 
 
-def class_defaults(algo: str) -> dict[str, Any]:
-    """:return: the defaults of the constructor arguments of ``algo``'s class (rcql/cql: RCQL, bc: BC)."""
-    import inspect
-
-    from rcql_sb3.experiment.algos import get_algo_class
-
-    signature = inspect.signature(get_algo_class("bc" if algo == "bc" else "rcql").__init__).parameters
-    return {k: p.default for k, p in signature.items() if p.default is not inspect.Parameter.empty}
-
-
-def episode_ends(evaluations: Any) -> dict[str, list[float]]:
-    """
-    Per evaluation, the mean episode length and, where the env reports it, the mean ``x_position``
-    the episodes ended at (how a hopper score near 31.7 tells standing from hopping, FINDINGS §8).
-    """
-    ends = {"mean_episode_lengths": evaluations["ep_lengths"].mean(axis=1).tolist()}
-    if "x_positions" in evaluations:
-        ends["mean_x_positions"] = evaluations["x_positions"].mean(axis=1).tolist()
-    return ends
-
-
 def run_one(
     algo: str,
     task: str,
@@ -247,7 +226,7 @@ def run_one(
         # ... and nothing of the task's own entry: a key only it sets (e.g. a tuned one the other
         # entry leaves to the class) gets the class's default
         _, own = resolve_hyperparams(conf_algo, task, conf_file=conf_file)
-        defaults = class_defaults(conf_algo)
+        defaults = constructor_defaults("bc" if conf_algo == "bc" else "rcql")
         unset = {k: defaults[k] for k in own if k not in entry and k in defaults}
         overrides = {**unset, **entry, **overrides}
         overrides.pop("n_timesteps", None)
@@ -286,10 +265,7 @@ def run_one(
         "normalized_scores": scores.tolist() if scores is not None else None,
         "final_score": float(scores[-1]) if scores is not None else None,
         "last3_score": float(np.mean(scores[-3:])) if scores is not None else None,
-        "hyperparams": {
-            k: (v if isinstance(v, (int, float, str, bool, type(None))) else str(v))
-            for k, v in result["hyperparams"].items()
-        },
+        "hyperparams": json_values(result["hyperparams"]),
         "resolved_hyperparams": result["resolved_hyperparams"],
         "train_time_s": result["train_time_s"],
         "wall_time_s": time.time() - start,

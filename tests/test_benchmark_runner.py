@@ -10,6 +10,7 @@ import pytest
 from stopping import Kill
 
 from rcql_sb3.experiment import run_training
+from rcql_sb3.experiment.algos import constructor_defaults
 from rcql_sb3.experiment.records import machine_info
 
 
@@ -117,9 +118,7 @@ def test_zoo_names_the_configs_every_run_reads(run_quality, tmp_path, monkeypatc
     assert seen["cql"][0] == zoo / "cql.yml" and seen["rcql-untuned"][0] == zoo / "rcql.yml"
     # the untuned run's values are the --zoo file's default entry, and the class's where it is silent
     assert seen["rcql-untuned"][1]["weight_temperature"] == 7.5
-    assert (
-        seen["rcql-untuned"][1]["relax_c_quantile"] == run_quality.class_defaults("rcql")["relax_c_quantile"]
-    )
+    assert seen["rcql-untuned"][1]["relax_c_quantile"] == constructor_defaults("rcql")["relax_c_quantile"]
 
 
 def test_a_failed_run_makes_the_runner_exit_non_zero(run_quality, tmp_path, monkeypatch):

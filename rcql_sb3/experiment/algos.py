@@ -29,6 +29,14 @@ def check_algo(algo: str) -> None:
         raise UserError(f"unknown algorithm '{algo}': use one of {', '.join(ALGOS)}")
 
 
+def constructor_defaults(algo: str) -> dict[str, Any]:
+    """:return: the defaults of the constructor arguments of ``algo``'s class (:func:`get_algo_class`)."""
+    import inspect
+
+    signature = inspect.signature(get_algo_class(algo).__init__).parameters
+    return {name: p.default for name, p in signature.items() if p.default is not inspect.Parameter.empty}
+
+
 def get_algo_class(algo: str) -> type:
     """
     :param algo: rl-zoo algorithm name (``sac``, ``tqc``, ``ppo``, ..., ``rcql``, ``bc``)

@@ -78,6 +78,23 @@ def git_commit() -> str | None:
     return out.stdout.strip() + ("-dirty" if changed.stdout.strip() else "")
 
 
+def json_values(params: Mapping[str, Any]) -> dict[str, Any]:
+    """:return: ``params``, flat, with every value JSON cannot hold as its text (``str``)."""
+    return {k: v if isinstance(v, (int, float, str, bool, type(None))) else str(v) for k, v in params.items()}
+
+
+def episode_ends(evaluations: Mapping[str, Any]) -> dict[str, list[float]]:
+    """
+    :param evaluations: an ``evaluations.npz`` (as ``np.load`` opens it)
+    :return: per evaluation, the mean episode length and, where the env reported it (MuJoCo's
+        locomotion envs), the mean ``x_position`` the episodes ended at: how far the body got
+    """
+    ends = {"mean_episode_lengths": evaluations["ep_lengths"].mean(axis=1).tolist()}
+    if "x_positions" in evaluations:
+        ends["mean_x_positions"] = evaluations["x_positions"].mean(axis=1).tolist()
+    return ends
+
+
 def jsonable(value: Any) -> Any:
     """:return: ``value`` with everything JSON cannot hold (numpy scalars, classes, ...) as str/float."""
     if isinstance(value, Mapping):
@@ -157,9 +174,7 @@ def run_record(
         with np.load(result["evaluations_path"]) as evaluations:
             record["timesteps"] = evaluations["timesteps"].tolist()
             record["mean_returns"] = evaluations["results"].mean(axis=1).tolist()
-            record["mean_episode_lengths"] = evaluations["ep_lengths"].mean(axis=1).tolist()
-            if "x_positions" in evaluations:  # how far the body got (MuJoCo locomotion)
-                record["mean_x_positions"] = evaluations["x_positions"].mean(axis=1).tolist()
+            record.update(episode_ends(evaluations))
             if "normalized_scores" in evaluations:
                 scores = evaluations["normalized_scores"].mean(axis=1)
                 record.update(

@@ -17,12 +17,13 @@ from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
 
-from rcql_sb3.experiment.algos import ALGOS, check_algo, detect_algo, get_algo_class
+from rcql_sb3.experiment.algos import ALGOS, check_algo, constructor_defaults, detect_algo, get_algo_class
 from rcql_sb3.experiment.callbacks import evaluation_summary, make_eval_callback, make_logger
 from rcql_sb3.experiment.config import RunSpec, resolve_run
 from rcql_sb3.experiment.errors import UserError
 from rcql_sb3.experiment.finetune import run_finetune
 from rcql_sb3.experiment.folder import make_run_folder, marks_failure, write_run_config
+from rcql_sb3.experiment.records import git_commit, json_values
 
 if TYPE_CHECKING:
     import minari
@@ -137,13 +138,6 @@ def find_resume(
 RESUME_MAY_CHANGE = frozenset({"compile", "n_timesteps", "finetune"})
 
 
-def _comparable(hyperparams: dict[str, Any]) -> dict[str, Any]:
-    """``hyperparams`` as a checkpoint's JSON meta keeps them (non-JSON values by their text)."""
-    return {
-        k: v if isinstance(v, (int, float, str, bool, type(None))) else str(v) for k, v in hyperparams.items()
-    }
-
-
 #: constructor arguments the run sets itself (its dataset, seed, device, logging), not hyperparameters
 RUN_ARGS = frozenset({"dataset", "seed", "device", "verbose", "tensorboard_log"})
 
@@ -153,15 +147,9 @@ def resolved_hyperparams(spec: RunSpec) -> dict[str, Any]:
     Every constructor argument the run's model gets: the config entry's values over the class's
     defaults (the entry names only what it sets), as JSON keeps them (non-JSON values by their text).
     """
-    import inspect
-
-    signature = inspect.signature(get_algo_class(spec.class_name).__init__).parameters
-    values = {
-        name: param.default
-        for name, param in signature.items()
-        if param.default is not inspect.Parameter.empty and not name.startswith("_") and name not in RUN_ARGS
-    }
-    return _comparable({**values, **spec.algo_kwargs, "policy": spec.policy})
+    defaults = constructor_defaults(spec.class_name)
+    values = {k: v for k, v in defaults.items() if not k.startswith("_") and k not in RUN_ARGS}
+    return json_values({**values, **spec.algo_kwargs, "policy": spec.policy})
 
 
 def check_resume_matches(resume: TrainingCheckpoint, spec: RunSpec) -> None:
@@ -174,7 +162,7 @@ def check_resume_matches(resume: TrainingCheckpoint, spec: RunSpec) -> None:
     saved = resume.meta.get("hyperparams")
     if saved is None:
         return
-    now = _comparable(spec.hyperparams)
+    now = json_values(spec.hyperparams)
     changed = sorted(
         k
         for k in (set(saved) | set(now)) - RESUME_MAY_CHANGE
@@ -237,8 +225,6 @@ def stretches(resume: TrainingCheckpoint | None) -> list[dict[str, Any]]:
     The stretches of a run, as its checkpoints keep them: for each, the step it started from and the
     commit of the code that ran it (a long run resumed by later sessions may span several commits).
     """
-    from rcql_sb3.experiment.records import git_commit
-
     earlier = list(resume.meta.get("stretches", [])) if resume is not None else []
     if resume is not None and not earlier:  # a checkpoint from before stretches were kept
         earlier = [{"from_step": 0, "commit": None}]
@@ -258,11 +244,13 @@ def make_callbacks(
     callbacks: Sequence[Any] = (),
     callback_after_eval: Any = None,
     verbose: int = 1,
+    run_stretches: list[dict[str, Any]] | None = None,
 ) -> tuple[list[Any], Any]:
     """
     The run's callbacks, in order: the caller's, the evaluation, SB3's checkpoints, the resumable
     checkpoints (after the evaluation, so that a checkpoint holds its step's evaluation).
 
+    :param run_stretches: the run's :func:`stretches` for the checkpoints' meta (default: derived here)
     :return: (the callbacks, the evaluation callback or None)
     """
     from stable_baselines3.common.callbacks import CheckpointCallback
@@ -287,8 +275,8 @@ def make_callbacks(
             "dataset": spec.dataset,
             "seed": spec.seed,
             "n_timesteps": spec.n_timesteps,
-            "hyperparams": _comparable(spec.hyperparams),
-            "stretches": stretches(resume),
+            "hyperparams": json_values(spec.hyperparams),
+            "stretches": stretches(resume) if run_stretches is None else run_stretches,
         }
         prior = resume.meta.get("train_time_s", 0.0) if resume is not None else 0.0
         callback_list.append(
@@ -410,9 +398,11 @@ def run_training(
         def make_eval_env() -> gym.Env:
             return Monitor(make_env(data, env))
 
+        # each stretch's commit: asked of git once per run (the checkpoints' meta and the result)
+        run_stretches = stretches(resume) if checkpoint_dir is not None else None
         callback_list, eval_callback = make_callbacks(
             spec, run_path, make_eval_env, eval_freq, eval_episodes, save_freq, checkpoint_dir,
-            checkpoint_freq, resume, callbacks, callback_after_eval, verbose,
+            checkpoint_freq, resume, callbacks, callback_after_eval, verbose, run_stretches,
         )  # fmt: skip
         if resume is not None:
             resume.restore(model, eval_callback)
@@ -455,7 +445,7 @@ def run_training(
             "train_time_s": train_time,
             "steps_per_second": spec.n_timesteps / train_time if train_time > 0 else float("nan"),
             "resumed_from": resume.step if resume is not None else None,
-            "stretches": stretches(resume) if checkpoint_dir is not None else None,
+            "stretches": run_stretches,
             "ref_min_score": model.dataset_info.ref_min_score,
             "ref_max_score": model.dataset_info.ref_max_score,
         }
