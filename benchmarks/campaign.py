@@ -61,9 +61,9 @@ HOPPER = ["bench/hopper/medium-v0", "bench/hopper/random-v0"]
 HALFCHEETAH = ["bench/halfcheetah/medium-v0", "bench/halfcheetah/random-v0"]
 SEEDS = [0, 1]
 LONG = dict(budget=100_000, eval_freq=5_000, checkpoint_freq=5_000)
-# the config of each run_quality algorithm whose tuned entry a run waits for (None: waits for nothing)
 # failed runs of a 100k or fine-tuning cell after which a worker leaves it (to the next session's workers)
 MAX_FAILURES = 2
+# the config of each run_quality algorithm whose tuned entry a run waits for (None: waits for nothing)
 TUNED_CONFIG = {"cql": "cql", "rcql": "rcql", "rcql-bf16": "rcql", "rcql-untuned": None, "bc": None}
 
 
