@@ -4,11 +4,15 @@ Start one worker per core in a session's first minutes; each runs one piece of w
 tuning trial, a 100k run, a fine-tuning run) as a child process, then asks the queue again, so both
 workers share the queue and a stopped session loses only the steps since each run's last checkpoint:
 
-    OMP_NUM_THREADS=1 nohup python benchmarks/campaign.py --minari-path ../shared/minari \\
-        > logs/campaign-1.log 2>&1 &                          # and again for the second core
+    python benchmarks/campaign.py --start --minari-path ../shared/minari
 
-(From a frozen worktree, so that edits to the main checkout do not reach running workers: run
-``<worktree>/benchmarks/campaign.py --root <main checkout>`` with ``PYTHONPATH=<worktree>``.)
+``--start`` freezes the checkout's HEAD in a worktree (``logs/worktrees/<commit>``, so that edits to the
+checkout do not reach running workers), starts one worker per core from it, each in its own session
+(it outlives the shell, like ``nohup``) with one thread and its output appended to
+``logs/campaign-<n>.log``, and returns. By hand, per core, the same is:
+
+    OMP_NUM_THREADS=1 PYTHONPATH=<worktree> setsid nohup python <worktree>/benchmarks/campaign.py \\
+        --minari-path ../shared/minari --root <checkout> >> logs/campaign-1.log 2>&1 &
 
 The queue, first ready job first (``--dry-run`` prints what would run next and why the rest waits, and
 changes nothing):
@@ -43,6 +47,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import shutil
 import signal
 import subprocess
 import sys
@@ -64,6 +69,8 @@ LONG = dict(budget=100_000, eval_freq=5_000, checkpoint_freq=5_000)
 # failed runs of a 100k or fine-tuning cell after which a worker leaves it (to the next session's workers)
 MAX_FAILURES = 2
 # the config of each run_quality algorithm whose tuned entry a run waits for (None: waits for nothing)
+# one thread per run: two runs of two threads each on two cores made a step 10x slower here
+THREADS = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "TORCHINDUCTOR_COMPILE_THREADS": "1"}
 TUNED_CONFIG = {"cql": "cql", "rcql": "rcql", "rcql-bf16": "rcql", "rcql-untuned": None, "bc": None}
 
 
@@ -223,7 +230,7 @@ def run_cell(queue: Queue, cell: Cell, minari_path: str | None) -> int:
         if not claim(lock):
             return 0
     try:
-        env = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1", TORCHINDUCTOR_COMPILE_THREADS="1")
+        env = dict(os.environ, **THREADS)
         return subprocess.run(queue.command(cell, minari_path), cwd=ROOT, env=env, check=False).returncode
     finally:
         if lock is not None:
@@ -257,7 +264,7 @@ def descendants(pid: int, table: dict[int, tuple[int, int]]) -> set[int]:
 def workers(root: Path) -> list[int]:
     """
     :return: the pids of this machine's campaign workers on ``root`` (their ``--root``, else the
-        checkout of their script); a ``--stop`` or ``--dry-run`` is none
+        checkout of their script); a ``--stop``, ``--start`` or ``--dry-run`` is none
     """
     found = []
     for cmdline in Path("/proc").glob("[0-9]*/cmdline"):
@@ -266,7 +273,7 @@ def workers(root: Path) -> list[int]:
             script = next(a for a in argv if a.endswith("campaign.py"))
         except (OSError, StopIteration):
             continue
-        if {"--stop", "--dry-run"} & set(argv):
+        if {"--stop", "--dry-run", "--start"} & set(argv):
             continue
         cwd = cmdline.parent / "cwd"
         try:
@@ -277,6 +284,78 @@ def workers(root: Path) -> list[int]:
         if (base / theirs).resolve() == root.resolve():
             found.append(int(cmdline.parent.name))
     return sorted(found)
+
+
+def git(root: Path, *args: str) -> str:
+    done = subprocess.run(["git", *args], cwd=root, capture_output=True, text=True, check=False)
+    if done.returncode:
+        raise SystemExit(f"git {' '.join(args)} in {root} failed: {done.stderr.strip()}")
+    return done.stdout.strip()
+
+
+def frozen_worktree(root: Path) -> Path:
+    """
+    A detached worktree of ``root``'s HEAD at ``root/logs/worktrees/<commit>`` (made if missing), for
+    workers whose code must not change under them; the other worktrees there are removed (the caller
+    has made sure no worker runs from them).
+
+    :return: the worktree's folder
+    """
+    commit = git(root, "rev-parse", "HEAD")
+    folder = root / "logs" / "worktrees"
+    tree = folder / commit[:12]
+    for old in folder.glob("*"):
+        if old != tree:
+            shutil.rmtree(old)  # git forgets a worktree whose folder is gone at the prune
+    git(root, "worktree", "prune")
+    if not (tree / "benchmarks" / "campaign.py").is_file():
+        folder.mkdir(parents=True, exist_ok=True)
+        git(root, "worktree", "add", "--detach", str(tree), commit)
+    return tree
+
+
+def start_workers(root: Path, count: int, minari_path: str | None, stagger: float = 15.0) -> list[int]:
+    """
+    Start ``count`` workers on ``root`` from a frozen worktree of its HEAD (:func:`frozen_worktree`),
+    each in a session of its own (``setsid``: it outlives this process and its terminal, and ``--stop``
+    kills its process group), one thread each, output appended to ``root/logs/campaign-<n>.log``.
+
+    :param root: the checkout holding the studies, the results and the zoo configs
+    :param count: workers to start, one per core
+    :param minari_path: passed on as ``--minari-path`` (None: the workers use ``MINARI_DATASETS_PATH``)
+    :param stagger: seconds between two starts, so that the first has taken its work from the queue
+    :return: the workers' pids
+    """
+    running = workers(root)
+    if running:
+        raise SystemExit(
+            f"workers {running} already run on {root}: leave them, or stop them first with "
+            f"`python benchmarks/campaign.py --stop`"
+        )
+    uncommitted = git(
+        root, "status", "--porcelain", "--untracked-files=no", "--", "rcql_sb3", "benchmarks/*.py"
+    )
+    if uncommitted:
+        print(f"uncommitted changes the workers will not run (they run HEAD):\n{uncommitted}", flush=True)
+    tree = frozen_worktree(root)
+    path = os.pathsep.join(p for p in (str(tree), os.environ.get("PYTHONPATH", "")) if p)
+    env = dict(os.environ, PYTHONPATH=path, **THREADS)
+    minari = ["--minari-path", minari_path] if minari_path else []
+    command = [sys.executable, str(tree / "benchmarks" / "campaign.py"), *minari, "--root", str(root)]
+    (root / "logs").mkdir(exist_ok=True)
+    pids = []
+    for n in range(1, count + 1):
+        if n > 1:
+            time.sleep(stagger)
+        with open(root / "logs" / f"campaign-{n}.log", "ab") as log:
+            worker = subprocess.Popen(
+                command, cwd=root, env=env, stdin=subprocess.DEVNULL, stdout=log, stderr=subprocess.STDOUT,
+                start_new_session=True,
+            )  # fmt: skip
+        print(f"[{time.strftime('%H:%M:%S')}] worker {worker.pid}: logs/campaign-{n}.log", flush=True)
+        pids.append(worker.pid)
+    print(f"from {tree} (commit {tree.name}); stop them with `python benchmarks/campaign.py --stop`")
+    return pids
 
 
 def checkpoint_writers(results: Path, since: float) -> set[int]:
@@ -342,6 +421,12 @@ def main() -> int:
         action="store_true",
         help="stop this machine's workers, each right after its run's next checkpoint (see above); exit",
     )
+    parser.add_argument(
+        "--start",
+        action="store_true",
+        help="start --workers workers from a frozen worktree of HEAD, each in a session of its own; exit",
+    )
+    parser.add_argument("--workers", type=int, default=2, help="with --start: how many (one per core)")
     parser.add_argument("--max-wait", type=float, default=1500.0, help="with --stop: stop anyway after this")
     parser.add_argument("--idle-seconds", type=float, default=120.0, help="wait between asks (none ready)")
     parser.add_argument(
@@ -355,6 +440,9 @@ def main() -> int:
     queue = Queue(root=Path(args.root).resolve())
     if args.stop:
         stop_workers(queue, args.max_wait)
+        return 0
+    if args.start:
+        start_workers(queue.root, args.workers, minari_path)
         return 0
     while True:
         cell = queue.next_cell(dry_run=args.dry_run)

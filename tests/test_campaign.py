@@ -218,3 +218,75 @@ def test_stop_kills_a_worker_right_after_its_run_checkpoints_and_an_idle_one_at_
     finally:
         for p in (busy, idle):
             p.kill()
+
+
+STAND_IN = """
+import json, os, sys, time
+from pathlib import Path
+# a stand-in worker: says how it was started, then works on until killed
+out = Path(sys.argv[sys.argv.index("--root") + 1]) / "logs" / f"started-{os.getpid()}.json"
+out.write_text(json.dumps({"argv": sys.argv, "cwd": os.getcwd(), "env": dict(os.environ)}))
+print("working", flush=True)
+time.sleep(120)
+"""
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="finding workers reads /proc (Linux)")
+def test_start_runs_one_worker_per_core_from_a_frozen_worktree_and_refuses_a_second_start(campaign, tmp_path):
+    import signal
+    import subprocess
+    import time
+
+    root = tmp_path / "main"
+    (root / "benchmarks").mkdir(parents=True)
+    (root / "benchmarks" / "campaign.py").write_text(STAND_IN)
+
+    def commit(message: str) -> str:
+        git = ["git", "-c", "user.name=t", "-c", "user.email=t@t", "-C", str(root)]
+        subprocess.run([*git, "add", "-A"], check=True, capture_output=True)
+        subprocess.run([*git, "commit", "-qm", message], check=True, capture_output=True)
+        return subprocess.run([*git, "rev-parse", "HEAD"], check=True, capture_output=True, text=True).stdout
+
+    subprocess.run(["git", "init", "-q", str(root)], check=True)
+    (root / ".gitignore").write_text("/logs/\n")
+    first = commit("one").strip()
+    pids = campaign.start_workers(root, 2, "/data/minari", stagger=0.0)
+    try:
+        tree = root / "logs" / "worktrees" / first[:12]
+        for _ in range(100):
+            if len(list((root / "logs").glob("started-*.json"))) == 2:
+                break
+            time.sleep(0.1)
+        started = {int(p.stem.split("-")[1]): json.loads(p.read_text()) for p in root.glob("logs/started-*")}
+        assert sorted(started) == sorted(pids) == campaign.workers(root)
+        for pid, how in started.items():
+            assert how["argv"][1:] == ["--minari-path", "/data/minari", "--root", str(root)]
+            assert Path(how["argv"][0]) == tree / "benchmarks" / "campaign.py"  # HEAD's code, frozen
+            assert how["env"]["PYTHONPATH"].split(os.pathsep)[0] == str(tree)
+            assert how["env"]["OMP_NUM_THREADS"] == how["env"]["MKL_NUM_THREADS"] == "1"
+            assert os.getsid(pid) == pid  # a session of its own: outlives the shell, --stop kills its group
+        assert sorted(p.name for p in (root / "logs").glob("campaign-*.log")) == [
+            "campaign-1.log",
+            "campaign-2.log",
+        ]
+        with pytest.raises(SystemExit, match="already run"):
+            campaign.start_workers(root, 2, None, stagger=0.0)
+    finally:
+        for pid in pids:
+            os.killpg(pid, signal.SIGKILL)
+    for _ in range(100):
+        if not campaign.workers(root):
+            break
+        time.sleep(0.1)
+
+    # the next start, after a commit, runs the new HEAD and leaves no old worktree behind
+    (root / "benchmarks" / "campaign.py").write_text(STAND_IN + "\n# changed\n")
+    second = commit("two").strip()
+    pids = campaign.start_workers(root, 1, None, stagger=0.0)
+    for pid in pids:
+        os.killpg(pid, signal.SIGKILL)
+    assert [p.name for p in (root / "logs" / "worktrees").iterdir()] == [second[:12]]
+    listed = subprocess.run(
+        ["git", "-C", str(root), "worktree", "list"], check=True, capture_output=True, text=True
+    ).stdout
+    assert first[:7] not in listed and second[:7] in listed
