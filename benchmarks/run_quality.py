@@ -36,6 +36,11 @@ import time
 import traceback
 from pathlib import Path
 
+try:
+    import fcntl
+except ImportError:  # Windows: takeovers are not serialised
+    fcntl = None
+
 import numpy as np
 import torch as th
 
@@ -93,17 +98,21 @@ def claim(lock: Path) -> bool:
     Claim a run for this process: several runners can share one results folder. A lock left by a
     runner that is no longer alive (killed, or a session that ended) is taken over.
 
+    Two runners that find the same stale lock at once would both take it over, and a reader could
+    see a lock created but not yet written (so, stale): the look and the write are one step under an
+    exclusive ``flock`` of the folder's ``.lock.guard`` (where ``fcntl`` exists), and the lock is
+    written whole (a complete file renamed into place).
+
     :return: whether this process now holds the lock
     """
-    mine = process_token() + "\n"
-    try:
-        with lock.open("x") as f:
-            f.write(mine)
-        return True
-    except FileExistsError:
+    with open(lock.parent / ".lock.guard", "a") as guard:
+        if fcntl is not None:
+            fcntl.flock(guard, fcntl.LOCK_EX)  # released when the file is closed
         if lock_holder_alive(lock):
             return False
-        lock.write_text(mine)
+        partial = lock.with_suffix(f"{lock.suffix}.{os.getpid()}")
+        partial.write_text(process_token() + "\n")
+        partial.replace(lock)
         return True
 
 

@@ -121,6 +121,31 @@ def test_a_lock_of_another_boot_or_a_dead_process_is_stale(run_quality, tmp_path
     assert run_quality.claim(lock) and alive(lock)
 
 
+@pytest.mark.skipif(not hasattr(os, "fork"), reason="the racers are forked")
+def test_runners_that_find_one_stale_lock_at_once_take_it_over_one_at_a_time(run_quality, tmp_path):
+    import multiprocessing
+
+    lock = tmp_path / "run.lock"
+    lock.write_text(f"999999999 {platform.node()} {boot_id()}\n")  # its runner is gone
+    racers = 8
+    fork = multiprocessing.get_context("fork")
+    ready, done, won = fork.Barrier(racers), fork.Barrier(racers), fork.Queue()
+
+    def race() -> None:
+        ready.wait()
+        won.put(run_quality.claim(lock))
+        done.wait()  # the winner lives until every racer has looked, so its lock stays live
+
+    procs = [fork.Process(target=race) for _ in range(racers)]
+    for proc in procs:
+        proc.start()
+    results = [won.get(timeout=30) for _ in procs]
+    for proc in procs:
+        proc.join(30)
+    assert sorted(results) == [False] * (racers - 1) + [True]
+    assert not list(tmp_path.glob("run.lock.*"))  # no half-written lock left behind
+
+
 def test_the_queue_ends_with_the_twin_and_the_finetuning_runs(campaign):
     cells = campaign.long_cells() + campaign.finetune_cells()
     names = [c.name for c in cells]
