@@ -137,6 +137,15 @@ def test_missing_minari_id_names_id_root_and_command(minari_root):
     assert "minari download rcqltest/nothing/here-v0" in msg
 
 
+def test_the_shipped_dataset_opens_by_id_from_python_in_an_empty_root(tmp_path, monkeypatch):
+    # no CLI run has copied it into this root before: the id alone must do, as the README says
+    monkeypatch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "empty"))
+    data = load_dataset("rcql/hopper/medium-v0")
+    assert len(data) == 30_000 and data.env_id == "Hopper-v5"
+    assert (tmp_path / "empty" / "rcql" / "hopper" / "medium-v0" / "data" / "metadata.json").is_file()
+    assert minari.load_dataset("rcql/hopper/medium-v0").total_steps == 30_000  # now Minari's own too
+
+
 def _mapping(n=20, obs_dim=3, act_dim=2, seed=0):
     rng = np.random.default_rng(seed)
     terms = np.zeros(n, dtype=bool)

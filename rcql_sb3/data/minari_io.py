@@ -1,5 +1,6 @@
-"""Minari datasets on disk: the dataset root, opening, reading into :class:`TransitionData`, the env a
-dataset was collected in, and writing episodes as a new dataset."""
+"""Minari datasets on disk: the dataset root, the copies shipped inside the package, opening, reading
+into :class:`TransitionData`, the env a dataset was collected in, and writing episodes as a new
+dataset."""
 
 from __future__ import annotations
 
@@ -41,6 +42,40 @@ def dataset_path(dataset_id: str) -> Path:
     return minari_root() / dataset_id
 
 
+# the package's own datasets (package data under rcql_sb3/datasets/, in Minari's on-disk layout)
+SHIPPED_ROOT = Path(__file__).resolve().parents[1] / "datasets"
+
+
+def shipped_dataset_path(dataset_id: str) -> Path | None:
+    """
+    :param dataset_id: a Minari dataset id
+    :return: the folder of the shipped copy, or None when the package does not ship it
+    """
+    path = SHIPPED_ROOT / dataset_id
+    return path if (path / "data" / "metadata.json").is_file() else None
+
+
+def ensure_dataset(dataset_id: str) -> bool:
+    """
+    Make a shipped dataset available to Minari under its id (no-op for other ids or when present).
+
+    :param dataset_id: a Minari dataset id
+    :return: True when the dataset is now (or already was) in the local Minari root
+    """
+    local = dataset_path(dataset_id)
+    if (local / "data" / "metadata.json").is_file():
+        return True
+    shipped = shipped_dataset_path(dataset_id)
+    if shipped is None:
+        return False
+    # copy to a temporary name first so an interrupted copy never looks like a dataset
+    tmp = local.with_name(local.name + ".partial")
+    shutil.rmtree(tmp, ignore_errors=True)
+    shutil.copytree(shipped, tmp)
+    tmp.rename(local)
+    return True
+
+
 def is_local(dataset_id: str) -> bool:
     """:return: whether the local root holds the dataset's data folder."""
     return (dataset_path(dataset_id) / "data").is_dir()
@@ -59,7 +94,8 @@ def open_minari(dataset_id: str | os.PathLike, download: bool = False) -> minari
     """
     Open a Minari dataset (its metadata; the data file is read by :func:`from_minari`).
 
-    :param dataset_id: a Minari id, looked up in :func:`minari_root`, or the path of a dataset folder
+    :param dataset_id: a Minari id, looked up in :func:`minari_root` (a dataset the package ships is
+        copied there first, :func:`ensure_dataset`), or the path of a dataset folder
     :param download: download a dataset that is not in the local root
     :return: the dataset
     """
@@ -73,6 +109,7 @@ def open_minari(dataset_id: str | os.PathLike, download: bool = False) -> minari
     if as_path.is_dir() and (as_path / "data" / "metadata.json").exists():
         return minari.MinariDataset(as_path / "data")
     root = minari_root()
+    ensure_dataset(dataset_id)
     if not is_local(dataset_id):
         if not download:
             raise FileNotFoundError(
