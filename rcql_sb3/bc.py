@@ -9,12 +9,11 @@ from gymnasium import spaces
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, Schedule
-from stable_baselines3.common.utils import update_learning_rate
 
 from rcql_sb3.buffers import StaticReplayBuffer
 from rcql_sb3.data import DatasetInfo
 from rcql_sb3.offline import OfflineAlgorithmMixin, TrainStats
-from rcql_sb3.params import check_action_space, check_hyperparams
+from rcql_sb3.params import check_env, check_hyperparams
 from rcql_sb3.policies import BCPolicy, squashed_gaussian_log_prob
 
 
@@ -44,6 +43,7 @@ class BC(OfflineAlgorithmMixin, OffPolicyAlgorithm):
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": BCPolicy}
     policy: BCPolicy
+    hyperparameter_table = "bc"  # rcql_sb3/params.py
 
     def __init__(
         self,
@@ -62,7 +62,7 @@ class BC(OfflineAlgorithmMixin, OffPolicyAlgorithm):
         _init_setup_model: bool = True,
     ) -> None:
         check_hyperparams("bc", locals())  # types and ranges: rcql_sb3/params.py
-        check_action_space(env, "BC")
+        env = check_env(env, "BC", verbose, needed=_init_setup_model)
         self.dataset = dataset
         self.dataset_kwargs = dataset_kwargs
         self.dataset_info = DatasetInfo()
@@ -98,7 +98,7 @@ class BC(OfflineAlgorithmMixin, OffPolicyAlgorithm):
         """
         assert isinstance(self.replay_buffer, StaticReplayBuffer)
         self.policy.set_training_mode(True)
-        update_learning_rate(self.policy.optimizer, self.lr_schedule(self._current_progress_remaining))
+        self._update_learning_rate(self.policy.optimizer)  # SB3's: also logs train/learning_rate
         for _ in range(gradient_steps):
             data = self.replay_buffer.sample(batch_size)
             mean, log_std, _ = self.policy.actor.get_action_dist_params(data.observations)

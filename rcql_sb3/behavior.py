@@ -65,9 +65,7 @@ class BehaviorMixin:
             sarsa = self.policy.make_critic()
             sarsa_target = self.policy.make_critic()
             for critic in (sarsa, sarsa_target):
-                critic.features_extractor.set_statistics(
-                    self.replay_buffer.obs_mean, self.replay_buffer.obs_std
-                )
+                set_obs_normalization(critic, self.replay_buffer.obs_mean, self.replay_buffer.obs_std)
             sarsa_target.load_state_dict(sarsa.state_dict())
             sarsa_target.set_training_mode(False)
             sarsa_optimizer = self.policy.optimizer_class(sarsa.parameters(), lr=self.lr_schedule(1))

@@ -22,6 +22,7 @@ from stable_baselines3.common.type_aliases import MaybeCallback
 from rcql_sb3.allocator import retain_freed_memory
 from rcql_sb3.buffers import StaticReplayBuffer
 from rcql_sb3.data import DatasetInfo
+from rcql_sb3.params import check_hyperparams
 
 SelfOffline = TypeVar("SelfOffline", bound="OfflineAlgorithmMixin")
 
@@ -177,6 +178,44 @@ class OfflineAlgorithmMixin:
 
     train_stats: TrainStats
     dataset_info: DatasetInfo
+    #: the :mod:`rcql_sb3.params` table that checks this class's hyperparameters ("rcql", "bc")
+    hyperparameter_table: str
+
+    @classmethod
+    def load(  # type: ignore[override]
+        cls,
+        path: str | pathlib.Path | io.BufferedIOBase,
+        env: Any = None,
+        device: th.device | str = "auto",
+        custom_objects: dict[str, Any] | None = None,
+        print_system_info: bool = False,
+        force_reset: bool = True,
+        **kwargs: Any,
+    ):
+        """
+        SB3's ``load``. The keyword arguments that replace saved hyperparameters are checked first, as
+        the constructor checks its own (``custom_objects`` is not: it replaces what cannot be unpickled,
+        with whatever the caller needs, e.g. ``learning_rate=0.0``).
+
+        :param path: The saved model (``.zip``).
+        :param env: The env of the loaded model (its spaces must be the saved ones); None: none.
+        :param device: Torch device.
+        :param custom_objects: Objects to use instead of the saved ones, by name.
+        :param print_system_info: Print the system info of the saving and the loading machine.
+        :param force_reset: Reset the env before the next ``learn``.
+        :param kwargs: Attributes to set on the model before it is built (``dataset=...``, hyperparameters).
+        :return: the model.
+        """
+        check_hyperparams(cls.hyperparameter_table, kwargs)
+        return super().load(  # type: ignore[misc]
+            path,
+            env=env,
+            device=device,
+            custom_objects=custom_objects,
+            print_system_info=print_system_info,
+            force_reset=force_reset,
+            **kwargs,
+        )
 
     def _setup_model(self) -> None:
         """SB3's setup with the static buffer built from ``self.dataset`` (kept out of the saved model)."""
@@ -239,8 +278,10 @@ class OfflineAlgorithmMixin:
         """
         Train on the offline dataset for ``total_timesteps`` gradient steps.
 
-        :param total_timesteps: Number of gradient steps.
-        :param callback: SB3 callback(s) called after every gradient step.
+        :param total_timesteps: Number of gradient steps (0: none, but a first ``learn`` still runs the
+            pre-training, so ``learn(0)`` is "pre-train only").
+        :param callback: SB3 callback(s) called after every gradient step (there are no episodes: a
+            callback that reads ``dones`` or ``infos`` fails).
         :param log_interval: Dump the logger every this many gradient steps (not episodes, as online).
         :param tb_log_name: Name of the TensorBoard run (default: the algorithm's class name).
         :param reset_num_timesteps: Reset the step counter (False continues a previous run).

@@ -28,7 +28,7 @@ __all__ = [
     "Hyperparameter",
     "HyperparameterError",
     "UnsupportedSpaceError",
-    "check_action_space",
+    "check_env",
     "check_hyperparams",
     "hyperparameters",
 ]
@@ -268,21 +268,49 @@ def check_hyperparams(
     return checked
 
 
-def check_action_space(env: Any, algo: str) -> None:
+def check_env(env: Any, algo: str, verbose: int = 0, needed: bool = True) -> Any:
     """
-    Fail early, in one sentence, for an env the algorithm cannot act in (SB3 would assert later).
+    Fail early, in one sentence, for an env the algorithm cannot use (SB3 would assert later, or fail
+    on a missing attribute), and warn about one it would use wrongly.
 
-    :param env: A gymnasium env or SB3 VecEnv; an env id (str) is left to SB3, which makes the env.
-    :param algo: The algorithm's name for the message (``"RCQL"``).
+    :param env: A gymnasium env, an SB3 VecEnv, or an env id. An id is made here with SB3's
+        ``maybe_make_env``, as SB3's constructor would make it, so that its action space is checked too.
+    :param algo: The algorithm's name for the messages (``"RCQL"``).
+    :param verbose: Passed to ``maybe_make_env``.
+    :param needed: The model is built now and takes its spaces from the env (False: ``load`` builds
+        the model from a zip, which holds the spaces, so the env may be None).
+    :return: the env (made, when ``env`` is an id)
     :raises UnsupportedSpaceError: when the action space is not a ``gymnasium.spaces.Box``.
+    :raises ValueError: when ``env`` is None but ``needed``.
     """
-    from gymnasium import spaces
+    import warnings
 
+    from gymnasium import spaces
+    from stable_baselines3.common.base_class import maybe_make_env
+    from stable_baselines3.common.vec_env import VecEnv, unwrap_vec_normalize
+
+    if env is None:
+        if needed:
+            raise ValueError(
+                f"{algo} needs an env for its observation and action spaces (offline it is never stepped): "
+                "pass env=gym.make(<the dataset's env id>), or the env id itself."
+            )
+        return env
+    env = maybe_make_env(env, verbose)
     space = getattr(env, "action_space", None)
-    if space is None or isinstance(space, spaces.Box):
-        return
-    spec = getattr(env, "spec", None)
-    if spec is None and hasattr(env, "envs"):  # DummyVecEnv
-        spec = getattr(env.envs[0], "spec", None)
-    name = spec.id if spec is not None else type(env).__name__
-    raise UnsupportedSpaceError(f"{algo} needs a continuous (Box) action space; {name} has {space}")
+    if space is not None and not isinstance(space, spaces.Box):
+        spec = getattr(env, "spec", None)
+        if spec is None and hasattr(env, "envs"):  # DummyVecEnv
+            spec = getattr(env.envs[0], "spec", None)
+        name = spec.id if spec is not None else type(env).__name__
+        raise UnsupportedSpaceError(f"{algo} needs a continuous (Box) action space; {name} has {space}")
+    normalize = unwrap_vec_normalize(env) if isinstance(env, VecEnv) else None
+    if normalize is not None and normalize.norm_obs:
+        warnings.warn(
+            f"{algo}'s policy standardises observations with the dataset's statistics, and this env is "
+            "wrapped in VecNormalize(norm_obs=True): observations it gives the model are scaled twice. "
+            "Pass the env without VecNormalize (raw observations, as in the dataset).",
+            UserWarning,
+            stacklevel=3,
+        )
+    return env

@@ -7,6 +7,7 @@ Everything here sits behind SB3's interfaces (``BaseFeaturesExtractor``, ``Conti
 from __future__ import annotations
 
 import math
+import warnings
 from typing import Any
 
 import numpy as np
@@ -65,6 +66,19 @@ def set_obs_normalization(module: nn.Module, mean: np.ndarray, std: np.ndarray) 
     for sub in module.modules():
         if isinstance(sub, NormalizedFlattenExtractor):
             sub.set_statistics(mean, std)
+
+
+def warn_if_unnormalized(features_extractor_class: type[BaseFeaturesExtractor]) -> None:
+    """Warn that a features extractor other than :class:`NormalizedFlattenExtractor` gets raw observations."""
+    if not issubclass(features_extractor_class, NormalizedFlattenExtractor):
+        warnings.warn(
+            f"features_extractor_class={features_extractor_class.__name__} is not a "
+            "NormalizedFlattenExtractor: it gets the observations as the env gives them. The dataset's mean "
+            "and std are applied by "
+            "NormalizedFlattenExtractor (or a subclass of it) alone.",
+            UserWarning,
+            stacklevel=3,
+        )
 
 
 def squashed_gaussian_log_prob(mean: th.Tensor, log_std: th.Tensor, actions: th.Tensor) -> th.Tensor:
@@ -262,7 +276,8 @@ class RCQLPolicy(SACPolicy):
     Both are None with ``use_behavior=False`` (CQL mode, which never uses them).
 
     Every network standardises observations with the dataset statistics
-    (:class:`NormalizedFlattenExtractor`), so ``predict`` takes raw env observations.
+    (:class:`NormalizedFlattenExtractor`), so ``predict`` takes raw env observations. Another
+    ``features_extractor_class`` gets them raw (with a warning).
 
     :param observation_space: Observation space (Box).
     :param action_space: Action space (Box).
@@ -302,6 +317,7 @@ class RCQLPolicy(SACPolicy):
             raise ValueError(
                 "RCQL does not support gSDE (use_sde=True): the behavior density needs a Gaussian head."
             )
+        warn_if_unnormalized(features_extractor_class)
         self.behavior_lr = behavior_lr
         self.use_behavior = use_behavior
         super().__init__(
@@ -400,6 +416,7 @@ class BCPolicy(BasePolicy):
         optimizer_class: type[th.optim.Optimizer] = th.optim.Adam,
         optimizer_kwargs: dict[str, Any] | None = None,
     ) -> None:
+        warn_if_unnormalized(features_extractor_class)
         super().__init__(
             observation_space,
             action_space,

@@ -28,7 +28,7 @@ from rcql_sb3.data import DatasetInfo
 from rcql_sb3.finetune import FinetuneMixin
 from rcql_sb3.losses import critic_loss_terms
 from rcql_sb3.offline import OfflineAlgorithmMixin, TrainStats, build_static_buffer
-from rcql_sb3.params import check_action_space, check_hyperparams
+from rcql_sb3.params import check_env, check_hyperparams
 from rcql_sb3.policies import (
     RCQLPolicy,
     sample_squashed_gaussian,
@@ -129,6 +129,7 @@ class RCQL(OfflineAlgorithmMixin, FinetuneMixin, BehaviorMixin, CompiledStepMixi
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": RCQLPolicy}
     policy: RCQLPolicy
     replay_buffer: StaticReplayBuffer | None
+    hyperparameter_table = "rcql"  # rcql_sb3/params.py
 
     def __init__(
         self,
@@ -171,7 +172,7 @@ class RCQL(OfflineAlgorithmMixin, FinetuneMixin, BehaviorMixin, CompiledStepMixi
         _init_setup_model: bool = True,
     ) -> None:
         check_hyperparams("rcql", locals())  # types and ranges: rcql_sb3/params.py
-        check_action_space(env, "RCQL")
+        env = check_env(env, "RCQL", verbose, needed=_init_setup_model)
         self.dataset = dataset
         self.dataset_kwargs = dataset_kwargs
         self.dataset_info = DatasetInfo()
@@ -368,8 +369,10 @@ class RCQL(OfflineAlgorithmMixin, FinetuneMixin, BehaviorMixin, CompiledStepMixi
         """
         assert self.replay_buffer is not None
         self.policy.set_training_mode(True)
-        update_learning_rate(self.critic.optimizer, self.lr_schedule(self._current_progress_remaining))
+        learning_rate = self.lr_schedule(self._current_progress_remaining)
+        update_learning_rate(self.critic.optimizer, learning_rate)
         update_learning_rate(self.actor.optimizer, self.actor_learning_rate)
+        self.logger.record("train/learning_rate", learning_rate)  # the critics', as SAC logs it
         for _ in range(gradient_steps):
             self._train_step(self.replay_buffer.sample(batch_size))
 

@@ -160,10 +160,13 @@ def test_train_evaluate_plot_end_to_end(tiny_dataset_id, tmp_path, capsys):
 
     # a second run goes to _2; -i continues the first model for 10 more steps
     resume = ["--algo", "rcql", "--dataset", tiny_dataset_id, "-f", str(logs), "-n", "10", "--eval-freq", "5"]
-    code, _, err = run_main(train, [*resume, "-i", str(run / f"{task}.zip"), "-params", *TINY], capsys)
+    code, _, err = run_main(
+        train, [*resume, "-i", str(run / f"{task}.zip"), "--seed", "7", "-params", *TINY], capsys
+    )
     assert code == 0, err
     with np.load(logs / "rcql" / f"{task}_2" / "evaluations.npz") as data:
         np.testing.assert_array_equal(data["timesteps"], [35, 40])
+    assert RCQL.load(logs / "rcql" / f"{task}_2" / f"{task}.zip").seed == 7  # the run's seed, not the zip's 1
 
     code, out, err = run_main(
         evaluate,
@@ -447,6 +450,10 @@ def test_failed_runs_are_marked_and_skipped(tiny_dataset_id, tmp_path, capsys):
     assert f"model:   {run1 / f'{task}.zip'}" in out
     code, _, err = run_main(evaluate, [*argv, "--exp-id", "2"], capsys)
     assert_one_line_error(code, err, f"run {run2} failed (RuntimeError: boom; see its FAILED file)")
+    code, _, err = run_main(evaluate, [*argv, "--exp-id", "9"], capsys)  # runs exist, not this one
+    assert_one_line_error(
+        code, err, f"no run 9 of rcql on {tiny_dataset_id} in {logs / 'rcql'}: its runs are [1, 2, 3]"
+    )
 
     # rcql-plot leaves the failed run's curve out, and says so
     code, out, err = run_main(plot, [str(logs), "-o", str(tmp_path / "curves.png")], capsys)

@@ -248,6 +248,7 @@ def test_learn_changes_parameters_and_logs_every_key(env, tiny_dataset_id, tmp_p
         "ent_coef",
         "ent_coef_loss",
         "entropy",
+        "learning_rate",  # SAC's key, the critics' rate
     ):
         assert f"train/{key}" in header, key
     assert model.num_timesteps == 200
@@ -377,6 +378,45 @@ def test_bad_hyperparameters_are_rejected(env, tiny_dataset_id):
         make(env, tiny_dataset_id, weight_temperature=0.0)
     with pytest.raises(ValueError, match="penalty_form"):
         make(env, tiny_dataset_id, penalty_form="median")
+
+
+def test_load_checks_the_hyperparameters_it_replaces(env, tiny_dataset_id, tmp_path):
+    make(env, tiny_dataset_id, relaxation=False, optimality_weighting=False).save(tmp_path / "m")
+    for bad, name in ((dict(cql_alpha=-100.0), "cql_alpha"), (dict(relax_log_c="autp"), "relax_log_c")):
+        with pytest.raises(ValueError, match=name):
+            RCQL.load(tmp_path / "m", env=env, dataset=tiny_dataset_id, **bad)
+    loaded = RCQL.load(tmp_path / "m", env=env, cql_alpha=2.0, custom_objects={"learning_rate": 0.0})
+    assert loaded.cql_alpha == 2.0 and loaded.learning_rate == 0.0  # SB3's idiom stays unchecked
+    with pytest.raises(ValueError, match="batch_size"):
+        BC.load(tmp_path / "m", batch_size=0)
+
+
+def test_an_env_is_checked_in_one_sentence(tiny_dataset_id):
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    from rcql_sb3.params import UnsupportedSpaceError
+
+    for env in ("CartPole-v1", gym.make("CartPole-v1")):  # an id is made and checked as an instance is
+        with pytest.raises(
+            UnsupportedSpaceError, match="RCQL needs a continuous .Box. action space; CartPole"
+        ):
+            RCQL("MlpPolicy", env, dataset=tiny_dataset_id, **SMALL)
+    with pytest.raises(ValueError, match="needs an env for its observation and action spaces"):
+        RCQL("MlpPolicy", None, dataset=tiny_dataset_id, **SMALL)
+    assert RCQL("MlpPolicy", "Hopper-v5", dataset=tiny_dataset_id, **SMALL).env.num_envs == 1
+    with pytest.warns(UserWarning, match="VecNormalize"):
+        RCQL("MlpPolicy", VecNormalize(make_vec_env("Hopper-v5")), dataset=tiny_dataset_id, **SMALL)
+
+
+def test_a_custom_features_extractor_gets_raw_observations_and_learns(env, tiny_dataset_id):
+    from stable_baselines3.common.torch_layers import FlattenExtractor
+
+    kwargs = dict(SMALL, policy_kwargs=dict(net_arch=[32, 32], features_extractor_class=FlattenExtractor))
+    with pytest.warns(UserWarning, match="FlattenExtractor is not a NormalizedFlattenExtractor"):
+        model = RCQL("MlpPolicy", env, dataset=tiny_dataset_id, **kwargs)
+    model.learn(5)  # the pre-training's SARSA critics too (optimality weighting on)
+    assert model.num_timesteps == 5
 
 
 def test_cql_mode_has_no_behavior_work(env, tiny_dataset_id, monkeypatch):

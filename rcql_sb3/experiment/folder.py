@@ -126,10 +126,16 @@ def find_model(
         for p in log_path.glob(f"{task}_*")
         if p.is_dir() and p.name[len(task) + 1 :].isdigit()
     )
-    if exp_id > 0:
-        runs = [(i, p) for i, p in runs if i == exp_id]
     if not runs:
         raise UserError(f"no run of {algo} on {dataset} in {log_path}: train one, or pass --model PATH.zip")
+    if exp_id > 0:
+        numbers = [i for i, _ in runs]
+        runs = [(i, p) for i, p in runs if i == exp_id]
+        if not runs:
+            raise UserError(
+                f"no run {exp_id} of {algo} on {dataset} in {log_path}: its runs are {numbers} "
+                "(--exp-id 0: the latest)"
+            )
     if exp_id > 0 and run_failure(runs[0][1]) is not None:
         raise UserError(
             f"run {runs[0][1]} failed ({run_failure(runs[0][1])}; see its FAILED file): "

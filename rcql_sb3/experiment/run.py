@@ -204,7 +204,8 @@ def build_model(
             # as rl-zoo: the saved network architecture wins over the config's policy_kwargs
             kwargs.pop("policy_kwargs", None)
             path = trained_agent if resume is None else resume.model_path
-            return algo_class.load(path, env=env, dataset=dataset, device=device, **kwargs)
+            # the run's seed, not the zip's (as rl-zoo): -i model.zip --seed 1 and --seed 2 differ
+            return algo_class.load(path, env=env, dataset=dataset, device=device, seed=spec.seed, **kwargs)
         return algo_class(spec.policy, env, dataset=dataset, seed=spec.seed, device=device, **kwargs)
     except TypeError as e:
         # a name the table knows but this version of the class does not take: name it, no traceback
