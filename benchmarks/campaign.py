@@ -36,15 +36,15 @@ Stopping at a session's end: ``python benchmarks/campaign.py --stop`` kills each
 group (the worker and its run; workers start their own with ``setsid``) right after its run wrote its
 next checkpoint (``benchmarks/results/**/checkpoints/*/step-N``, complete once ``meta.json`` is there;
 the meta names the writing process), a worker with no run at once, and any worker after ``--max-wait``
-seconds (Linux: it reads ``/proc``). Then commit the results with the checkpoints, which git ignores
-otherwise: ``git add -f -A benchmarks/results/long/checkpoints benchmarks/results/tuning/*/checkpoints
-benchmarks/results/finetune/checkpoints``. The next session's workers resume them; a trial whose
-process died is failed and retried at once.
+seconds (Linux: it reads ``/proc``). Then ``--stage`` checks the studies' database, remakes RESULTS.md
+and stages the results with ``git add``, the checkpoints too (git ignores them: ``-f``); commit them.
+The next session's workers resume them; a trial whose process died is failed and retried at once.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import shutil
@@ -52,6 +52,7 @@ import signal
 import subprocess
 import sys
 import time
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -358,6 +359,53 @@ def start_workers(root: Path, count: int, minari_path: str | None, stagger: floa
     return pids
 
 
+# what a session's runs change, for --stage: the studies, records and checkpoints, the report made from
+# them, and the zoo configs that write_zoo fills
+RESULTS = ["benchmarks/results/tuning", "benchmarks/results/long", "benchmarks/results/finetune"]
+REPORT = ["benchmarks/RESULTS.md", "benchmarks/plots", "zoo_configs"]
+
+
+def stage_results(root: Path, make_results: Callable[[Path], None] | None = None) -> str:
+    """
+    After the workers stopped: check the studies' database, remake RESULTS.md, and ``git add`` what the
+    runs changed, the checkpoints too (git ignores them: ``-f``). Nothing is committed.
+
+    :param root: the checkout the workers ran on
+    :param make_results: remakes the report in ``root`` (default: ``benchmarks/make_results.py``)
+    :return: ``git diff --cached --stat`` of what is staged
+    """
+    import sqlite3
+
+    running = workers(root)
+    if running:
+        raise SystemExit(f"workers {running} still run on {root}: stop them first (--stop)")
+    db = root / "benchmarks" / "results" / "tuning" / "studies.db"
+    if db.is_file():
+        try:
+            with contextlib.closing(sqlite3.connect(db)) as connection:
+                verdict = connection.execute("pragma integrity_check").fetchone()[0]
+        except sqlite3.DatabaseError as e:
+            verdict = str(e)
+        if verdict != "ok":
+            raise SystemExit(f"{db} is damaged ({verdict}): nothing staged; restore it from git first")
+    if make_results is None:
+        script = HERE / "make_results.py"
+        subprocess.run([sys.executable, str(script)], cwd=root, check=True, stdout=subprocess.DEVNULL)
+    else:
+        make_results(root)
+    tracked = [path for path in RESULTS + REPORT if (root / path).exists()]
+    # -A stages the checkpoints git tracks already, deletions too; new ones are ignored files: -f
+    git(root, "add", "-A", "--", *tracked)
+    checkpoints = sorted(
+        str(path.relative_to(root))
+        for pattern in ("benchmarks/results/*/checkpoints", "benchmarks/results/*/*/checkpoints")
+        for path in root.glob(pattern)
+    )
+    if checkpoints:
+        git(root, "add", "-f", "-A", "--", *checkpoints)
+    return git(root, "diff", "--cached", "--stat", "--no-renames")
+
+
 def checkpoint_writers(results: Path, since: float) -> set[int]:
     """:return: the pids that wrote a complete checkpoint under ``results`` after ``since`` (epoch s)."""
     pids = set()
@@ -426,6 +474,12 @@ def main() -> int:
         action="store_true",
         help="start --workers workers from a frozen worktree of HEAD, each in a session of its own; exit",
     )
+    parser.add_argument(
+        "--stage",
+        action="store_true",
+        help="once the workers stopped: check studies.db, remake RESULTS.md, git add the results and the "
+        "checkpoints (-f); commits nothing; exit",
+    )
     parser.add_argument("--workers", type=int, default=2, help="with --start: how many (one per core)")
     parser.add_argument("--max-wait", type=float, default=1500.0, help="with --stop: stop anyway after this")
     parser.add_argument("--idle-seconds", type=float, default=120.0, help="wait between asks (none ready)")
@@ -443,6 +497,10 @@ def main() -> int:
         return 0
     if args.start:
         start_workers(queue.root, args.workers, minari_path)
+        return 0
+    if args.stage:
+        print(stage_results(queue.root) or "nothing to stage")
+        print("then: git commit (FINDINGS.md and the README are hand-written: update them first)")
         return 0
     while True:
         cell = queue.next_cell(dry_run=args.dry_run)

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import platform
+import shutil
 from pathlib import Path
 
 import pytest
@@ -315,3 +317,60 @@ def test_start_runs_one_worker_per_core_from_a_frozen_worktree_and_refuses_a_sec
         ["git", "-C", str(root), "worktree", "list"], check=True, capture_output=True, text=True
     ).stdout
     assert first[:7] not in listed and second[:7] in listed
+
+
+def test_stage_adds_the_results_and_the_ignored_checkpoints_and_commits_nothing(campaign, tmp_path):
+    import sqlite3
+    import subprocess
+
+    root = tmp_path / "main"
+    git = ["git", "-c", "user.name=t", "-c", "user.email=t@t", "-C", str(root)]
+    subprocess.run(["git", "init", "-q", str(root)], check=True)
+    shutil.copy(ROOT / ".gitignore", root / ".gitignore")
+    tuning = root / "benchmarks/results/tuning"
+    old = tuning / "rcql-x/checkpoints/trial_001_s0/step-2000"
+    old.mkdir(parents=True)
+    (old / "meta.json").write_text("{}")
+    with contextlib.closing(sqlite3.connect(tuning / "studies.db")) as db:
+        db.execute("create table t (x)")
+        db.commit()
+    subprocess.run([*git, "add", "-A"], check=True)
+    subprocess.run([*git, "add", "-f", "-A", str(old)], check=True)
+    subprocess.run([*git, "commit", "-qm", "before"], check=True)
+
+    # the session: its trial's checkpoint moved on, a 100k run checkpointed and recorded, a lock is left
+    shutil.rmtree(old.parent)
+    new = tuning / "rcql-x/checkpoints/trial_002_s0/step-4000"
+    new.mkdir(parents=True)
+    (new / "meta.json").write_text("{}")
+    long = root / "benchmarks/results/long"
+    (long / "checkpoints/cql__hopper-medium-v0__s0/step-5000").mkdir(parents=True)
+    (long / "checkpoints/cql__hopper-medium-v0__s0/step-5000/model.zip").write_bytes(b"zip")
+    (long / "bc__hopper-medium-v0__s0.json").write_text("{}")
+    (long / "cql__hopper-medium-v0__s0.lock").write_text("1 host boot\n")
+    made = []
+    stat = campaign.stage_results(root, make_results=lambda r: made.append(r))
+    assert made == [root]
+    staged = subprocess.run(
+        [*git, "diff", "--cached", "--name-status", "--no-renames"],
+        check=True,
+        capture_output=True,
+        text=True,
+    ).stdout.splitlines()
+    assert sorted(staged) == [
+        "A\tbenchmarks/results/long/bc__hopper-medium-v0__s0.json",
+        "A\tbenchmarks/results/long/checkpoints/cql__hopper-medium-v0__s0/step-5000/model.zip",
+        "A\tbenchmarks/results/tuning/rcql-x/checkpoints/trial_002_s0/step-4000/meta.json",
+        "D\tbenchmarks/results/tuning/rcql-x/checkpoints/trial_001_s0/step-2000/meta.json",
+    ]  # no lock
+    assert "4 files changed" in stat
+    log = subprocess.run([*git, "log", "--oneline"], check=True, capture_output=True, text=True).stdout
+    assert len(log.splitlines()) == 1  # nothing committed
+
+    with open(tuning / "studies.db", "r+b") as f:  # a damaged database stages nothing
+        f.seek(100)
+        f.write(b"\xff" * 4000)
+    subprocess.run([*git, "reset", "-q"], check=True)
+    with pytest.raises(SystemExit, match="damaged|not a database|malformed"):
+        campaign.stage_results(root, make_results=lambda r: None)
+    assert not subprocess.run([*git, "diff", "--cached"], check=True, capture_output=True, text=True).stdout
