@@ -183,7 +183,7 @@ class OfflineAlgorithmMixin:
 
     @classmethod
     def load(  # type: ignore[override]
-        cls,
+        cls: type[SelfOffline],
         path: str | pathlib.Path | io.BufferedIOBase,
         env: Any = None,
         device: th.device | str = "auto",
@@ -191,7 +191,7 @@ class OfflineAlgorithmMixin:
         print_system_info: bool = False,
         force_reset: bool = True,
         **kwargs: Any,
-    ):
+    ) -> SelfOffline:
         """
         SB3's ``load``. The keyword arguments that replace saved hyperparameters are checked first, as
         the constructor checks its own (``custom_objects`` is not: it replaces what cannot be unpickled,
