@@ -277,7 +277,8 @@ class TrainingCheckpointCallback(BaseCallback):
         (tmp / META_FILE).write_text(json.dumps(meta, indent=2))
         shutil.rmtree(final, ignore_errors=True)
         os.replace(tmp, final)
-        for old in self.checkpoint_dir.glob("step-*"):
+        # the older checkpoints, and the half-written ones of a run killed while writing (any step)
+        for old in [*self.checkpoint_dir.glob("step-*"), *self.checkpoint_dir.glob(".step-*.tmp")]:
             if old != final:
                 shutil.rmtree(old, ignore_errors=True)
         if self.verbose >= 1:

@@ -18,6 +18,7 @@ from typing import TypeVar
 
 import numpy as np
 from gymnasium import spaces
+from stable_baselines3.common.base_class import maybe_make_env
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
@@ -59,7 +60,7 @@ class FinetuneMixin:
     def finetune(
         self: SelfFinetune,
         total_timesteps: int,
-        env: GymEnv | None = None,
+        env: GymEnv | str | None = None,
         callback: MaybeCallback = None,
         log_interval: int = 4,
         tb_log_name: str | None = None,
@@ -94,9 +95,9 @@ class FinetuneMixin:
           models the dataset's behavior. With both switches off (CQL) there is no behavior work.
 
         :param total_timesteps: Env steps to collect (per ``num_timesteps``, SB3's counter).
-        :param env: The env to fine-tune in (default: the model's); its spaces must be the dataset's.
-            Observations must be raw (no ``VecNormalize``): the policy normalises with the dataset's
-            statistics.
+        :param env: The env to fine-tune in, or its id (default: the model's); its spaces must be the
+            dataset's. Observations must be raw (no ``VecNormalize``): the policy normalises with the
+            dataset's statistics.
         :param callback: SB3 callback(s) called after every env step (``EvalCallback``,
             ``CheckpointCallback`` with ``save_replay_buffer=True``, ...).
         :param log_interval: Dump the logger every this many episodes (SAC's meaning).
@@ -130,6 +131,7 @@ class FinetuneMixin:
             train_freq=train_freq,
             gradient_steps=gradient_steps,
             buffer_size=buffer_size,
+            log_interval=log_interval,
         )
         if self.offline_buffer is None:
             raise ValueError(
@@ -219,6 +221,7 @@ class FinetuneMixin:
         train_freq: int | tuple[int, str] | None = None,
         gradient_steps: int | None = None,
         buffer_size: int = 1_000_000,
+        log_interval: int | None = 4,
     ) -> None:
         """
         Check ``finetune``'s settings without a model (e.g. a config's ``finetune:`` block before the
@@ -251,6 +254,10 @@ class FinetuneMixin:
             )
         if not (isinstance(buffer_size, int) and buffer_size >= 1):
             raise ValueError(f"buffer_size must be an integer >= 1, got {buffer_size!r}.")
+        if log_interval is not None and not (isinstance(log_interval, int) and log_interval >= 1):
+            raise ValueError(
+                f"log_interval must be an integer >= 1 (episodes) or None (no logs), got {log_interval!r}."
+            )
 
     def _setup_learn(
         self,
@@ -277,7 +284,7 @@ class FinetuneMixin:
             callback.init_callback(self)  # type: ignore[arg-type]
         return total_timesteps, callback
 
-    def _check_finetune_env(self, env: GymEnv | None) -> GymEnv | None:
+    def _check_finetune_env(self, env: GymEnv | str | None) -> GymEnv | None:
         """One clear error for an env fine-tuning cannot use; nothing is changed before it."""
         cls_name = type(self).__name__
         if env is None and self.env is None:
@@ -285,6 +292,8 @@ class FinetuneMixin:
                 f"{cls_name}.finetune needs an env to step: pass env=..., or load the model with "
                 f"{cls_name}.load(path, env=env, dataset=...)."
             )
+        if isinstance(env, str):  # an id, as the constructor takes it (SB3's own maker)
+            env = maybe_make_env(env, self.verbose)
         candidate = self.env if env is None else env
         obs_space, act_space = candidate.observation_space, candidate.action_space
         if not isinstance(act_space, spaces.Box) or not isinstance(obs_space, spaces.Box):

@@ -107,6 +107,27 @@ class MixedReplayBuffer:
         """:return: number of transitions sampled from: the dataset's plus the online buffer's."""
         return self.offline.size() + self.online.size()
 
+    # SAC's buffer is the online one: a callback written for SAC reads its fill state here
+    @property
+    def pos(self) -> int:
+        """The online buffer's next write position (SB3's ``ReplayBuffer.pos``)."""
+        return self.online.pos
+
+    @property
+    def full(self) -> bool:
+        """Whether the online buffer has wrapped around (SB3's ``ReplayBuffer.full``)."""
+        return self.online.full
+
+    @property
+    def buffer_size(self) -> int:
+        """The online buffer's capacity per env (SB3's ``ReplayBuffer.buffer_size``)."""
+        return self.online.buffer_size
+
+    @property
+    def n_envs(self) -> int:
+        """The online buffer's number of envs."""
+        return self.online.n_envs
+
     def add(
         self,
         obs: np.ndarray,

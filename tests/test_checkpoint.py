@@ -196,6 +196,14 @@ def test_an_incomplete_checkpoint_folder_is_ignored(tmp_path):
     assert latest_checkpoint(tmp_path / "missing") is None
 
 
+def test_the_next_checkpoint_removes_those_half_written_by_a_killed_run(tiny_dataset_id, tmp_path):
+    half = tmp_path / "checkpoints" / ".step-45.tmp"  # killed while writing, under another --checkpoint-freq
+    half.mkdir(parents=True)
+    (half / "model.zip").write_bytes(b"")
+    train("bc", tiny_dataset_id, tmp_path)
+    assert sorted(p.name for p in (tmp_path / "checkpoints").iterdir()) == ["step-30"]
+
+
 def test_a_checkpoint_written_before_stretches_were_kept_names_its_first_stretch_unknown(tmp_path):
     from rcql_sb3.checkpoint import TrainingCheckpoint
     from rcql_sb3.experiment.run import stretches

@@ -480,3 +480,29 @@ def test_suite_runs_outside_the_checkout():
     gym.make("Hopper-v5").close()
     assert Path.cwd().resolve() != REPO
     assert (log.stat().st_mtime_ns if log.exists() else None) == before
+
+
+@pytest.mark.skipif(sys.platform == "win32", reason="SIGTERM")
+def test_a_killed_training_job_is_marked_failed_like_an_interrupted_one(tiny_dataset_id, tmp_path):
+    import signal
+    import time
+
+    logs = tmp_path / "logs"
+    argv = ["--dataset", tiny_dataset_id, "-f", str(logs), "-n", "100000", "--eval-freq", "-1"]
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "rcql_sb3.train", *argv, "--verbose", "0", "-params", *TINY],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"},
+    )  # fmt: skip
+    run = logs / "rcql" / f"{tiny_dataset_id.replace('/', '-')}_1"
+    try:
+        for _ in range(1200):  # training has started once the run folder holds its log
+            if (run / "progress.csv").is_file() or proc.poll() is not None:
+                break
+            time.sleep(0.1)
+        assert proc.poll() is None, proc.communicate()
+        proc.send_signal(signal.SIGTERM)  # `kill`, or a batch scheduler ending the job
+        _, err = proc.communicate(timeout=120)
+    finally:
+        proc.kill()
+    assert proc.returncode == 130 and "interrupted" in err, err
+    assert (run / "FAILED").read_text().startswith("interrupted (KeyboardInterrupt)\n")

@@ -3,6 +3,7 @@ save/load mid-way, one clear error for an env or setting it cannot use, rcql-tra
 
 from __future__ import annotations
 
+import csv
 import inspect
 from pathlib import Path
 
@@ -261,6 +262,7 @@ def test_discrete_env_or_mismatched_spaces_get_one_clear_error(tiny_dataset_id):
     vec_normalize = VecNormalize(DummyVecEnv([hopper]))
     cases = [
         (gym.make("CartPole-v1"), "needs an env with Box observation and action spaces"),
+        ("CartPole-v1", "needs an env with Box observation and action spaces"),  # an id is made first
         (gym.make("Pendulum-v1"), "does not match the model's"),
         (vec_normalize, "without VecNormalize"),
     ]
@@ -278,6 +280,8 @@ def test_discrete_env_or_mismatched_spaces_get_one_clear_error(tiny_dataset_id):
     # nothing changed by a refused call
     assert model.online_buffer is None and model.offline_fraction == 0.5 and model.cql_alpha == 5.0
     assert model.env.observation_space == env.observation_space and model.num_timesteps == 0
+    model.finetune(3, env="Hopper-v5", learning_starts=10)  # an id as the constructor takes it
+    assert model.num_timesteps == 3
 
 
 def test_without_dataset_the_error_says_how_to_load_one(tiny_dataset_id, tmp_path):
@@ -294,16 +298,19 @@ def test_eval_callback_and_progress_bar_count_env_steps(tiny_dataset_id, tmp_pat
     class Steps(BaseCallback):
         def __init__(self):
             super().__init__()
-            self.steps = []
+            self.steps, self.positions = [], []
 
         def _on_step(self):
             self.steps.append(self.num_timesteps)
+            buffer = self.model.replay_buffer  # SAC's callbacks read its fill state: the online buffer's
+            self.positions.append((buffer.pos, buffer.full, buffer.buffer_size))
             return True
 
     steps = Steps()
     evaluation = EvalCallback(Monitor(hopper(20)), eval_freq=15, n_eval_episodes=1, log_path=str(tmp_path))
-    model.finetune(30, callback=[steps, evaluation], progress_bar=True)
+    model.finetune(30, callback=[steps, evaluation], progress_bar=True, buffer_size=1000)
     assert steps.steps == list(range(1, 31))
+    assert steps.positions == [(n, False, 1000) for n in range(30)]  # stored after the callbacks, as SAC
     assert list(np.load(tmp_path / "evaluations.npz")["timesteps"]) == [15, 30]
 
 
@@ -349,7 +356,9 @@ TINY = [
 
 
 def test_rcql_train_finetune_steps(tiny_dataset_id, tmp_path, capsys):
-    params = train.parse_params([*TINY, "finetune:{'offline_fraction': 0.25, 'cql_alpha': 1.0}"])
+    params = train.parse_params(
+        [*TINY, "finetune:{'offline_fraction': 0.25, 'cql_alpha': 1.0, 'log_interval': 1}"]
+    )
     result = train.run_training(
         "cql",
         tiny_dataset_id,
@@ -374,6 +383,10 @@ def test_rcql_train_finetune_steps(tiny_dataset_id, tmp_path, capsys):
         ).read_text()
     )
     assert config["finetune"]["offline_fraction"] == 0.25
+    # the block's log_interval (episodes, SAC's) reaches finetune: every episode's end logs train/ rows
+    with open(Path(finetuned["model_path"]).parent / "progress.csv") as f:
+        rows = [row for row in csv.DictReader(f) if row.get("train/critic_loss")]
+    assert rows and all(row["rollout/ep_rew_mean"] for row in rows)
 
     # without --finetune-steps nothing fine-tunes, and the block is not recorded
     plain = train.run_training(
@@ -422,12 +435,16 @@ def test_a_run_stopped_while_finetuning_finetunes_again_from_its_offline_checkpo
         )
 
     first = run()
+    uninterrupted = RCQL.load(first["finetune"]["model_path"]).policy.state_dict()
     # stopped during its fine-tuning: the offline checkpoint at step 6 is the run's last
     Path(first["finetune"]["model_path"]).unlink()
     again = run()
     assert again["resumed_from"] == 6 and again["run_path"] == first["run_path"]
     assert Path(again["finetune"]["model_path"]).is_file()
-    assert RCQL.load(again["finetune"]["model_path"]).num_timesteps == 4
+    model = RCQL.load(again["finetune"]["model_path"])
+    assert model.num_timesteps == 4
+    # the same fine-tuning as the uninterrupted run's: from the same episode starts, the same updates
+    assert all(th.equal(value, uninterrupted[key]) for key, value in model.policy.state_dict().items())
     kept = Path(first["run_path"]) / "finetune.stopped-1"
     assert kept.is_dir() and not (kept / Path(first["finetune"]["model_path"]).name).exists()
     with pytest.raises(CLIError, match="finished, its fine-tuning too"):  # the same command once more

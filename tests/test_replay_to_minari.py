@@ -12,6 +12,7 @@ import pytest
 from gymnasium import spaces
 from stable_baselines3 import SAC
 from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
+from stable_baselines3.common.save_util import save_to_pkl
 from stable_baselines3.common.vec_env import DummyVecEnv
 
 from rcql_sb3.cli import collect
@@ -201,8 +202,6 @@ def collect_root(tmp_path, monkeypatch):
 def saved_sac_buffer(tmp_path: Path, **kwargs) -> tuple[Path, list[Recorder]]:
     buffer, recorders = run_sac("Hopper-v5", 30, **kwargs)
     path = tmp_path / "buffer.pkl"
-    from stable_baselines3.common.save_util import save_to_pkl
-
     save_to_pkl(path, buffer)
     return path, recorders
 
@@ -242,11 +241,14 @@ def test_cli_optimized_layout_with_time_limit_flag(collect_root, tmp_path):
 
 def test_cli_bad_input_is_one_line(collect_root, tmp_path, capsys):
     path, _ = saved_sac_buffer(tmp_path, n_steps=40, buffer_size=100)
+    other = tmp_path / "not_a_buffer.pkl"
+    save_to_pkl(other, [1, 2, 3])
     base = ["--from-replay-buffer", str(path), "--dataset-id", "mine/x/replay-v0"]
     cases = [
         ([*base, "--env", "Pendulum-v1"], "does not match"),
         ([*base, "--env", "Hopper-v5", "--policy", "random"], "--policy"),
         ([*base[:1], str(tmp_path / "nope.pkl"), *base[2:], "--env", "Hopper-v5"], "no replay buffer"),
+        ([*base[:1], str(other), *base[2:], "--env", "Hopper-v5"], "holds a list, not an SB3 replay buffer"),
     ]
     for argv, message in cases:
         assert collect.main(argv) == 2

@@ -4,8 +4,11 @@ layer's :class:`~rcql_sb3.experiment.errors.UserError` and the like from below) 
 from __future__ import annotations
 
 import argparse
+import contextlib
+import signal
 import sys
-from collections.abc import Callable, Sequence
+import threading
+from collections.abc import Callable, Iterator, Sequence
 
 from rcql_sb3.experiment.errors import USER_ERRORS, UserError
 
@@ -18,6 +21,28 @@ class OneLineArgumentParser(argparse.ArgumentParser):
 
     def error(self, message: str) -> None:  # type: ignore[override]
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
+
+
+@contextlib.contextmanager
+def terminate_as_interrupt() -> Iterator[None]:
+    """
+    Inside the block SIGTERM (``kill``, a batch scheduler ending a job) raises ``KeyboardInterrupt``, as
+    Ctrl-C does: the run folder is marked ``FAILED`` (so that ``rcql-plot`` and ``rcql-evaluate`` do not
+    take it for a finished run) and its checkpoints stay resumable. Python's default for SIGTERM is to
+    end at once, with no marker.
+    """
+    if threading.current_thread() is not threading.main_thread():  # only the main thread takes signals
+        yield
+        return
+
+    def interrupt(signum: int, frame: object) -> None:
+        raise KeyboardInterrupt(f"signal {signum}")
+
+    previous = signal.signal(signal.SIGTERM, interrupt)
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGTERM, previous)
 
 
 def run_cli(

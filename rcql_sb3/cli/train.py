@@ -23,7 +23,7 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from rcql_sb3.cli.common import OneLineArgumentParser, run_cli
+from rcql_sb3.cli.common import OneLineArgumentParser, run_cli, terminate_as_interrupt
 from rcql_sb3.datasets import DEFAULT_DATASET_ID
 from rcql_sb3.experiment.algos import ALGOS
 from rcql_sb3.experiment.config import parse_params
@@ -100,30 +100,32 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
 
     def run(args: argparse.Namespace) -> int:
-        run_training(
-            algo=args.algo,
-            dataset=args.dataset,
-            n_timesteps=args.n_timesteps,
-            seed=None if args.seed < 0 else args.seed,
-            log_folder=args.log_folder,
-            hyperparams=parse_params(args.hyperparams),
-            env=args.env,
-            conf_file=args.conf_file,
-            eval_freq=args.eval_freq,
-            eval_episodes=args.eval_episodes,
-            save_freq=args.save_freq,
-            tensorboard_log=args.tensorboard_log,
-            device=args.device,
-            progress=args.progress,
-            trained_agent=args.trained_agent,
-            log_interval=args.log_interval,
-            num_threads=args.num_threads,
-            verbose=args.verbose,
-            cli_args=vars(args),
-            checkpoint_dir=args.checkpoint_dir,
-            checkpoint_freq=args.checkpoint_freq,
-            finetune_steps=args.finetune_steps,
-        )
+        # a killed job is marked FAILED like an interrupted one
+        with terminate_as_interrupt():
+            run_training(
+                algo=args.algo,
+                dataset=args.dataset,
+                n_timesteps=args.n_timesteps,
+                seed=None if args.seed < 0 else args.seed,
+                log_folder=args.log_folder,
+                hyperparams=parse_params(args.hyperparams),
+                env=args.env,
+                conf_file=args.conf_file,
+                eval_freq=args.eval_freq,
+                eval_episodes=args.eval_episodes,
+                save_freq=args.save_freq,
+                tensorboard_log=args.tensorboard_log,
+                device=args.device,
+                progress=args.progress,
+                trained_agent=args.trained_agent,
+                log_interval=args.log_interval,
+                num_threads=args.num_threads,
+                verbose=args.verbose,
+                cli_args=vars(args),
+                checkpoint_dir=args.checkpoint_dir,
+                checkpoint_freq=args.checkpoint_freq,
+                finetune_steps=args.finetune_steps,
+            )
         return 0
 
     return run_cli(parser, run, argv)

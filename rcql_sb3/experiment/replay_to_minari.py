@@ -49,6 +49,7 @@ def convert_replay_buffer(
         ``normalized_score``, ``ref_min_score``, ``ref_max_score``, ``n_dropped``, ``n_placeholder_obs``,
         ``n_inferred_truncations``
     """
+    from stable_baselines3.common.buffers import BaseBuffer
     from stable_baselines3.common.save_util import load_from_pkl
 
     from rcql_sb3.online_buffers import replay_buffer_episodes
@@ -67,6 +68,11 @@ def convert_replay_buffer(
             buffer = load_from_pkl(path)
         except Exception as e:  # a truncated file or another pickle: say which file, not a traceback
             raise UserError(f"cannot read {buffer_path} as a pickled SB3 replay buffer: {e}") from e
+        if not isinstance(buffer, BaseBuffer):
+            raise UserError(
+                f"{buffer_path} holds a {type(buffer).__name__}, not an SB3 replay buffer: give the .pkl "
+                "written by model.save_replay_buffer"
+            )
         for kind in ("observation", "action"):
             buffer_space, env_space = getattr(buffer, f"{kind}_space", None), getattr(env, f"{kind}_space")
             if buffer_space is None or getattr(buffer_space, "shape", None) != env_space.shape:

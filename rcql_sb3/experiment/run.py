@@ -412,21 +412,17 @@ def run_training(
 
         start = time.perf_counter()
         steps_left = spec.n_timesteps - (resume.step if resume is not None else 0)
-        if steps_left > 0:
-            model.learn(
-                steps_left,
-                callback=callback_list,
-                log_interval=log_interval,
-                reset_num_timesteps=trained_agent is None and resume is None,
-                progress_bar=progress,
-            )
-        else:  # stopped after its last checkpoint: what is left is to save and report
-            if eval_callback is not None:  # learn() would have: the summary reads its reference scores
-                eval_callback.init_callback(model)
-            if verbose >= 1:
-                print(
-                    f"The checkpoint is at the run's last step ({resume.step}): finishing it without training"
-                )
+        if steps_left == 0 and verbose >= 1:  # stopped after its last checkpoint: save and report
+            print(f"The checkpoint is at the run's last step ({resume.step}): finishing it without training")
+        # learn() also for no step left: what it does around the steps (the env's reset, the callbacks'
+        # start and end, the last log dump) is what a fine-tuning that follows starts from
+        model.learn(
+            steps_left,
+            callback=callback_list,
+            log_interval=log_interval,
+            reset_num_timesteps=trained_agent is None and resume is None,
+            progress_bar=progress,
+        )
         # a resumed run counts the time of its earlier stretches too (up to their last checkpoint)
         train_time = time.perf_counter() - start + (resume.meta.get("train_time_s", 0.0) if resume else 0.0)
         model_path = run_path / f"{spec.task}.zip"
