@@ -69,9 +69,9 @@ SEEDS = [0, 1]
 LONG = dict(budget=100_000, eval_freq=5_000, checkpoint_freq=5_000)
 # failed runs of a 100k or fine-tuning cell after which a worker leaves it (to the next session's workers)
 MAX_FAILURES = 2
-# the config of each run_quality algorithm whose tuned entry a run waits for (None: waits for nothing)
 # one thread per run: two runs of two threads each on two cores made a step 10x slower here
 THREADS = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "TORCHINDUCTOR_COMPILE_THREADS": "1"}
+# the config of each run_quality algorithm whose tuned entry a run waits for (None: waits for nothing)
 TUNED_CONFIG = {"cql": "cql", "rcql": "rcql", "rcql-bf16": "rcql", "rcql-untuned": None, "bc": None}
 
 
@@ -265,7 +265,7 @@ def descendants(pid: int, table: dict[int, tuple[int, int]]) -> set[int]:
 def workers(root: Path) -> list[int]:
     """
     :return: the pids of this machine's campaign workers on ``root`` (their ``--root``, else the
-        checkout of their script); a ``--stop``, ``--start`` or ``--dry-run`` is none
+        checkout of their script); a ``--stop``, ``--start``, ``--stage`` or ``--dry-run`` is none
     """
     found = []
     for cmdline in Path("/proc").glob("[0-9]*/cmdline"):
@@ -274,7 +274,7 @@ def workers(root: Path) -> list[int]:
             script = next(a for a in argv if a.endswith("campaign.py"))
         except (OSError, StopIteration):
             continue
-        if {"--stop", "--dry-run", "--start"} & set(argv):
+        if {"--stop", "--dry-run", "--start", "--stage"} & set(argv):
             continue
         cwd = cmdline.parent / "cwd"
         try:
@@ -288,6 +288,7 @@ def workers(root: Path) -> list[int]:
 
 
 def git(root: Path, *args: str) -> str:
+    """:return: the output of ``git <args>`` in ``root``; a failure ends the command with git's message."""
     done = subprocess.run(["git", *args], cwd=root, capture_output=True, text=True, check=False)
     if done.returncode:
         raise SystemExit(f"git {' '.join(args)} in {root} failed: {done.stderr.strip()}")
