@@ -90,6 +90,10 @@ def test_grid_file_is_the_cartesian_product(tmp_path, capsys):
         relax[0].kwargs["algo"] == "rcql" and relax[0].kwargs["hyperparams"]["optimality_weighting"] is False
     )
 
+    # a value's sign is part of its run's name: -2.0 and 2.0 are two runs, not one result twice
+    names = {run_name("rcql", "a/hopper/x-v0", 0, {"relax_log_c": v}) for v in (-2.0, 0.0, 2.0)}
+    assert len(names) == 3 and "rcql__a-hopper-x-v0__relax_log_c=-2.0__s0" in names
+
     grid.cli_params = {"batch_size": 32}  # -params: over the file's hyperparams, under the grid point
     assert grid.runs(tmp_path / "logs")[0].kwargs["hyperparams"] == {"batch_size": 32, "cql_alpha": 1.0}
 
@@ -277,7 +281,8 @@ def test_optuna_study_in_sqlite_prints_a_zoo_config_block(tiny_dataset_id, tmp_p
     study = optuna.load_study(study_name="tiny", storage=f"sqlite:///{tmp_path / 'study.db'}")
     assert len(study.trials) == 2
     best = study.best_trial
-    assert entry["cql_alpha"] == best.params["cql_alpha"] and entry["n_timesteps"] == 20
+    # the trial's budget is left out: pasted into zoo_configs it would set every run's length
+    assert entry["cql_alpha"] == best.params["cql_alpha"] and "n_timesteps" not in entry
     assert entry["batch_size"] == 16 and entry["relaxation"] is True  # fixed and config values kept
     assert "batch_size" not in best.params  # -params are not sampled
     assert sorted(best.intermediate_values) == [10, 20]  # one report per evaluation (for the pruner)
@@ -311,7 +316,7 @@ def test_multi_seed_study_tops_up_to_max_trials_with_the_defaults_first(tiny_dat
     """--seeds 0 1: a trial is one run per seed, its value the mean of their last-3 scores, each run a
     benchmark record; --enqueue-defaults makes trial 0 the untuned values; --max-trials tops up."""
     optuna = pytest.importorskip("optuna")
-    argv = _multi_seed_argv(tiny_dataset_id, tmp_path, "--n-trials", "5", "--max-trials", "2")
+    argv = _multi_seed_argv(tiny_dataset_id, tmp_path, "--max-trials", "2")  # alone: no --n-trials cap
     assert sweep.main([*argv, "--enqueue-defaults"]) == 0
     assert sweep.main([*argv, "--enqueue-defaults"]) == 0  # already full: runs nothing more
     study = optuna.load_study(study_name="multi", storage=f"sqlite:///{tmp_path / 'study.db'}")
@@ -328,6 +333,29 @@ def test_multi_seed_study_tops_up_to_max_trials_with_the_defaults_first(tiny_dat
         assert trial.user_attrs["seed_scores"] == {str(r["seed"]): r["last3_score"] for r in records}
         assert trial.value == pytest.approx(np.mean([r["last3_score"] for r in records]))
     assert second.params != first.params
+
+
+def test_a_user_mistake_stops_a_multi_seed_study_at_its_first_trial(tiny_dataset_id, tmp_path, capsys):
+    optuna = pytest.importorskip("optuna")
+    argv = _multi_seed_argv(tiny_dataset_id, tmp_path, "--n-trials", "5")
+    argv.insert(argv.index("-params") + 1, "cql_alpah:3")
+    assert sweep.main(argv) == 2
+    err = capsys.readouterr().err
+    assert "unknown hyperparameter 'cql_alpah'" in err.strip().splitlines()[-1]
+    study = optuna.load_study(study_name="multi", storage=f"sqlite:///{tmp_path / 'study.db'}")
+    assert len(study.trials) == 1  # not one failed trial per --n-trials
+
+
+def test_a_single_seed_study_says_which_seed_it_trains_with(tmp_path, capsys):
+    from rcql_sb3.experiment.study import describe_study, study_settings
+
+    grid_file = write_grid(
+        tmp_path / "g.yml", datasets=["a/hopper/x-v0"], algos=["rcql"], seeds=[3], n_timesteps=100
+    )
+    with pytest.warns(UserWarning, match=r"trains every trial with --seed \(0\), not the grid's seed 3"):
+        settings = study_settings(read_grid(grid_file), seed=0)
+    describe_study(settings)
+    assert "seed of every trial: 0 (--seed)" in capsys.readouterr().out
 
 
 def test_a_killed_multi_seed_trial_is_retried_with_its_finished_seeds_kept(tiny_dataset_id, tmp_path):

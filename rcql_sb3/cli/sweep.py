@@ -87,7 +87,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--dry-run", action="store_true", help="list the runs and exit")
     opt = parser.add_argument_group("hyperparameter search (rl-zoo's -optimize)")
     opt.add_argument("-optimize", "--optimize", action="store_true", help="run an Optuna study")
-    opt.add_argument("--n-trials", type=int, default=20, help="trials to run (default: 20)")
+    opt.add_argument(
+        "--n-trials", type=int, default=None,
+        help="trials to run (default: 20, or with --max-trials as many as the study lacks)",
+    )  # fmt: skip
     opt.add_argument("--n-jobs", type=int, default=1, help="parallel trials, as Ray workers (default: 1)")
     opt.add_argument("--storage", default=None, help="Optuna storage, e.g. sqlite:///study.db (shared study)")
     opt.add_argument("--study-name", default=None, help="study name (default: <algo>-<task>)")
@@ -202,9 +205,12 @@ def _run_optimize(args: argparse.Namespace, grid: Grid) -> int:
     if args.dry_run:
         describe_study(settings)
         return 0
+    n_trials = args.n_trials
+    if n_trials is None:  # --max-trials alone: the study's shortfall (optimize_grid caps by it)
+        n_trials = 20 if args.max_trials is None else args.max_trials
     optimize_grid(
         settings,
-        args.n_trials,
+        n_trials,
         n_jobs=args.n_jobs,
         ray_address=args.ray_address,
         max_trials=args.max_trials,

@@ -139,7 +139,10 @@ class Grid:
 
 
 def _value_slug(value: Any) -> str:
-    text = re.sub(r"[^A-Za-z0-9.+-]+", "-", str(value)).strip("-")
+    # a leading minus is the value's sign: -2.0 and 2.0 are two runs
+    text = re.sub(r"[^A-Za-z0-9.+-]+", "-", str(value))
+    sign = "-" if text.startswith("-") and len(text) > 1 and (text[1].isdigit() or text[1] == ".") else ""
+    text = sign + text[len(sign) :].strip("-")
     return text or "none"
 
 

@@ -239,6 +239,8 @@ def best_params_block(study: Any, dataset: str, algo: str) -> str:
     """
     trial = study.best_trial
     params = trial.user_attrs.get("hyperparams") or dict(trial.params)
+    # a trial's n_timesteps is the study's budget: pasted into zoo_configs it would set every run's length
+    params = {key: value for key, value in params.items() if key != "n_timesteps"}
     counts = {}
     for t in study.trials:
         counts[t.state.name.lower()] = counts.get(t.state.name.lower(), 0) + 1

@@ -17,7 +17,7 @@ from typing import Any
 
 from rcql_sb3.experiment.algos import ALGOS, get_algo_class
 from rcql_sb3.experiment.config import resolve_hyperparams, task_name
-from rcql_sb3.experiment.errors import UserError
+from rcql_sb3.experiment.errors import USER_ERRORS, UserError
 from rcql_sb3.experiment.grid import Grid, run_grid_cell
 from rcql_sb3.experiment.process import process_token
 from rcql_sb3.experiment.records import git_commit, jsonable, machine_info, write_record
@@ -226,7 +226,7 @@ class StudySettings:
         def objective(trial: Any) -> float:
             try:
                 return self.multi_seed_objective(trial)
-            except UserError as e:  # a user mistake fails every trial the same way: stop the study
+            except USER_ERRORS as e:  # a user mistake fails every trial the same way: stop the study
                 fatal.append(e)
                 raise
 
@@ -409,6 +409,13 @@ def study_settings(
     space.update(parse_search_space(grid.search_space))
     space = {name: spec for name, spec in space.items() if spec is not None}
     study_name = study_name or f"{entry.label}-{task_name(dataset)}"
+    if len(grid.seeds) == 1 and grid.seeds[0] != seed:
+        warnings.warn(
+            f"a single-seed study trains every trial with --seed ({seed}), not the grid's seed "
+            f"{grid.seeds[0]}: give --seed {grid.seeds[0]}, or several --seeds for a multi-seed study",
+            UserWarning,
+            stacklevel=2,
+        )
     return StudySettings(
         algo=entry.algo,
         dataset=dataset,
@@ -442,6 +449,8 @@ def describe_study(settings: StudySettings) -> None:
     print(f"fixed: {settings.fixed or 'nothing'}")
     if settings.seeds:
         print(f"seeds per trial: {settings.seeds} (value: mean {settings.score} score)")
+    else:
+        print(f"seed of every trial: {settings.seed} (--seed)")
     for name, spec in settings.space.items():
         print(f"sampled: {name} {'(fixed)' if name in settings.fixed else spec}")
 
