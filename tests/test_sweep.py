@@ -358,6 +358,32 @@ def test_a_single_seed_study_says_which_seed_it_trains_with(tmp_path, capsys):
     assert "seed of every trial: 0 (--seed)" in capsys.readouterr().out
 
 
+def test_a_multi_seed_trial_stopped_by_ctrl_c_is_retried_with_its_finished_seeds_kept(
+    tiny_dataset_id, tmp_path, monkeypatch
+):
+    optuna = pytest.importorskip("optuna")
+    from rcql_sb3.experiment import study as study_module
+
+    argv = _multi_seed_argv(tiny_dataset_id, tmp_path, "--n-trials", "1")
+    real, calls = study_module.run_grid_cell, []
+
+    def interrupted_at_seed_1(**kwargs):
+        calls.append(kwargs["seed"])
+        if kwargs["seed"] == 1 and calls.count(1) == 1:
+            raise KeyboardInterrupt
+        return real(**kwargs)
+
+    monkeypatch.setattr(study_module, "run_grid_cell", interrupted_at_seed_1)
+    assert sweep.main(argv) == 130  # Ctrl-C during seed 1 of trial 0
+    assert sweep.main(argv) == 0  # the same command again
+    study = optuna.load_study(study_name="multi", storage=f"sqlite:///{tmp_path / 'study.db'}")
+    first, retry = study.trials
+    assert first.state == optuna.trial.TrialState.FAIL and retry.state == optuna.trial.TrialState.COMPLETE
+    assert retry.params == first.params  # the same trial again, not a new sample
+    assert calls == [0, 1, 1]  # seed 0 is not run again
+    assert not (tmp_path / "records" / "trial_001_s0.json").exists()
+
+
 def test_a_killed_multi_seed_trial_is_retried_with_its_finished_seeds_kept(tiny_dataset_id, tmp_path):
     optuna = pytest.importorskip("optuna")
     argv = _multi_seed_argv(tiny_dataset_id, tmp_path, "--n-trials", "1")

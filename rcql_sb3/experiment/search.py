@@ -155,6 +155,13 @@ def retry_callback_class() -> type:
     )
 
 
+def retry_callback(storage: Any) -> Any:
+    """:return: the storage's stale-trial callback, or (a study loaded from a plain URL, as
+    run_tuning.pick_study does) Optuna's retry callback with :data:`MAX_RETRY`"""
+    callback = getattr(storage, "get_heartbeat_stale_trial_callback", lambda: None)()
+    return callback if callback is not None else retry_callback_class()(max_retry=MAX_RETRY)
+
+
 #: The user attribute in which a trial names the process running it (:func:`process_token`).
 WORKER_ATTR = "worker"
 
@@ -194,11 +201,18 @@ def fail_dead_trials(study: Any, grace_s: float | None = None) -> list[int]:
         except RuntimeError:  # finished meanwhile
             continue
         failed.append(trial.number)
-        callback = getattr(storage, "get_heartbeat_stale_trial_callback", lambda: None)()
-        if callback is None:  # a study loaded from a plain URL (run_tuning.pick_study): retry it the same
-            callback = retry_callback_class()(max_retry=MAX_RETRY)
-        callback(study, storage.get_trial(trial._trial_id))
+        retry_callback(storage)(study, storage.get_trial(trial._trial_id))
     return failed
+
+
+def retry_interrupted(trial: Any) -> None:
+    """
+    Queue the retry of a running trial that an interrupt (Ctrl-C) stops: Optuna fails it and never
+    retries it, so it is retried as a trial whose process died is (:func:`fail_dead_trials`): the same
+    parameters, its earlier attempts named, so a multi-seed trial keeps the seeds it finished.
+    """
+    storage = trial.study._storage
+    retry_callback(storage)(trial.study, storage.get_trial(trial._trial_id))
 
 
 def counted_trials(study: Any, owned: bool = False, settle: bool = True) -> int:

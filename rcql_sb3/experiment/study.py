@@ -32,6 +32,7 @@ from rcql_sb3.experiment.search import (
     import_optuna,
     parse_search_space,
     retry_callback_class,
+    retry_interrupted,
     sample_params,
     split_trials,
 )
@@ -228,6 +229,9 @@ class StudySettings:
                 return self.multi_seed_objective(trial)
             except USER_ERRORS as e:  # a user mistake fails every trial the same way: stop the study
                 fatal.append(e)
+                raise
+            except KeyboardInterrupt:  # Ctrl-C: the next call retries it, with the seeds it finished
+                retry_interrupted(trial)
                 raise
 
         def stop_on_fatal(study: Any, trial: Any) -> None:
