@@ -41,7 +41,8 @@ import torch as th
 from torch import nn
 
 from rcql_sb3 import RCQL
-from rcql_sb3.experiment.records import cpu_flags, git_commit, machine_info
+from rcql_sb3.experiment.records import git_commit, machine_info
+from rcql_sb3.hardware import cpu_flags
 
 DIMS = {"hopper": (11, 3), "halfcheetah": (17, 6)}
 HIDDEN = [256, 256]

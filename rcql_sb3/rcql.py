@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import warnings
 from typing import Any, ClassVar, NamedTuple
 
 import numpy as np
@@ -26,6 +27,7 @@ from rcql_sb3.callbacks import BehaviorRefitCallback
 from rcql_sb3.compiled import CompiledStepMixin
 from rcql_sb3.data import DatasetInfo
 from rcql_sb3.finetune import FinetuneMixin
+from rcql_sb3.hardware import cpu_lacks_bf16
 from rcql_sb3.losses import critic_loss_terms
 from rcql_sb3.offline import OfflineAlgorithmMixin, TrainStats, build_static_buffer
 from rcql_sb3.params import check_env, check_hyperparams
@@ -252,6 +254,14 @@ class RCQL(OfflineAlgorithmMixin, FinetuneMixin, BehaviorMixin, CompiledStepMixi
         else:
             self._set_log_c(
                 self._log_uniform_density if self.relax_log_c is None else float(self.relax_log_c)
+            )
+        if self.precision == "bf16" and self.device.type == "cpu" and cpu_lacks_bf16():
+            warnings.warn(
+                "precision='bf16' on a CPU without AVX-512-bf16 or AMX: its bf16 matrix products are "
+                "emulated, so a step is slower than in fp32 (2.4x here, benchmarks/FINDINGS.md §5); "
+                "precision='fp32' is the faster choice on this machine",
+                UserWarning,
+                stacklevel=2,
             )
         self.train_stats = TrainStats("RCQL")
         self._refit_callback: BehaviorRefitCallback | None = None

@@ -427,6 +427,30 @@ def test_cql_mode_has_no_behavior_work(env, tiny_dataset_id, monkeypatch):
     assert "behavior_nll" not in stats and "k_policy" not in stats
 
 
+def test_bf16_on_a_cpu_without_bf16_units_warns_that_fp32_is_faster(env, tiny_dataset_id, monkeypatch):
+    import warnings
+
+    from rcql_sb3 import hardware
+
+    monkeypatch.setattr(hardware, "cpu_flags", lambda: ["avx512f", "avx512bw"])
+    assert hardware.cpu_lacks_bf16()
+    monkeypatch.setattr(hardware, "cpu_flags", lambda: ["avx512f", "avx512_bf16"])
+    assert not hardware.cpu_lacks_bf16()
+    monkeypatch.setattr(hardware, "cpu_flags", lambda: [])  # unknown (not Linux): no claim
+    assert not hardware.cpu_lacks_bf16()
+
+    monkeypatch.setattr(rcql_sb3.rcql, "cpu_lacks_bf16", lambda: True)
+    with pytest.warns(UserWarning, match="precision='fp32' is the faster choice on this machine"):
+        make(env, tiny_dataset_id, precision="bf16")
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        make(env, tiny_dataset_id)  # fp32: nothing to say
+    monkeypatch.setattr(rcql_sb3.rcql, "cpu_lacks_bf16", lambda: False)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        make(env, tiny_dataset_id, precision="bf16")
+
+
 def test_bf16_model_saves_loads_and_predicts(env, tiny_dataset_id, tmp_path):
     model = make(env, tiny_dataset_id, precision="bf16")
     model.learn(20)

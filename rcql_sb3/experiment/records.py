@@ -14,28 +14,7 @@ from typing import Any
 
 import numpy as np
 
-
-def cpu_model() -> str | None:
-    """:return: the CPU's model name from ``/proc/cpuinfo`` (None where there is none)."""
-    try:
-        return next(
-            line.split(":", 1)[1].strip()
-            for line in Path("/proc/cpuinfo").read_text().splitlines()
-            if line.startswith("model name")
-        )
-    except (OSError, StopIteration):
-        return None
-
-
-def cpu_flags() -> list[str]:
-    """:return: the CPU's AVX-512 and AMX flags (which say whether bf16 has hardware support)."""
-    try:
-        flags = next(
-            line for line in Path("/proc/cpuinfo").read_text().splitlines() if line.startswith("flags")
-        )
-    except (OSError, StopIteration):
-        return []
-    return sorted(f for f in flags.split() if f.startswith(("avx512", "amx")))
+from rcql_sb3.hardware import cpu_model
 
 
 def machine_info() -> dict[str, Any]:
