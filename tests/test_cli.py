@@ -506,3 +506,20 @@ def test_a_killed_training_job_is_marked_failed_like_an_interrupted_one(tiny_dat
         proc.kill()
     assert proc.returncode == 130 and "interrupted" in err, err
     assert (run / "FAILED").read_text().startswith("interrupted (KeyboardInterrupt)\n")
+
+
+def test_plot_keeps_grid_points_and_study_trials_apart_and_merges_only_seeds():
+    from rcql_sb3.cli.plot import group_label
+
+    npz = "evaluations.npz"
+    assert group_label(Path("logs/rcql/bench-hopper-medium-v0_3") / npz) == "rcql bench-hopper-medium-v0"
+    grid = [
+        Path(f"sweep/rcql__t-v0__relax_log_c={c}__s{seed}/rcql/t-v0_1") / npz
+        for c in ("-2.0", "2.0")
+        for seed in (0, 1)
+    ]
+    assert [group_label(p) for p in grid] == ["rcql__t-v0__relax_log_c=-2.0"] * 2 + [
+        "rcql__t-v0__relax_log_c=2.0"
+    ] * 2
+    study = [Path(f"optimize/trial_{n}/s{seed}/rcql/t-v0_1") / npz for n in (0, 1) for seed in (0, 1)]
+    assert [group_label(p) for p in study] == ["trial_0 rcql t-v0"] * 2 + ["trial_1 rcql t-v0"] * 2

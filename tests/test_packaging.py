@@ -71,7 +71,17 @@ def test_wheel_ships_the_default_configs(tmp_path):
 
 # docs/ARCHITECTURE.md's layers, bottom up: a module imports only from its own layer or below.
 LAYERS = [
-    ("data", "datasets", "params", "clustering", "buffers", "online_buffers", "losses", "allocator", "hardware"),
+    (
+        "data",
+        "datasets",
+        "params",
+        "clustering",
+        "buffers",
+        "online_buffers",
+        "losses",
+        "allocator",
+        "hardware",
+    ),
     ("policies", "callbacks", "evaluation", "offline", "finetune", "checkpoint", "behavior", "compiled"),
     ("rcql", "bc"),
     ("experiment",),

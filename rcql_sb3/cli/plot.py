@@ -42,13 +42,24 @@ def find_evaluations(paths: Sequence[str | Path]) -> list[Path]:
 
 
 def group_label(path: Path) -> str:
-    """``logs/rcql/bench-hopper-medium-v0_3/evaluations.npz`` -> ``rcql bench-hopper-medium-v0``.
+    """
+    The curve a run belongs to: runs that differ only in their seed share it.
 
-    Runs that differ only in their number (seeds) share the label.
+    - rl-zoo's layout, ``logs/rcql/bench-hopper-medium-v0_3/evaluations.npz``: ``rcql
+      bench-hopper-medium-v0`` (the run number is the seed's place);
+    - a sweep's grid run, ``<log folder>/<label>__<task>[__<point>]__s<seed>/rcql/<task>_1/...``: the run
+      name without its seed, ``rcql__bench-hopper-medium-v0__cql_alpha=1.0`` (each grid point a curve);
+    - a study's trial, ``<log folder>/trial_<n>/s<seed>/rcql/<task>_1/...``: ``trial_<n> rcql <task>``.
     """
     run = path.parent
     task = re.sub(r"_\d+$", "", run.name)
-    return f"{run.parent.name} {task}" if run.parent.name else task
+    label = f"{run.parent.name} {task}" if run.parent.name else task
+    above = run.parent.parent.name
+    if re.fullmatch(r"s\d+", above):
+        return f"{run.parent.parent.parent.name} {label}"
+    if re.search(r"__s\d+$", above):
+        return re.sub(r"__s\d+$", "", above)
+    return label
 
 
 def load_curve(path: Path, key: str) -> tuple[np.ndarray, np.ndarray]:
