@@ -134,6 +134,27 @@ def test_shipped_grid_files_are_valid(name, tmp_path, capsys):
         ]  # fmt: skip
 
 
+def test_a_grid_that_every_worker_would_reject_is_refused_before_ray_starts(tmp_path, capsys):
+    pytest.importorskip("ray")
+    bad = write_grid(
+        tmp_path / "bad.yml",
+        datasets=["a/b-v0"],
+        algos={"rcql": {"grid": {"weight_temperature": [0.0, 1.0]}}},
+        n_timesteps=5,
+    )
+    assert sweep.main([str(bad), "--dry-run"]) == 2  # the dry run too: it lists what would run
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "run rcql__a-b-v0__weight_temperature=0.0__s0: " in err
+    assert "weight_temperature" in err
+    missing = write_grid(
+        tmp_path / "missing.yml", datasets=["nobody/nothing/here-v0"], algos=["rcql"], n_timesteps=5
+    )
+    assert sweep.main([str(missing), "--results", str(tmp_path / "res")]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "dataset nobody/nothing/here-v0 is not in the local Minari root" in err
+    assert not (tmp_path / "res").exists()
+
+
 def test_module_shim():
     assert importlib.import_module("rcql_sb3.sweep").main is sweep.main
 
@@ -189,7 +210,11 @@ def test_a_failing_run_is_reported_the_others_finish_and_a_rerun_retries_it(
 ):
     grid = {
         "datasets": [tiny_dataset_id],
-        "algos": {"cql": {}, "broken": {"algo": "cql", "hyperparams": {"no_such_argument": 1}}},
+        # passes the driver's check (the table knows policy_kwargs), fails in the worker (the policy does not)
+        "algos": {
+            "cql": {},
+            "broken": {"algo": "cql", "hyperparams": {"policy_kwargs": "dict(no_such_argument=1)"}},
+        },
         "seeds": [0],
         "n_timesteps": 20,
         "eval_freq": 10,
@@ -203,9 +228,8 @@ def test_a_failing_run_is_reported_the_others_finish_and_a_rerun_retries_it(
     out = capsys.readouterr().out
     task = tiny_dataset_id.replace("/", "-")
     assert "1 finished, 0 skipped (already done), 1 failed" in out
-    assert (
-        f"failed: broken__{task}__s0: HyperparameterError: unknown hyperparameter 'no_such_argument'" in out
-    )
+    failed = [line for line in out.splitlines() if f"failed: broken__{task}__s0: " in line]
+    assert len(failed) == 1 and "no_such_argument" in failed[0]
     assert (results / f"cql__{task}__s0.json").is_file()
     assert "no_such_argument" in (results / f"broken__{task}__s0.failed.txt").read_text()
 

@@ -33,10 +33,12 @@ import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import Any
 
-from rcql_sb3.cli.common import CLIError, OneLineArgumentParser, run_cli
+from rcql_sb3.cli.common import CLIError, OneLineArgumentParser, run_cli, terminate_as_interrupt
 from rcql_sb3.experiment.algos import ALGOS
-from rcql_sb3.experiment.config import parse_params
+from rcql_sb3.experiment.config import check_config, parse_params
+from rcql_sb3.experiment.errors import USER_ERRORS, UserError
 from rcql_sb3.experiment.grid import AlgoEntry, Grid, read_grid, run_grid_cell
 from rcql_sb3.experiment.runner import import_ray, install_shipped_datasets, print_report, run_on_ray
 from rcql_sb3.experiment.search import import_optuna
@@ -158,9 +160,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.minari_path:
             os.environ["MINARI_DATASETS_PATH"] = str(Path(args.minari_path).resolve())
         if args.optimize:
-            return _run_optimize(args, grid)
+            with terminate_as_interrupt():  # a killed study's trial is retried with its finished seeds
+                return _run_optimize(args, grid)
         runs = grid.runs(grid.log_folder or Path("logs") / "sweeps" / grid.name)
         results = Path(grid.results or Path("sweeps") / "results" / grid.name)
+        check_runs(runs)
         if args.dry_run:
             for r in runs:
                 done = (results / f"{r.name}.json").is_file()
@@ -168,24 +172,48 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"{len(runs)} run(s); results in {results.resolve()}")
             return 0
         import_ray()  # fail before anything is written when Ray is missing
+        if args.ray_address is None:  # the runs start on this machine: so must their datasets be here
+            check_local_datasets(grid.datasets)
         install_shipped_datasets(grid.datasets)
-        report = run_on_ray(
-            run_grid_cell,
-            runs,
-            results,
-            ray_address=args.ray_address,
-            num_cpus=args.num_cpus,
-            cpus_per_run=grid.cpus_per_run,
-            gpus_per_run=grid.gpus_per_run,
-            max_retries=args.max_retries,
-            worker_writes=not args.no_worker_write,
-            max_runs=args.max_runs,
-            verbose=args.verbose,
-        )
+        with terminate_as_interrupt():  # as Ctrl-C: Ray is shut down, the finished runs' records kept
+            report = run_on_ray(
+                run_grid_cell,
+                runs,
+                results,
+                ray_address=args.ray_address,
+                num_cpus=args.num_cpus,
+                cpus_per_run=grid.cpus_per_run,
+                gpus_per_run=grid.gpus_per_run,
+                max_retries=args.max_retries,
+                worker_writes=not args.no_worker_write,
+                max_runs=args.max_runs,
+                verbose=args.verbose,
+            )
         print_report(report, len(runs))
         return 1 if report.failed else 0
 
     return run_cli(parser, run, argv)
+
+
+def check_runs(runs: Sequence[Any]) -> None:
+    """Refuse, before Ray starts, a run whose hyperparameters every worker would reject."""
+    for run in runs:
+        try:
+            check_config(run.kwargs["algo"], run.kwargs["hyperparams"])
+        except USER_ERRORS as e:
+            raise UserError(f"run {run.name}: {e}") from e
+
+
+def check_local_datasets(datasets: Sequence[str]) -> None:
+    """Refuse, before Ray starts, a dataset that is neither in the local Minari root nor shipped."""
+    from rcql_sb3.data.minari_io import ensure_dataset, is_local
+
+    for dataset in datasets:
+        if not (ensure_dataset(dataset) or is_local(dataset) or Path(dataset).is_dir()):
+            raise UserError(
+                f"dataset {dataset} is not in the local Minari root (MINARI_DATASETS_PATH): "
+                f"`minari download {dataset}` first, or pass --minari-path"
+            )
 
 
 def _run_optimize(args: argparse.Namespace, grid: Grid) -> int:
@@ -202,6 +230,12 @@ def _run_optimize(args: argparse.Namespace, grid: Grid) -> int:
         score=args.score,
         verbose=max(0, args.verbose - 1),
     )
+    if settings.seeds and settings.records_dir is None:
+        print(
+            "note: no --results: the trials' runs keep no records or checkpoints (a stopped trial restarts)"
+        )
+    if settings.storage is None:
+        print("note: no --storage: the study lives in memory and ends with this process")
     if args.dry_run:
         describe_study(settings)
         return 0
