@@ -263,6 +263,40 @@ def test_a_killed_worker_is_reported_and_the_others_finish(local_ray, tmp_path):
     assert report.finished == ["again"] and (tmp_path / "res2" / "again.json").is_file()
 
 
+def test_a_grid_run_stopped_after_a_checkpoint_resumes_from_it(local_ray, tiny_dataset_id, tmp_path, capsys):
+    grid_file = write_grid(
+        tmp_path / "grid.yml",
+        datasets=[tiny_dataset_id],
+        algos=["cql"],
+        n_timesteps=20,
+        eval_freq=5,
+        eval_episodes=1,
+        hyperparams=TINY,
+    )
+    results = tmp_path / "results"
+    name = f"cql__{tiny_dataset_id.replace('/', '-')}__s0"
+    run = read_grid(grid_file).runs(tmp_path / "logs", results / "checkpoints")[0]
+    assert run.kwargs["checkpoint_dir"] == str((results / "checkpoints" / name).resolve())
+    # the sweep's run was stopped at step 15, after its checkpoint at step 10
+    stopped = {k: v for k, v in run.kwargs.items() if k not in ("label", "checkpoint_freq")}
+    with pytest.raises(KeyboardInterrupt):
+        run_training(**stopped, checkpoint_freq=10, callbacks=[Kill(15)], verbose=0)
+    argv = [
+        str(grid_file),
+        "--results",
+        str(results),
+        "-f",
+        str(tmp_path / "logs"),
+        "--checkpoint-freq",
+        "10",
+    ]
+    assert sweep.main(argv) == 0  # the same sweep again
+    record = json.loads((results / f"{name}.json").read_text())
+    assert record["resumed_from"] == 10 and record["timesteps"] == [5, 10, 15, 20]
+    assert not (results / "checkpoints" / name).exists()  # dropped once the record is written
+    assert "1 finished" in capsys.readouterr().out
+
+
 def test_a_stopped_sweep_continues_its_tune_experiment(local_ray, tmp_path, capsys):
     def _die_once(flag: str) -> dict:  # defined here: Ray ships it by value (tests are no package)
         """A job whose worker dies the first time it runs (a lost node), then succeeds."""

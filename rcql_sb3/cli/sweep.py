@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import shutil
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -60,6 +61,11 @@ def build_parser() -> argparse.ArgumentParser:
         help="overrides of every run (over the file's hyperparams), as rcql-train's -params",
     )  # fmt: skip
     parser.add_argument("--eval-freq", type=int, default=None, help="evaluate every N gradient steps")
+    parser.add_argument(
+        "--checkpoint-freq", type=int, default=None,
+        help="gradient steps between a grid run's resumable checkpoints, in <results>/checkpoints/<run> "
+        "(default: the file's, else 10000; 0: none): a stopped sweep's runs resume from them",
+    )  # fmt: skip
     parser.add_argument(
         "--n-evaluations", type=int, default=None, help="evaluations per run (sets eval-freq)"
     )
@@ -145,7 +151,16 @@ def _grid_from_args(args: argparse.Namespace) -> Grid:
         grid.eval_freq, grid.n_evaluations = args.eval_freq, None
     if args.n_evaluations is not None:
         grid.n_evaluations = args.n_evaluations
-    for key in ("eval_episodes", "device", "cpus_per_run", "gpus_per_run", "results", "log_folder"):
+    keys = (
+        "eval_episodes",
+        "device",
+        "cpus_per_run",
+        "gpus_per_run",
+        "results",
+        "log_folder",
+        "checkpoint_freq",
+    )
+    for key in keys:
         if getattr(args, key) is not None:
             setattr(grid, key, getattr(args, key))
     return grid
@@ -162,8 +177,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         if args.optimize:
             with terminate_as_interrupt():  # a killed study's trial is retried with its finished seeds
                 return _run_optimize(args, grid)
-        runs = grid.runs(grid.log_folder or Path("logs") / "sweeps" / grid.name)
         results = Path(grid.results or Path("sweeps") / "results" / grid.name)
+        runs = grid.runs(grid.log_folder or Path("logs") / "sweeps" / grid.name, results / "checkpoints")
         check_runs(runs)
         if args.dry_run:
             for r in runs:
@@ -189,6 +204,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 max_runs=args.max_runs,
                 verbose=args.verbose,
             )
+        drop_finished_checkpoints(runs, results)
         print_report(report, len(runs))
         return 1 if report.failed else 0
 
@@ -202,6 +218,14 @@ def check_runs(runs: Sequence[Any]) -> None:
             check_config(run.kwargs["algo"], run.kwargs["hyperparams"])
         except USER_ERRORS as e:
             raise UserError(f"run {run.name}: {e}") from e
+
+
+def drop_finished_checkpoints(runs: Sequence[Any], results: Path) -> None:
+    """Remove the checkpoints of the runs whose record is written (a stopped run resumes from its own)."""
+    for run in runs:
+        folder = run.kwargs.get("checkpoint_dir")
+        if folder and (results / f"{run.name}.json").is_file():
+            shutil.rmtree(folder, ignore_errors=True)
 
 
 def check_local_datasets(datasets: Sequence[str]) -> None:

@@ -32,6 +32,7 @@ GRID_KEYS = {
     "search_space": "--optimize: parameters to sample (see SEARCH_SPACES)",
     "conf_file": "hyperparameter YAML (default zoo_configs/<algo>.yml)",
     "device": "torch device of the runs",
+    "checkpoint_freq": "gradient steps between a run's resumable checkpoints (0: none; default 10000)",
     "cpus_per_run": "CPUs Ray reserves per run",
     "gpus_per_run": "GPUs Ray reserves per run",
     "results": "results folder",
@@ -78,6 +79,8 @@ class Grid:
     cli_params: dict[str, Any] = field(default_factory=dict)
     conf_file: str | None = None
     device: str = "cpu"
+    #: a stopped sweep's unfinished runs resume from their last checkpoint (``<results>/checkpoints/<run>``)
+    checkpoint_freq: int = 10_000
     cpus_per_run: float = 1.0
     gpus_per_run: float = 0.0
     results: str | None = None
@@ -89,16 +92,25 @@ class Grid:
             return max(1, int(self.n_timesteps or 0) // int(self.n_evaluations))
         return int(self.eval_freq) if self.eval_freq is not None else max(1, int(self.n_timesteps or 0) // 10)
 
-    def runs(self, log_folder: str | Path) -> list[RayRun]:
+    def runs(self, log_folder: str | Path, checkpoints: str | Path | None = None) -> list[RayRun]:
         """
         :param log_folder: root of the run folders; each run gets ``<log_folder>/<name>/`` so that
             concurrent runs of one task never race for the same ``<task>_<N>`` folder
+        :param checkpoints: root of the runs' resumable checkpoints, ``<checkpoints>/<name>/`` every
+            ``checkpoint_freq`` steps (None, or ``checkpoint_freq`` 0: none)
         :return: the grid's runs, seed-major (the first seed of every cell finishes first)
         """
         if not self.n_timesteps:
             raise UserError(f"grid {self.name}: give n_timesteps (in the file or with -n)")
         log_root = Path(log_folder).resolve()
         conf = str(Path(self.conf_file).resolve()) if self.conf_file else None
+
+        def checkpointing(name: str) -> dict[str, Any]:
+            if checkpoints is None or self.checkpoint_freq <= 0:
+                return {}
+            folder = Path(checkpoints).resolve() / name
+            return {"checkpoint_dir": str(folder), "checkpoint_freq": int(self.checkpoint_freq)}
+
         runs = []
         for seed in self.seeds:
             for dataset in self.datasets:
@@ -132,6 +144,7 @@ class Grid:
                                     "log_folder": str(log_root / name),
                                     "conf_file": conf,
                                     "device": self.device,
+                                    **checkpointing(name),
                                 },
                             )
                         )
@@ -257,6 +270,7 @@ def read_grid(path: str | Path) -> Grid:
             search_space=_as_mapping(data.get("search_space"), "search_space", p),
             conf_file=data.get("conf_file"),
             device=str(data.get("device", "cpu")),
+            checkpoint_freq=int(float(data.get("checkpoint_freq", 10_000))),
             cpus_per_run=float(data.get("cpus_per_run", 1.0)),
             gpus_per_run=float(data.get("gpus_per_run", 0.0)),
             results=data.get("results"),
