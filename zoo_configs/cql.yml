@@ -48,7 +48,10 @@ rcql/hopper/medium-v0:
   n_action_samples: 4
 
 bench/hopper/random-v0:
+  # tuned: Optuna study cql-hopper-random (benchmarks/results/tuning/studies.db), trial #11, the best last-3 score of 8 trials: 4.0 (all: 1.1 to 4.0)
   <<: *cql-default
+  cql_alpha: 0.5431
+  init_from_behavior: true
 bench/hopper/medium-v0:
   # tuned: Optuna study cql-hopper-medium (benchmarks/results/tuning/studies.db), trial #1, the best last-3 score of 8 trials: 48.6 (all: 16.9 to 48.6)
   <<: *cql-default
@@ -59,7 +62,10 @@ bench/hopper/medium-expert-v0:
 bench/hopper/expert-v0:
   <<: *cql-default
 bench/halfcheetah/random-v0:
+  # tuned: Optuna study cql-hopper-random (benchmarks/results/tuning/studies.db), trial #11, the best last-3 score of 8 trials: 4.0 (all: 1.1 to 4.0)
   <<: *cql-default
+  cql_alpha: 0.5431
+  init_from_behavior: true
 bench/halfcheetah/medium-v0:
   # tuned: Optuna study cql-hopper-medium (benchmarks/results/tuning/studies.db), trial #1, the best last-3 score of 8 trials: 48.6 (all: 16.9 to 48.6)
   <<: *cql-default

@@ -68,7 +68,12 @@ rcql/hopper/medium-v0:
 
 # ../shared benchmark datasets (100k transitions each, D4RL-style tiers, see benchmarks/)
 bench/hopper/random-v0:
+  # tuned: Optuna study rcql-hopper-random (benchmarks/results/tuning/studies.db), trial #11, the best last-3 score of 8 trials: 6.8 (all: 2.4 to 6.8)
   <<: *rcql-default
+  relax_alpha: 0.8818
+  relax_log_c: null
+  weight_temperature: 7.609
+  init_from_behavior: true
 bench/hopper/medium-v0:
   # tuned: Optuna study rcql-hopper-medium (benchmarks/results/tuning/studies.db), trial #7, the best last-3 score of 8 trials: 55.2 (all: 34.0 to 55.2)
   <<: *rcql-default
@@ -83,7 +88,12 @@ bench/hopper/expert-v0:
   # expert data: a larger relaxation constant C keeps more of the penalty (the thesis's advice)
   relax_log_c: 0.0
 bench/halfcheetah/random-v0:
+  # tuned: Optuna study rcql-hopper-random (benchmarks/results/tuning/studies.db), trial #11, the best last-3 score of 8 trials: 6.8 (all: 2.4 to 6.8)
   <<: *rcql-default
+  relax_alpha: 0.8818
+  relax_log_c: null
+  weight_temperature: 7.609
+  init_from_behavior: true
 bench/halfcheetah/medium-v0:
   # tuned: Optuna study rcql-hopper-medium (benchmarks/results/tuning/studies.db), trial #7, the best last-3 score of 8 trials: 55.2 (all: 34.0 to 55.2)
   <<: *rcql-default
