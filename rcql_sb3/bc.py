@@ -61,7 +61,7 @@ class BC(OfflineAlgorithmMixin, OffPolicyAlgorithm):
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ) -> None:
-        check_hyperparams("bc", locals())  # types and ranges: rcql_sb3/params.py
+        check_hyperparams(self.hyperparameter_table, locals())  # types and ranges: rcql_sb3/params.py
         env = check_env(env, "BC", verbose, needed=_init_setup_model)
         self.dataset = dataset
         self.dataset_kwargs = dataset_kwargs

@@ -73,9 +73,8 @@ def warn_if_unnormalized(features_extractor_class: type[BaseFeaturesExtractor]) 
     if not issubclass(features_extractor_class, NormalizedFlattenExtractor):
         warnings.warn(
             f"features_extractor_class={features_extractor_class.__name__} is not a "
-            "NormalizedFlattenExtractor: it gets the observations as the env gives them. The dataset's mean "
-            "and std are applied by "
-            "NormalizedFlattenExtractor (or a subclass of it) alone.",
+            "NormalizedFlattenExtractor: it gets the observations as the env gives them. The dataset's "
+            "mean and std are applied by NormalizedFlattenExtractor (or a subclass of it) alone.",
             UserWarning,
             stacklevel=3,
         )

@@ -173,7 +173,7 @@ class RCQL(OfflineAlgorithmMixin, FinetuneMixin, BehaviorMixin, CompiledStepMixi
         device: th.device | str = "auto",
         _init_setup_model: bool = True,
     ) -> None:
-        check_hyperparams("rcql", locals())  # types and ranges: rcql_sb3/params.py
+        check_hyperparams(self.hyperparameter_table, locals())  # types and ranges: rcql_sb3/params.py
         env = check_env(env, "RCQL", verbose, needed=_init_setup_model)
         self.dataset = dataset
         self.dataset_kwargs = dataset_kwargs
