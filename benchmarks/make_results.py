@@ -55,11 +55,14 @@ def fmt(values: list[float]) -> str:
     return f"{arr.mean():.1f} ± {arr.std():.1f} (n={len(arr)})"
 
 
-def plot_curves(task: str, runs: list[dict], out: Path, spread: str = "std") -> None:
+def plot_curves(
+    task: str, runs: list[dict], out: Path, spread: str = "std", title: str | None = None
+) -> None:
     """
     One learning-curve figure of a dataset: mean normalized score per algorithm over its seeds.
 
     :param spread: the band around the mean: ``std`` (±1 std over seeds) or ``range`` (min to max)
+    :param title: the figure's title (default: the dataset)
     """
     import matplotlib
 
@@ -82,7 +85,7 @@ def plot_curves(task: str, runs: list[dict], out: Path, spread: str = "std") -> 
     ax.axhline(BEHAVIOR_SCORE.get(task, np.nan), color="gray", ls="--", label="behavior data")
     ax.set_xlabel("gradient steps")
     ax.set_ylabel("D4RL normalized score")
-    ax.set_title(task)
+    ax.set_title(title or task)
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(out, dpi=100)
@@ -338,6 +341,100 @@ def long_section(runs: list[dict], plots: Path) -> list[str]:
     return lines
 
 
+def in_progress(long_dir: Path) -> list[dict]:
+    """
+    The 100k runs not finished yet, as far as their latest checkpoint: one dict per run, with the
+    record's keys that a curve needs (``algo``, ``task``, ``seed``, ``timesteps``,
+    ``normalized_scores``) and ``step`` / ``steps_per_second`` so far. Runs with a record are left out.
+    """
+    import torch as th
+
+    from rcql_sb3.checkpoint import STATE_FILE, latest_checkpoint
+
+    runs = []
+    for folder in sorted((long_dir / "checkpoints").glob("*__*__s*")):
+        checkpoint = latest_checkpoint(folder)
+        if checkpoint is None or (long_dir / f"{folder.name}.json").is_file():
+            continue
+        evaluations = th.load(checkpoint.path / STATE_FILE, weights_only=False).get("eval") or {}
+        meta = checkpoint.meta
+        runs.append(
+            {
+                "algo": folder.name.split("__", 1)[0],
+                "task": meta["dataset"],
+                "seed": int(meta["seed"]),
+                "budget": int(meta["n_timesteps"]),
+                "step": checkpoint.step,
+                "steps_per_second": checkpoint.step / meta["train_time_s"]
+                if meta.get("train_time_s")
+                else None,
+                "timesteps": list(evaluations.get("evaluations_timesteps", [])),
+                "normalized_scores": [
+                    float(np.mean(e)) for e in evaluations.get("evaluations_normalized", [])
+                ],
+            }
+        )
+    return runs
+
+
+def in_progress_section(runs: list[dict], plots: Path) -> list[str]:
+    """The 100k runs still going, from their checkpoints: their evaluations so far, RCQL − CQL so far."""
+    for stale in plots.glob("progress-*.png"):  # a finished run's partial curve goes with it
+        stale.unlink()
+    if not runs:
+        return []
+    lines = [
+        "",
+        "### Runs in progress (from their latest checkpoints; not results)",
+        "",
+        "Unfinished 100k runs as far as their newest checkpoint in `benchmarks/results/long/checkpoints/`",
+        "(the campaign resumes them). Partial curves: a run's score swings 10–30 points between",
+        "evaluations on hopper, so nothing here answers the comparison; the tables above do, once runs finish.",
+        "",
+        "| dataset | algo | seed | step / budget | steps/s | normalized score at each evaluation | last-3 so far |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    order = {a: i for i, a in enumerate(ALGO_ORDER)}
+    runs = sorted(runs, key=lambda r: (r["task"], order.get(r["algo"], len(order)), r["seed"]))
+    for r in runs:
+        scores = r["normalized_scores"]
+        rate = f"{r['steps_per_second']:.1f}" if r["steps_per_second"] else "–"
+        curve = ", ".join(f"{s:.1f}" for s in scores) or "–"
+        last3 = f"{np.mean(scores[-3:]):.1f}" if scores else "–"
+        lines.append(
+            f"| {r['task']} | {r['algo']} | {r['seed']} | {r['step']:,} / {r['budget']:,} | {rate} | {curve} | {last3} |"
+        )
+    pairs = defaultdict(dict)
+    for r in runs:
+        pairs[(r["task"], r["seed"])][r["algo"]] = r
+    diffs = []
+    for (task, seed), by_algo in sorted(pairs.items()):
+        if "cql" not in by_algo or "rcql" not in by_algo:
+            continue
+        cql = dict(zip(by_algo["cql"]["timesteps"], by_algo["cql"]["normalized_scores"], strict=True))
+        rcql = dict(zip(by_algo["rcql"]["timesteps"], by_algo["rcql"]["normalized_scores"], strict=True))
+        common = sorted(set(cql) & set(rcql))
+        if common:
+            tail = common[-3:]
+            d = np.mean([rcql[t] for t in tail]) - np.mean([cql[t] for t in tail])
+            many = f"the last {len(tail)} evaluations" if len(tail) > 1 else "the one evaluation"
+            diffs.append(
+                f"- {task}, seed {seed}: RCQL − CQL over {many} both reached "
+                f"(steps {tail[0]:,}–{tail[-1]:,}): {d:+.1f} points."
+            )
+    if diffs:
+        lines += ["", *diffs]
+    by_task = defaultdict(list)
+    for r in runs:
+        if r["normalized_scores"]:
+            by_task[r["task"]].append(r)
+    for task in sorted(by_task):
+        png = plots / f"progress-{task.split('/', 1)[-1].replace('/', '-')}.png"
+        plot_curves(task, by_task[task], png, spread="range", title=f"{task} (in progress)")
+        lines += ["", f"![{task} in progress](plots/{png.name})"]
+    return lines
+
+
 def tuning_section(db: Path) -> list[str]:
     """The Optuna studies of ``benchmarks/run_tuning.py``: every trial, and each study's best."""
     if not db.is_file():
@@ -515,6 +612,8 @@ def main() -> None:
     long_dir = Path(args.long_results)
     long_runs = [r for r in load(long_dir) if r.get("normalized_scores")] if long_dir.is_dir() else []
     lines += long_section(long_runs, plots)
+    if long_dir.is_dir():
+        lines += in_progress_section(in_progress(long_dir), plots)
     lines += tuning_section(Path(args.tuning))
     lines += finetune_section(Path(args.finetune_results))
     out.write_text("\n".join(lines) + "\n")

@@ -89,3 +89,48 @@ def test_tuning_section_lists_each_study_and_its_best_so_far(make_results, tmp_p
     assert "### cql-hopper-medium" in text and "Trials: 3 complete" in text
     assert "Best so far after each complete trial: 48.6, 48.6, 50.0." in text
     assert "| 0 | complete | 48.6 | 62.6 | 34.6 |" in text
+
+
+def checkpoint(root, name: str, step: int, scores: list[float], seed: int = 0) -> None:
+    """A checkpoint folder as TrainingCheckpointCallback writes it, reduced to what make_results reads."""
+    import json
+
+    import torch as th
+
+    folder = root / "checkpoints" / name / f"step-{step}"
+    folder.mkdir(parents=True)
+    steps = [5000 * (i + 1) for i in range(len(scores))]
+    th.save(
+        {
+            "eval": {
+                "evaluations_timesteps": steps,
+                "evaluations_normalized": [[s - 1, s + 1] for s in scores],
+            }
+        },
+        folder / "state.pt",
+    )
+    meta = {
+        "algo": name.split("__")[0],
+        "dataset": TASK,
+        "seed": seed,
+        "n_timesteps": 100_000,
+        "step": step,
+        "train_time_s": step / 8.0,
+    }
+    (folder / "meta.json").write_text(json.dumps(meta))
+
+
+def test_in_progress_section_shows_unfinished_runs_from_their_checkpoints(make_results, tmp_path):
+    checkpoint(tmp_path, "cql__hopper-medium-v0__s0", 20_000, [40.0, 42.0, 44.0, 46.0])
+    checkpoint(tmp_path, "rcql__hopper-medium-v0__s0", 15_000, [40.0, 50.0, 60.0])
+    checkpoint(tmp_path, "bc__hopper-medium-v0__s0", 10_000, [30.0, 31.0])
+    (tmp_path / "bc__hopper-medium-v0__s0.json").write_text("{}")  # finished: its record reports it
+    runs = make_results.in_progress(tmp_path)
+    assert sorted(r["algo"] for r in runs) == ["cql", "rcql"]
+    lines = make_results.in_progress_section(runs, tmp_path)
+    assert f"| {TASK} | cql | 0 | 20,000 / 100,000 | 8.0 | 40.0, 42.0, 44.0, 46.0 | 44.0 |" in lines
+    # RCQL − CQL over the evaluations both runs reached (5k-15k): 50 − 42
+    assert any("seed 0" in line and "steps 5,000–15,000): +8.0 points" in line for line in lines)
+    assert (tmp_path / "progress-hopper-medium-v0.png").stat().st_size > 0
+    assert make_results.in_progress_section([], tmp_path) == []
+    assert not (tmp_path / "progress-hopper-medium-v0.png").exists()  # no run left in progress
