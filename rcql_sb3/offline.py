@@ -3,7 +3,8 @@
 SB3's ``OffPolicyAlgorithm.learn`` alternates env steps and gradient steps. Offline, one timestep is
 one gradient step and the env is never stepped: it only supplies the spaces and is what evaluation
 callbacks run on. Callbacks see one ``on_step`` per gradient step, so ``eval_freq``, ``save_freq``
-and progress bars count gradient steps.
+and progress bars count gradient steps; each gradient step is also one "rollout" (``on_rollout_start``
+before it, ``on_rollout_end`` after its ``on_step``), as online with ``train_freq=1``.
 """
 
 from __future__ import annotations
@@ -178,6 +179,8 @@ class OfflineAlgorithmMixin:
 
     train_stats: TrainStats
     dataset_info: DatasetInfo
+    #: the ``train/`` values of the latest logger dump (means over its interval); empty before the first
+    last_train_stats: dict[str, float] = {}  # replaced at every dump, never mutated
     #: the :mod:`rcql_sb3.params` table that checks this class's hyperparameters ("rcql", "bc")
     hyperparameter_table: str
 
@@ -280,8 +283,8 @@ class OfflineAlgorithmMixin:
 
         :param total_timesteps: Number of gradient steps (0: none, but a first ``learn`` still runs the
             pre-training, so ``learn(0)`` is "pre-train only").
-        :param callback: SB3 callback(s) called after every gradient step (there are no episodes: a
-            callback that reads ``dones`` or ``infos`` fails).
+        :param callback: SB3 callback(s) called after every gradient step, each step one rollout (there
+            are no episodes: a callback that reads ``dones`` or ``infos`` fails).
         :param log_interval: Dump the logger every this many gradient steps (not episodes, as online).
         :param tb_log_name: Name of the TensorBoard run (default: the algorithm's class name).
         :param reset_num_timesteps: Reset the step counter (False continues a previous run).
@@ -302,6 +305,8 @@ class OfflineAlgorithmMixin:
         callback.on_training_start(locals(), globals())
         self.policy.set_training_mode(True)
         while self.num_timesteps < total_timesteps:
+            # Each gradient step is one "rollout" of one step, as online with SAC's train_freq=1.
+            callback.on_rollout_start()
             self._update_current_progress_remaining(self.num_timesteps, total_timesteps)
             self.train(gradient_steps=1, batch_size=self.batch_size)
             self.num_timesteps += 1
@@ -316,7 +321,8 @@ class OfflineAlgorithmMixin:
                 self.dump_logs()
             callback.update_locals(locals())
             if not callback.on_step():
-                break
+                break  # without on_rollout_end, as SAC's collect_rollouts stops
+            callback.on_rollout_end()
         self.train_stats.check()
         if log_interval is not None and log_interval > 0 and self.num_timesteps % log_interval != 0:
             self.dump_logs()
@@ -324,8 +330,12 @@ class OfflineAlgorithmMixin:
         return self
 
     def dump_logs(self) -> None:
-        """Record the reduced training statistics under ``train/`` and write the logger."""
-        for key, value in self.train_stats.reduce().items():
-            self.logger.record(f"train/{key}", value)
+        """
+        Record the reduced training statistics under ``train/`` and write the logger. The values written
+        stay in ``last_train_stats`` (the logger forgets them at the dump, before callbacks run).
+        """
+        self.last_train_stats = {f"train/{key}": value for key, value in self.train_stats.reduce().items()}
+        for key, value in self.last_train_stats.items():
+            self.logger.record(key, value)
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         super().dump_logs()  # type: ignore[misc]

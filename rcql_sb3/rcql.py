@@ -301,7 +301,9 @@ class RCQL(OfflineAlgorithmMixin, FinetuneMixin, BehaviorMixin, CompiledStepMixi
             self.pretrain_behavior(progress_bar=progress_bar)
         elif self.optimality_weighting and not self.replay_buffer.has_stored_q:
             # Continuing from a saved model on a freshly built buffer: stored Q from the current critics.
-            self._refit_callback.refit()
+            # Only that: π_β' (and an "auto" C) stay as saved, so the refit schedule goes on unchanged.
+            q = self.refresh_stored_q(batch_size=self._refit_callback.batch_size)
+            self.logger.record("train/stored_q_mean", float(q.mean()))
         return [self._refit_callback] if self.uses_behavior else []
 
     # ------------------------------------------------------------------ losses

@@ -320,6 +320,10 @@ def test_save_load_round_trip(env, tiny_dataset_id, tmp_path):
     resumed = RCQL.load(path, env=env, device="cpu", dataset=tiny_dataset_id)
     resumed.learn(10, reset_num_timesteps=False)
     assert resumed.num_timesteps == 70
+    # the stored Q is rebuilt from the critics, but π_β' stays the step-50 refit's until the step-100 one
+    assert resumed.replay_buffer.has_stored_q
+    for key, value in model.policy.behavior_target.state_dict().items():
+        assert th.equal(value, resumed.policy.behavior_target.state_dict()[key]), key
 
 
 def test_sb3_callbacks_fire_at_gradient_step_counts(env, tiny_dataset_id, tmp_path):
@@ -330,10 +334,18 @@ def test_sb3_callbacks_fire_at_gradient_step_counts(env, tiny_dataset_id, tmp_pa
         def __init__(self):
             super().__init__()
             self.steps = []
+            self.hooks = []
+
+        def _on_rollout_start(self):
+            self.hooks.append("start")
 
         def _on_step(self):
             self.steps.append(self.num_timesteps)
+            self.hooks.append("step")
             return True
+
+        def _on_rollout_end(self):
+            self.hooks.append("end")
 
     counter = Counter()
     stop = StopTrainingOnNoModelImprovement(max_no_improvement_evals=100, min_evals=100)
@@ -343,8 +355,27 @@ def test_sb3_callbacks_fire_at_gradient_step_counts(env, tiny_dataset_id, tmp_pa
     checkpoint = CheckpointCallback(save_freq=40, save_path=str(tmp_path / "ckpt"), name_prefix="rcql")
     model.learn(100, callback=CallbackList([counter, evaluation, checkpoint]), progress_bar=True)
     assert counter.steps == list(range(1, 101))
+    assert (
+        counter.hooks == ["start", "step", "end"] * 100
+    )  # one "rollout" per gradient step, as SAC's train_freq=1
     assert list(np.load(tmp_path / "evaluations.npz")["timesteps"]) == [25, 50, 75, 100]
     assert sorted(p.name for p in (tmp_path / "ckpt").iterdir()) == ["rcql_40_steps.zip", "rcql_80_steps.zip"]
+
+
+def test_callbacks_find_the_losses_of_the_latest_dump_in_last_train_stats(env, tiny_dataset_id):
+    class Peek(BaseCallback):
+        seen = {}
+
+        def _on_step(self):
+            self.seen[self.num_timesteps] = dict(self.model.last_train_stats)
+            return True
+
+    model = make(env, tiny_dataset_id)
+    assert model.last_train_stats == {}
+    model.learn(25, callback=Peek(), log_interval=10)
+    assert Peek.seen[9] == {} and Peek.seen[10] == Peek.seen[19] != {}
+    assert {"train/critic_loss", "train/actor_loss", "train/cql_penalty"} <= set(Peek.seen[10])
+    assert Peek.seen[20] != Peek.seen[10] and model.last_train_stats != Peek.seen[20]  # + the end's dump
 
 
 def test_callback_returning_false_stops_training(env, tiny_dataset_id):
@@ -352,9 +383,14 @@ def test_callback_returning_false_stops_training(env, tiny_dataset_id):
         def _on_step(self):
             return self.num_timesteps < 7
 
+        def _on_rollout_end(self):
+            self.ended = self.num_timesteps
+
     model = make(env, tiny_dataset_id)
-    model.learn(100, callback=StopAt())
+    stop = StopAt()
+    model.learn(100, callback=stop)
     assert model.num_timesteps == 7
+    assert stop.ended == 6  # the stopped step's rollout does not end, as in SAC's collect_rollouts
 
 
 def test_non_finite_loss_names_step_and_term(env, tiny_dataset_id):
