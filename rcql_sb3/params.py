@@ -98,7 +98,9 @@ class Hyperparameter:
             if self.pattern is not None:
                 parts.append(self.pattern[1])
         if self.schedule:
-            parts.append("a schedule (a callable of the remaining progress)")
+            parts.append(
+                "a schedule (a callable of the remaining progress; in a config 'lin_<initial value>')"
+            )
         if self.nullable:
             parts.append("None")
         return parts[0] if len(parts) == 1 else ", ".join(parts[:-1]) + " or " + parts[-1]
@@ -190,8 +192,8 @@ HYPERPARAMETERS: dict[str, Hyperparameter] = {
         Hyperparameter("verbose", int, low=0, algos=_BOTH),
         Hyperparameter("seed", int, low=0, high=2**32 - 1, nullable=True, algos=_BOTH),
         # RCQL (and CQL, which is RCQL with both additions off)
-        Hyperparameter("actor_learning_rate", float, **_POSITIVE),
-        Hyperparameter("behavior_lr", float, **_POSITIVE),
+        Hyperparameter("actor_learning_rate", float, **_POSITIVE, schedule=True),
+        Hyperparameter("behavior_lr", float, **_POSITIVE, schedule=True),
         Hyperparameter("tau", float, **_FRACTION),
         Hyperparameter("gamma", float, **_FRACTION),
         Hyperparameter(

@@ -18,7 +18,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.save_util import load_from_zip_file
 from stable_baselines3.common.type_aliases import GymEnv
-from stable_baselines3.common.utils import update_learning_rate
+from stable_baselines3.common.utils import FloatSchedule, update_learning_rate
 from stable_baselines3.sac import SAC
 
 from rcql_sb3.behavior import BehaviorMixin
@@ -67,8 +67,10 @@ class RCQL(OfflineAlgorithmMixin, FinetuneMixin, BehaviorMixin, CompiledStepMixi
         ``minari.MinariDataset``, a D4RL-style mapping of arrays, a ``TransitionData`` or a
         ``StaticReplayBuffer``. May be None only to load a model for ``predict``.
     :param learning_rate: η_Q, the critic learning rate (CORL: 3e-4); may be a schedule.
-    :param actor_learning_rate: η_π, the actor (and entropy coefficient) learning rate (CORL: 3e-5).
-    :param behavior_lr: η_πβ, learning rate of the behavior policy π_ψ.
+    :param actor_learning_rate: η_π, the actor (and entropy coefficient) learning rate (CORL: 3e-5);
+        may be a schedule.
+    :param behavior_lr: η_πβ, learning rate of the behavior policy π_ψ; may be a schedule (its value
+        at the start, progress 1, during the pre-training).
     :param batch_size: Minibatch size N of dataset transitions per gradient step.
     :param tau: Polyak coefficient of the target critics.
     :param gamma: Discount factor γ.
@@ -139,8 +141,8 @@ class RCQL(OfflineAlgorithmMixin, FinetuneMixin, BehaviorMixin, CompiledStepMixi
         env: GymEnv | str,
         dataset: Any = None,
         learning_rate: float | Any = 3e-4,
-        actor_learning_rate: float = 3e-5,
-        behavior_lr: float = 1e-4,
+        actor_learning_rate: float | Any = 3e-5,
+        behavior_lr: float | Any = 1e-4,
         batch_size: int = 256,
         tau: float = 0.005,
         gamma: float = 0.99,
@@ -236,13 +238,16 @@ class RCQL(OfflineAlgorithmMixin, FinetuneMixin, BehaviorMixin, CompiledStepMixi
 
     def _setup_model(self) -> None:
         if issubclass(self.policy_class, RCQLPolicy):
-            self.policy_kwargs["behavior_lr"] = self.behavior_lr
+            self.policy_kwargs["behavior_lr"] = FloatSchedule(self.behavior_lr)(1.0)
             # CQL mode never uses π_ψ / π_β' (a warm start builds a temporary π_ψ, see pretrain_behavior)
             self.policy_kwargs["use_behavior"] = self.uses_behavior
         super()._setup_model()
+        # SB3 makes lr_schedule of learning_rate; the actor's and π_ψ's rates may be schedules as well
+        self.actor_lr_schedule = FloatSchedule(self.actor_learning_rate)
+        self.behavior_lr_schedule = FloatSchedule(self.behavior_lr)
         # The entropy coefficient learns at the actor's rate, as in CORL.
         if self.ent_coef_optimizer is not None:
-            update_learning_rate(self.ent_coef_optimizer, self.actor_learning_rate)
+            update_learning_rate(self.ent_coef_optimizer, self.actor_lr_schedule(1.0))
         action_dim = int(np.prod(self.action_space.shape))
         # log ρ of the uniform density on [-1, 1]^|A|: the importance weight of uniform proposals
         self._log_uniform_density = -action_dim * math.log(2.0)
@@ -381,10 +386,17 @@ class RCQL(OfflineAlgorithmMixin, FinetuneMixin, BehaviorMixin, CompiledStepMixi
         """
         assert self.replay_buffer is not None
         self.policy.set_training_mode(True)
-        learning_rate = self.lr_schedule(self._current_progress_remaining)
+        progress = self._current_progress_remaining
+        learning_rate = self.lr_schedule(progress)
+        actor_learning_rate = self.actor_lr_schedule(progress)
         update_learning_rate(self.critic.optimizer, learning_rate)
-        update_learning_rate(self.actor.optimizer, self.actor_learning_rate)
+        update_learning_rate(self.actor.optimizer, actor_learning_rate)
+        if self.ent_coef_optimizer is not None:
+            update_learning_rate(self.ent_coef_optimizer, actor_learning_rate)
+        if self.policy.behavior is not None:
+            update_learning_rate(self.policy.behavior.optimizer, self.behavior_lr_schedule(progress))
         self.logger.record("train/learning_rate", learning_rate)  # the critics', as SAC logs it
+        self.logger.record("train/actor_learning_rate", actor_learning_rate)
         for _ in range(gradient_steps):
             self._train_step(self.replay_buffer.sample(batch_size))
 
@@ -543,6 +555,8 @@ class RCQL(OfflineAlgorithmMixin, FinetuneMixin, BehaviorMixin, CompiledStepMixi
             "_refit_callback",
             "_log_c_tensor",
             "_compiled_step",
+            "actor_lr_schedule",  # made again from actor_learning_rate / behavior_lr by _setup_model
+            "behavior_lr_schedule",
         ]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:

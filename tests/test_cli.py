@@ -18,6 +18,7 @@ from rcql_sb3.cli import evaluate, plot, train
 from rcql_sb3.cli.common import CLIError
 from rcql_sb3.experiment import config as run_config
 from rcql_sb3.experiment.config import NON_ALGO_KEYS, parse_params, resolve_hyperparams
+from rcql_sb3.params import HyperparameterError
 
 REPO = Path(__file__).resolve().parents[1]
 # Small networks and phases: the end-to-end runs take seconds, not minutes.
@@ -209,6 +210,28 @@ def test_run_training_in_process_returns_results(tiny_dataset_id, tmp_path):
     assert result["last_normalized_score"] is not None and result["steps_per_second"] > 0
     model = RCQL.load(result["model_path"])
     assert model.relaxation is False and model.optimality_weighting is False
+
+
+def test_rl_zoo_lin_schedules_in_a_config_or_params(tiny_dataset_id, tmp_path):
+    result = train.run_training(
+        "rcql",
+        tiny_dataset_id,
+        n_timesteps=8,
+        seed=0,
+        log_folder=tmp_path,
+        hyperparams=parse_params([*TINY, "learning_rate:lin_1e-3", "actor_learning_rate:lin_2e-4"]),
+        eval_freq=-1,
+        verbose=0,
+    )
+    # the saved config keeps rl-zoo's strings; the model got SB3's LinearSchedule (1e-3 falling to 0)
+    config = yaml.safe_load(next(Path(result["run_path"]).glob("*/config.yml")).read_text())
+    assert config["learning_rate"] == "lin_1e-3" and config["actor_learning_rate"] == "lin_2e-4"
+    model = RCQL.load(result["model_path"])
+    assert model.lr_schedule(1.0) == pytest.approx(1e-3) and model.lr_schedule(0.25) == pytest.approx(2.5e-4)
+    # the last of 8 steps trains at progress 1/8 remaining
+    assert model.actor.optimizer.param_groups[0]["lr"] == pytest.approx(2e-4 / 8)
+    with pytest.raises(HyperparameterError, match="a schedule is 'lin_<initial value>', e.g. 'lin_3e-4'"):
+        run_config.check_config("rcql", {"learning_rate": "lin_fast"})
 
 
 def test_a_run_opens_its_dataset_once(tiny_dataset_id, tmp_path, monkeypatch):

@@ -37,6 +37,9 @@ def test_table_covers_every_constructor_hyperparameter(algo, cls):
     assert {"n_timesteps", "policy"} <= set(hyperparameters(algo, config=True)) - set(hyperparameters(algo))
 
 
+SCHEDULE = "a schedule (a callable of the remaining progress; in a config 'lin_<initial value>')"
+
+
 @pytest.mark.parametrize(
     "name, value, allowed",
     [
@@ -49,9 +52,9 @@ def test_table_covers_every_constructor_hyperparameter(algo, cls):
         ("gamma", 0.0, "a number in (0, 1]"),
         ("gamma", 1.5, "a number in (0, 1]"),
         ("tau", 0, "a number in (0, 1]"),
-        ("learning_rate", 0.0, "a number > 0 or a schedule (a callable of the remaining progress)"),
-        ("actor_learning_rate", -1e-4, "a number > 0"),
-        ("behavior_lr", "fast", "a number > 0"),
+        ("learning_rate", 0.0, f"a number > 0 or {SCHEDULE}"),
+        ("actor_learning_rate", -1e-4, f"a number > 0 or {SCHEDULE}"),
+        ("behavior_lr", "fast", f"a number > 0 or {SCHEDULE}"),
         ("weight_temperature", 0.0, "a number > 0"),
         ("weight_clip", 0, "a number > 0 or None"),
         ("penalty_form", "bogus", "one of 'weighted', 'logits_mean'"),

@@ -326,6 +326,20 @@ def test_save_load_round_trip(env, tiny_dataset_id, tmp_path):
         assert th.equal(value, resumed.policy.behavior_target.state_dict()[key]), key
 
 
+def test_actor_and_behavior_learning_rates_may_be_schedules(env, tiny_dataset_id, tmp_path):
+    model = make(env, tiny_dataset_id, actor_learning_rate=lambda p: 1e-4 * p, behavior_lr=lambda p: 1e-3 * p)
+    assert model.policy.behavior.optimizer.param_groups[0]["lr"] == pytest.approx(1e-3)  # pre-training's
+    model.learn(10)
+    progress = 1 / 10  # remaining before the last of 10 steps
+    assert model.actor.optimizer.param_groups[0]["lr"] == pytest.approx(1e-4 * progress)
+    assert model.ent_coef_optimizer.param_groups[0]["lr"] == pytest.approx(1e-4 * progress)
+    assert model.policy.behavior.optimizer.param_groups[0]["lr"] == pytest.approx(1e-3 * progress)
+    model.save(tmp_path / "scheduled.zip")
+    loaded = RCQL.load(tmp_path / "scheduled.zip", env=env, dataset=tiny_dataset_id)
+    assert loaded.actor_lr_schedule(0.5) == pytest.approx(5e-5)
+    loaded.learn(5)
+
+
 def test_sb3_callbacks_fire_at_gradient_step_counts(env, tiny_dataset_id, tmp_path):
     model = make(env, tiny_dataset_id)
     eval_env = gym.wrappers.TimeLimit(gym.make("Hopper-v5"), max_episode_steps=20)

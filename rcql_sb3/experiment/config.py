@@ -12,6 +12,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import yaml
+from stable_baselines3.common.utils import LinearSchedule
 
 from rcql_sb3.experiment.algos import ALGOS
 from rcql_sb3.experiment.errors import UserError
@@ -162,7 +163,36 @@ def check_config(algo: str, params: dict[str, Any]) -> dict[str, Any]:
     params = dict(params)
     if "policy_kwargs" in params:
         params["policy_kwargs"] = eval_policy_kwargs(params["policy_kwargs"])
+    for name in schedule_keys(algo):
+        if name in params:
+            params[name] = parse_schedule(name, params[name])
     return check_hyperparams(algo, params, config=True, coerce=True, on_unknown=unknown)
+
+
+def schedule_keys(algo: str) -> list[str]:
+    """:return: the hyperparameters of ``algo`` that may be schedules (``learning_rate``, ...)."""
+    return [name for name, row in hyperparameters(algo, config=True).items() if row.schedule]
+
+
+def parse_schedule(name: str, value: Any) -> Any:
+    """
+    rl-zoo's schedule strings: ``"lin_<initial value>"`` is a rate that falls linearly from the
+    initial value to 0 over the run (SB3's ``LinearSchedule``); any other value is returned as it is.
+
+    :param name: the hyperparameter (for the error message)
+    :param value: its value in the config
+    :raises HyperparameterError: for a ``lin_`` string whose initial value is not a number
+    """
+    if not (isinstance(value, str) and value.startswith("lin_")):
+        return value
+    try:
+        initial = float(value[len("lin_") :])
+    except ValueError:
+        raise HyperparameterError(
+            f"hyperparameter {name}={value!r} is invalid: "
+            "a schedule is 'lin_<initial value>', e.g. 'lin_3e-4'"
+        ) from None
+    return LinearSchedule(initial, 0.0, 1.0)
 
 
 def resolve_finetune(algo: str, params: dict[str, Any], steps: int | None) -> tuple[int, dict[str, Any]]:
@@ -274,8 +304,10 @@ def resolve_run(
     if steps == 0:
         params.pop("finetune", None)  # recorded only for runs that fine-tune
     checked = check_config(algo, params)
-    # the saved config.yml keeps policy_kwargs as written (rl-zoo's string form is valid YAML, nn.ReLU is not)
-    params = {**checked, **{k: params[k] for k in ("policy_kwargs",) if k in params}}
+    # the saved config.yml keeps policy_kwargs and schedules as written (rl-zoo's string forms are valid
+    # YAML, nn.ReLU and a LinearSchedule are not)
+    as_written = ("policy_kwargs", *schedule_keys(algo))
+    params = {**checked, **{k: params[k] for k in as_written if k in params}}
     if params.get("n_timesteps") is None:
         raise UserError("give the number of gradient steps: -n/--n-timesteps N, or n_timesteps in the config")
     return RunSpec(
