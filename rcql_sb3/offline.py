@@ -10,7 +10,9 @@ before it, ``on_rollout_end`` after its ``on_step``), as online with ``train_fre
 from __future__ import annotations
 
 import io
+import json
 import pathlib
+import zipfile
 from collections.abc import Iterable
 from typing import Any, TypeVar
 
@@ -167,6 +169,39 @@ def build_static_buffer(
     )
 
 
+# The policies of this package and of SB3's off-policy algorithms, by the class that loads them.
+_POLICY_OWNERS = {
+    "RCQLPolicy": "rcql_sb3.RCQL.load",
+    "BCPolicy": "rcql_sb3.BC.load",
+    "SACPolicy": "stable_baselines3.SAC.load",
+    "TD3Policy": "stable_baselines3.TD3.load (or DDPG.load)",
+}
+
+
+def saved_policy_class(path: str | pathlib.Path | io.BufferedIOBase) -> tuple[str, str] | None:
+    """
+    :param path: a model zip as SB3's ``load`` takes it (a path with or without ``.zip``, or a file)
+    :return: (module, class name) of the policy the zip was saved with; None if it cannot be read
+    """
+    try:
+        if isinstance(path, io.BufferedIOBase):
+            path.seek(0)
+            source: Any = path
+        else:
+            source = pathlib.Path(path)
+            if not source.is_file():
+                source = source.with_name(source.name + ".zip")
+        with zipfile.ZipFile(source) as archive:
+            policy = json.loads(archive.read("data")).get("policy_class", {})
+    except (OSError, KeyError, ValueError, zipfile.BadZipFile):
+        return None
+    # SB3 writes a class's methods as "<function RCQLPolicy.__init__ at 0x...>"
+    init = str(policy.get("__init__", ""))
+    name = init.split()[1].split(".")[0] if init.startswith("<function ") else None
+    module = policy.get("__module__")
+    return (str(module), name) if module and name else None
+
+
 class OfflineAlgorithmMixin:
     """
     ``learn`` for offline algorithms built on SB3's ``OffPolicyAlgorithm``.
@@ -210,15 +245,28 @@ class OfflineAlgorithmMixin:
         :return: the model.
         """
         check_hyperparams(cls.hyperparameter_table, kwargs)
-        return super().load(  # type: ignore[misc]
-            path,
-            env=env,
-            device=device,
-            custom_objects=custom_objects,
-            print_system_info=print_system_info,
-            force_reset=force_reset,
-            **kwargs,
-        )
+        try:
+            return super().load(  # type: ignore[misc]
+                path,
+                env=env,
+                device=device,
+                custom_objects=custom_objects,
+                print_system_info=print_system_info,
+                force_reset=force_reset,
+                **kwargs,
+            )
+        except (KeyError, AttributeError) as error:
+            # what SB3 raises for another algorithm's zip (a missing optimizer, a policy method)
+            saved = saved_policy_class(path)
+            expected = cls.policy_aliases["MlpPolicy"]  # type: ignore[attr-defined]
+            if saved is None or saved[1] == expected.__name__:
+                raise
+            module, name = saved
+            owner = _POLICY_OWNERS.get(name, f"the algorithm of {module}")
+            raise ValueError(
+                f"{path} holds a model with policy {name} ({module}), which {cls.__name__} cannot load "
+                f"({type(error).__name__}: {error}): load it with {owner}"
+            ) from error
 
     def _setup_model(self) -> None:
         """SB3's setup with the static buffer built from ``self.dataset`` (kept out of the saved model)."""

@@ -726,3 +726,22 @@ def test_train_stats_check_themselves_every_finite_check_interval_rows():
         stats.add({"critic_loss": th.tensor(float("nan") if step == 5 else 1.0)}, step)
     with pytest.raises(FloatingPointError, match=r"critic_loss at env step 5 .*steps 1-1000"):
         stats.add({"critic_loss": th.tensor(1.0)}, FINITE_CHECK_INTERVAL)  # the bound: no reduce needed
+
+
+def test_loading_another_algorithms_zip_names_the_class_that_loads_it(env, tiny_dataset_id, tmp_path):
+    from stable_baselines3 import SAC
+
+    SAC("MlpPolicy", env, policy_kwargs={"net_arch": [8]}, device="cpu").save(tmp_path / "sac.zip")
+    make(env, tiny_dataset_id).save(tmp_path / "rcql.zip")
+    BC("MlpPolicy", env, dataset=tiny_dataset_id, policy_kwargs={"net_arch": [8]}, device="cpu").save(
+        tmp_path / "bc"
+    )
+    with pytest.raises(ValueError, match=r"policy SACPolicy \(stable_baselines3.sac.policies\).*SAC.load"):
+        RCQL.load(tmp_path / "sac.zip")
+    with pytest.raises(ValueError, match=r"policy BCPolicy .* RCQL cannot load .*rcql_sb3.BC.load"):
+        RCQL.load(tmp_path / "bc", dataset=tiny_dataset_id)  # SB3's path without ".zip"
+    with pytest.raises(ValueError, match=r"policy RCQLPolicy .* BC cannot load .*rcql_sb3.RCQL.load"):
+        BC.load(tmp_path / "rcql.zip")
+    with open(tmp_path / "rcql.zip", "rb") as file, pytest.raises(ValueError, match="rcql_sb3.RCQL.load"):
+        BC.load(file)
+    assert RCQL.load(tmp_path / "rcql.zip").num_timesteps == 0  # its own zip still loads
