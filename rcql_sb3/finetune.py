@@ -101,7 +101,8 @@ class FinetuneMixin:
         :param callback: SB3 callback(s) called after every env step (``EvalCallback``,
             ``CheckpointCallback`` with ``save_replay_buffer=True``, ...).
         :param log_interval: Dump the logger every this many episodes (SAC's meaning).
-        :param tb_log_name: Name of the TensorBoard run (default: ``<class name>_finetune``).
+        :param tb_log_name: Name of the TensorBoard run (default: ``<run_label>_finetune``, e.g.
+            ``CQL_finetune``).
         :param reset_num_timesteps: Reset ``num_timesteps`` (False continues counting, e.g. from the
             offline gradient steps or from a fine-tuning run saved mid-way).
         :param progress_bar: Show a progress bar (tqdm + rich).
@@ -199,7 +200,7 @@ class FinetuneMixin:
                 total_timesteps,
                 callback=callback,
                 log_interval=log_interval,
-                tb_log_name=tb_log_name or f"{cls_name}_finetune",
+                tb_log_name=tb_log_name or f"{self.run_label}_finetune",
                 reset_num_timesteps=reset_num_timesteps,
                 progress_bar=progress_bar,
             )

@@ -219,6 +219,11 @@ class OfflineAlgorithmMixin:
     #: the :mod:`rcql_sb3.params` table that checks this class's hyperparameters ("rcql", "bc")
     hyperparameter_table: str
 
+    @property
+    def run_label(self) -> str:
+        """What the runs of this model are called by default (TensorBoard): the class name."""
+        return type(self).__name__
+
     @classmethod
     def load(  # type: ignore[override]
         cls: type[SelfOffline],
@@ -334,7 +339,8 @@ class OfflineAlgorithmMixin:
         :param callback: SB3 callback(s) called after every gradient step, each step one rollout (there
             are no episodes: a callback that reads ``dones`` or ``infos`` fails).
         :param log_interval: Dump the logger every this many gradient steps (not episodes, as online).
-        :param tb_log_name: Name of the TensorBoard run (default: the algorithm's class name).
+        :param tb_log_name: Name of the TensorBoard run (default: :attr:`run_label`, the class name;
+            ``CQL`` for RCQL in CQL mode).
         :param reset_num_timesteps: Reset the step counter (False continues a previous run).
         :param progress_bar: Show a progress bar (tqdm + rich).
         :return: the trained model.
@@ -345,7 +351,7 @@ class OfflineAlgorithmMixin:
                 f"or to {type(self).__name__}.load(path, env=env, dataset=...) to continue training."
             )
         total_timesteps, callback = self._setup_learn(
-            total_timesteps, callback, reset_num_timesteps, tb_log_name or type(self).__name__, progress_bar
+            total_timesteps, callback, reset_num_timesteps, tb_log_name or self.run_label, progress_bar
         )
         retain_freed_memory()  # every step reuses the last one's pages (rcql_sb3/allocator.py)
         # Pre-training first: it shows its own progress bar, and rich shows one live bar at a time.

@@ -232,6 +232,11 @@ class RCQL(OfflineAlgorithmMixin, FinetuneMixin, BehaviorMixin, CompiledStepMixi
         """Whether π_ψ / π_β' take part (CQL mode, both switches off, needs neither)."""
         return self.relaxation or self.optimality_weighting
 
+    @property
+    def run_label(self) -> str:
+        """``CQL`` in CQL mode (both additions off), else ``RCQL``: the default TensorBoard run name."""
+        return type(self).__name__ if self.uses_behavior else "CQL"
+
     def _buffer_cluster_size(self) -> int | None:
         # Only the optimality weights use state clusters: CQL mode and relaxation-only runs build none.
         return self.cluster_size if self.optimality_weighting else None

@@ -745,3 +745,20 @@ def test_loading_another_algorithms_zip_names_the_class_that_loads_it(env, tiny_
     with open(tmp_path / "rcql.zip", "rb") as file, pytest.raises(ValueError, match="rcql_sb3.RCQL.load"):
         BC.load(file)
     assert RCQL.load(tmp_path / "rcql.zip").num_timesteps == 0  # its own zip still loads
+
+
+def test_cql_mode_runs_are_named_cql_by_default(env, tiny_dataset_id, monkeypatch):
+    names = []
+    setup = RCQL._setup_learn
+
+    def spy(
+        self, total_timesteps, callback=None, reset_num_timesteps=True, tb_log_name="run", progress_bar=False
+    ):
+        names.append(tb_log_name)
+        return setup(self, total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
+
+    monkeypatch.setattr(RCQL, "_setup_learn", spy)
+    make(env, tiny_dataset_id, relaxation=False, optimality_weighting=False).learn(1)
+    make(env, tiny_dataset_id).learn(1)
+    make(env, tiny_dataset_id).learn(1, tb_log_name="mine")
+    assert names == ["CQL", "RCQL", "mine"]
