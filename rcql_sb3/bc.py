@@ -14,7 +14,7 @@ from rcql_sb3.buffers import StaticReplayBuffer
 from rcql_sb3.data import DatasetInfo
 from rcql_sb3.offline import OfflineAlgorithmMixin, TrainStats
 from rcql_sb3.params import check_env, check_hyperparams
-from rcql_sb3.policies import BCPolicy, squashed_gaussian_log_prob
+from rcql_sb3.policies import BCPolicy
 
 
 class BC(OfflineAlgorithmMixin, OffPolicyAlgorithm):
@@ -22,8 +22,9 @@ class BC(OfflineAlgorithmMixin, OffPolicyAlgorithm):
     Behavior cloning: minimise E_D[(tanh(μ(s)) − a)²] of a tanh-Gaussian actor on normalised states
     (deterministic BC, as CORL's; the log-std head is kept for SB3's interface but not trained).
 
-    The same ``learn``/``save``/``load``/``predict`` as :class:`rcql_sb3.RCQL`; ``predict`` with
-    ``deterministic=True`` returns tanh of the Gaussian mean.
+    The same ``learn``/``save``/``load``/``predict`` as :class:`rcql_sb3.RCQL`; ``predict`` always
+    returns tanh of the Gaussian mean (``deterministic`` is ignored, as by SB3's TD3: the untrained
+    log-std head would only add noise).
 
     :param policy: The policy model (``"MlpPolicy"`` = :class:`rcql_sb3.policies.BCPolicy`).
     :param env: The environment of the dataset (spaces and evaluation only; never stepped).
@@ -101,7 +102,7 @@ class BC(OfflineAlgorithmMixin, OffPolicyAlgorithm):
         self._update_learning_rate(self.policy.optimizer)  # SB3's: also logs train/learning_rate
         for _ in range(gradient_steps):
             data = self.replay_buffer.sample(batch_size)
-            mean, log_std, _ = self.policy.actor.get_action_dist_params(data.observations)
+            mean, _, _ = self.policy.actor.get_action_dist_params(data.observations)
             # Deterministic BC as in CORL: regress tanh(mean) on the data actions. The tanh-Gaussian
             # NLL regresses atanh(a), which saturated data (PPO's clipped actions, TQC's near ±1)
             # blows up to ±5: its mean then sits between modes, and tanh of it acts badly.
@@ -110,9 +111,8 @@ class BC(OfflineAlgorithmMixin, OffPolicyAlgorithm):
             mse.backward()
             self.policy.optimizer.step()
             self._n_updates += 1
-            nll = -squashed_gaussian_log_prob(mean.detach(), log_std.detach(), data.actions).mean()
-            # checked for NaN/inf with the other statistics, at the logging interval (no sync per step)
-            self.train_stats.add({"bc_loss": mse, "nll": nll}, self.num_timesteps + 1)
+            # checked for NaN/inf at the logging interval (no sync per step)
+            self.train_stats.add({"bc_loss": mse}, self.num_timesteps + 1)
 
     def _excluded_save_params(self) -> list[str]:
         return [*super()._excluded_save_params(), "dataset", "train_stats"]

@@ -463,4 +463,6 @@ class BCPolicy(BasePolicy):
         return self._predict(obs, deterministic=deterministic)
 
     def _predict(self, observation: PyTorchObs, deterministic: bool = False) -> th.Tensor:
-        return self.actor(observation, deterministic)
+        # Always tanh of the mean, as SB3's TD3 ignores ``deterministic``: BC regresses the mean only, and
+        # sampling with the untrained log-std head would add noise of about unit scale.
+        return self.actor(observation, deterministic=True)

@@ -528,6 +528,8 @@ def test_bc_learns_saves_and_predicts(env, tiny_dataset_id, tmp_path):
     assert "train/bc_loss" in (tmp_path / "progress.csv").read_text().splitlines()[0]
     obs = first.observations[:4].numpy()
     actions, _ = model.predict(obs, deterministic=True)
+    # deterministic BC: no sampling from the untrained log-std head, as TD3's predict
+    np.testing.assert_array_equal(actions, model.predict(obs, deterministic=False)[0])
     model.save(tmp_path / "bc.zip")
     loaded = BC.load(tmp_path / "bc.zip", env=env, device="cpu")
     np.testing.assert_allclose(actions, loaded.predict(obs, deterministic=True)[0], atol=1e-6)
