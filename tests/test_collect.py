@@ -88,14 +88,14 @@ def test_collect_is_reproducible_and_refs_can_be_given(collect_root):
 
 def test_bad_collect_input(collect_root, capsys):
     assert (
-        collect.main(["--env", "Hopper-v5", "--policy", "nothing.zip", "-n", "5", "--dataset-id", "t/x-v0"])
+        collect.main(["--env", "Hopper-v5", "--policy", "nothing.zip", "-n", "5", "--dataset-id", "tt/x-v0"])
         == 2
     )
     assert "no model at nothing.zip" in capsys.readouterr().err
     assert collect.main(["--env", "Hopper-v5", "--policy", "random", "random", "-n", "1", "2", "3",
-                         "--dataset-id", "t/x-v0"]) == 2  # fmt: skip
+                         "--dataset-id", "tt/x-v0"]) == 2  # fmt: skip
     assert "one per policy" in capsys.readouterr().err
-    assert collect.main(["--env", "NoSuchEnv-v0", "-n", "5", "--dataset-id", "t/x-v0"]) == 2
+    assert collect.main(["--env", "NoSuchEnv-v0", "-n", "5", "--dataset-id", "tt/x-v0"]) == 2
     assert "NoSuchEnv-v0" in capsys.readouterr().err
 
 
@@ -154,7 +154,80 @@ def test_mixture_of_zoo_agents_and_random(collect_root):
         verbose=0,
     )
     data = load_dataset("test/hopper/mix-v0")
-    assert summary["n_steps"] == len(data.rewards) == 198  # 200 split over three policies: 66 each
+    assert summary["n_steps"] == len(data.rewards) == 200  # split over three policies: 67, 67, 66
     meta = minari.load_dataset("test/hopper/mix-v0").storage.metadata
     assert "sac" in meta["algorithm_name"] and "ppo" in meta["algorithm_name"]
-    assert "sac-Hopper.zip: 66" in meta["description"]
+    assert "sac-Hopper.zip: 67" in meta["description"] and "random: 66" in meta["description"]
+
+
+@pytest.mark.parametrize(
+    "dataset_id, message",
+    [
+        ("nohyphen", "is not a Minari dataset id"),
+        ("tt/pendulum/noversion", "is not a Minari dataset id"),
+        ("../victim-v0", "is not a Minari dataset id"),
+        ("/abs/victim-v0", "is not a Minari dataset id"),
+        ("tt/pen dulum/x-v0", "is not a Minari dataset id"),
+        ("tt//x-v0", "is not a Minari dataset id"),
+        ("tt/old-v0/inner-v0", "would lie inside the dataset 'tt/old-v0'"),
+        ("tt/ns-v1", "is a folder of other datasets"),
+    ],
+)
+def test_dataset_ids_are_checked_before_anything_is_collected(dataset_id, message, collect_root, capsys,
+                                                                monkeypatch):  # fmt: skip
+    collect_lib.collect_dataset("tt/old-v0", "Pendulum-v1", policies=["uniform"], n_steps=[5], verbose=0)
+    victim = collect_root.parent / "victim-v0"  # a folder beside the root, shaped like a dataset
+    (victim / "data").mkdir(parents=True)
+    (victim / "notes.txt").write_text("keep me")
+    (collect_root / "tt" / "ns-v1" / "a-v0" / "data").mkdir(parents=True)  # a namespace that ends in -v1
+    before = sorted(p for p in collect_root.parent.rglob("*"))
+
+    def no_collection(*args, **kwargs):
+        raise AssertionError("collected before checking the id")
+
+    monkeypatch.setattr(collect_lib, "collect_episodes", no_collection)
+    argv = [
+        "--env",
+        "Pendulum-v1",
+        "--policy",
+        "uniform",
+        "-n",
+        "5",
+        "--dataset-id",
+        dataset_id,
+        "--overwrite",
+    ]
+    assert collect.main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.startswith("rcql-collect: error: ") and message in err and len(err.strip().splitlines()) == 1
+    assert sorted(p for p in collect_root.parent.rglob("*")) == before  # nothing made, nothing removed
+    assert (victim / "notes.txt").read_text() == "keep me"
+
+
+def test_overwrite_keeps_the_old_dataset_until_the_new_one_is_complete(collect_root, monkeypatch):
+    kwargs = dict(env_id="Pendulum-v1", policies=["uniform"], verbose=0)
+    collect_lib.collect_dataset("tt/p-v0", n_steps=[20], **kwargs)
+    (collect_root / ".rcql-staging-999999999-1" / "t").mkdir(parents=True)  # a killed writer's leftovers
+    create = minari.create_dataset_from_buffers
+
+    def interrupted(dataset_id, buffers, **create_kwargs):
+        create(dataset_id, buffers, **create_kwargs)  # the new data file is written, then the stop
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(minari, "create_dataset_from_buffers", interrupted)
+    with pytest.raises(KeyboardInterrupt):
+        collect_lib.collect_dataset("tt/p-v0", n_steps=[30], overwrite=True, **kwargs)
+    assert load_dataset("tt/p-v0").observations.shape[0] == 20  # the old one, whole
+    assert not list(collect_root.glob(".rcql-staging-*"))  # this write's staging and the stale one
+    monkeypatch.setattr(minari, "create_dataset_from_buffers", create)
+    collect_lib.collect_dataset("tt/p-v0", n_steps=[30], overwrite=True, compress=True, **kwargs)
+    assert load_dataset("tt/p-v0").observations.shape[0] == 30
+    assert minari.load_dataset("tt/p-v0").total_steps == 30 and not list(collect_root.glob(".rcql-staging-*"))
+
+
+def test_one_step_total_is_split_over_the_policies_with_its_remainder(collect_root, capsys):
+    argv = ["--env", "Pendulum-v1", "--policy", "uniform", "random", "--dataset-id"]
+    assert collect.main([*argv, "tt/split-v0", "-n", "3"]) == 0
+    assert "3 steps" in capsys.readouterr().out
+    assert collect.main([*argv, "tt/one-v0", "-n", "1"]) == 2
+    assert "-n/--n-steps 1 is split over 2 policies: give at least one step each" in capsys.readouterr().err

@@ -30,7 +30,7 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from rcql_sb3.cli.common import CLIError, OneLineArgumentParser, run_cli
+from rcql_sb3.cli.common import CLIError, OneLineArgumentParser, run_cli, terminate_as_interrupt
 from rcql_sb3.experiment.collect import collect_dataset
 from rcql_sb3.experiment.replay_to_minari import convert_replay_buffer
 
@@ -162,7 +162,12 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
         return report(summary)
 
-    return run_cli(parser, run, argv)
+    def run_stoppable(args: argparse.Namespace) -> int:
+        # SIGTERM stops a collection as Ctrl-C does: the dataset is written whole or not at all
+        with terminate_as_interrupt():
+            return run(args)
+
+    return run_cli(parser, run_stoppable, argv)
 
 
 if __name__ == "__main__":

@@ -36,6 +36,7 @@ from rcql_sb3.data.checks import require_box, validate
 from rcql_sb3.data.info import DatasetError, DatasetInfo, normalized_score
 from rcql_sb3.data.mapping import from_mapping
 from rcql_sb3.data.minari_io import (
+    check_dataset_id,
     compress_minari_dataset,
     dataset_path,
     from_minari,
@@ -53,6 +54,7 @@ __all__ = [
     "DatasetError",
     "DatasetInfo",
     "TransitionData",
+    "check_dataset_id",
     "compress_minari_dataset",
     "dataset_path",
     "is_local",

@@ -8,6 +8,7 @@ import contextlib
 import json
 import os
 import shutil
+import time
 import warnings
 from collections.abc import Iterator, Mapping, Sequence
 from pathlib import Path
@@ -79,6 +80,44 @@ def ensure_dataset(dataset_id: str) -> bool:
 def is_local(dataset_id: str) -> bool:
     """:return: whether the local root holds the dataset's data folder."""
     return (dataset_path(dataset_id) / "data").is_dir()
+
+
+def check_dataset_id(dataset_id: str, root: str | os.PathLike | None = None) -> str:
+    """
+    Check a new dataset's id before anything is collected or written: Minari's id form with a version,
+    and a folder of its own under the root (not inside another dataset, not a namespace of others).
+
+    :param dataset_id: e.g. ``"mine/hopper/random-v0"``
+    :param root: the dataset root (default: :func:`minari_root`)
+    :return: the id
+    :raises DatasetError: saying what is wrong and what an id looks like
+    """
+    from minari.dataset.minari_dataset import parse_dataset_id
+
+    form = (
+        "ids are [namespace/]name-v<version> of letters, digits, - and _ (a namespace of 2 or more), "
+        "e.g. mine/hopper/random-v0"
+    )
+    try:
+        _, _, version = parse_dataset_id(dataset_id)
+    except (ValueError, TypeError):  # TypeError: no version (Minari's int(None))
+        version = None
+    # Minari's pattern lets "a//b-v0" through; its characters keep ".." and absolute paths out
+    if version is None or "//" in dataset_id:
+        raise DatasetError(f"{dataset_id!r} is not a Minari dataset id: {form}.")
+    root = Path(root) if root is not None else minari_root()
+    target = root / dataset_id
+    for parent in target.relative_to(root).parents:
+        if parent != Path(".") and (root / parent / "data" / "metadata.json").is_file():
+            raise DatasetError(
+                f"{dataset_id!r} would lie inside the dataset {parent.as_posix()!r} in {root}: pick an id "
+                f"that does not start with another dataset's ({form})."
+            )
+    if target.is_dir() and not (target / "data").is_dir() and any(target.iterdir()):
+        raise DatasetError(
+            f"{target} is a folder of other datasets, not a dataset: pick another id ({form})."
+        )
+    return dataset_id
 
 
 def is_minari_dataset(obj: Any) -> bool:
@@ -263,11 +302,17 @@ def write_minari_dataset(
     author: str | None = None,
     description: str | None = None,
     data_path: str | os.PathLike | None = None,
+    overwrite: bool = False,
+    compress: bool = False,
 ) -> minari.MinariDataset:
     """
     Write episodes as a Minari dataset (``minari.create_dataset_from_buffers``; no jax needed).
 
-    :param dataset_id: Minari id, e.g. ``"rcql/hopper/random-v0"``; must not exist yet
+    The dataset is written in a staging folder of the root and moved into place once complete, so an
+    interrupted or failed write leaves no half-written dataset, and an overwritten one stays whole until
+    its replacement is.
+
+    :param dataset_id: Minari id, e.g. ``"rcql/hopper/random-v0"``; must not exist yet (see ``overwrite``)
     :param episodes: one dict per episode with numpy arrays ``observations`` (T+1, obs_dim),
         ``actions`` (T, act_dim), ``rewards`` (T,), ``terminations`` (T,), ``truncations`` (T,);
         optional ``seed`` (int)
@@ -278,6 +323,8 @@ def write_minari_dataset(
     :param author: stored in the metadata
     :param description: stored in the metadata
     :param data_path: dataset root to write into (default: :func:`minari_root`)
+    :param overwrite: replace a dataset of the same id
+    :param compress: gzip the data file (:func:`compress_minari_dataset`)
     :return: the new ``minari.MinariDataset``
     """
     import minari
@@ -305,16 +352,19 @@ def write_minari_dataset(
         buffers.append(_episode_buffer(EpisodeBuffer, i, ep, obs_space, act_space))
 
     root = Path(data_path) if data_path is not None else minari_root()
+    check_dataset_id(dataset_id, root)
     target = root / dataset_id
-    if target.exists():
+    if target.exists() and not overwrite:
         raise FileExistsError(
             f"A Minari dataset {dataset_id!r} already exists at {target}; pick a new id or version."
         )
-    with _minari_root(root), warnings.catch_warnings():
-        # Minari warns about every optional metadata field left empty; that is noise here.
-        warnings.filterwarnings("ignore", message=r".*is set to None.*", category=UserWarning)
-        warnings.filterwarnings("ignore", message=r".*env_spec is None.*", category=UserWarning)
-        try:
+    _remove_stale_staging(root)
+    staging = root / f"{_STAGING}{os.getpid()}-{time.time_ns()}"
+    try:
+        with _minari_root(staging), warnings.catch_warnings():
+            # Minari warns about every optional metadata field left empty; that is noise here.
+            warnings.filterwarnings("ignore", message=r".*is set to None.*", category=UserWarning)
+            warnings.filterwarnings("ignore", message=r".*env_spec is None.*", category=UserWarning)
             ds = minari.create_dataset_from_buffers(
                 dataset_id,
                 buffers,
@@ -332,11 +382,49 @@ def write_minari_dataset(
                 extra["ref_max_score"] = float(ref_max_score)
             if extra:
                 ds.storage.update_metadata(extra)
-        except BaseException:
-            # Nothing half-written: a failed write leaves no dataset behind.
-            shutil.rmtree(target, ignore_errors=True)
-            raise
+        if compress:
+            compress_minari_dataset(staging / dataset_id)
+        _move_into_place(staging / dataset_id, target, staging / ".replaced")
+    finally:
+        shutil.rmtree(staging, ignore_errors=True)  # what a failed write left; the replaced dataset
     return minari.MinariDataset(target / "data")
+
+
+# Folders of the dataset root that datasets are written in before they are moved into place.
+_STAGING = ".rcql-staging-"
+
+
+def _move_into_place(new: Path, target: Path, old: Path) -> None:
+    """Put the complete dataset ``new`` at ``target``; a dataset there moves to ``old`` (deleted later)."""
+    replaced = False
+    try:
+        if target.exists():
+            os.replace(target, old)
+            replaced = True
+        target.parent.mkdir(parents=True, exist_ok=True)
+        os.replace(new, target)
+    except BaseException:
+        if replaced and not target.exists():  # interrupted between the two moves: the old one goes back
+            os.replace(old, target)
+        raise
+
+
+def _remove_stale_staging(root: Path) -> None:
+    """Delete the staging folders of writers that no longer run (killed with SIGKILL, say)."""
+    for folder in root.glob(f"{_STAGING}*"):
+        pid = folder.name[len(_STAGING) :].split("-", 1)[0]
+        if pid.isdigit() and not _process_alive(int(pid)):
+            shutil.rmtree(folder, ignore_errors=True)
+
+
+def _process_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process
+        return True
+    return True
 
 
 def _episode_buffer(cls, i: int, ep: Mapping[str, Any], obs_space: spaces.Box, act_space: spaces.Box):

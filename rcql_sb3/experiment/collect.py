@@ -5,7 +5,6 @@ D4RL reference scores (see ``rcql-collect``)."""
 from __future__ import annotations
 
 import pickle
-import shutil
 import sys
 import time
 from collections.abc import Callable, Sequence
@@ -16,7 +15,7 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from rcql_sb3.data import compress_minari_dataset, dataset_path, is_local, minari_root, write_minari_dataset
+from rcql_sb3.data import check_dataset_id, dataset_path, is_local, minari_root, write_minari_dataset
 from rcql_sb3.evaluation import d4rl_reference_scores, episode_returns, normalized_score
 from rcql_sb3.experiment.algos import OWN_ALGOS, detect_algo, get_algo_class
 from rcql_sb3.experiment.errors import UserError
@@ -37,7 +36,12 @@ def default_reference_scores(
 
 
 def check_new_dataset(dataset_id: str, overwrite: bool) -> bool:
-    """:return: whether the local root holds ``dataset_id`` already (an error unless ``overwrite``)."""
+    """
+    Check the id of a dataset to write, before anything is collected (:func:`rcql_sb3.data.check_dataset_id`).
+
+    :return: whether the local root holds ``dataset_id`` already (an error unless ``overwrite``)
+    """
+    check_dataset_id(dataset_id)
     exists = is_local(dataset_id)
     if exists and not overwrite:
         raise UserError(f"dataset {dataset_id} already exists in {minari_root()}: pass --overwrite")
@@ -57,21 +61,23 @@ def write_new_dataset(
     """
     Write episodes as a new Minari dataset in the local root and summarise it.
 
-    :param replace: delete the dataset of the same id first (only now: a collection that failed
-        before this point keeps the old dataset)
+    :param replace: replace the dataset of the same id (it stays whole until the new one is written)
     :param compress: gzip its data file
     :param metadata: ``algorithm_name``, ``author`` (default: rcql-sb3 collect) and ``description``
     :return: ``dataset_id``, ``path``, ``n_steps``, ``n_episodes``, ``mean_return``, ``ref_min_score``,
         ``ref_max_score``, ``normalized_score`` (of the behavior data; None without reference scores)
     """
-    if replace:
-        shutil.rmtree(dataset_path(dataset_id))
     metadata["author"] = metadata.get("author") or "rcql-sb3 collect"
     write_minari_dataset(
-        dataset_id, episodes, env, ref_min_score=ref_min_score, ref_max_score=ref_max_score, **metadata
+        dataset_id,
+        episodes,
+        env,
+        ref_min_score=ref_min_score,
+        ref_max_score=ref_max_score,
+        overwrite=replace,
+        compress=compress,
+        **metadata,
     )
-    if compress:
-        compress_minari_dataset(dataset_path(dataset_id))
     rewards = np.concatenate([ep["rewards"] for ep in episodes])
     ends = np.concatenate([ep["terminations"] | ep["truncations"] for ep in episodes])
     summary: dict[str, Any] = {
@@ -325,7 +331,14 @@ def collect_dataset(
     policies = list(policies)
     n_steps = list(n_steps)
     if len(n_steps) == 1 and len(policies) > 1:
-        n_steps = [n_steps[0] // len(policies)] * len(policies)
+        total = n_steps[0]
+        if total < len(policies):
+            raise UserError(
+                f"-n/--n-steps {total} is split over {len(policies)} policies: give at least one step each"
+            )
+        # the remainder goes to the first policies, so the steps add up to the total asked for
+        share, rest = divmod(total, len(policies))
+        n_steps = [share + (i < rest) for i in range(len(policies))]
     if len(n_steps) != len(policies):
         raise UserError(
             f"give one -n/--n-steps value or one per policy ({len(policies)}), not {len(n_steps)}"
