@@ -9,6 +9,7 @@ The formula itself is :func:`rcql_sb3.data.normalized_score`, the one place it i
 
 from __future__ import annotations
 
+import warnings
 from typing import Any
 
 import gymnasium as gym
@@ -269,6 +270,19 @@ class NormalizedEvalCallback(EvalCallback):
         info = model_dataset_info(self.model)
         self.ref_min_score = info.ref_min_score if self.ref_min_score is None else self.ref_min_score
         self.ref_max_score = info.ref_max_score if self.ref_max_score is None else self.ref_max_score
+        if self.has_reference_scores and self.ref_min_score == self.ref_max_score:
+            raise ValueError(
+                f"ref_min_score = ref_max_score = {self.ref_min_score}: no normalized score can come of it"
+            )
+        if not self.has_reference_scores:
+            # before training, not a surprise in evaluations.npz after it
+            warnings.warn(
+                f"NormalizedEvalCallback: no reference scores for dataset {info.dataset_id!r} "
+                f"(ref_min_score={self.ref_min_score}, ref_max_score={self.ref_max_score}), so no "
+                "eval/normalized_score: pass ref_min_score= and ref_max_score=, or add them to the "
+                "dataset's metadata.",
+                stacklevel=2,
+            )
 
     def _log_success_callback(self, locals_: dict[str, Any], globals_: dict[str, Any]) -> None:
         super()._log_success_callback(locals_, globals_)

@@ -12,6 +12,7 @@ from __future__ import annotations
 import io
 import json
 import pathlib
+import warnings
 import zipfile
 from collections.abc import Iterable
 from typing import Any, TypeVar
@@ -169,6 +170,39 @@ def build_static_buffer(
     )
 
 
+def warn_if_other_env(env: Any, info: DatasetInfo) -> None:
+    """
+    Warn when ``env`` is not the env the dataset was collected in, as far as their specs tell (id and
+    ``gym.make`` keyword arguments): its spaces may match while its dynamics or rewards differ, and
+    the evaluation, which uses the dataset's env by default, would then differ from the training env.
+
+    :param env: the model's env (a VecEnv, a gymnasium env, or None)
+    :param info: the dataset's description (its ``env_spec``)
+    """
+    from gymnasium.envs.registration import EnvSpec
+
+    envs = getattr(env, "envs", None)
+    spec = getattr(envs[0] if envs else env, "spec", None)
+    if spec is None or info.env_spec is None:
+        return
+    try:
+        collected = EnvSpec.from_json(info.env_spec)
+    except Exception:  # an env_spec this gymnasium cannot read: nothing to compare with
+        return
+
+    def made_as(s: EnvSpec) -> str:
+        return f"{s.id}({json.dumps(s.kwargs or {}, sort_keys=True, default=str)})"
+
+    if made_as(spec) != made_as(collected):
+        warnings.warn(
+            f"The dataset {info.dataset_id!r} was collected in {made_as(collected)}, and this env is "
+            f"{made_as(spec)}: their spaces match, their dynamics or rewards may not. Train with the "
+            "dataset's env (rcql_sb3.data.recover_env) unless that is what you mean.",
+            UserWarning,
+            stacklevel=4,
+        )
+
+
 # The policies of this package and of SB3's off-policy algorithms, by the class that loads them.
 _POLICY_OWNERS = {
     "RCQLPolicy": "rcql_sb3.RCQL.load",
@@ -294,6 +328,7 @@ class OfflineAlgorithmMixin:
         if buffer is not None:
             self.policy.set_obs_normalization(buffer.obs_mean, buffer.obs_std)
             self.dataset_info = buffer.dataset_info
+            warn_if_other_env(self.env, self.dataset_info)
 
     def _buffer_cluster_size(self) -> int | None:
         """Cluster size of the buffer's state clusters; None (the default) builds none: only the optimality

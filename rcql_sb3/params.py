@@ -282,7 +282,8 @@ def check_env(env: Any, algo: str, verbose: int = 0, needed: bool = True) -> Any
     :param needed: The model is built now and takes its spaces from the env (False: ``load`` builds
         the model from a zip, which holds the spaces, so the env may be None).
     :return: the env (made, when ``env`` is an id)
-    :raises UnsupportedSpaceError: when the action space is not a ``gymnasium.spaces.Box``.
+    :raises UnsupportedSpaceError: when the action space is not a ``gymnasium.spaces.Box``, or the
+        observation space not a 1-D one.
     :raises ValueError: when ``env`` is None but ``needed``.
     """
     import warnings
@@ -299,13 +300,20 @@ def check_env(env: Any, algo: str, verbose: int = 0, needed: bool = True) -> Any
             )
         return env
     env = maybe_make_env(env, verbose)
+    spec = getattr(env, "spec", None)
+    if spec is None and hasattr(env, "envs"):  # DummyVecEnv
+        spec = getattr(env.envs[0], "spec", None)
+    name = spec.id if spec is not None else type(env).__name__
     space = getattr(env, "action_space", None)
     if space is not None and not isinstance(space, spaces.Box):
-        spec = getattr(env, "spec", None)
-        if spec is None and hasattr(env, "envs"):  # DummyVecEnv
-            spec = getattr(env.envs[0], "spec", None)
-        name = spec.id if spec is not None else type(env).__name__
         raise UnsupportedSpaceError(f"{algo} needs a continuous (Box) action space; {name} has {space}")
+    # before SB3's own check, which would ask for a MultiInputPolicy that the algorithm does not have
+    obs_space = getattr(env, "observation_space", None)
+    if obs_space is not None and not (isinstance(obs_space, spaces.Box) and len(obs_space.shape) == 1):
+        raise UnsupportedSpaceError(
+            f"{algo} needs flat (1-D Box) observations; {name} has {obs_space}. Wrap the env in "
+            "gymnasium.wrappers.FlattenObservation, with a dataset whose observations are flat too."
+        )
     normalize = unwrap_vec_normalize(env) if isinstance(env, VecEnv) else None
     if normalize is not None and normalize.norm_obs:
         warnings.warn(

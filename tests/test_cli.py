@@ -212,6 +212,12 @@ def test_run_training_in_process_returns_results(tiny_dataset_id, tmp_path):
     assert model.relaxation is False and model.optimality_weighting is False
 
 
+def test_run_folders_of_a_dataset_path_do_not_start_with_a_dash():
+    assert run_config.task_name("bench/hopper/medium-v0") == "bench-hopper-medium-v0"
+    assert run_config.task_name("/data/minari/mine/x-v0/") == "data-minari-mine-x-v0"
+    assert run_config.task_name("./mine/x-v0") == "mine-x-v0"
+
+
 def test_rl_zoo_lin_schedules_in_a_config_or_params(tiny_dataset_id, tmp_path):
     result = train.run_training(
         "rcql",
@@ -433,6 +439,20 @@ def test_model_for_other_spaces_or_algorithm_is_one_line(tiny_dataset_id, tiny_m
     code, _, err = run_main(train, argv, capsys)
     assert_one_line_error(code, err, "was saved by bc, not rcql: pass the --algo it was trained with")
     assert not logs.exists()
+
+
+def test_evaluate_checks_reference_scores_and_the_dataset_before_the_episodes(
+    tiny_dataset_id, tiny_model_zips, capsys, monkeypatch
+):
+    from rcql_sb3 import evaluation
+
+    monkeypatch.setattr(evaluation, "evaluate_model", lambda *a, **k: pytest.fail("episodes ran first"))
+    model = ["--model", str(tiny_model_zips["rcql"]), "-n", "1"]
+    code, _, err = run_main(evaluate, [*model, "--ref-min-score", "5", "--ref-max-score", "5"], capsys)
+    assert_one_line_error(code, err, "--ref-min-score and --ref-max-score must differ")
+    monkeypatch.undo()
+    code, out, _ = run_main(evaluate, [*model, "--dataset", "rcqltest/hopper/tiny-typo-v0"], capsys)
+    assert code == 0 and "note: dataset rcqltest/hopper/tiny-typo-v0 is not in the local Minari root" in out
 
 
 def test_failed_runs_are_marked_and_skipped(tiny_dataset_id, tmp_path, capsys):

@@ -152,13 +152,14 @@ def _mapping(n=20, obs_dim=3, act_dim=2, seed=0):
     terms[n // 2] = True
     timeouts = np.zeros(n, dtype=bool)
     timeouts[-1] = True
+    obs = rng.normal(size=(n + 1, obs_dim)).astype(np.float32)
     return {
-        "observations": rng.normal(size=(n, obs_dim)).astype(np.float32),
+        "observations": obs[:-1],
         "actions": rng.uniform(-1, 1, size=(n, act_dim)).astype(np.float32),
         "rewards": rng.normal(size=n).astype(np.float32),
         "terminals": terms,
         "timeouts": timeouts,
-        "next_observations": rng.normal(size=(n, obs_dim)).astype(np.float32),
+        "next_observations": obs[1:].copy(),  # one chain: each step starts where the last one ended
     }
 
 
@@ -230,7 +231,7 @@ def test_non_box_spaces_are_not_supported_yet(minari_root):
         warnings.simplefilter("ignore")
         minari.create_dataset_from_buffers("rcqltest/cartpole/discrete-v0", [buf], env=env)
     with pytest.raises(
-        DatasetError, match="Minari dataset 'rcqltest/cartpole/discrete-v0'.s action space is Discrete"
+        DatasetError, match="Minari dataset rcqltest/cartpole/discrete-v0's action space is Discrete"
     ):
         load_dataset("rcqltest/cartpole/discrete-v0")
 
@@ -240,9 +241,77 @@ def test_space_shape_mismatch_is_rejected(tiny_dataset_id):
         load_dataset(tiny_dataset_id, observation_space=spaces.Box(-np.inf, np.inf, (12,), dtype=np.float64))
 
 
-def test_space_bounds_mismatch_is_rejected(tiny_dataset_id):
+def test_space_bounds_mismatch_is_rejected_for_actions_and_a_warning_for_observations(tiny_dataset_id):
     with pytest.raises(DatasetError, match="action space bounds differ.*low at dims"):
         load_dataset(tiny_dataset_id, action_space=spaces.Box(-2.0, 1.0, (3,), dtype=np.float32))
+    # observations are standardised with the data's statistics, never scaled by the bounds
+    with pytest.warns(UserWarning, match="observation space bounds differ.*is it the env the dataset"):
+        data = load_dataset(tiny_dataset_id, observation_space=spaces.Box(-1.0, 1.0, (11,), dtype=np.float64))
+    assert len(data) > 0
+
+
+def test_unflagged_episode_ends_of_a_mapping_become_timeouts():
+    # two episodes of 3 steps, the first one's end without a flag: obs jump from 3 to 10
+    obs = np.array([[0.0], [1.0], [2.0], [10.0], [11.0], [12.0]], dtype=np.float64)
+    mapping = {
+        "observations": obs,
+        "next_observations": np.array([[1.0], [2.0], [3.0], [11.0], [12.0], [13.0]], dtype=np.float32),
+        "actions": np.zeros((6, 1), dtype=np.float32),
+        "rewards": np.zeros(6, dtype=np.float32),
+        "terminals": np.zeros(6, dtype=bool),
+        "timeouts": np.array([0, 0, 0, 0, 0, 1], dtype=bool),
+    }
+    with pytest.warns(UserWarning, match=r"1 transitions \(the first at index 2\) .*taken as episode ends"):
+        data = load_dataset(mapping, action_space=spaces.Box(-1, 1, (1,)))
+    np.testing.assert_array_equal(data.truncations, [0, 0, 1, 0, 0, 1])
+    np.testing.assert_array_equal(data.next_indices, [1, 2, -1, 4, 5, -1])
+    mapping["timeouts"][2] = True  # flagged: no warning
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        load_dataset(mapping, action_space=spaces.Box(-1, 1, (1,)))
+
+
+@pytest.mark.parametrize(
+    "refs, message",
+    [
+        ((5.0, 5.0), "has ref_min_score = ref_max_score = 5.0: no normalized score"),
+        (("n/a", 10.0), "The dataset mapping has ref_min_score='n/a', not a finite number"),
+        ((0.0, float("nan")), "has ref_max_score=nan, not a finite number"),
+    ],
+)
+def test_unusable_reference_scores_are_refused_when_the_dataset_is_read(refs, message):
+    mapping = {**_mapping(), "ref_min_score": refs[0], "ref_max_score": refs[1]}
+    with pytest.raises(DatasetError, match=message):
+        load_dataset(mapping, action_space=BOX2)
+
+
+def test_only_one_reference_score_says_which_is_missing():
+    with pytest.raises(DatasetError, match="has no ref_max_score for a normalized score"):
+        DatasetInfo(dataset_id="x/y-v0", ref_min_score=1.0).normalized_score(5.0)
+
+
+def test_a_path_or_a_typo_gets_its_own_message(tiny_dataset_id, minari_root, tmp_path):
+    for path in (tmp_path, tmp_path / "main_data.hdf5"):
+        with pytest.raises(FileNotFoundError, match="is not a Minari dataset folder: give the folder"):
+            load_dataset(str(path))
+    typo = tiny_dataset_id[:-4] + "X" + tiny_dataset_id[-3:]  # one letter off
+    with pytest.raises(FileNotFoundError, match=f"Did you mean '{tiny_dataset_id}'"):
+        load_dataset(typo)
+
+
+def test_a_dataset_without_env_spec_asks_for_the_env(minari_root, tiny_episodes):
+    from minari.data_collector import EpisodeBuffer
+
+    ep = tiny_episodes[0]
+    fields = ("observations", "actions", "rewards", "terminations", "truncations")
+    buffer = EpisodeBuffer(**{k: ep[k] for k in fields}, infos={})
+    env = gym.make("Hopper-v5")
+    spaces_of = dict(observation_space=env.observation_space, action_space=env.action_space)
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore")
+        minari.create_dataset_from_buffers("rcqltest/hopper/nospec-v0", [buffer], env=None, **spaces_of)
+    with pytest.raises(DatasetError, match="does not name the env it was collected in .*--env ENV_ID"):
+        recover_env("rcqltest/hopper/nospec-v0")
 
 
 def test_infinite_action_bounds_are_rejected():

@@ -106,10 +106,16 @@ def test_eval_callback_without_references_keeps_sb3_file(tmp_path, pendulum_mode
         log_path=str(tmp_path),
         verbose=0,
     )
-    pendulum_model.learn(4, callback=callback)
+    with pytest.warns(
+        UserWarning, match="no reference scores .*so no eval/normalized_score: pass ref_min_score"
+    ):
+        pendulum_model.learn(4, callback=callback)  # said before training, not found out after it
     with np.load(tmp_path / "evaluations.npz") as data:
         assert set(data.files) == {"timesteps", "results", "ep_lengths"}
     assert not callback.has_reference_scores
+    same = NormalizedEvalCallback(gym.make("Pendulum-v1"), ref_min_score=1.0, ref_max_score=1.0, eval_freq=1)
+    with pytest.raises(ValueError, match="ref_min_score = ref_max_score = 1.0"):
+        pendulum_model.learn(1, callback=same)
 
 
 def test_evaluate_model_summary(pendulum_model):

@@ -4,8 +4,10 @@ from __future__ import annotations
 
 import csv
 import inspect
+import warnings
 
 import gymnasium as gym
+import numpy as np
 import pytest
 from stable_baselines3.common.logger import configure
 
@@ -160,6 +162,40 @@ def test_discrete_action_space_is_one_clear_error(cls):
     assert (
         str(exc.value) == f"{cls.__name__} needs a continuous (Box) action space; CartPole-v1 has Discrete(2)"
     )
+
+
+@pytest.mark.parametrize("cls", [RCQL, BC])
+def test_dict_and_image_observations_are_one_clear_error_before_sb3s(cls):
+    dict_env = gym.wrappers.TransformObservation(
+        gym.make("Pendulum-v1"),
+        lambda obs: {"x": obs},
+        gym.spaces.Dict({"x": gym.spaces.Box(-8.0, 8.0, (3,))}),
+    )
+    with pytest.raises(
+        UnsupportedSpaceError, match=r"needs flat \(1-D Box\) observations; Pendulum-v1 has Dict"
+    ):
+        cls("MlpPolicy", dict_env)
+    image_env = gym.wrappers.TransformObservation(
+        gym.make("Pendulum-v1"),
+        lambda obs: np.zeros((8, 8, 3), np.uint8),
+        gym.spaces.Box(0, 255, (8, 8, 3), np.uint8),
+    )
+    with pytest.raises(
+        UnsupportedSpaceError, match=r"has Box\(0, 255, \(8, 8, 3\), uint8\).*FlattenObservation"
+    ):
+        cls("MlpPolicy", image_env)
+
+
+def test_another_env_with_the_same_spaces_is_a_warning(tiny_dataset_id):
+    # the tiny dataset was collected in Hopper-v5 with its default arguments
+    env = gym.make("Hopper-v5", terminate_when_unhealthy=False)
+    with pytest.warns(
+        UserWarning, match=r"collected in Hopper-v5\(\{\}\), and this env is Hopper-v5\(\{\"terminate"
+    ):
+        RCQL("MlpPolicy", env, dataset=tiny_dataset_id, batch_size=16, policy_kwargs={"net_arch": [8]})
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        BC("MlpPolicy", gym.make("Hopper-v5"), dataset=tiny_dataset_id, policy_kwargs={"net_arch": [8]})
 
 
 def test_pretrain_behavior_works_on_its_own_and_logs_at_an_interval(tiny_dataset_id, tmp_path, capsys):

@@ -181,6 +181,8 @@ def run_evaluation(args: argparse.Namespace) -> dict[str, Any]:
 
     if args.n_episodes <= 0:
         raise CLIError("-n/--n-episodes must be positive")
+    if args.ref_min_score is not None and args.ref_min_score == args.ref_max_score:
+        raise CLIError("--ref-min-score and --ref-max-score must differ (the normalized score divides by it)")
     if args.model is not None:
         model_path = Path(args.model)
     else:
@@ -206,6 +208,12 @@ def run_evaluation(args: argparse.Namespace) -> dict[str, Any]:
         except gym.error.Error as e:
             raise CLIError(f"unknown env '{env_id}': {e}") from e
     check_spaces(model, env, model_path, env_id)
+    # the dataset first: a dataset that cannot be read stops the command before the episodes run
+    behavior = None
+    if dataset_id is not None and not args.no_behavior:
+        behavior = behavior_returns(dataset_id)
+        if behavior is None and args.dataset is not None:
+            print(f"note: dataset {dataset_id} is not in the local Minari root: no behavior score")
     env.reset(seed=args.seed)
     result = evaluate_model(
         model,
@@ -216,10 +224,6 @@ def run_evaluation(args: argparse.Namespace) -> dict[str, Any]:
         ref_max_score=args.ref_max_score,
     )
     env.close()
-
-    behavior = None
-    if dataset_id is not None and not args.no_behavior:
-        behavior = behavior_returns(dataset_id)
     result["behavior_returns"] = behavior
 
     print(f"model:   {model_path}")

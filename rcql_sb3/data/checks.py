@@ -55,11 +55,18 @@ def _check_space_match(dataset_space: spaces.Box, env_space: spaces.Box, kind: s
         a, b = getattr(dataset_space, name).astype(np.float64), getattr(env_space, name).astype(np.float64)
         if not np.allclose(a, b, rtol=1e-5, atol=1e-6, equal_nan=True):
             bad = np.flatnonzero(~np.isclose(a, b, rtol=1e-5, atol=1e-6, equal_nan=True))
-            raise DatasetError(
+            message = (
                 f"The dataset's {kind} space bounds differ from the env's: {name} at dims {bad[:8].tolist()} "
                 f"is {a[bad[:8]].tolist()} in the dataset but {b[bad[:8]].tolist()} in the env "
-                f"({dataset_space} vs {env_space}); use the env the dataset was collected in."
+                f"({dataset_space} vs {env_space})"
             )
+            if kind == "action":  # actions are scaled by the bounds: other bounds mean other actions
+                raise DatasetError(f"{message}; use the env the dataset was collected in.")
+            # observations are standardised with the dataset's statistics, never scaled by the bounds
+            warnings.warn(
+                f"{message}: is it the env the dataset was collected in?", UserWarning, stacklevel=4
+            )
+            return
 
 
 def _as_float32(x: np.ndarray) -> np.ndarray:

@@ -14,9 +14,23 @@ class DatasetError(ValueError):
     """An offline dataset that cannot be used as given (the message says why and how to fix it)."""
 
 
-def optional_float(value: Any) -> float | None:
-    """:return: ``value`` as a float, None staying None (metadata fields that may be absent)."""
-    return None if value is None else float(value)
+def optional_float(value: Any, name: str = "value", where: str = "the dataset") -> float | None:
+    """
+    :param value: a metadata field that may be absent
+    :param name: its name, for the error
+    :param where: whose field it is, for the error (``"Minari dataset 'x/y-v0'"``)
+    :return: ``value`` as a float, None staying None
+    :raises DatasetError: for a value that is not a finite number
+    """
+    if value is None:
+        return None
+    try:
+        number = float(value)
+    except (TypeError, ValueError):
+        number = float("nan")
+    if not np.isfinite(number):
+        raise DatasetError(f"{where} has {name}={value!r}, not a finite number: fix or remove it.")
+    return number
 
 
 def normalized_score(returns: Any, ref_min: float, ref_max: float) -> Any:
@@ -56,6 +70,14 @@ class DatasetInfo:
     n_transitions: int | None = None
     n_episodes: int | None = None
 
+    def __post_init__(self) -> None:
+        # caught where a dataset is read, not after training at the first evaluation
+        if self.has_reference_scores and self.ref_min_score == self.ref_max_score:
+            raise DatasetError(
+                f"Dataset {self.dataset_id!r} has ref_min_score = ref_max_score = {self.ref_min_score}: no "
+                "normalized score can come of it; fix them in its metadata (or remove both)."
+            )
+
     @property
     def has_reference_scores(self) -> bool:
         """Whether both reference scores are known (and a normalized score can be computed)."""
@@ -67,8 +89,9 @@ class DatasetInfo:
         :return: the D4RL-normalized score(s) (:func:`normalized_score` with this dataset's references)
         """
         if not self.has_reference_scores:
+            missing = [k for k in ("ref_min_score", "ref_max_score") if getattr(self, k) is None]
             raise DatasetError(
-                f"Dataset {self.dataset_id!r} has no reference scores (ref_min_score / ref_max_score); "
+                f"Dataset {self.dataset_id!r} has no {' or '.join(missing)} for a normalized score; "
                 "add them to the Minari metadata (write_minari_dataset(..., ref_min_score=, ref_max_score=))."
             )
         return normalized_score(returns, self.ref_min_score, self.ref_max_score)

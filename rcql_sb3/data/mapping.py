@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import warnings
 from collections.abc import Mapping, Sequence
 
 import gymnasium as gym
@@ -93,15 +94,46 @@ def from_mapping(
         obs, actions, rewards, next_obs, terms, truncs = _derive_next_observations(
             obs, actions, rewards, terms, truncs
         )
+    else:
+        truncs = _mark_unflagged_ends(obs, next_obs, terms, truncs)
     info = DatasetInfo(
         dataset_id=mapping.get("dataset_id"),
         env_id=env_id,
-        ref_min_score=optional_float(mapping.get("ref_min_score")),
-        ref_max_score=optional_float(mapping.get("ref_max_score")),
+        ref_min_score=optional_float(mapping.get("ref_min_score"), "ref_min_score", "The dataset mapping"),
+        ref_max_score=optional_float(mapping.get("ref_max_score"), "ref_max_score", "The dataset mapping"),
     )
     return TransitionData.from_arrays(
         (obs, actions, rewards, next_obs, terms, truncs), obs_space, act_space, info
     )
+
+
+def _mark_unflagged_ends(
+    obs: np.ndarray, next_obs: np.ndarray, terms: np.ndarray, truncs: np.ndarray
+) -> np.ndarray:
+    """
+    Episode ends that carry neither flag (D4RL's v0 datasets lack some timeouts): where a transition's
+    next observation is not the next transition's observation, an episode ended there. Marked as a
+    truncation (its next observation stays the bootstrap target), with a warning; without it the next
+    transition would be taken for its successor.
+
+    :return: the truncation flags with those ends set
+    """
+    # compared in float32, the dtype training uses, so a float64 copy of the same values counts as equal
+    jumps = np.asarray(next_obs[:-1], np.float32) != np.asarray(obs[1:], np.float32)
+    unflagged = ~(terms[:-1] | truncs[:-1]) & np.any(jumps, axis=tuple(range(1, obs.ndim)))
+    if not unflagged.any():
+        return truncs
+    where = np.flatnonzero(unflagged)
+    warnings.warn(
+        f"{len(where)} transitions (the first at index {int(where[0])}) are followed by one that does not "
+        "start at their next observation, and carry no terminal or timeout flag: taken as episode ends "
+        "(timeouts). Add the flags to the mapping to silence this.",
+        UserWarning,
+        stacklevel=4,
+    )
+    truncs = truncs.copy()
+    truncs[where] = True
+    return truncs
 
 
 def _derive_next_observations(obs, actions, rewards, terms, truncs):

@@ -5,6 +5,7 @@ dataset."""
 from __future__ import annotations
 
 import contextlib
+import difflib
 import json
 import os
 import shutil
@@ -120,6 +121,13 @@ def check_dataset_id(dataset_id: str, root: str | os.PathLike | None = None) -> 
     return dataset_id
 
 
+def local_dataset_ids(root: str | os.PathLike | None = None) -> list[str]:
+    """:return: the ids of the datasets under the root (default: :func:`minari_root`), sorted."""
+    root = Path(root) if root is not None else minari_root()
+    found = (meta.parent.parent.relative_to(root).as_posix() for meta in root.glob("**/data/metadata.json"))
+    return sorted(i for i in found if not i.startswith(_STAGING))
+
+
 def is_minari_dataset(obj: Any) -> bool:
     """:return: whether ``obj`` is a ``minari.MinariDataset``."""
     try:
@@ -147,15 +155,23 @@ def open_minari(dataset_id: str | os.PathLike, download: bool = False) -> minari
         return minari.MinariDataset(as_path)
     if as_path.is_dir() and (as_path / "data" / "metadata.json").exists():
         return minari.MinariDataset(as_path / "data")
+    if as_path.is_absolute() or as_path.exists() or dataset_id.startswith(".") or as_path.suffix:
+        raise FileNotFoundError(
+            f"{dataset_id!r} is not a Minari dataset folder: give the folder that holds data/metadata.json "
+            "(or that data/ folder), or a dataset id such as mujoco/hopper/medium-v0."
+        )
     root = minari_root()
     ensure_dataset(dataset_id)
     if not is_local(dataset_id):
         if not download:
+            close = difflib.get_close_matches(dataset_id, local_dataset_ids(root), n=3)
+            hint = f" Did you mean {' or '.join(repr(c) for c in close)}?" if close else ""
             raise FileNotFoundError(
                 f"Minari dataset {dataset_id!r} is not in the local dataset root {root} "
-                "(MINARI_DATASETS_PATH, default ~/.minari/datasets). Download it with "
-                f"`minari download {dataset_id}`, pass download=True, or set MINARI_DATASETS_PATH to a "
-                "directory that holds it."
+                f"(MINARI_DATASETS_PATH, default ~/.minari/datasets).{hint} Download it with "
+                f"`minari download {dataset_id}` (or download=True; RCQL and BC take "
+                "dataset_kwargs=dict(download=True)), or set MINARI_DATASETS_PATH to a directory that "
+                "holds it."
             )
         try:
             return minari.load_dataset(dataset_id, download=True)
@@ -175,8 +191,8 @@ def minari_dataset_info(ds: minari.MinariDataset) -> DatasetInfo:
         dataset_id=ds.id,
         env_id=None if env_spec is None else env_spec.id,
         env_spec=meta.get("env_spec"),
-        ref_min_score=optional_float(meta.get("ref_min_score")),
-        ref_max_score=optional_float(meta.get("ref_max_score")),
+        ref_min_score=optional_float(meta.get("ref_min_score"), "ref_min_score", f"Minari dataset {ds.id!r}"),
+        ref_max_score=optional_float(meta.get("ref_max_score"), "ref_max_score", f"Minari dataset {ds.id!r}"),
         n_transitions=int(ds.total_steps),
         n_episodes=int(ds.total_episodes),
     )
@@ -190,8 +206,8 @@ def from_minari(ds: minari.MinariDataset) -> TransitionData:
     :return: the transitions, not yet validated (:func:`rcql_sb3.data.load_dataset` does that)
     """
     obs_space, act_space = ds.observation_space, ds.action_space
-    require_box(obs_space, "observation", f"Minari dataset {ds.id!r}'s")
-    require_box(act_space, "action", f"Minari dataset {ds.id!r}'s")
+    require_box(obs_space, "observation", f"Minari dataset {ds.id}'s")
+    require_box(act_space, "action", f"Minari dataset {ds.id}'s")
     obs_dim, act_dim = int(np.prod(obs_space.shape)), int(np.prod(act_space.shape))
     total = int(ds.total_steps)
     # Preallocated float32 arrays filled episode by episode: never a float64 copy of the dataset.
@@ -262,6 +278,11 @@ def recover_env(dataset: Any, **make_kwargs: Any) -> gym.Env:
     :return: a new env
     """
     if is_minari_dataset(dataset):
+        if dataset.spec.env_spec is None:  # (the evaluation env defaults to it)
+            raise DatasetError(
+                f"Minari dataset {dataset.id!r} does not name the env it was collected in (no env_spec "
+                "in its metadata): give the env yourself (gymnasium.make(...), or --env ENV_ID)."
+            )
         return dataset.recover_environment(**make_kwargs)
     if isinstance(dataset, TransitionData):
         dataset = dataset.info
@@ -284,8 +305,8 @@ def recover_env(dataset: Any, **make_kwargs: Any) -> gym.Env:
         raise TypeError(f"Cannot recover an env from {type(dataset).__name__}.")
     if env_id is None:
         raise DatasetError(
-            "The dataset does not name the env it was collected in (env_id is None); make the env yourself "
-            "with gymnasium.make(...)."
+            "The dataset does not name the env it was collected in (env_id is None): give the env yourself "
+            "(gymnasium.make(...), or --env ENV_ID)."
         )
     make_kwargs.pop("eval_env", None)
     return gym.make(env_id, **make_kwargs)

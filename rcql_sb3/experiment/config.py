@@ -26,8 +26,12 @@ NON_ALGO_KEYS = ("n_timesteps", "policy", "dataset", "env", "finetune")
 
 
 def task_name(dataset_id: str) -> str:
-    """:return: the folder name of a dataset id: ``bench/hopper/medium-v0`` -> ``bench-hopper-medium-v0``."""
-    return dataset_id.replace("/", "-")
+    """
+    :return: the folder name of a dataset id: ``bench/hopper/medium-v0`` -> ``bench-hopper-medium-v0``; a
+        dataset folder's path gives its last parts without the leading ``/`` or ``.`` (a name that starts
+        with ``-`` reads as an option in a shell): ``/data/minari/mine/x-v0/`` -> ``data-minari-mine-x-v0``
+    """
+    return dataset_id.strip("/").replace("/", "-").lstrip(".-") or "dataset"
 
 
 def parse_value(text: str) -> Any:
