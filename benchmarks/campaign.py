@@ -32,6 +32,12 @@ changes nothing):
 A worker with nothing ready (the other worker is running the last trial of a study that the next
 runs wait for) sleeps and asks again; it exits when every job is done or held by a live worker.
 
+Each worker raises its session's CPU priority (``--autogroup-nice``, default −5; Linux, root): with
+scheduler autogroups (Linux's default), ``nice`` ranks processes only inside one session, so a niced
+test run started from another shell took as large a share of a core as a worker did (each 100k run
+fell from 9 to 5 steps/s beside the tests and two probes). With the workers' sessions at −5, work
+started beside them gets about a quarter of a core while both cores are busy.
+
 Stopping at a session's end: ``python benchmarks/campaign.py --stop`` kills each worker's process
 group (the worker and its run; workers start their own with ``setsid``) right after its run wrote its
 next checkpoint (``benchmarks/results/**/checkpoints/*/step-N``, complete once ``meta.json`` is there;
@@ -459,6 +465,21 @@ def stop_workers(queue: Queue, max_wait: float, poll: float = 5.0) -> None:
             time.sleep(poll)
 
 
+def set_autogroup_nice(value: int, path: Path = Path("/proc/self/autogroup")) -> bool:
+    """
+    Set the scheduler priority of this process's session (its autogroup; the runs it starts share it).
+
+    :param value: the nice value, −20 (most CPU) to 19
+    :param path: the autogroup file (Linux's ``/proc/self/autogroup``)
+    :return: whether it was set (False without autogroups, or without the right to lower a nice value)
+    """
+    try:
+        path.write_text(f"{value}\n")
+    except OSError:
+        return False
+    return True
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -485,6 +506,12 @@ def main() -> int:
     parser.add_argument("--max-wait", type=float, default=1500.0, help="with --stop: stop anyway after this")
     parser.add_argument("--idle-seconds", type=float, default=120.0, help="wait between asks (none ready)")
     parser.add_argument(
+        "--autogroup-nice",
+        type=int,
+        default=-5,
+        help="a worker's session priority (see above; needs root to go below 0)",
+    )
+    parser.add_argument(
         "--root",
         default=str(ROOT),
         help="the checkout holding benchmarks/results, logs and zoo_configs (default: this one; a worker "
@@ -503,6 +530,8 @@ def main() -> int:
         print(stage_results(queue.root) or "nothing to stage")
         print("then: git commit (FINDINGS.md and the README are hand-written: update them first)")
         return 0
+    if not args.dry_run and not set_autogroup_nice(args.autogroup_nice):
+        print(f"note: could not set the session's priority to {args.autogroup_nice}", flush=True)
     while True:
         cell = queue.next_cell(dry_run=args.dry_run)
         if args.dry_run:

@@ -374,3 +374,10 @@ def test_stage_adds_the_results_and_the_ignored_checkpoints_and_commits_nothing(
     with pytest.raises(SystemExit, match="damaged|not a database|malformed"):
         campaign.stage_results(root, make_results=lambda r: None)
     assert not subprocess.run([*git, "diff", "--cached"], check=True, capture_output=True, text=True).stdout
+
+
+def test_workers_raise_their_sessions_priority_where_they_may(campaign, tmp_path):
+    autogroup = tmp_path / "autogroup"
+    autogroup.write_text("/autogroup-7 nice 0\n")
+    assert campaign.set_autogroup_nice(-5, autogroup) and autogroup.read_text() == "-5\n"
+    assert not campaign.set_autogroup_nice(-5, tmp_path / "no" / "autogroup")  # no autogroups here
