@@ -28,13 +28,15 @@ def _mapping(n=400, obs_dim=5, act_dim=2, seed=0, episode_len=50):
     terms = np.zeros(n, dtype=bool)
     terms[episode_len // 2] = True  # first episode ends early, by termination
     timeouts[episode_len // 2] = False
+    # one chain of states: each transition starts where the one before it ended
+    states = rng.normal(size=(n + 1, obs_dim)).astype(np.float32) * np.arange(1, obs_dim + 1)
     return {
-        "observations": rng.normal(size=(n, obs_dim)).astype(np.float32) * np.arange(1, obs_dim + 1),
+        "observations": states[:-1],
         "actions": rng.uniform(-1, 1, size=(n, act_dim)).astype(np.float32),
         "rewards": rng.normal(size=n).astype(np.float32),
         "terminals": terms,
         "timeouts": timeouts,
-        "next_observations": rng.normal(size=(n, obs_dim)).astype(np.float32),
+        "next_observations": states[1:].copy(),
     }
 
 
@@ -97,6 +99,7 @@ def test_truncated_minari_dataset_bootstraps(tiny_truncated_dataset_id):
 def test_normalisation_statistics():
     mapping = _mapping()
     mapping["observations"][:, 2] = 7.0  # a constant dimension: std must be floored
+    mapping["next_observations"][:, 2] = 7.0
     buf = StaticReplayBuffer.from_dataset(mapping, action_space=spaces.Box(-1, 1, (2,)), cluster_size=None)
     obs = mapping["observations"].astype(np.float64)
     np.testing.assert_allclose(buf.obs_mean, obs.mean(axis=0), rtol=1e-5, atol=1e-6)
@@ -285,13 +288,14 @@ def test_pickle_roundtrip_and_shared_memory(tiny_dataset_id):
 def test_memory_is_within_twice_the_raw_size():
     n, obs_dim, act_dim = 20_000, 17, 6
     rng = np.random.default_rng(0)
+    states = rng.normal(size=(n + 1, obs_dim)).astype(np.float32)
     mapping = {
-        "observations": rng.normal(size=(n, obs_dim)).astype(np.float32),
+        "observations": states[:-1],
         "actions": rng.uniform(-1, 1, size=(n, act_dim)).astype(np.float32),
         "rewards": rng.normal(size=n).astype(np.float32),
         "terminals": np.zeros(n, dtype=bool),
         "timeouts": (np.arange(n) % 1000) == 999,
-        "next_observations": rng.normal(size=(n, obs_dim)).astype(np.float32),
+        "next_observations": states[1:].copy(),
     }
     buf = StaticReplayBuffer.from_dataset(
         mapping, action_space=spaces.Box(-1, 1, (act_dim,)), cluster_size=None

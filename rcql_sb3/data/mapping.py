@@ -118,8 +118,11 @@ def _mark_unflagged_ends(
 
     :return: the truncation flags with those ends set
     """
+    obs32, next32 = np.asarray(obs, np.float32), np.asarray(next_obs, np.float32)
+    if not (np.isfinite(obs32).all() and np.isfinite(next32).all()):
+        return truncs  # refused by the validation that follows, with the index of the bad value
     # compared in float32, the dtype training uses, so a float64 copy of the same values counts as equal
-    jumps = np.asarray(next_obs[:-1], np.float32) != np.asarray(obs[1:], np.float32)
+    jumps = next32[:-1] != obs32[1:]
     unflagged = ~(terms[:-1] | truncs[:-1]) & np.any(jumps, axis=tuple(range(1, obs.ndim)))
     if not unflagged.any():
         return truncs
