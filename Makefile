@@ -2,8 +2,11 @@
 # Python and pip of the current environment (activate a venv first to keep the install apart).
 PYTHON ?= python3
 PIP ?= $(PYTHON) -m pip
-# A CPU build of torch from the local disk: a bare `torch` requirement would pull a multi-GB CUDA build.
+# torch first: a bare `torch` requirement would pull PyPI's multi-GB CUDA build on Linux. This
+# project's machines find a CPU wheel of it on their disk; elsewhere pass the CPU index:
+#   make demo TORCH_INDEX=https://download.pytorch.org/whl/cpu
 TORCH ?= torch==2.13.0
+TORCH_INDEX ?=
 DEMO_DIR ?= logs/demo
 DEMO_DATASET ?= rcql/hopper/medium-v0
 STAMP := build/.installed
@@ -13,7 +16,7 @@ PYTEST_ARGS ?= -q
 
 # Reinstall whenever pyproject.toml changes; `make install` forces it.
 $(STAMP): pyproject.toml
-	$(PIP) install $(TORCH)
+	$(PIP) install $(TORCH) $(if $(TORCH_INDEX),--index-url $(TORCH_INDEX))
 	$(PIP) install -e ".[test,ray,optuna]"
 	@mkdir -p $(dir $(STAMP)) && touch $(STAMP)
 

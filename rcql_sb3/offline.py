@@ -26,7 +26,7 @@ from stable_baselines3.common.type_aliases import MaybeCallback
 from rcql_sb3.allocator import retain_freed_memory
 from rcql_sb3.buffers import StaticReplayBuffer
 from rcql_sb3.data import DatasetInfo
-from rcql_sb3.params import check_hyperparams
+from rcql_sb3.params import check_env, check_hyperparams
 
 SelfOffline = TypeVar("SelfOffline", bound="OfflineAlgorithmMixin")
 
@@ -275,7 +275,8 @@ class OfflineAlgorithmMixin:
         with whatever the caller needs, e.g. ``learning_rate=0.0``).
 
         :param path: The saved model (``.zip``).
-        :param env: The env of the loaded model (its spaces must be the saved ones); None: none.
+        :param env: The env of the loaded model (its spaces must be the saved ones), or its id (made
+            here, as the constructor makes one); None: none.
         :param device: Torch device.
         :param custom_objects: Objects to use instead of the saved ones, by name.
         :param print_system_info: Print the system info of the saving and the loading machine.
@@ -284,6 +285,8 @@ class OfflineAlgorithmMixin:
         :return: the model.
         """
         check_hyperparams(cls.hyperparameter_table, kwargs)
+        if isinstance(env, str):  # SB3's load takes only env objects; the constructors take ids too
+            env = check_env(env, cls.__name__)
         try:
             return super().load(  # type: ignore[misc]
                 path,

@@ -566,3 +566,17 @@ def test_plot_keeps_grid_points_and_study_trials_apart_and_merges_only_seeds():
     ] * 2
     study = [Path(f"optimize/trial_{n}/s{seed}/rcql/t-v0_1") / npz for n in (0, 1) for seed in (0, 1)]
     assert [group_label(p) for p in study] == ["trial_0 rcql t-v0"] * 2 + ["trial_1 rcql t-v0"] * 2
+
+
+def test_plot_leaves_fine_tuning_phases_out_of_a_folder_search_unless_asked(tmp_path):
+    from rcql_sb3.cli.plot import find_evaluations, group_label, plot_learning_curves
+
+    run = tmp_path / "logs" / "rcql" / "t-v0_1"
+    (run / "finetune").mkdir(parents=True)
+    for path, steps in ((run, [5, 10]), (run / "finetune", [100, 200])):
+        np.savez(path / "evaluations.npz", timesteps=np.array(steps), results=np.ones((2, 1)))
+    assert find_evaluations([tmp_path / "logs"]) == [run / "evaluations.npz"]
+    assert find_evaluations([run / "finetune"]) == [run / "finetune" / "evaluations.npz"]
+    assert group_label(run / "finetune" / "evaluations.npz") == "rcql t-v0 fine-tuning"
+    result = plot_learning_curves([run / "finetune"], tmp_path / "online.png")
+    assert list(result["lines"]) == ["rcql t-v0 fine-tuning"] and (tmp_path / "online.png").is_file()

@@ -747,6 +747,8 @@ def test_loading_another_algorithms_zip_names_the_class_that_loads_it(env, tiny_
     with open(tmp_path / "rcql.zip", "rb") as file, pytest.raises(ValueError, match="rcql_sb3.RCQL.load"):
         BC.load(file)
     assert RCQL.load(tmp_path / "rcql.zip").num_timesteps == 0  # its own zip still loads
+    # an env id, as the constructor takes one (SB3's load alone would refuse the string)
+    assert RCQL.load(tmp_path / "rcql.zip", env="Hopper-v5").get_env().num_envs == 1
 
 
 def test_cql_mode_runs_are_named_cql_by_default(env, tiny_dataset_id, monkeypatch):

@@ -24,10 +24,15 @@ import numpy as np
 from rcql_sb3.cli.common import CLIError, OneLineArgumentParser, run_cli
 from rcql_sb3.experiment.folder import run_failure
 
+# where a run's online fine-tuning phase writes (rcql-train --finetune-steps): <run>/finetune/
+FINETUNE_FOLDER = "finetune"
+
 
 def find_evaluations(paths: Sequence[str | Path]) -> list[Path]:
     """
-    :param paths: ``evaluations.npz`` files or folders to search recursively
+    :param paths: ``evaluations.npz`` files or folders to search recursively; a search leaves out the
+        online phase of fine-tuned runs (``<run>/finetune/``, counted in env steps), unless the folder
+        searched is such a phase or inside one
     :return: the files found, sorted
     """
     found: set[Path] = set()
@@ -35,10 +40,15 @@ def find_evaluations(paths: Sequence[str | Path]) -> list[Path]:
         if path.is_file():
             found.add(path)
         elif path.is_dir():
-            found.update(path.rglob("evaluations.npz"))
+            found.update(f for f in path.rglob("evaluations.npz") if not is_finetune(f.relative_to(path)))
         else:
             raise CLIError(f"{path} does not exist")
     return sorted(found)
+
+
+def is_finetune(path: Path) -> bool:
+    """:return: whether an ``evaluations.npz`` path lies in a fine-tuning folder (``<run>/finetune/``)."""
+    return any(part == FINETUNE_FOLDER or part.startswith(f"{FINETUNE_FOLDER}.") for part in path.parts[:-1])
 
 
 def group_label(path: Path) -> str:
@@ -49,9 +59,12 @@ def group_label(path: Path) -> str:
       bench-hopper-medium-v0`` (the run number is the seed's place);
     - a sweep's grid run, ``<log folder>/<label>__<task>[__<point>]__s<seed>/rcql/<task>_1/...``: the run
       name without its seed, ``rcql__bench-hopper-medium-v0__cql_alpha=1.0`` (each grid point a curve);
-    - a study's trial, ``<log folder>/trial_<n>/s<seed>/rcql/<task>_1/...``: ``trial_<n> rcql <task>``.
+    - a study's trial, ``<log folder>/trial_<n>/s<seed>/rcql/<task>_1/...``: ``trial_<n> rcql <task>``;
+    - a run's fine-tuning phase, ``<run>/finetune/evaluations.npz``: the run's label and ``fine-tuning``.
     """
     run = path.parent
+    if run.name == FINETUNE_FOLDER:  # seeds of one fine-tuned config share a curve too
+        return f"{group_label(run.parent / path.name)} fine-tuning"
     task = re.sub(r"_\d+$", "", run.name)
     label = f"{run.parent.name} {task}" if run.parent.name else task
     above = run.parent.parent.name
@@ -144,7 +157,8 @@ def plot_learning_curves(
         (line,) = ax.plot(steps, mean, label=f"{label} ({n} run{'s' if n > 1 else ''})")
         if n > 1:
             ax.fill_between(steps, mean - std, mean + std, color=line.get_color(), alpha=0.2)
-    ax.set_xlabel("gradient steps")
+    # the online phase of fine-tuning counts env steps
+    ax.set_xlabel("env steps" if all(is_finetune(f.resolve()) for f in files) else "gradient steps")
     ax.set_ylabel("D4RL-normalized score" if key == "normalized_scores" else "episode return")
     ax.grid(alpha=0.3)
     ax.legend(fontsize="small")

@@ -60,11 +60,18 @@ def build_parser() -> argparse.ArgumentParser:
         help='override hyperparameters, e.g. -params cql_alpha:10 policy_kwargs:"dict(net_arch=[64, 64])"',
     )
     parser.add_argument(
-        "--eval-freq", type=int, default=5000, help="evaluate every N gradient steps (<= 0: never)"
+        "--eval-freq",
+        type=int,
+        default=5000,
+        help="evaluate every N gradient steps, env steps while fine-tuning (<= 0: never; default: 5000)",
     )
     parser.add_argument("--eval-episodes", type=int, default=10, help="episodes per evaluation (default: 10)")
     parser.add_argument(
-        "--save-freq", type=int, default=-1, help="checkpoint every N gradient steps (<= 0: never)"
+        "--save-freq",
+        type=int,
+        default=-1,
+        help="save the model as rl_model_<N>_steps.zip every N gradient steps, env steps while fine-tuning "
+        "(SB3's CheckpointCallback; <= 0: never, the default). Resumable checkpoints: --checkpoint-dir",
     )
     parser.add_argument(
         "--checkpoint-dir",
@@ -72,14 +79,20 @@ def build_parser() -> argparse.ArgumentParser:
         help="write resumable checkpoints here; rerunning with the same folder resumes the stopped run",
     )
     parser.add_argument(
-        "--checkpoint-freq", type=int, default=10_000, help="gradient steps between resumable checkpoints"
+        "--checkpoint-freq",
+        type=int,
+        default=10_000,
+        help="gradient steps between resumable checkpoints (default: 10000)",
     )
     parser.add_argument("-tb", "--tensorboard-log", default=None, help="TensorBoard log folder")
     parser.add_argument("--device", default="auto", help="torch device: auto, cpu, cuda (default: auto)")
     parser.add_argument("-P", "--progress", action="store_true", help="show a progress bar")
     parser.add_argument("-i", "--trained-agent", default=None, help="model .zip to continue training from")
     parser.add_argument(
-        "--log-interval", type=int, default=1000, help="log training stats every N gradient steps"
+        "--log-interval",
+        type=int,
+        default=1000,
+        help="log training stats every N gradient steps (default: 1000)",
     )
     parser.add_argument(
         "--num-threads", type=int, default=-1, help="torch CPU threads (default: -1, torch's choice)"
