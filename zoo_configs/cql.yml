@@ -24,7 +24,7 @@ default: &cql-default
   optimality_weighting: false
   precision: fp32
   # torch.compile the whole gradient step (true, or a torch.compile mode such as
-  # max-autotune-no-cudagraphs); off: on this project's CPUs it gains 0-10% for a 1-3 minute compile
+  # max-autotune-no-cudagraphs); off: on this project's CPUs it gains 7-13% (FINDINGS 5b) for a 1-3 minute compile
   # (benchmarks/FINDINGS.md section 5); try it on a GPU (CUDA graphs)
   compile: false
   # Online fine-tuning after the offline training (rcql-train --finetune-steps N, RCQL.finetune):

@@ -19,5 +19,5 @@ __all__ = [
 ]
 
 # 30k transitions collected from the rl-zoo SAC Hopper agent, sampling its actions (D4RL's "medium"
-# recipe); made with `python -m rcql_sb3.collect`, see README.md ("The shipped dataset").
+# recipe); made with `python -m rcql_sb3.collect`, see README.md ("The two commands").
 DEFAULT_DATASET_ID = "rcql/hopper/medium-v0"
