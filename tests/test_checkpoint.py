@@ -49,10 +49,9 @@ def train(variant: str, dataset: str, root: Path, **kwargs):
         eval_episodes=2,
         log_interval=5,
         device="cpu",
-        verbose=0,
         checkpoint_dir=root / "checkpoints",
         checkpoint_freq=10,
-        **kwargs,
+        **{"verbose": 0, **kwargs},
     )
 
 
@@ -123,13 +122,19 @@ def test_stop_and_resume_equals_an_uninterrupted_run(variant, lose_run_folder, t
     assert (Path(resumed["run_path"]) / "best_model.zip").is_file()
 
 
-def test_a_run_stopped_after_its_last_checkpoint_is_finished_without_training(tiny_dataset_id, tmp_path):
+def test_a_run_stopped_after_its_last_checkpoint_is_finished_without_training(
+    tiny_dataset_id, tmp_path, capsys
+):
     """A stop between the last checkpoint and the saved model (or the caller's record) loses nothing."""
     th.set_num_threads(1)
     whole = train("rcql", tiny_dataset_id, tmp_path / "whole")
     assert latest_checkpoint(tmp_path / "whole" / "checkpoints").step == 30
     Path(whole["model_path"]).unlink()  # stopped before the model was saved
-    finished = train("rcql", tiny_dataset_id, tmp_path / "whole")
+    capsys.readouterr()
+    finished = train("rcql", tiny_dataset_id, tmp_path / "whole", verbose=1)
+    out = capsys.readouterr().out
+    assert "finishing it without training" in out
+    assert "Trained 30 gradient steps in" in out and "0 of them now, from the checkpoint at step 30" in out
     assert finished["resumed_from"] == 30 and finished["model_path"] == whole["model_path"]
     a = parameters(finished["model_path"], "rcql")
     b = parameters(str(tmp_path / "whole" / "checkpoints" / "step-30" / "model.zip"), "rcql")

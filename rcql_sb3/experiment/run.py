@@ -448,9 +448,15 @@ def run_training(
         }
         result.update(evaluation_summary(eval_callback, run_path))
         if verbose >= 1:
+            # a resumed run reports its whole training (its time is that of every stretch)
+            this_call = (
+                ""
+                if resume is None
+                else f"; {steps_left} of them now, from the checkpoint at step {resume.step}"
+            )
             print(
                 f"Trained {spec.n_timesteps} gradient steps in {train_time:.0f} s "
-                f"({result['steps_per_second']:.1f} steps/s). Saved model to {model_path}"
+                f"({result['steps_per_second']:.1f} steps/s{this_call}). Saved model to {model_path}"
             )
             if result["evaluations_path"]:
                 print(f"Evaluations: {result['evaluations_path']}, best model: {result['best_model_path']}")
