@@ -580,3 +580,16 @@ def test_plot_leaves_fine_tuning_phases_out_of_a_folder_search_unless_asked(tmp_
     assert group_label(run / "finetune" / "evaluations.npz") == "rcql t-v0 fine-tuning"
     result = plot_learning_curves([run / "finetune"], tmp_path / "online.png")
     assert list(result["lines"]) == ["rcql t-v0 fine-tuning"] and (tmp_path / "online.png").is_file()
+
+
+def test_video_without_moviepy_says_which_extra_and_leaves_no_empty_folder(tmp_path, capsys):
+    from rcql_sb3.cli.evaluate import make_video_env, probe_renderer
+
+    if importlib.util.find_spec("moviepy") is not None:
+        pytest.skip("moviepy is installed: videos are written")
+    os.environ.setdefault("MUJOCO_GL", "egl")
+    if probe_renderer("Hopper-v5") is not None:
+        pytest.skip("no offscreen renderer here")
+    assert make_video_env("Hopper-v5", tmp_path / "videos", "x", 1) is None
+    assert 'pip install "rcql-sb3[video]"' in capsys.readouterr().out
+    assert not (tmp_path / "videos").exists()

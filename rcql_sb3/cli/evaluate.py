@@ -127,13 +127,17 @@ def make_video_env(env_id: str, video_folder: str | Path, name_prefix: str, n_vi
     import gymnasium as gym
 
     env = gym.make(env_id, render_mode="rgb_array")
+    existed = Path(video_folder).exists()
     try:
         return gym.wrappers.RecordVideo(
             env, str(video_folder), episode_trigger=lambda i: i < n_videos, name_prefix=name_prefix
         )
     except gym.error.DependencyNotInstalled as e:
-        print(f"--video: {e}; evaluating without video.")
+        # gymnasium names its own extra; this package's is `video`
+        print(f'--video: {e} (or pip install "rcql-sb3[video]"); evaluating without video.')
         env.close()
+        if not existed and Path(video_folder).is_dir() and not any(Path(video_folder).iterdir()):
+            Path(video_folder).rmdir()  # RecordVideo made it before finding moviepy missing
         return None
 
 
