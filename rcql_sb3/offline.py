@@ -191,7 +191,9 @@ def warn_if_other_env(env: Any, info: DatasetInfo) -> None:
         return
 
     def made_as(s: EnvSpec) -> str:
-        return f"{s.id}({json.dumps(s.kwargs or {}, sort_keys=True, default=str)})"
+        # how it renders changes nothing the dataset is about
+        kwargs = {k: v for k, v in (s.kwargs or {}).items() if k != "render_mode"}
+        return f"{s.id}({json.dumps(kwargs, sort_keys=True, default=str)})"
 
     if made_as(spec) != made_as(collected):
         warnings.warn(
@@ -199,7 +201,7 @@ def warn_if_other_env(env: Any, info: DatasetInfo) -> None:
             f"{made_as(spec)}: their spaces match, their dynamics or rewards may not. Train with the "
             "dataset's env (rcql_sb3.data.recover_env) unless that is what you mean.",
             UserWarning,
-            stacklevel=4,
+            stacklevel=5,  # the constructor's caller
         )
 
 
