@@ -262,7 +262,7 @@ def _read_episodes(ds) -> Iterator[dict[str, Any]]:
         raise DatasetError(
             f"Minari dataset {ds.id!r}: cannot read {path}, it looks truncated or corrupt ({reason}). "
             f"Delete {Path(path).parent.parent} and fetch it again with `minari download {ds.id}` "
-            "(a dataset shipped with rcql-sb3 is copied in again on its next use)."
+            "(a dataset shipped with rcql-sb3 is copied in again on its next use; one you made, make again)."
         ) from exc
 
 
