@@ -13,7 +13,6 @@ import io
 import json
 import pathlib
 import warnings
-import zipfile
 from collections.abc import Iterable
 from typing import Any, TypeVar
 
@@ -26,7 +25,8 @@ from stable_baselines3.common.type_aliases import MaybeCallback
 from rcql_sb3.allocator import retain_freed_memory
 from rcql_sb3.buffers import StaticReplayBuffer
 from rcql_sb3.data import DatasetInfo
-from rcql_sb3.params import check_env, check_hyperparams
+from rcql_sb3.params import check_env, check_hyperparams, env_spec
+from rcql_sb3.saved_zip import saved_policy_class
 
 SelfOffline = TypeVar("SelfOffline", bound="OfflineAlgorithmMixin")
 
@@ -181,8 +181,7 @@ def warn_if_other_env(env: Any, info: DatasetInfo) -> None:
     """
     from gymnasium.envs.registration import EnvSpec
 
-    envs = getattr(env, "envs", None)
-    spec = getattr(envs[0] if envs else env, "spec", None)
+    spec = env_spec(env)
     if spec is None or info.env_spec is None:
         return
     try:
@@ -212,30 +211,6 @@ _POLICY_OWNERS = {
     "SACPolicy": "stable_baselines3.SAC.load",
     "TD3Policy": "stable_baselines3.TD3.load (or DDPG.load)",
 }
-
-
-def saved_policy_class(path: str | pathlib.Path | io.BufferedIOBase) -> tuple[str, str] | None:
-    """
-    :param path: a model zip as SB3's ``load`` takes it (a path with or without ``.zip``, or a file)
-    :return: (module, class name) of the policy the zip was saved with; None if it cannot be read
-    """
-    try:
-        if isinstance(path, io.BufferedIOBase):
-            path.seek(0)
-            source: Any = path
-        else:
-            source = pathlib.Path(path)
-            if not source.is_file():
-                source = source.with_name(source.name + ".zip")
-        with zipfile.ZipFile(source) as archive:
-            policy = json.loads(archive.read("data")).get("policy_class", {})
-    except (OSError, KeyError, ValueError, zipfile.BadZipFile):
-        return None
-    # SB3 writes a class's methods as "<function RCQLPolicy.__init__ at 0x...>"
-    init = str(policy.get("__init__", ""))
-    name = init.split()[1].split(".")[0] if init.startswith("<function ") else None
-    module = policy.get("__module__")
-    return (str(module), name) if module and name else None
 
 
 class OfflineAlgorithmMixin:

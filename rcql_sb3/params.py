@@ -270,6 +270,14 @@ def check_hyperparams(
     return checked
 
 
+def env_spec(env: Any) -> Any:
+    """:return: the ``EnvSpec`` of a gymnasium env or of a VecEnv's first env (``DummyVecEnv``), or None."""
+    spec = getattr(env, "spec", None)
+    if spec is None and getattr(env, "envs", None):
+        spec = getattr(env.envs[0], "spec", None)
+    return spec
+
+
 def check_env(env: Any, algo: str, verbose: int = 0, needed: bool = True) -> Any:
     """
     Fail early, in one sentence, for an env the algorithm cannot use (SB3 would assert later, or fail
@@ -300,9 +308,7 @@ def check_env(env: Any, algo: str, verbose: int = 0, needed: bool = True) -> Any
             )
         return env
     env = maybe_make_env(env, verbose)
-    spec = getattr(env, "spec", None)
-    if spec is None and hasattr(env, "envs"):  # DummyVecEnv
-        spec = getattr(env.envs[0], "spec", None)
+    spec = env_spec(env)
     name = spec.id if spec is not None else type(env).__name__
     space = getattr(env, "action_space", None)
     if space is not None and not isinstance(space, spaces.Box):

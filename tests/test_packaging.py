@@ -81,6 +81,7 @@ LAYERS = [
         "losses",
         "allocator",
         "hardware",
+        "saved_zip",
     ),
     ("policies", "callbacks", "evaluation", "offline", "finetune", "checkpoint", "behavior", "compiled"),
     ("rcql", "bc"),

@@ -8,6 +8,7 @@ from pathlib import Path
 from typing import Any
 
 from rcql_sb3.experiment.errors import UserError
+from rcql_sb3.saved_zip import policy_class_of, read_saved_data
 
 # --algo name -> (class name for get_algo_class, kwargs that define the algorithm, applied under the config)
 ALGOS: dict[str, tuple[str, dict[str, Any]]] = {
@@ -71,15 +72,14 @@ def detect_algo(path: str | Path) -> str:
     :return: rl-zoo algorithm name
     """
     try:
-        with zipfile.ZipFile(path) as archive:
-            data = json.loads(archive.read("data"))
+        data = read_saved_data(path)
     except (OSError, KeyError, zipfile.BadZipFile, json.JSONDecodeError) as e:
         raise UserError(f"{path} is not a Stable-Baselines3 model zip ({e})") from e
     module = str(data.get("policy_class", {}).get("__module__", ""))
     parts = module.split(".")
     if parts[0] == "rcql_sb3":
-        init = str(data.get("policy_class", {}).get("__init__", ""))
-        return "bc" if "BC" in init.split(".")[0] else "rcql"
+        saved = policy_class_of(data)
+        return "bc" if saved is not None and "BC" in saved[1] else "rcql"
     for name in parts:
         if name in KNOWN_ALGOS:
             return name
