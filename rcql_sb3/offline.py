@@ -25,7 +25,7 @@ from stable_baselines3.common.type_aliases import MaybeCallback
 from rcql_sb3.allocator import retain_freed_memory
 from rcql_sb3.buffers import StaticReplayBuffer
 from rcql_sb3.data import DatasetInfo
-from rcql_sb3.params import check_env, check_hyperparams, env_spec
+from rcql_sb3.params import check_env, check_hyperparams, check_keywords, env_spec
 from rcql_sb3.saved_zip import saved_policy_class
 
 SelfOffline = TypeVar("SelfOffline", bound="OfflineAlgorithmMixin")
@@ -229,6 +229,12 @@ class OfflineAlgorithmMixin:
     last_train_stats: dict[str, float] = {}  # replaced at every dump, never mutated
     #: the :mod:`rcql_sb3.params` table that checks this class's hyperparameters ("rcql", "bc")
     hyperparameter_table: str
+
+    def __new__(cls, *args: Any, **kwargs: Any) -> Any:
+        # Runs before __init__ binds its arguments: an unknown keyword gets a message that says where it
+        # belongs (a SAC online setting: finetune; a typo: the closest name), not Python's bare TypeError.
+        check_keywords(cls, kwargs)
+        return super().__new__(cls)
 
     @property
     def run_label(self) -> str:

@@ -12,6 +12,8 @@ Example: ``check_hyperparams("rcql", {"cql_alpha": -1.0})`` raises :class:`Hyper
 
 from __future__ import annotations
 
+import difflib
+import inspect
 import math
 import numbers
 import os
@@ -30,6 +32,7 @@ __all__ = [
     "UnsupportedSpaceError",
     "check_env",
     "check_hyperparams",
+    "check_keywords",
     "hyperparameters",
 ]
 
@@ -225,6 +228,61 @@ HYPERPARAMETERS: dict[str, Hyperparameter] = {
         Hyperparameter("compile", bool, choices=COMPILE_MODES),
     )
 }
+
+
+# Arguments of SB3's SAC that have no meaning in offline training (no env steps, the dataset is the buffer):
+# where each goes instead, so that a SAC call copied to RCQL fails with that, not a bare TypeError.
+SAC_ONLINE_ARGUMENTS = {
+    "learning_starts": "finetune",
+    "train_freq": "finetune",
+    "gradient_steps": "finetune",
+    "buffer_size": "finetune",
+    "replay_buffer_class": None,
+    "replay_buffer_kwargs": None,
+    "optimize_memory_usage": None,
+    "action_noise": None,
+    "use_sde": None,
+    "sde_sample_freq": None,
+    "use_sde_at_warmup": None,
+    "n_steps": None,
+}
+
+
+def check_keywords(cls: type, keywords: Mapping[str, Any]) -> None:
+    """
+    Refuse keyword arguments that ``cls.__init__`` does not take, saying where they belong.
+
+    Python's own error (``got an unexpected keyword argument``) says neither that a SAC argument is an
+    online setting nor which argument a typo meant.
+
+    :param cls: The algorithm class being constructed.
+    :param keywords: The keyword arguments of the call.
+    :raises TypeError: for the first keyword ``cls.__init__`` does not take.
+    """
+    accepted = [
+        n
+        for n, p in inspect.signature(cls.__init__).parameters.items()
+        if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY) and n != "self"
+    ]
+    for name in keywords:
+        if name in accepted:
+            continue
+        head = f"{cls.__name__}() got an unexpected keyword argument {name!r}"
+        if name in SAC_ONLINE_ARGUMENTS:
+            where = SAC_ONLINE_ARGUMENTS[name] if hasattr(cls, "finetune") else None
+            why = (
+                f"it is an online setting of SB3's SAC, and {cls.__name__} trains from the dataset "
+                "without env steps"
+            )
+            if where is not None:
+                raise TypeError(
+                    f"{head}: {why}; pass it to model.{where}(total_timesteps, {name}=...) instead"
+                )
+            raise TypeError(f"{head}: {why}, so it has no use here")
+        close = difflib.get_close_matches(name, accepted, n=1)
+        public = ", ".join(a for a in accepted if not a.startswith("_"))
+        hint = f"did you mean {close[0]!r}?" if close else f"it takes {public}"
+        raise TypeError(f"{head}: {hint}")
 
 
 def hyperparameters(algo: str, config: bool = False) -> dict[str, Hyperparameter]:

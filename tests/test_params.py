@@ -155,6 +155,32 @@ def test_constructors_check_before_building(cls, kwargs, match, monkeypatch):
         cls("MlpPolicy", gym.make("Hopper-v5"), dataset="never/loaded-v0", **kwargs)
 
 
+@pytest.mark.parametrize(
+    "cls, kwargs, message",
+    [
+        (
+            RCQL,
+            {"learning_starts": 100},
+            "RCQL() got an unexpected keyword argument 'learning_starts': it is an online setting of "
+            "SB3's SAC, and RCQL trains from the dataset without env steps; pass it to "
+            "model.finetune(total_timesteps, learning_starts=...) instead",
+        ),
+        (RCQL, {"train_freq": 1}, "pass it to model.finetune(total_timesteps, train_freq=...) instead"),
+        (RCQL, {"use_sde": True}, "without env steps, so it has no use here"),
+        (BC, {"learning_starts": 100}, "BC trains from the dataset without env steps, so it has no use here"),
+        (RCQL, {"cql_alph": 1.0}, "unexpected keyword argument 'cql_alph': did you mean 'cql_alpha'?"),
+        (RCQL, {"weight_temprature": 1.0}, "did you mean 'weight_temperature'?"),
+        (BC, {"zzz": 1}, "BC() got an unexpected keyword argument 'zzz': it takes policy, env, dataset,"),
+    ],
+)
+def test_unknown_keywords_say_where_they_belong(cls, kwargs, message, monkeypatch):
+    monkeypatch.setattr(cls, "_setup_model", lambda self: pytest.fail("built before the check"))
+    with pytest.raises(TypeError) as exc:
+        cls("MlpPolicy", gym.make("Hopper-v5"), dataset="never/loaded-v0", **kwargs)
+    assert message in str(exc.value)
+    assert "_init_setup_model" not in str(exc.value)
+
+
 @pytest.mark.parametrize("cls", [RCQL, BC])
 def test_discrete_action_space_is_one_clear_error(cls):
     with pytest.raises(UnsupportedSpaceError) as exc:
