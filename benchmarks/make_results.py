@@ -32,6 +32,7 @@ BEHAVIOR_SCORE = {
 ALGO_ORDER = ["bc", "cql", "rcql", "rcql-untuned", "rcql-relax-only", "rcql-weight-only", "rcql-bf16"]
 # RCQL − CQL of at least this many normalized points, in every seed, counts as "RCQL beats CQL" (issue 14)
 MARGIN = 10.0
+SEEDS_FOR_VERDICT = 2  # issue 14: both seeds must agree
 THESIS = {  # Table 1 of the thesis (D4RL v2, 1M steps): CQL reprod. and RCQL
     "hopper/random": (5.3, 31.3),
     "hopper/medium": (61.9, 100.3),
@@ -307,7 +308,7 @@ def long_section(runs: list[dict], plots: Path) -> list[str]:
         "### RCQL − CQL per seed (100k)",
         "",
         "Differences of the final / last-3 / all-evaluations scores, seed by seed; *beats* where every",
-        f"seed's last-3 difference is ≥ +{MARGIN:.0f} points.",
+        f"seed's last-3 difference is ≥ +{MARGIN:.0f} points, with at least {SEEDS_FOR_VERDICT} seeds.",
         "",
         "| dataset | seeds | final | last-3 | all evaluations | RCQL ≥ CQL + 10 in every seed |",
         "|---|---|---|---|---|---|",
@@ -327,6 +328,8 @@ def long_section(runs: list[dict], plots: Path) -> list[str]:
 
         cells = [" / ".join(f"{d:+.1f}" for d in diff(stat)) for stat in ("final", "last3", "all")]
         verdict = "yes" if all(d >= MARGIN for d in diff("last3")) else "no"
+        if len(seeds) < SEEDS_FOR_VERDICT:  # one seed swings by tens of points: no verdict from it
+            verdict = f"not yet ({len(seeds)} of {SEEDS_FOR_VERDICT} seeds)"
         lines.append(f"| {task} | {', '.join(map(str, seeds))} | " + " | ".join(cells) + f" | {verdict} |")
     lines += diagnostics_table(runs, "### Diagnostics at 100k (per run)", [])
     lines += gait_table(runs)

@@ -52,6 +52,9 @@ def test_long_section_says_beats_only_when_every_seed_is_ten_points_up(make_resu
     assert any(line.startswith(f"| {TASK} | rcql | 1 | 1.50 |") for line in lines)  # diagnostics
     runs[3] = record("rcql", 1, [10.0, 30.0, 40.0, 49.0])  # +9.7 in seed 1: not both seeds
     assert verdict_row(make_results.long_section(runs, tmp_path)).endswith("| no |")
+    one_seed = make_results.long_section([runs[0], runs[2]], tmp_path)  # +15 in seed 0, seed 1 not run
+    row = next(line for line in one_seed if line.startswith(f"| {TASK} | 0 |"))
+    assert row.endswith("| not yet (1 of 2 seeds) |")
 
 
 def test_long_section_tells_standing_from_hopping_where_runs_recorded_positions(make_results, tmp_path):
