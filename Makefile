@@ -28,7 +28,7 @@ install:
 # and print its D4RL-normalized score next to the dataset's own (behavior) score.
 demo: $(STAMP)
 	rm -rf $(DEMO_DIR)
-	$(PYTHON) -m rcql_sb3.train --algo rcql --dataset $(DEMO_DATASET) -f $(DEMO_DIR) --eval-freq 500 --eval-episodes 5 --num-threads 1
+	$(PYTHON) -m rcql_sb3.train --algo rcql --dataset $(DEMO_DATASET) -f $(DEMO_DIR) --eval-freq 500 --eval-episodes 5 --num-threads 1 --seed 0
 	$(PYTHON) -m rcql_sb3.plot $(DEMO_DIR) -o $(DEMO_DIR)/learning_curves.png
 	$(PYTHON) -m rcql_sb3.evaluate --algo rcql --dataset $(DEMO_DATASET) -f $(DEMO_DIR) -n 10
 	@echo "logs, model and evaluations.npz: $$(ls -d $(DEMO_DIR)/rcql/*_1); learning curve: $(DEMO_DIR)/learning_curves.png"

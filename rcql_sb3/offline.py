@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import io
 import json
+import os
 import pathlib
 import warnings
 from collections.abc import Iterable
@@ -327,11 +328,30 @@ class OfflineAlgorithmMixin:
         exclude: Iterable[str] | None = None,
         include: Iterable[str] | None = None,
     ) -> None:
-        """SB3's ``save``; the zip keeps ``dataset_info`` as a plain mapping (readable by any version)."""
+        """
+        SB3's ``save``, all or nothing: a path is written to a temporary file beside it and moved into
+        place, so that an interrupted save (Ctrl-C while ``EvalCallback`` writes ``best_model.zip``) leaves
+        the previous file, never a truncated zip. The zip keeps ``dataset_info`` as a plain mapping
+        (readable by any version).
+
+        :param path: Path of the zip (SB3 adds ``.zip`` when it has no suffix), or a file object.
+        :param exclude: Attributes not to save (SB3).
+        :param include: Attributes to save although SB3 excludes them by default.
+        """
         info = self.dataset_info
         self.dataset_info = info.to_dict()  # type: ignore[assignment]
         try:
-            super().save(path, exclude, include)  # type: ignore[misc]
+            if isinstance(path, (str, os.PathLike)):
+                final = pathlib.Path(path)
+                final = final.with_suffix(".zip") if final.suffix == "" else final  # as SB3's open_path
+                temporary = final.with_name(f".{final.name}.{os.getpid()}.partial")
+                try:
+                    super().save(temporary, exclude, include)  # type: ignore[misc]
+                    os.replace(temporary, final)
+                finally:
+                    temporary.unlink(missing_ok=True)
+            else:
+                super().save(path, exclude, include)  # type: ignore[misc]
         finally:
             self.dataset_info = info
 

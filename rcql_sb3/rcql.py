@@ -304,10 +304,15 @@ class RCQL(OfflineAlgorithmMixin, FinetuneMixin, BehaviorMixin, CompiledStepMixi
             return th.autocast(device_type=self.device.type, dtype=th.bfloat16)
         return contextlib.nullcontext()
 
+    @property
+    def needs_pretraining(self) -> bool:
+        """Whether the next ``learn`` pre-trains π_ψ (``behavior_pretrain_steps``) before its first step."""
+        return (self.uses_behavior or self.init_from_behavior) and not self._behavior_pretrained
+
     def _on_offline_training_start(self, progress_bar: bool = False) -> list[BaseCallback]:
         self._refit_callback = BehaviorRefitCallback(self.behavior_refit_freq)
         self._refit_callback.init_callback(self)
-        if (self.uses_behavior or self.init_from_behavior) and not self._behavior_pretrained:
+        if self.needs_pretraining:
             self.pretrain_behavior(progress_bar=progress_bar)
         elif self.optimality_weighting and not self.replay_buffer.has_stored_q:
             # Continuing from a saved model on a freshly built buffer: stored Q from the current critics.

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import importlib
+import importlib.util
 import inspect
 import os
 import subprocess
@@ -125,6 +126,55 @@ def test_bad_input_gives_one_line_errors(tmp_path, capsys, monkeypatch):
     assert code == 2 and "train one" in err
     code, _, err = run_main(plot, [str(tmp_path)], capsys)
     assert code == 2 and "no evaluations.npz" in err
+
+
+def test_flags_that_trip_rl_zoo_users_fail_or_say_so_before_a_run_folder(
+    tiny_dataset_id, tmp_path, capsys, monkeypatch
+):
+    logs = tmp_path / "logs"
+    # --env alone does not pick a dataset: the default one (Hopper's) does not fit HalfCheetah
+    code, _, err = run_main(train, ["--env", "HalfCheetah-v5", "-n", "2", "-f", str(logs)], capsys)
+    assert_one_line_error(
+        code,
+        err,
+        "--env HalfCheetah-v5 without --dataset: the default dataset rcql/hopper/medium-v0 is Hopper-v5's",
+    )
+    # a misspelt dataset id gets the close local ones
+    misspelt = tiny_dataset_id.replace("hopper", "hoper")
+    code, _, err = run_main(train, ["--dataset", misspelt, "-n", "2", "-f", str(logs)], capsys)
+    assert_one_line_error(code, err, f"dataset {misspelt} not found in ", f"(did you mean {tiny_dataset_id}")
+    if importlib.util.find_spec("tensorboard") is None:  # -tb without it: before the folder is made
+        code, _, err = run_main(
+            train, ["--dataset", tiny_dataset_id, "-n", "2", "-f", str(logs), "-tb", "tb"], capsys
+        )
+        assert_one_line_error(code, err, "--tensorboard-log needs tensorboard")
+    assert not logs.exists()
+
+    # rl_zoo3's --log-interval -1 is the default, not "never"; a task without an entry says it uses 'default'
+    seen = {}
+    monkeypatch.setattr(train, "run_training", lambda **kwargs: seen.update(kwargs))
+    assert (
+        train.main(["--dataset", tiny_dataset_id, "--log-interval", "-1"]) == 0
+        and seen["log_interval"] == 1000
+    )
+    monkeypatch.undo()
+    conf = tmp_path / "default-only.yml"
+    conf.write_text(yaml.safe_dump({"default": {"n_timesteps": 2, "batch_size": 16}}))
+    argv = [
+        "--algo",
+        "bc",
+        "--dataset",
+        tiny_dataset_id,
+        "-conf",
+        str(conf),
+        "-f",
+        str(logs),
+        "--eval-freq",
+        "-1",
+    ]
+    code, out, err = run_main(train, argv, capsys)
+    assert code == 0, err
+    assert f"note: {conf} has no entry for {tiny_dataset_id} or Hopper-v5: its 'default' entry is used" in out
 
 
 def test_unknown_task_and_bad_hyperparameter(tiny_dataset_id, tmp_path, capsys):
@@ -455,6 +505,48 @@ def test_evaluate_checks_reference_scores_and_the_dataset_before_the_episodes(
     assert code == 0 and "note: dataset rcqltest/hopper/tiny-typo-v0 is not in the local Minari root" in out
 
 
+def test_seed_is_drawn_and_recorded_and_flags_own_what_they_set(tiny_dataset_id, tmp_path, capsys):
+    logs = tmp_path / "logs"
+    argv = ["--algo", "bc", "--dataset", tiny_dataset_id, "-f", str(logs), "-n", "2", "--eval-freq", "-1"]
+    seeds = []
+    for n in (1, 2):  # no --seed, as rl_zoo3: a random seed per run, printed and recorded
+        code, out, err = run_main(train, [*argv, "-params", "batch_size:16"], capsys)
+        assert code == 0, err
+        run = logs / "bc" / f"{tiny_dataset_id.replace('/', '-')}_{n}" / tiny_dataset_id.replace("/", "-")
+        seed = yaml.safe_load((run / "config.yml").read_text())["seed"]
+        assert isinstance(seed, int) and 0 <= seed < 2**32 - 1
+        assert yaml.safe_load((run / "args.yml").read_text())["seed"] == seed and f", seed {seed}," in out
+        seeds.append(seed)
+    assert seeds[0] != seeds[1]
+    # RCQL's header says what -n does not count
+    code, out, err = run_main(
+        train,
+        ["--dataset", tiny_dataset_id, "-f", str(logs), "-n", "2", "--eval-freq", "-1", "-params", *TINY],
+        capsys,
+    )
+    assert code == 0, err
+    assert "2 gradient steps after 5 steps of behavior pre-training (behavior_pretrain_steps), seed " in out
+
+    # what a flag sets is not a hyperparameter: -params or an entry that sets it is refused
+    flags = [("dataset:x/y-v0", "--dataset"), ("env:Walker2d-v5", "--env"), ("seed:5", "--seed")]
+    flags += [("verbose:0", "--verbose"), ("tensorboard_log:tb", "-tb/--tensorboard-log")]
+    for key, flag in flags:
+        code, _, err = run_main(train, [*argv, "-params", key], capsys)
+        assert_one_line_error(
+            code, err, f"-params {key.split(':')[0]}:... is what {flag} sets: pass {flag} instead"
+        )
+    conf = tmp_path / "bc.yml"
+    conf.write_text(f"{tiny_dataset_id}:\n  n_timesteps: 2\n  dataset: {tiny_dataset_id}\n  seed: 3\n")
+    code, _, err = run_main(train, [*argv, "-conf", str(conf)], capsys)
+    assert_one_line_error(
+        code, err, f"entry '{tiny_dataset_id}' of {conf} sets seed: 3, which the run's --seed sets"
+    )
+    conf.write_text(f"{tiny_dataset_id}:\n  n_timesteps: 2\n  dataset: {tiny_dataset_id}\n")  # its own: fine
+    code, _, err = run_main(train, [*argv, "-conf", str(conf), "--seed", "4"], capsys)
+    assert code == 0, err
+    assert len(list((logs / "bc").iterdir())) == 3  # the refused ones made no run folder
+
+
 def test_failed_runs_are_marked_and_skipped(tiny_dataset_id, tmp_path, capsys):
     from stable_baselines3.common.callbacks import BaseCallback
 
@@ -474,34 +566,51 @@ def test_failed_runs_are_marked_and_skipped(tiny_dataset_id, tmp_path, capsys):
     finished = train.run_training("rcql", tiny_dataset_id, **kwargs)
     with pytest.raises(RuntimeError, match="boom"):
         train.run_training("rcql", tiny_dataset_id, callbacks=[FailAt(3, RuntimeError("boom"))], **kwargs)
-    with pytest.raises(KeyboardInterrupt):
+    with pytest.raises(KeyboardInterrupt) as interrupted:
         train.run_training("rcql", tiny_dataset_id, callbacks=[FailAt(3, KeyboardInterrupt())], **kwargs)
     task = tiny_dataset_id.replace("/", "-")
     run1, run2, run3 = (logs / "rcql" / f"{task}_{i}" for i in (1, 2, 3))
     assert Path(finished["run_path"]) == run1 and not (run1 / "FAILED").exists()
     failed = (run2 / "FAILED").read_text()
     assert failed.startswith("RuntimeError: boom\n") and "Traceback" in failed
-    assert (run3 / "FAILED").read_text().startswith("interrupted (KeyboardInterrupt)\n")
     assert (run2 / "evaluations.npz").is_file()  # evaluated at step 2, before it failed
+    # Ctrl-C keeps the model trained so far, as rl_zoo3 does, and the folder says where it stopped
+    said = f"interrupted at gradient step 3 of 4; the model so far is {run3 / f'{task}.zip'}"
+    assert str(interrupted.value).startswith(said) and f"continue it with -i {run3 / f'{task}.zip'}" in str(
+        interrupted.value
+    )
+    assert not (run3 / "FAILED").exists() and (run3 / "INTERRUPTED").read_text().startswith(said)
+    assert RCQL.load(run3 / f"{task}.zip").num_timesteps == 3
 
-    # rcql-evaluate takes the latest run that did not fail, and says which it skipped
+    # rcql-evaluate takes the latest run that did not fail (an interrupted one, with a note), and says
+    # which it skipped
     argv = ["--algo", "rcql", "--dataset", tiny_dataset_id, "-f", str(logs), "-n", "1", "--no-behavior"]
     code, out, err = run_main(evaluate, argv, capsys)
     assert code == 0, err
-    assert f"skipping {run3}: it failed (interrupted (KeyboardInterrupt))" in out
+    assert f"note: {run3} was {said}" in out and f"model:   {run3 / f'{task}.zip'}" in out
+    code, out, err = run_main(evaluate, [*argv, "--exp-id", "2"], capsys)
+    assert_one_line_error(code, err, f"run {run2} failed (RuntimeError: boom; see its FAILED file)")
+    (run3 / "INTERRUPTED").rename(run3 / "FAILED")  # as if it had failed: the latest good run is run 1
+    code, out, err = run_main(evaluate, argv, capsys)
+    assert code == 0, err
+    assert f"skipping {run3}: it failed ({said}" in out
     assert f"skipping {run2}: it failed (RuntimeError: boom)" in out
     assert f"model:   {run1 / f'{task}.zip'}" in out
-    code, _, err = run_main(evaluate, [*argv, "--exp-id", "2"], capsys)
-    assert_one_line_error(code, err, f"run {run2} failed (RuntimeError: boom; see its FAILED file)")
+    (run3 / "FAILED").rename(run3 / "INTERRUPTED")
     code, _, err = run_main(evaluate, [*argv, "--exp-id", "9"], capsys)  # runs exist, not this one
     assert_one_line_error(
         code, err, f"no run 9 of rcql on {tiny_dataset_id} in {logs / 'rcql'}: its runs are [1, 2, 3]"
     )
 
-    # rcql-plot leaves the failed run's curve out, and says so
+    # rcql-plot leaves the failed run's curve out, and says so; the interrupted one's is in, with a note
     code, out, err = run_main(plot, [str(logs), "-o", str(tmp_path / "curves.png")], capsys)
     assert code == 0, err
-    assert f"skipping {run2}: it failed (RuntimeError: boom)" in out and f"rcql {task}: 1 run(s)" in out
+    assert f"skipping {run2}: it failed (RuntimeError: boom)" in out and f"rcql {task}: 2 run(s)" in out
+    assert f"note: {run3} was interrupted at gradient step 3 of 4: its curve stops there" in out
+    code, _, err = run_main(plot, [str(run2), "-o", str(tmp_path / "curves.png")], capsys)
+    assert_one_line_error(
+        code, err, f"every run with evaluations under {run2} failed ({run2}: RuntimeError: boom)"
+    )
 
     # a training run that diverges is one line too, and marked
     code, _, err = run_main(
@@ -526,7 +635,7 @@ def test_suite_runs_outside_the_checkout():
 
 
 @pytest.mark.skipif(sys.platform == "win32", reason="SIGTERM")
-def test_a_killed_training_job_is_marked_failed_like_an_interrupted_one(tiny_dataset_id, tmp_path):
+def test_a_killed_training_job_saves_its_model_like_an_interrupted_one(tiny_dataset_id, tmp_path):
     import signal
     import time
 
@@ -544,11 +653,12 @@ def test_a_killed_training_job_is_marked_failed_like_an_interrupted_one(tiny_dat
             time.sleep(0.1)
         assert proc.poll() is None, proc.communicate()
         proc.send_signal(signal.SIGTERM)  # `kill`, or a batch scheduler ending the job
-        _, err = proc.communicate(timeout=120)
+        _, err = proc.communicate(timeout=300)  # it saves its model first
     finally:
         proc.kill()
-    assert proc.returncode == 130 and "interrupted" in err, err
-    assert (run / "FAILED").read_text().startswith("interrupted (KeyboardInterrupt)\n")
+    assert proc.returncode == 130 and "rcql-train: interrupted at gradient step " in err, err
+    assert (run / "INTERRUPTED").read_text().startswith("interrupted at gradient step ")
+    assert not (run / "FAILED").exists() and (run / f"{tiny_dataset_id.replace('/', '-')}.zip").is_file()
 
 
 def test_plot_keeps_grid_points_and_study_trials_apart_and_merges_only_seeds():

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import math
 import zipfile
 from pathlib import Path
@@ -428,6 +429,35 @@ def test_bad_hyperparameters_are_rejected(env, tiny_dataset_id):
         make(env, tiny_dataset_id, weight_temperature=0.0)
     with pytest.raises(ValueError, match="penalty_form"):
         make(env, tiny_dataset_id, penalty_form="median")
+
+
+@pytest.mark.parametrize("cls", [RCQL, BC])
+def test_save_is_all_or_nothing(cls, env, tiny_dataset_id, tmp_path, monkeypatch):
+    import stable_baselines3.common.base_class as base_class
+
+    model = cls("MlpPolicy", env, dataset=tiny_dataset_id, batch_size=16, seed=0, device="cpu")
+    model.save(tmp_path / "model")  # no suffix: SB3 adds .zip, and so does the move into place
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["model.zip"]
+    before = (tmp_path / "model.zip").read_bytes()
+    real = base_class.save_to_zip_file
+
+    def interrupted(save_path, *args, **kwargs):  # Ctrl-C half-way through writing the zip
+        with open(save_path, "wb") as f:
+            f.write(before[: len(before) // 2])
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(base_class, "save_to_zip_file", interrupted)
+    model.learning_rate = 1e-5  # something new to save
+    with pytest.raises(KeyboardInterrupt):
+        model.save(tmp_path / "model.zip")
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["model.zip"]  # no partial file left
+    assert (tmp_path / "model.zip").read_bytes() == before  # the previous model, whole
+    monkeypatch.setattr(base_class, "save_to_zip_file", real)
+    model.save(str(tmp_path / "model.zip"))
+    assert cls.load(tmp_path / "model.zip").learning_rate == 1e-5
+    buffer = io.BytesIO()  # a file object is written directly
+    model.save(buffer)
+    assert buffer.getvalue()[:2] == b"PK"
 
 
 def test_load_checks_the_hyperparameters_it_replaces(env, tiny_dataset_id, tmp_path):

@@ -27,8 +27,8 @@ class OneLineArgumentParser(argparse.ArgumentParser):
 def terminate_as_interrupt() -> Iterator[None]:
     """
     Inside the block SIGTERM (``kill``, a batch scheduler ending a job) raises ``KeyboardInterrupt``, as
-    Ctrl-C does: the run folder is marked ``FAILED`` (so that ``rcql-plot`` and ``rcql-evaluate`` do not
-    take it for a finished run) and its checkpoints stay resumable. Python's default for SIGTERM is to
+    Ctrl-C does: the run saves its model so far and is marked ``INTERRUPTED`` (so that it is not taken
+    for a finished run) and its checkpoints stay resumable. Python's default for SIGTERM is to
     end at once, with no marker.
     """
     if threading.current_thread() is not threading.main_thread():  # only the main thread takes signals
@@ -65,6 +65,7 @@ def run_cli(
         message = " ".join(str(e).split())  # one line, also for a multi-line message from below
         print(f"{parser.prog}: error: {message}", file=sys.stderr)
         return 2
-    except KeyboardInterrupt:
-        print(f"{parser.prog}: interrupted", file=sys.stderr)
+    except KeyboardInterrupt as e:
+        said = " ".join(str(e).split())  # TrainingInterrupted says where the model so far is
+        print(f"{parser.prog}: {said if said.startswith('interrupted') else 'interrupted'}", file=sys.stderr)
         return 130

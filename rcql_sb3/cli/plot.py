@@ -22,7 +22,7 @@ from typing import Any
 import numpy as np
 
 from rcql_sb3.cli.common import CLIError, OneLineArgumentParser, run_cli
-from rcql_sb3.experiment.folder import run_failure
+from rcql_sb3.experiment.folder import run_failure, run_interruption
 
 # where a run's online fine-tuning phase writes (rcql-train --finetune-steps): <run>/finetune/
 FINETUNE_FOLDER = "finetune"
@@ -114,25 +114,30 @@ def plot_learning_curves(
     :param title: figure title
     :return: ``output``, ``metric`` (``normalized_scores`` or ``results``), ``lines``: label ->
         (steps, mean, std, number of runs), and ``skipped``: run folder -> error of the runs left out
-        because they are marked FAILED (their curves stop where they broke off)
+        because they are marked FAILED (their curves stop where they broke off), ``interrupted``: run
+        folder -> where the runs that are plotted although they were interrupted stopped
     """
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    files, skipped = [], {}
+    files, skipped, interrupted = [], {}, {}
     for f in find_evaluations(paths):
         failure = run_failure(f.parent)
         if failure is None:
             files.append(f)
+            if run_interruption(f.parent) is not None:
+                interrupted[str(f.parent)] = run_interruption(f.parent)
         else:
             skipped[str(f.parent)] = failure
-    if not files:
-        note = f" ({len(skipped)} failed run(s) skipped)" if skipped else ""
+    if not files and skipped:
         raise CLIError(
-            f"no evaluations.npz under {', '.join(map(str, paths))}{note}: train with --eval-freq > 0"
+            f"every run with evaluations under {', '.join(map(str, paths))} failed "
+            f"({'; '.join(f'{run}: {why}' for run, why in skipped.items())}): see their FAILED files"
         )
+    if not files:
+        raise CLIError(f"no evaluations.npz under {', '.join(map(str, paths))}: train with --eval-freq > 0")
     has_scores = []
     for f in files:
         try:
@@ -169,7 +174,13 @@ def plot_learning_curves(
     output.parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(output, dpi=120)
     plt.close(fig)
-    return {"output": str(output), "metric": key, "lines": lines, "skipped": skipped}
+    return {
+        "output": str(output),
+        "metric": key,
+        "lines": lines,
+        "skipped": skipped,
+        "interrupted": interrupted,
+    }
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -198,6 +209,8 @@ def main(argv: Sequence[str] | None = None) -> int:
         result = plot_learning_curves(paths, output, group=not args.no_group, title=args.title)
         for run, failure in result["skipped"].items():
             print(f"skipping {run}: it failed ({failure})")
+        for run, where in result["interrupted"].items():
+            print(f"note: {run} was {where.split(';')[0]}: its curve stops there")
         for label, (steps, mean, std, n) in result["lines"].items():
             print(f"{label}: {n} run(s), last at {int(steps[-1])} steps: {mean[-1]:.1f} +/- {std[-1]:.1f}")
         print(f"learning curves: {result['output']}")

@@ -12,9 +12,10 @@ Each run writes ``<log-folder>/<algo>/<task>_<N>/``::
 where ``<task>`` is the dataset id with ``/`` replaced by ``-``. Offline, a timestep is one gradient step.
 With ``--finetune-steps N`` the model then fine-tunes online for N env steps (``RCQL.finetune`` with the
 config's ``finetune:`` block) and writes the same files, counted in env steps, to ``<run>/finetune/``.
-Hyperparameters are checked (rcql_sb3/params.py) before the folder is made; a run that fails or is
-interrupted once it exists gets a ``FAILED`` file (the error, then its traceback), and ``rcql-evaluate``,
-``rcql-plot`` and the benchmark runner skip it.
+Hyperparameters are checked (rcql_sb3/params.py) before the folder is made; a run that fails once it
+exists gets a ``FAILED`` file (the error, then its traceback), and ``rcql-evaluate``, ``rcql-plot`` and
+the benchmark runner skip it. Ctrl-C or SIGTERM saves the model trained so far as ``<task>.zip`` (as
+rl_zoo3 does) and writes an ``INTERRUPTED`` file saying at which step.
 """
 
 from __future__ import annotations
@@ -46,7 +47,13 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "-n", "--n-timesteps", type=int, default=-1, help="gradient steps (default: from config)"
     )
-    parser.add_argument("--seed", type=int, default=0, help="random seed (default: 0; -1: random)")
+    parser.add_argument(
+        "--seed",
+        type=int,
+        default=-1,
+        help="random seed (default: -1: a random one, drawn and recorded in config.yml and args.yml, as "
+        "rl_zoo3 does)",
+    )
     parser.add_argument("-f", "--log-folder", default="logs", help="log folder (default: logs)")
     parser.add_argument(
         "-conf", "--conf-file", default=None, help="hyperparameter YAML (default: zoo_configs/<algo>.yml)"
@@ -92,7 +99,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--log-interval",
         type=int,
         default=1000,
-        help="log training stats every N gradient steps (default: 1000)",
+        help="log training stats every N gradient steps (default: 1000; -1: the default, as in rl_zoo3; "
+        "0: none)",
     )
     parser.add_argument(
         "--num-threads", type=int, default=-1, help="torch CPU threads (default: -1, torch's choice)"
@@ -113,7 +121,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
 
     def run(args: argparse.Namespace) -> int:
-        # a killed job is marked FAILED like an interrupted one
+        # a killed job saves its model so far, as Ctrl-C does
         with terminate_as_interrupt():
             run_training(
                 algo=args.algo,
@@ -131,7 +139,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 device=args.device,
                 progress=args.progress,
                 trained_agent=args.trained_agent,
-                log_interval=args.log_interval,
+                log_interval=1000 if args.log_interval < 0 else args.log_interval,
                 num_threads=args.num_threads,
                 verbose=args.verbose,
                 cli_args=vars(args),

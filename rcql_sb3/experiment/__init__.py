@@ -17,12 +17,20 @@ User mistakes raise :class:`~rcql_sb3.experiment.errors.UserError` (the tools pr
 from rcql_sb3.experiment.algos import ALGOS, detect_algo, get_algo_class
 from rcql_sb3.experiment.config import RunSpec, parse_params, resolve_hyperparams, resolve_run, task_name
 from rcql_sb3.experiment.errors import USER_ERRORS, UserError
-from rcql_sb3.experiment.folder import FAILED_FILE, find_model, marks_failure, run_failure
+from rcql_sb3.experiment.folder import (
+    FAILED_FILE,
+    INTERRUPTED_FILE,
+    find_model,
+    marks_failure,
+    run_failure,
+    run_interruption,
+)
 from rcql_sb3.experiment.run import run_training
 
 __all__ = [
     "ALGOS",
     "FAILED_FILE",
+    "INTERRUPTED_FILE",
     "USER_ERRORS",
     "RunSpec",
     "UserError",
@@ -34,6 +42,7 @@ __all__ = [
     "resolve_hyperparams",
     "resolve_run",
     "run_failure",
+    "run_interruption",
     "run_training",
     "task_name",
 ]

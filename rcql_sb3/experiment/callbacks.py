@@ -11,6 +11,16 @@ import numpy as np
 from rcql_sb3.experiment.errors import UserError
 
 
+def check_tensorboard(tensorboard_log: str | None) -> None:
+    """Fail in one line, before a run folder is made, when TensorBoard logging is asked for without it."""
+    if tensorboard_log is None:
+        return
+    try:
+        import tensorboard  # noqa: F401
+    except ImportError as e:
+        raise UserError("--tensorboard-log needs tensorboard: pip install tensorboard") from e
+
+
 def make_logger(run_path: Path, tensorboard_log: str | None, tb_name: str, verbose: int) -> Any:
     """
     :param run_path: the folder of ``progress.csv``
@@ -25,10 +35,7 @@ def make_logger(run_path: Path, tensorboard_log: str | None, tb_name: str, verbo
     if verbose >= 1:
         formats.append(make_output_format("stdout", str(run_path)))
     if tensorboard_log is not None:
-        try:
-            import tensorboard  # noqa: F401
-        except ImportError as e:
-            raise UserError("--tensorboard-log needs tensorboard: pip install tensorboard") from e
+        check_tensorboard(tensorboard_log)
         tb_path = Path(tensorboard_log) / tb_name
         formats.append(make_output_format("tensorboard", str(tb_path)))
     return Logger(str(run_path), formats)

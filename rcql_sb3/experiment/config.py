@@ -23,6 +23,15 @@ if TYPE_CHECKING:
 
 # Keys of a config entry that are not constructor arguments of the algorithm.
 NON_ALGO_KEYS = ("n_timesteps", "policy", "dataset", "env", "finetune")
+# What a run's flags set, not its config entry: -params or an entry that sets one of them would either be
+# ignored (the dataset, the env) or clash with the flag's value (seed: "got multiple values").
+FLAG_KEYS = {
+    "dataset": "--dataset",
+    "env": "--env",
+    "seed": "--seed",
+    "tensorboard_log": "-tb/--tensorboard-log",
+    "verbose": "--verbose",
+}
 
 
 def task_name(dataset_id: str) -> str:
@@ -301,7 +310,18 @@ def resolve_run(
     :param finetune_steps: ``--finetune-steps`` (None or < 0: the entry's ``finetune: n_timesteps``)
     :return: the run
     """
+    for name in sorted(FLAG_KEYS.keys() & (overrides or {}).keys()):
+        raise UserError(f"-params {name}:... is what {FLAG_KEYS[name]} sets: pass {FLAG_KEYS[name]} instead")
     config_key, params = resolve_hyperparams(algo, dataset, env_id, conf_file, overrides)
+    for name in sorted(FLAG_KEYS.keys() & params.keys()):
+        if name in ("dataset", "env") and params[name] in (None, dataset, env_id):
+            params.pop(name)  # the run's own (an exported entry may name its task): nothing to refuse
+            continue
+        where = conf_file if conf_file is not None else f"zoo_configs/{algo}.yml"
+        raise UserError(
+            f"entry '{config_key}' of {where} sets {name}: {params[name]!r}, which the run's "
+            f"{FLAG_KEYS[name]} sets: remove it from the entry, or pass {FLAG_KEYS[name]}"
+        )
     if n_timesteps is not None and n_timesteps > 0:
         params["n_timesteps"] = n_timesteps
     steps, finetune_kwargs = resolve_finetune(algo, params, finetune_steps)

@@ -14,3 +14,9 @@ class UserError(Exception):
 # Errors of the layers below that describe a user mistake in one sentence: reported like UserError.
 # FloatingPointError is training diverging (check_finite), which names the step and what to change.
 USER_ERRORS = (UserError, DatasetError, HyperparameterError, UnsupportedSpaceError, FloatingPointError)
+
+
+class TrainingInterrupted(KeyboardInterrupt):
+    """Ctrl-C (or SIGTERM) during a run once its folder exists: the model trained so far is saved, as
+    rl_zoo3 saves it, and the message says where it is and how to go on. A ``KeyboardInterrupt``, so
+    that whatever stops on Ctrl-C still stops."""

@@ -1,5 +1,5 @@
 """The rl-zoo-style run folder ``<log_folder>/<algo>/<task>_<N>/``: making it, its config files, its
-``FAILED`` marker, and finding a run's model in it again."""
+``FAILED`` and ``INTERRUPTED`` markers, and finding a run's model in it again."""
 
 from __future__ import annotations
 
@@ -12,11 +12,21 @@ from typing import Any
 import yaml
 
 from rcql_sb3.experiment.config import RunSpec, task_name
-from rcql_sb3.experiment.errors import UserError
+from rcql_sb3.experiment.errors import TrainingInterrupted, UserError
 
 # Written into a run folder when its training raised or was interrupted: the error's first line, then
 # the traceback. rcql-evaluate, rcql-plot and the benchmark runner skip such runs.
 FAILED_FILE = "FAILED"
+# Written instead when the run was stopped (Ctrl-C, SIGTERM) and saved its model so far, as rl_zoo3 does:
+# its first line says at which step. Such a run is usable (rcql-evaluate, rcql-plot take it, with a note).
+INTERRUPTED_FILE = "INTERRUPTED"
+
+
+def _first_line(path: Path, empty: str) -> str | None:
+    if not path.is_file():
+        return None
+    lines = path.read_text(errors="replace").splitlines()
+    return lines[0].strip() if lines and lines[0].strip() else empty
 
 
 def run_failure(run_path: str | Path) -> str | None:
@@ -24,23 +34,32 @@ def run_failure(run_path: str | Path) -> str | None:
     :param run_path: a run folder
     :return: the first line of its ``FAILED`` marker (the error), or None when it has none
     """
-    path = Path(run_path) / FAILED_FILE
-    if not path.is_file():
-        return None
-    lines = path.read_text(errors="replace").splitlines()
-    return lines[0].strip() if lines and lines[0].strip() else "failed"
+    return _first_line(Path(run_path) / FAILED_FILE, "failed")
+
+
+def run_interruption(run_path: str | Path) -> str | None:
+    """
+    :param run_path: a run folder
+    :return: the first line of its ``INTERRUPTED`` marker (where it stopped), or None when it has none
+    """
+    return _first_line(Path(run_path) / INTERRUPTED_FILE, "interrupted")
 
 
 @contextlib.contextmanager
 def marks_failure(run_path: str | Path) -> Iterator[None]:
     """
     Write ``run_path/FAILED`` (the error and its traceback) when the block raises or is interrupted,
-    then re-raise, so that a half-written run folder is never taken for a finished one.
+    then re-raise, so that a half-written run folder is never taken for a finished one; a
+    :class:`TrainingInterrupted` (the model so far saved) writes ``run_path/INTERRUPTED`` instead.
 
     :param run_path: the run folder, already created
     """
     try:
         yield
+    except TrainingInterrupted as e:
+        with contextlib.suppress(OSError):
+            (Path(run_path) / INTERRUPTED_FILE).write_text(f"{' '.join(str(e).split())}\n")
+        raise
     except BaseException as e:
         summary = "interrupted (KeyboardInterrupt)" if isinstance(e, KeyboardInterrupt) else None
         summary = summary or f"{type(e).__name__}: {' '.join(str(e).split())}".rstrip(": ")
@@ -77,7 +96,8 @@ def make_run_folder(log_folder: str | Path, spec: RunSpec, resumed_name: str | N
         run_path = log_path / f"{spec.task}_{get_latest_run_id(log_path, spec.task) + 1}"
     try:
         (run_path / spec.task).mkdir(parents=True, exist_ok=resumed_name is not None)
-        (run_path / FAILED_FILE).unlink(missing_ok=True)  # a resumed run is no longer the failed one
+        for marker in (FAILED_FILE, INTERRUPTED_FILE):  # a resumed run is no longer the stopped one
+            (run_path / marker).unlink(missing_ok=True)
     except OSError as e:
         raise UserError(
             f"cannot create the run folder {run_path}: {e.strerror or e} (pick another -f)"
@@ -117,7 +137,8 @@ def find_model(
     :param exp_id: run number (0: the latest)
     :param load_best: the best model of the evaluations instead of the final one
     :param load_checkpoint: the checkpoint saved at this many gradient steps
-    :return: the zip's path. The latest run skips runs marked FAILED, and says so.
+    :return: the zip's path. The latest run skips runs marked FAILED, and says so; an interrupted run
+        (``INTERRUPTED``: its model is the one trained until the interruption) is taken, with a note.
     """
     task = task_name(dataset)
     log_path = Path(log_folder) / algo
@@ -149,6 +170,8 @@ def find_model(
     if not finished:
         raise UserError(f"every run of {algo} on {dataset} in {log_path} failed (see their FAILED files)")
     run_path = finished[-1]
+    if run_interruption(run_path) is not None:
+        print(f"note: {run_path} was {run_interruption(run_path)}")
     if load_best:
         path, why = run_path / "best_model.zip", "runs save best_model.zip only with evaluation on"
     elif load_checkpoint is not None:

@@ -9,7 +9,10 @@ its Minari dataset: the envs and the transitions come from that object), :func:`
 
 from __future__ import annotations
 
+import dataclasses
+import difflib
 import os
+import secrets
 import time
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -18,9 +21,14 @@ from typing import TYPE_CHECKING, Any
 import gymnasium as gym
 
 from rcql_sb3.experiment.algos import ALGOS, check_algo, constructor_defaults, detect_algo, get_algo_class
-from rcql_sb3.experiment.callbacks import evaluation_summary, make_eval_callback, make_logger
+from rcql_sb3.experiment.callbacks import (
+    check_tensorboard,
+    evaluation_summary,
+    make_eval_callback,
+    make_logger,
+)
 from rcql_sb3.experiment.config import RunSpec, resolve_run
-from rcql_sb3.experiment.errors import UserError
+from rcql_sb3.experiment.errors import TrainingInterrupted, UserError
 from rcql_sb3.experiment.finetune import run_finetune
 from rcql_sb3.experiment.folder import make_run_folder, marks_failure, write_run_config
 from rcql_sb3.experiment.records import git_commit, json_values
@@ -75,12 +83,15 @@ def open_dataset(dataset_id: str) -> minari.MinariDataset:
     :return: the open dataset, from which the run makes its envs and reads its transitions
     """
     from rcql_sb3.data import dataset_path, is_local, minari_root, open_minari
+    from rcql_sb3.data.minari_io import local_dataset_ids
     from rcql_sb3.datasets import ensure_dataset
 
     ensure_dataset(dataset_id)
     if not is_local(dataset_id):
+        close = difflib.get_close_matches(dataset_id, local_dataset_ids(), n=3)
+        near = f" (did you mean {' or '.join(close)}?)" if close else ""
         raise UserError(
-            f"dataset {dataset_id} not found in {minari_root()}: download it with "
+            f"dataset {dataset_id} not found in {minari_root()}{near}: download it with "
             f"`minari download {dataset_id}`, or set MINARI_DATASETS_PATH to the folder that holds it"
         )
     try:
@@ -136,6 +147,15 @@ def find_resume(
 #: what a resumed run may set otherwise than its checkpoint: the compiled step makes the same updates
 #: (tests/test_compile.py), a longer run continues the same one, the fine-tuning phase comes after
 RESUME_MAY_CHANGE = frozenset({"compile", "n_timesteps", "finetune"})
+
+
+def pretraining(model: Any) -> str:
+    """:return: what the header says of the behavior pre-training that a first ``learn`` runs first
+    (``-n`` counts only the steps after it)."""
+    steps = getattr(model, "behavior_pretrain_steps", 0)
+    if not steps or not getattr(model, "needs_pretraining", False):
+        return ""
+    return f" after {steps} steps of behavior pre-training (behavior_pretrain_steps)"
 
 
 #: constructor arguments the run sets itself (its dataset, seed, device, logging), not hyperparameters
@@ -318,7 +338,8 @@ def run_training(
     :param algo: ``rcql``, ``cql`` (RCQL with relaxation and optimality weighting off) or ``bc``
     :param dataset: Minari dataset id (default: the dataset shipped with the package)
     :param n_timesteps: gradient steps (default: the config's ``n_timesteps``)
-    :param seed: random seed (None: random)
+    :param seed: random seed (None: one is drawn, recorded in the run's config and result; a resumed run
+        keeps its checkpoint's)
     :param log_folder: root of the run folders (``<log_folder>/<algo>/<task>_<N>``)
     :param hyperparams: overrides of the config entry (like ``-params``)
     :param env: evaluation env id (default: the dataset's env)
@@ -359,13 +380,28 @@ def run_training(
     from rcql_sb3.datasets import DEFAULT_DATASET_ID
 
     check_run_flags(algo, eval_freq, eval_episodes, device, trained_agent)
+    check_tensorboard(tensorboard_log)
     if num_threads > 0:
         import torch as th
 
         th.set_num_threads(num_threads)
+    defaulted = dataset is None
     dataset = dataset or DEFAULT_DATASET_ID
     data = open_dataset(dataset)
     train_env = make_env(data, env)
+    if (
+        defaulted
+        and env is not None
+        and (
+            train_env.observation_space.shape != data.observation_space.shape
+            or train_env.action_space.shape != data.action_space.shape
+        )
+    ):
+        raise UserError(
+            f"--env {env} without --dataset: the default dataset {dataset} is "
+            f"{getattr(data.env_spec, 'id', 'another env')}'s and does not fit {env}; pass --dataset with a "
+            f"dataset of {env} (a Minari id)"
+        )
     env_id = train_env.spec.id if train_env.spec is not None else env
     if not isinstance(train_env.action_space, gym.spaces.Box):
         raise UserError(
@@ -373,7 +409,20 @@ def run_training(
             f"{env_id or 'the env'} has {train_env.action_space}"
         )
     spec = resolve_run(algo, dataset, env_id, seed, conf_file, hyperparams, n_timesteps, finetune_steps)
+    if spec.config_key == "default" and verbose >= 1:
+        print(
+            f"note: {conf_file or f'zoo_configs/{algo}.yml'} has no entry for {dataset} or {env_id}: "
+            "its 'default' entry is used"
+        )
     resume = find_resume(checkpoint_dir, checkpoint_freq, spec.n_timesteps, trained_agent)
+    if seed is None:
+        # drawn here, as rl_zoo3 draws it, so that the run records the seed it used; a resumed run
+        # keeps its own
+        kept = resume.meta.get("seed") if resume is not None else None
+        seed = kept if kept is not None else secrets.randbelow(2**32 - 1)
+        spec = dataclasses.replace(spec, seed=seed)
+        if cli_args is not None:
+            cli_args = {**cli_args, "seed": seed}
     if resume is not None:
         check_resume_matches(resume, spec)
     model = build_model(spec, train_env, data, device, trained_agent, resume)
@@ -384,13 +433,15 @@ def run_training(
             f"{run_path} is finished, its fine-tuning too ({finished}): nothing to resume (delete "
             f"{checkpoint_dir} to train again)"
         )
-    # from here on a failure leaves the folder marked FAILED (rcql-evaluate and rcql-plot skip it)
+    # from here on a failure leaves the folder marked FAILED (rcql-evaluate and rcql-plot skip it), an
+    # interruption saves the model so far and marks it INTERRUPTED (they take it)
     with marks_failure(run_path):
         config_path = write_run_config(run_path, spec, cli_args)
         if verbose >= 1:
+            before = pretraining(model) if resume is None else ""
             print(
-                f"{algo} on {dataset} ({env_id}), {spec.n_timesteps} gradient steps, "
-                f"config '{spec.config_key}': {run_path}"
+                f"{algo} on {dataset} ({env_id}), {spec.n_timesteps} gradient steps{before}, "
+                f"seed {spec.seed}, config '{spec.config_key}': {run_path}"
             )
         model.set_logger(
             make_logger(run_path, tensorboard_log, f"{spec.task}_{run_path.name.rsplit('_', 1)[1]}", verbose)
@@ -416,16 +467,32 @@ def run_training(
             print(f"The checkpoint is at the run's last step ({resume.step}): finishing it without training")
         # learn() also for no step left: what it does around the steps (the env's reset, the callbacks'
         # start and end, the last log dump) is what a fine-tuning that follows starts from
-        model.learn(
-            steps_left,
-            callback=callback_list,
-            log_interval=log_interval,
-            reset_num_timesteps=trained_agent is None and resume is None,
-            progress_bar=progress,
-        )
+        model_path = run_path / f"{spec.task}.zip"
+        try:
+            model.learn(
+                steps_left,
+                callback=callback_list,
+                log_interval=log_interval,
+                reset_num_timesteps=trained_agent is None and resume is None,
+                progress_bar=progress,
+            )
+        except KeyboardInterrupt as e:
+            # as rl_zoo3: Ctrl-C keeps the model trained so far (the run folder says it was interrupted)
+            model.save(model_path)
+            if checkpoint_dir is None:
+                go_on = f"continue it with -i {model_path}"
+            elif model.num_timesteps >= checkpoint_freq:
+                go_on = "rerun the same command to resume from its last checkpoint"
+            else:
+                go_on = (
+                    f"no checkpoint yet, the first is at step {checkpoint_freq}: rerunning starts it again"
+                )
+            raise TrainingInterrupted(
+                f"interrupted at gradient step {model.num_timesteps} of {spec.n_timesteps}; the model so far "
+                f"is {model_path} ({go_on})"
+            ) from e
         # a resumed run counts the time of its earlier stretches too (up to their last checkpoint)
         train_time = time.perf_counter() - start + (resume.meta.get("train_time_s", 0.0) if resume else 0.0)
-        model_path = run_path / f"{spec.task}.zip"
         model.save(model_path)
 
         result: dict[str, Any] = {
@@ -472,20 +539,33 @@ def run_training(
                 finetune_path.rename(finetune_path.with_name(f"finetune.stopped-{n}"))
                 if verbose >= 1:
                     print(f"Fine-tuning again from the offline model; the stopped one: finetune.stopped-{n}")
-            result["finetune"] = run_finetune(
-                model,
-                spec.finetune_steps,
-                spec.finetune_kwargs,
-                finetune_path,
-                spec.task,
-                make_eval_env=make_eval_env,
-                make_logger=lambda path: make_logger(path, tensorboard_log, f"{spec.task}_finetune", verbose),
-                seed=seed,
-                eval_freq=eval_freq,
-                eval_episodes=eval_episodes,
-                save_freq=save_freq,
-                progress=progress,
-                verbose=verbose,
-            )
+            try:
+                result["finetune"] = run_finetune(
+                    model,
+                    spec.finetune_steps,
+                    spec.finetune_kwargs,
+                    finetune_path,
+                    spec.task,
+                    make_eval_env=make_eval_env,
+                    make_logger=lambda path: make_logger(
+                        path, tensorboard_log, f"{spec.task}_finetune", verbose
+                    ),
+                    seed=seed,
+                    eval_freq=eval_freq,
+                    eval_episodes=eval_episodes,
+                    save_freq=save_freq,
+                    progress=progress,
+                    verbose=verbose,
+                )
+            except KeyboardInterrupt as e:
+                # the offline model is complete; a fine-tuning keeps no checkpoints of its own
+                go_on = (
+                    "rerunning the same command fine-tunes again from it"
+                    if checkpoint_dir is not None
+                    else f"fine-tune it again with RCQL.load({str(model_path)!r}, dataset=...).finetune(...)"
+                )
+                raise TrainingInterrupted(
+                    f"interrupted while fine-tuning; the offline model {model_path} is complete ({go_on})"
+                ) from e
         train_env.close()
         return result
