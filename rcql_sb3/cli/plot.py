@@ -127,8 +127,8 @@ def plot_learning_curves(
         failure = run_failure(f.parent)
         if failure is None:
             files.append(f)
-            if run_interruption(f.parent) is not None:
-                interrupted[str(f.parent)] = run_interruption(f.parent)
+            if (stopped := run_interruption(f.parent)) is not None:
+                interrupted[str(f.parent)] = stopped
         else:
             skipped[str(f.parent)] = failure
     if not files and skipped:

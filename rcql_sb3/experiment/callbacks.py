@@ -34,8 +34,7 @@ def make_logger(run_path: Path, tensorboard_log: str | None, tb_name: str, verbo
     formats = [make_output_format("csv", str(run_path))]
     if verbose >= 1:
         formats.append(make_output_format("stdout", str(run_path)))
-    if tensorboard_log is not None:
-        check_tensorboard(tensorboard_log)
+    if tensorboard_log is not None:  # run_training checked it is installed (check_tensorboard)
         tb_path = Path(tensorboard_log) / tb_name
         formats.append(make_output_format("tensorboard", str(tb_path)))
     return Logger(str(run_path), formats)

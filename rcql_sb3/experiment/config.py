@@ -310,8 +310,9 @@ def resolve_run(
     :param finetune_steps: ``--finetune-steps`` (None or < 0: the entry's ``finetune: n_timesteps``)
     :return: the run
     """
-    for name in sorted(FLAG_KEYS.keys() & (overrides or {}).keys()):
-        raise UserError(f"-params {name}:... is what {FLAG_KEYS[name]} sets: pass {FLAG_KEYS[name]} instead")
+    if flagged := sorted(FLAG_KEYS.keys() & (overrides or {}).keys()):
+        flag = FLAG_KEYS[flagged[0]]
+        raise UserError(f"-params {flagged[0]}:... is what {flag} sets: pass {flag} instead")
     config_key, params = resolve_hyperparams(algo, dataset, env_id, conf_file, overrides)
     for name in sorted(FLAG_KEYS.keys() & params.keys()):
         if name in ("dataset", "env") and params[name] in (None, dataset, env_id):

@@ -170,8 +170,8 @@ def find_model(
     if not finished:
         raise UserError(f"every run of {algo} on {dataset} in {log_path} failed (see their FAILED files)")
     run_path = finished[-1]
-    if run_interruption(run_path) is not None:
-        print(f"note: {run_path} was {run_interruption(run_path)}")
+    if (stopped := run_interruption(run_path)) is not None:
+        print(f"note: {run_path} was {stopped}")
     if load_best:
         path, why = run_path / "best_model.zip", "runs save best_model.zip only with evaluation on"
     elif load_checkpoint is not None:
