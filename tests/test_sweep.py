@@ -624,3 +624,157 @@ def test_a_dead_trial_of_a_study_loaded_without_heartbeats_is_retried(tmp_path):
     (retry,) = plain.get_trials(states=(optuna.trial.TrialState.WAITING,))
     assert retry.params == dead.params
     assert retry.system_attrs["failed_trial"] == dead.number
+
+
+def _study_settings(tmp_path: Path, storage: str, **kwargs):
+    from rcql_sb3.experiment.search import SEARCH_SPACES
+    from rcql_sb3.experiment.study import StudySettings
+
+    options = dict(
+        algo="rcql",
+        dataset="a/hopper/x-v0",
+        n_timesteps=100,
+        eval_freq=50,
+        eval_episodes=1,
+        fixed={},
+        space=dict(SEARCH_SPACES["rcql"]),
+        log_folder=str(tmp_path),
+        study_name="s",
+        storage=storage,
+        n_startup_trials=2,
+        pruner="none",
+    )
+    return StudySettings(**{**options, **kwargs})
+
+
+def _ask_and_tell(study, space, n):
+    """n trials, each told a value that depends on its parameters (so that TPE has something to model)."""
+    proposed = []
+    for _ in range(n):
+        trial = study.ask()
+        params = sample_params(trial, space, {})
+        study.tell(trial, float(params["cql_alpha"]) - float(params["learning_rate"]) * 1e3)
+        proposed.append(params)
+    return proposed
+
+
+@pytest.mark.parametrize("sampler", ["tpe", "random"])
+def test_processes_joining_a_study_at_once_propose_apart_and_one_after_another_as_one(tmp_path, sampler):
+    """The sampler is seeded per trial number, which the storage never gives twice: two processes that
+    join at the same moment (the same trials seen) no longer propose the same parameters, and a study
+    run in two calls proposes what it proposes in one."""
+    pytest.importorskip("optuna")
+    together = _study_settings(tmp_path, f"sqlite:///{tmp_path / 'together.db'}", sampler=sampler)
+    _ask_and_tell(together.make_study(), together.space, 3)
+    first, second = together.make_study(), together.make_study()  # both see the same 3 trials
+    a, b = first.ask(), second.ask()
+    assert sample_params(a, together.space, {}) != sample_params(b, together.space, {})
+
+    one = _study_settings(tmp_path, f"sqlite:///{tmp_path / 'one.db'}", sampler=sampler)
+    two = _study_settings(tmp_path, f"sqlite:///{tmp_path / 'two.db'}", sampler=sampler)
+    in_one_call = _ask_and_tell(one.make_study(), one.space, 6)
+    in_two_calls = _ask_and_tell(two.make_study(), two.space, 3) + _ask_and_tell(
+        two.make_study(), two.space, 3
+    )
+    assert in_two_calls == in_one_call
+    assert len({p["cql_alpha"] for p in in_one_call}) == 6
+    other_seed = _study_settings(tmp_path, f"sqlite:///{tmp_path / 'seed.db'}", sampler=sampler, seed=1)
+    assert _ask_and_tell(other_seed.make_study(), other_seed.space, 1) != in_one_call[:1]
+
+
+def test_a_trial_a_stopped_tune_driver_left_running_is_retried_not_counted_for_ever(tmp_path):
+    """The Tune searcher asks in the driver, without heartbeats: it names the driver, so that the next
+    search fails (and retries with the same parameters) what a stopped driver never told, unless it
+    restores the stopped search, which continues those trials itself."""
+    optuna = pytest.importorskip("optuna")
+    pytest.importorskip("ray.tune.search.optuna")
+    import subprocess
+
+    from rcql_sb3.experiment.search import WORKER_ATTR
+    from rcql_sb3.experiment.tune_search import trials_to_run
+
+    url = f"sqlite:///{tmp_path / 'study.db'}"
+    driver = f"""
+import optuna
+from rcql_sb3.experiment.search import SEARCH_SPACES, DefineByRun
+from rcql_sb3.experiment.tune_search import _search_class
+optuna.create_study(study_name="s", storage={url!r}, direction="maximize")
+storage = optuna.storages.get_storage({url!r})
+sampler = optuna.samplers.RandomSampler(seed=0)
+search = _search_class()(DefineByRun(SEARCH_SPACES["cql"], {{}}), metric="score", mode="max",
+    sampler=sampler, study_name="s", storage=storage)
+assert search.suggest("tune-trial-1") is not None
+"""
+    subprocess.run([sys.executable, "-c", driver], check=True, timeout=300)  # then the driver is gone
+    study = optuna.load_study(study_name="s", storage=url)
+    (orphan,) = study.trials
+    assert orphan.state == optuna.trial.TrialState.RUNNING and WORKER_ATTR in orphan.user_attrs
+    assert trials_to_run(study, n_trials=5, max_trials=1, restoring=True) == 0  # the restore runs it
+    assert study.trials[0].state == optuna.trial.TrialState.RUNNING
+    assert trials_to_run(study, n_trials=5, max_trials=1, restoring=False) == 1
+    failed, retry = study.trials
+    assert failed.state == optuna.trial.TrialState.FAIL
+    assert retry.state == optuna.trial.TrialState.WAITING and retry.params == orphan.params
+
+
+@pytest.mark.parametrize(
+    "entry, message",
+    [
+        (
+            {"relax_aplha": {"low": 0.1, "high": 1.0}},
+            "'relax_aplha' is not a hyperparameter of rcql (did you mean 'relax_alpha'?)",
+        ),
+        ({"cql_alpha": {"low": 5.0, "high": 1.0}}, "cql_alpha: low 5.0 is above high 1.0"),
+        ({"cql_alpha": {"low": 0.0, "high": 1.0, "log": True}}, "cql_alpha: a log range needs low > 0"),
+        ({"cql_alpha": {"low": -1.0, "high": 1.0}}, "cql_alpha=-1.0 is invalid"),
+        ({"cql_alpha": {"low": 0.1, "high": 1.0, "step": 0.1}}, "unknown key 'step' (for a grid of values"),
+        (
+            {"cql_alpha": {"type": "categorical", "low": 0.1, "high": 1.0}},
+            "'categorical' is not a range type",
+        ),
+        ({"batch_size": {"type": "int", "low": 16, "high": 64.5}}, "an int range needs whole bounds"),
+        ({"batch_size": {"low": 16, "high": 64}}, "batch_size is an integer: use type: int"),
+        ({"weight_clip": []}, "the list of choices is empty"),
+        ({"relax_log_c": [None, "atuo"]}, "relax_log_c='atuo' is invalid"),
+        (
+            {"relax_c_quantile": {"low": 0.1, "high": 0.9, "when": {"relax_log_c": "Auto"}}},
+            "relax_log_c never takes 'Auto'",
+        ),
+        (
+            {"relax_c_quantile": {"low": 0.1, "high": 0.9, "when": {"n_action_samples": 4}}},
+            "'n_action_samples' is neither sampled nor fixed",
+        ),
+    ],
+)
+def test_a_bad_search_space_entry_is_refused_before_any_trial(tmp_path, capsys, entry, message):
+    """Before: each of these failed every trial one by one with a message that did not name the
+    entry (low > high, log from 0), or was silently ignored, truncated or never sampled."""
+    grid_file = write_grid(
+        tmp_path / "g.yml", datasets=["a/hopper/x-v0"], algos=["rcql"], n_timesteps=100, search_space=entry
+    )
+    assert sweep.main([str(grid_file), "--optimize", "--dry-run"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()[-1]
+    assert message in err and f"search_space.{next(iter(entry))}" in err
+
+
+def test_a_search_space_condition_must_follow_what_it_names(tmp_path, capsys):
+    from rcql_sb3.experiment.search import check_search_space
+
+    quantile = ("float", 0.1, 0.9, False, {"relax_log_c": "auto"})
+    log_c = ("categorical", [None, "auto"])
+    with pytest.raises(Exception, match="'relax_log_c' comes after it"):
+        check_search_space("rcql", {"relax_c_quantile": quantile, "relax_log_c": log_c}, {})
+    assert check_search_space("rcql", {"relax_c_quantile": quantile}, {"relax_log_c": 0.0}) == {
+        "relax_c_quantile": quantile
+    }
+    # a default entry that the user's entries make impossible is left out, not refused
+    narrowed = {"relax_log_c": ("categorical", [None, 0.0]), "relax_c_quantile": quantile}
+    assert check_search_space("rcql", narrowed, {}, given={"relax_log_c"}) == {
+        "relax_log_c": narrowed["relax_log_c"]
+    }
+    with pytest.raises(Exception, match="relax_log_c never takes 'auto'"):
+        check_search_space("rcql", narrowed, {}, given={"relax_log_c", "relax_c_quantile"})
+    # PyYAML reads 1e-4 (no dot) as a string: a bound that reads as a number is taken as one
+    assert check_search_space("rcql", {"learning_rate": ("float", "1e-4", "1e-3", True)}, {}) == {
+        "learning_rate": ("float", 1e-4, 1e-3, True)
+    }

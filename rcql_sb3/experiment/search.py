@@ -5,8 +5,10 @@ search (:mod:`~rcql_sb3.experiment.tune_search`)."""
 
 from __future__ import annotations
 
+import difflib
+import math
 import warnings
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
 from datetime import datetime
 from typing import Any
 
@@ -57,15 +59,28 @@ SEARCH_SPACES: dict[str, dict[str, tuple[Any, ...]]] = {
 }
 
 
+RANGE_KEYS = ("type", "low", "high", "log", "when")
+CHOICE_KEYS = ("choices", "when")
+
+
 def parse_search_space(space: Mapping[str, Any]) -> dict[str, tuple[Any, ...]]:
     """
     :param space: name -> ``[choices]``, ``{choices: [...], when}`` or ``{type: float|int, low, high,
         log, when}``; ``when: {other: value}`` samples the parameter only where ``other`` took ``value``;
         ``None`` (YAML ``null``) removes a parameter of the default space from the search
-    :return: the :data:`SEARCH_SPACES` form (None for a removed parameter)
+    :return: the :data:`SEARCH_SPACES` form (None for a removed parameter); :func:`check_search_space`
+        checks the values
     """
     out: dict[str, tuple[Any, ...] | None] = {}
     for name, spec in space.items():
+        if isinstance(spec, Mapping):
+            allowed = CHOICE_KEYS if "choices" in spec else RANGE_KEYS
+            if unknown := [str(key) for key in spec if key not in allowed]:
+                hint = " (for a grid of values, list them as choices)" if "step" in unknown else ""
+                raise UserError(
+                    f"search_space.{name}: unknown key {unknown[0]!r}{hint}: a range takes "
+                    f"{', '.join(RANGE_KEYS)}; a categorical entry takes {', '.join(CHOICE_KEYS)}"
+                )
         if spec is None:  # drop a default entry: the zoo config's value is used
             out[name] = None
         elif isinstance(spec, (list, tuple)) and spec and spec[0] in ("float", "int", "categorical"):
@@ -73,6 +88,8 @@ def parse_search_space(space: Mapping[str, Any]) -> dict[str, tuple[Any, ...]]:
         elif isinstance(spec, (list, tuple)):
             out[name] = ("categorical", list(spec))
         elif isinstance(spec, Mapping) and "choices" in spec:
+            if not isinstance(spec["choices"], (list, tuple)):
+                raise UserError(f"search_space.{name}.choices: give a list of values")
             out[name] = ("categorical", list(spec["choices"]))
         elif isinstance(spec, Mapping) and spec.get("type", "float") in ("float", "int"):
             try:
@@ -84,6 +101,11 @@ def parse_search_space(space: Mapping[str, Any]) -> dict[str, tuple[Any, ...]]:
                 )
             except KeyError as e:
                 raise UserError(f"search_space.{name} needs low and high") from e
+        elif isinstance(spec, Mapping):
+            raise UserError(
+                f"search_space.{name}.type: {spec['type']!r} is not a range type: use float or int, "
+                "or give the values as choices"
+            )
         else:
             raise UserError(f"search_space.{name}: use a list of choices or {{type, low, high, log}}")
         if isinstance(spec, Mapping) and "when" in spec:
@@ -91,6 +113,118 @@ def parse_search_space(space: Mapping[str, Any]) -> dict[str, tuple[Any, ...]]:
                 raise UserError(f"search_space.{name}.when: give {{parameter: value}}")
             out[name] = (*out[name], dict(spec["when"]))
     return out
+
+
+def _bound(name: str, which: str, value: Any) -> float:
+    """A range's bound as a number (PyYAML reads ``1e-4`` without a dot as a string)."""
+    if isinstance(value, str):
+        try:
+            return float(value)
+        except ValueError:
+            pass
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value):
+        raise UserError(f"search_space.{name}: {which} {value!r} is not a number")
+    return value
+
+
+def _never_holds(
+    name: str,
+    condition: Mapping[str, Any],
+    checked: Mapping[str, tuple[Any, ...]],
+    space: Mapping[str, Any],
+    fixed: Mapping[str, Any],
+) -> str | None:
+    """:return: why entry ``name``'s ``when`` can never hold, or None where it can."""
+    for other, value in condition.items():
+        if other in fixed:
+            continue  # the user fixed it: the parameter is sampled only if that value matches
+        if other not in checked:
+            where = "comes after it" if other in space else "is neither sampled nor fixed"
+            return (
+                f"search_space.{name}.when: {other!r} {where}, so the condition never holds: "
+                f"sample {other} before {name}, or fix it with -params"
+            )
+        other_spec = checked[other]
+        if other_spec[0] == "categorical" and value not in other_spec[1]:
+            return f"search_space.{name}.when: {other} never takes {value!r} (its choices: {other_spec[1]!r})"
+        if other_spec[0] != "categorical" and not other_spec[1] <= value <= other_spec[2]:
+            return (
+                f"search_space.{name}.when: {other} never takes {value!r} "
+                f"(its range: {other_spec[1]!r} to {other_spec[2]!r})"
+            )
+    return None
+
+
+def check_search_space(
+    algo: str,
+    space: Mapping[str, tuple[Any, ...]],
+    fixed: Mapping[str, Any],
+    given: Collection[str] | None = None,
+) -> dict[str, tuple[Any, ...]]:
+    """
+    Check a study's search space before any trial runs (else a bad entry fails every trial, one by
+    one, with Optuna's message, which does not name the entry, or is never sampled without a word).
+
+    :param algo: ``rcql``, ``cql`` or ``bc``
+    :param space: name -> search-space tuple (:data:`SEARCH_SPACES`' form), in sampling order
+    :param fixed: parameters set by the user (a ``when`` may name them)
+    :param given: the entries the user wrote (a grid file's ``search_space``; None: all): a default
+        entry whose condition the user's entries made impossible (``relax_c_quantile`` where
+        ``relax_log_c``'s choices lack ``auto``) is left out, as it would never be sampled
+    :return: the space, with bounds given as numeric strings made numbers
+    :raises UserError: naming the entry and what is wrong: a name that is not a hyperparameter of
+        ``algo``, a range with low > high, ``log`` with low <= 0, an int range with fractional bounds,
+        a bound or choice the hyperparameter does not allow, an empty choice list, or a ``when`` on a
+        parameter that is neither fixed nor sampled before it, or on a value it cannot take
+    """
+    from rcql_sb3.params import HyperparameterError, hyperparameters
+
+    table = hyperparameters(algo, config=True)
+    checked: dict[str, tuple[Any, ...]] = {}
+    for name, spec in space.items():
+        if name not in table:
+            close = difflib.get_close_matches(name, list(table), n=1)
+            hint = f" (did you mean {close[0]!r}?)" if close else ""
+            raise UserError(f"search_space.{name}: {name!r} is not a hyperparameter of {algo}{hint}")
+        condition = condition_of(spec)
+        body = spec[:-1] if condition is not None else spec
+        kind = body[0] if body else None
+        try:
+            if kind in ("float", "int") and len(body) == 4:
+                low, high = _bound(name, "low", body[1]), _bound(name, "high", body[2])
+                if low > high:
+                    raise UserError(f"search_space.{name}: low {low!r} is above high {high!r}")
+                if body[3] and low <= 0:
+                    raise UserError(f"search_space.{name}: a log range needs low > 0, not {low!r}")
+                if kind == "int":
+                    if not (float(low).is_integer() and float(high).is_integer()):
+                        raise UserError(
+                            f"search_space.{name}: an int range needs whole bounds, not {low!r}, {high!r}"
+                        )
+                    low, high = int(low), int(high)
+                elif table[name].kind is int:
+                    raise UserError(f"search_space.{name}: {name} is an integer: use type: int")
+                table[name].check(low, coerce=True)
+                table[name].check(high, coerce=True)
+                body = (kind, low, high, bool(body[3]))
+            elif kind == "categorical" and len(body) == 2 and isinstance(body[1], (list, tuple)):
+                if not body[1]:
+                    raise UserError(f"search_space.{name}: the list of choices is empty")
+                for choice in body[1]:
+                    table[name].check(choice)
+            else:
+                raise UserError(
+                    f"search_space.{name}: {spec!r} is not a search-space entry: use (float|int, low, high, "
+                    "log) or (categorical, [choices]), optionally followed by {other: value}"
+                )
+        except HyperparameterError as e:
+            raise UserError(f"search_space.{name}: {e}") from e
+        if (never := _never_holds(name, condition or {}, checked, space, fixed)) is not None:
+            if given is None or name in given:
+                raise UserError(never)
+            continue
+        checked[name] = (*body, condition) if condition is not None else body
+    return checked
 
 
 def condition_of(spec: tuple[Any, ...]) -> Mapping[str, Any] | None:
@@ -159,7 +293,11 @@ def retry_callback(storage: Any) -> Any:
     """:return: the storage's stale-trial callback, or (a study loaded from a plain URL, as
     run_tuning.pick_study does) Optuna's retry callback with :data:`MAX_RETRY`"""
     callback = getattr(storage, "get_heartbeat_stale_trial_callback", lambda: None)()
-    return callback if callback is not None else retry_callback_class()(max_retry=MAX_RETRY)
+    if callback is not None:
+        return callback
+    with warnings.catch_warnings():  # experimental in every Optuna release so far
+        warnings.simplefilter("ignore", import_optuna().exceptions.ExperimentalWarning)
+        return retry_callback_class()(max_retry=MAX_RETRY)
 
 
 #: The user attribute in which a trial names the process running it (:func:`process_token`).
@@ -174,8 +312,8 @@ def fail_dead_trials(study: Any, grace_s: float | None = None) -> list[int]:
     never sent a heartbeat, and Optuna's stale-trial check skips trials without one). Each is retried
     like a trial whose heartbeat stopped: by the storage's stale-trial callback, or by Optuna's retry
     callback (``MAX_RETRY``) where the study was loaded without one. Only for studies whose
-    objective names its process (the multi-seed objective); trials of other hosts are left to the
-    heartbeats.
+    trials name their process (the multi-seed objective names its worker, the Tune searcher its
+    driver); trials of other hosts are left to the heartbeats.
 
     :param grace_s: seconds a trial may run without naming its process (default: the storage's
         heartbeat grace period, else 180)

@@ -27,6 +27,7 @@ from rcql_sb3.experiment.search import (
     SEARCH_SPACES,
     WORKER_ATTR,
     best_params_block,
+    check_search_space,
     condition_of,
     counted_trials,
     import_optuna,
@@ -93,19 +94,15 @@ class StudySettings:
                 retry = {"failed_trial_callback": retry_callback_class()(max_retry=MAX_RETRY)}
             return optuna.storages.RDBStorage(self.storage, heartbeat_interval=60, grace_period=180, **retry)
 
-    def make_study(self, sampler_seed: int | None = None) -> Any:
+    def make_study(self) -> Any:
         """
-        :return: the study (created, or loaded from ``storage`` when it exists). A loaded study's
-            sampler is seeded with ``seed`` + its number of trials: a process that joins a study to
-            add trials would otherwise repeat the first proposals of the one before it
+        :return: the study (created, or loaded from ``storage`` when it exists), its sampler seeded
+            per trial with ``seed`` + the trial's number (:class:`~.samplers.TrialSeededSampler`):
+            processes that join one study, at once or one after another, never repeat each other's
+            proposals
         """
         optuna = import_optuna()
-        seed = self.seed if sampler_seed is None else sampler_seed
-
-        def make_sampler(seed: int) -> Any:
-            if self.sampler == "random":
-                return optuna.samplers.RandomSampler(seed=seed)
-            return optuna.samplers.TPESampler(n_startup_trials=self.n_startup_trials, seed=seed)
+        from rcql_sb3.experiment.samplers import TrialSeededSampler
 
         if self.pruner == "median":
             # rl-zoo: no pruning before the first third of the budget (early scores say little)
@@ -116,18 +113,14 @@ class StudySettings:
             pruner = optuna.pruners.SuccessiveHalvingPruner(min_resource=1, reduction_factor=4)
         else:
             pruner = optuna.pruners.NopPruner()
-        study = optuna.create_study(
+        return optuna.create_study(
             study_name=self.study_name,
             storage=self.make_storage(),
-            sampler=make_sampler(seed),
+            sampler=TrialSeededSampler(self.sampler, self.seed, self.n_startup_trials),
             pruner=pruner,
             direction="maximize",
             load_if_exists=True,
         )
-        n_existing = len(study.get_trials(deepcopy=False))
-        if n_existing:
-            study.sampler = make_sampler(seed + n_existing)
-        return study
 
     def _recorded_scores(self, number: int, params: dict[str, Any]) -> dict[str, float]:
         """
@@ -212,16 +205,15 @@ class StudySettings:
                 shutil.rmtree(checkpoint_dir, ignore_errors=True)
         return float(sum(scores[str(seed)] for seed in self.seeds) / len(self.seeds))
 
-    def optimize(self, n_trials: int, sampler_seed: int | None = None, study: Any = None) -> int:
+    def optimize(self, n_trials: int, study: Any = None) -> int:
         """
         Run ``n_trials`` trials of the study in this process.
 
         :param n_trials: trials to run
-        :param sampler_seed: seed of this process's sampler (default: ``seed``)
         :param study: the study, if this process has it already
         :return: the number of trials run
         """
-        study = self.make_study(sampler_seed) if study is None else study
+        study = self.make_study() if study is None else study
         fatal: list[BaseException] = []
 
         def objective(trial: Any) -> float:
@@ -268,8 +260,7 @@ def default_params(settings: StudySettings) -> dict[str, Any]:
 
 def _optimize_task(settings: StudySettings, n_trials: int, worker_index: int) -> dict[str, Any]:
     """A Ray job of ``--optimize``: join the shared study and run this worker's share of the trials."""
-    # distinct sampler seeds: workers with one seed would propose the same first trials
-    settings.optimize(n_trials, sampler_seed=settings.seed + worker_index)
+    settings.optimize(n_trials)  # the sampler is seeded per trial number: the workers propose apart
     return {"worker": worker_index, "n_trials": n_trials}
 
 
@@ -412,6 +403,8 @@ def study_settings(
     space: dict[str, Any] = dict(SEARCH_SPACES[entry.algo])
     space.update(parse_search_space(grid.search_space))
     space = {name: spec for name, spec in space.items() if spec is not None}
+    fixed = {**grid.hyperparams, **entry.hyperparams, **grid.cli_params}
+    space = check_search_space(entry.algo, space, fixed, given=set(grid.search_space))
     study_name = study_name or f"{entry.label}-{task_name(dataset)}"
     if len(grid.seeds) == 1 and grid.seeds[0] != seed:
         warnings.warn(
@@ -426,7 +419,7 @@ def study_settings(
         n_timesteps=int(grid.n_timesteps),
         eval_freq=grid.resolved_eval_freq(),
         eval_episodes=int(grid.eval_episodes),
-        fixed={**grid.hyperparams, **entry.hyperparams, **grid.cli_params},
+        fixed=fixed,
         space=space,
         log_folder=str(grid.log_folder or Path("logs") / "optimize" / study_name),
         study_name=study_name,

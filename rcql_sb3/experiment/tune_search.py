@@ -27,9 +27,17 @@ from typing import TYPE_CHECKING, Any
 from stable_baselines3.common.callbacks import BaseCallback
 
 from rcql_sb3.experiment.errors import USER_ERRORS, UserError
+from rcql_sb3.experiment.process import process_token
 from rcql_sb3.experiment.records import jsonable
 from rcql_sb3.experiment.runner import default_env_vars, fit, import_ray, init_ray, setup_worker
-from rcql_sb3.experiment.search import DefineByRun, counted_trials, import_optuna, trial_score
+from rcql_sb3.experiment.search import (
+    WORKER_ATTR,
+    DefineByRun,
+    counted_trials,
+    fail_dead_trials,
+    import_optuna,
+    trial_score,
+)
 
 if TYPE_CHECKING:
     from rcql_sb3.experiment.study import StudySettings
@@ -123,7 +131,11 @@ def _search_class() -> type:
         def suggest(self, trial_id: str) -> dict[str, Any] | None:
             config = super().suggest(trial_id)
             if config is not None:
-                config[TRIAL_NUMBER] = self._ot_trials[trial_id].number
+                ot_trial = self._ot_trials[trial_id]
+                # the driver asks and tells, without heartbeats: naming it lets a later driver find
+                # the trials that a stopped one left running (fail_dead_trials)
+                ot_trial.set_user_attr(WORKER_ATTR, process_token())
+                config[TRIAL_NUMBER] = ot_trial.number
             return config
 
         def on_trial_result(self, trial_id: str, result: dict[str, Any]) -> None:
@@ -195,6 +207,24 @@ def _user_error_stopper() -> Any:
     return StopOnUserError()
 
 
+def trials_to_run(study: Any, n_trials: int, max_trials: int | None, restoring: bool) -> int:
+    """
+    :param study: the study, on its storage
+    :param n_trials: trials asked for
+    :param max_trials: ``--max-trials`` (None: no cap)
+    :param restoring: the stopped search is restored (``Tuner.restore``), which continues the trials
+        its driver left running; else nothing would ever tell them, and they would count towards
+        ``--max-trials`` for ever: the trials of a driver that is gone are failed first, and retried
+        with their parameters (:func:`~rcql_sb3.experiment.search.fail_dead_trials`)
+    :return: how many trials to run in this call
+    """
+    if not restoring:
+        fail_dead_trials(study)
+    if max_trials is None:
+        return n_trials
+    return min(n_trials, max(0, max_trials - counted_trials(study, settle=False)))
+
+
 def run_tune_study(settings: StudySettings, n_trials: int, options: Mapping[str, Any]) -> Any:
     """
     Run ``n_trials`` trials of a single-seed study as a Ray Tune search (the module docstring says how).
@@ -214,7 +244,7 @@ def run_tune_study(settings: StudySettings, n_trials: int, options: Mapping[str,
     from ray import tune
 
     optuna = import_optuna()
-    study = settings.make_study()  # the sampler, seeded by the study's number of trials
+    study = settings.make_study()  # its sampler is seeded per trial number
     # the searcher asks and tells in this process: no heartbeats (Optuna sends them from optimize only)
     storage = optuna.storages.get_storage(settings.storage) if settings.storage else None
     points = []
@@ -222,10 +252,13 @@ def run_tune_study(settings: StudySettings, n_trials: int, options: Mapping[str,
         study.enqueue_trial(default_params(settings), skip_if_exists=True)
     elif options.get("enqueue_defaults"):
         points = [default_params(settings)]
-    if max_trials is not None:
-        n_trials = min(n_trials, max(0, max_trials - counted_trials(study)))
-        print(f"study '{settings.study_name}': {n_trials} trial(s) to run towards --max-trials {max_trials}")
     experiment = Path(settings.log_folder) / "tune" / settings.study_name
+    # only with a storage: the restored searcher's trials are then the study's (in memory they are lost)
+    stopped = not (experiment / "finished").is_file()
+    restoring = storage is not None and stopped and tune.Tuner.can_restore(str(experiment))
+    n_trials = trials_to_run(study, n_trials, max_trials, restoring)
+    if max_trials is not None:
+        print(f"study '{settings.study_name}': {n_trials} trial(s) to run towards --max-trials {max_trials}")
     search = _search_class()(
         DefineByRun(settings.space, settings.fixed),
         metric="score",
@@ -247,9 +280,7 @@ def run_tune_study(settings: StudySettings, n_trials: int, options: Mapping[str,
     init_kwargs = dict(options.get("ray_init_kwargs") or {})
     started = init_ray(ray_address, options.get("num_cpus"), verbose=settings.verbose + 1, **init_kwargs)
     try:
-        # only with a storage: the restored searcher's trials are then the study's (in memory they are lost)
-        restorable = storage is not None and tune.Tuner.can_restore(str(experiment))
-        if restorable and not (experiment / "finished").is_file():
+        if restoring:
             print(f"continuing the stopped search in {experiment} (Tuner.restore)")
             tuner = tune.Tuner.restore(str(experiment), trainable, resume_errored=True)
         else:
