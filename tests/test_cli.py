@@ -703,3 +703,36 @@ def test_video_without_moviepy_says_which_extra_and_leaves_no_empty_folder(tmp_p
     assert make_video_env("Hopper-v5", tmp_path / "videos", "x", 1) is None
     assert 'pip install "rcql-sb3[video]"' in capsys.readouterr().out
     assert not (tmp_path / "videos").exists()
+
+
+def test_evaluate_takes_rl_zoo_enjoy_flags_and_the_last_checkpoint(tmp_path, capsys, monkeypatch):
+    """enjoy.py's --load-last-checkpoint picks the checkpoint of the most steps (by number, not by
+    name: 15 before 5); its --deterministic and --no-render are accepted; conflicting flags are one line."""
+    from rcql_sb3.experiment.errors import UserError
+    from rcql_sb3.experiment.folder import find_model
+
+    run = tmp_path / "rcql" / "a-hopper-x-v0_1"
+    run.mkdir(parents=True)
+    with pytest.raises(UserError, match="runs save checkpoints only with --save-freq"):
+        find_model(tmp_path, "rcql", "a/hopper/x-v0", load_last_checkpoint=True)
+    for steps in (5, 15, 10):
+        (run / f"rl_model_{steps}_steps.zip").write_bytes(b"")
+    assert (
+        find_model(tmp_path, "rcql", "a/hopper/x-v0", load_last_checkpoint=True).name
+        == "rl_model_15_steps.zip"
+    )
+    with pytest.raises(
+        UserError, match="checkpoints there: rl_model_5_steps.zip, rl_model_10_steps.zip, rl_model_15"
+    ):
+        find_model(tmp_path, "rcql", "a/hopper/x-v0", load_checkpoint=7)
+
+    seen = {}
+    monkeypatch.setattr(evaluate, "run_evaluation", lambda args: seen.update(vars(args)))
+    common = ["--algo", "rcql", "--dataset", "a/hopper/x-v0", "-f", str(tmp_path)]
+    assert evaluate.main([*common, "--load-last-checkpoint", "--deterministic", "--no-render"]) == 0
+    assert seen["load_last_checkpoint"] and not seen["stochastic"]
+    for clash in (["--stochastic", "--deterministic"], ["--load-best", "--load-last-checkpoint"]):
+        with pytest.raises(SystemExit) as exc:
+            evaluate.main([*common, *clash])
+        assert exc.value.code == 2
+        assert "not allowed with argument" in capsys.readouterr().err

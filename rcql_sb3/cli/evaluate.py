@@ -1,7 +1,9 @@
 """``python -m rcql_sb3.evaluate`` / ``rcql-evaluate``: run a saved model and print its normalized score.
 
 The model is given by path (``--model PATH.zip``) or, as in rl-zoo's ``enjoy.py``, by
-``-f LOG_FOLDER --algo ALGO --dataset ID [--exp-id N] [--load-best | --load-checkpoint STEPS]``.
+``-f LOG_FOLDER --algo ALGO --dataset ID [--exp-id N] [--load-best | --load-checkpoint STEPS |
+--load-last-checkpoint]``; enjoy.py's ``--deterministic`` (the default here) and ``--no-render`` (this
+tool never opens a window) are accepted, so its command lines run unchanged.
 The D4RL-normalized score uses the reference scores saved with the model (from the dataset's
 Minari metadata) unless ``--ref-min-score/--ref-max-score`` are given, and is printed next to the
 score of the dataset's own episodes (the behavior policy) when the dataset is available locally.
@@ -151,10 +153,22 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--dataset", default=None, help="dataset id of the run (default: the model's)")
     parser.add_argument("--env", default=None, help="env id (default: the model's dataset env)")
     parser.add_argument("--exp-id", type=int, default=0, help="run number (default: 0, the latest)")
-    parser.add_argument("--load-best", action="store_true", help="load best_model.zip of the run")
-    parser.add_argument("--load-checkpoint", type=int, default=None, help="load the checkpoint of this step")
+    load = parser.add_mutually_exclusive_group()
+    load.add_argument("--load-best", action="store_true", help="load best_model.zip of the run")
+    load.add_argument("--load-checkpoint", type=int, default=None, help="load the checkpoint of this step")
+    load.add_argument(
+        "--load-last-checkpoint", action="store_true", help="load the run's checkpoint of the most steps"
+    )
     parser.add_argument("-n", "--n-episodes", type=int, default=10, help="episodes (default: 10)")
-    parser.add_argument("--stochastic", action="store_true", help="sample actions (default: deterministic)")
+    actions = parser.add_mutually_exclusive_group()
+    actions.add_argument("--stochastic", action="store_true", help="sample actions (default: deterministic)")
+    # rl-zoo's enjoy.py flags, so that its command lines run here unchanged
+    actions.add_argument("--deterministic", action="store_true", help="the mean action (the default)")
+    parser.add_argument(
+        "--no-render",
+        action="store_true",
+        help="accepted for rl-zoo's enjoy.py: rcql-evaluate never opens a window (--video records)",
+    )
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument(
         "--ref-min-score", type=float, default=None, help="random return (default: the model's)"
@@ -193,7 +207,13 @@ def run_evaluation(args: argparse.Namespace) -> dict[str, Any]:
         if args.algo is None or args.dataset is None:
             raise CLIError("give --model PATH.zip, or --algo and --dataset (with -f LOG_FOLDER) of a run")
         model_path = find_model(
-            args.log_folder, args.algo, args.dataset, args.exp_id, args.load_best, args.load_checkpoint
+            args.log_folder,
+            args.algo,
+            args.dataset,
+            args.exp_id,
+            args.load_best,
+            args.load_checkpoint,
+            args.load_last_checkpoint,
         )
     model = load_model(model_path, args.algo, args.device)
     info = model_dataset_info(model)

@@ -127,6 +127,7 @@ def find_model(
     exp_id: int = 0,
     load_best: bool = False,
     load_checkpoint: int | None = None,
+    load_last_checkpoint: bool = False,
 ) -> Path:
     """
     The model zip of an rl-zoo-style run folder ``<log_folder>/<algo>/<task>_<exp_id>``.
@@ -137,6 +138,8 @@ def find_model(
     :param exp_id: run number (0: the latest)
     :param load_best: the best model of the evaluations instead of the final one
     :param load_checkpoint: the checkpoint saved at this many gradient steps
+    :param load_last_checkpoint: the checkpoint of the most gradient steps (rl-zoo's
+        ``--load-last-checkpoint``; without checkpoints it says so)
     :return: the zip's path. The latest run skips runs marked FAILED, and says so; an interrupted run
         (``INTERRUPTED``: its model is the one trained until the interruption) is taken, with a note.
     """
@@ -174,14 +177,22 @@ def find_model(
         print(f"note: {run_path} was {stopped}")
     if load_best:
         path, why = run_path / "best_model.zip", "runs save best_model.zip only with evaluation on"
-    elif load_checkpoint is not None:
+    elif load_checkpoint is not None or load_last_checkpoint:
+        steps = sorted(
+            int(p.name[len("rl_model_") : -len("_steps.zip")])
+            for p in run_path.glob("rl_model_*_steps.zip")
+            if p.name[len("rl_model_") : -len("_steps.zip")].isdigit()
+        )
+        if load_last_checkpoint and steps:
+            load_checkpoint = steps[-1]
         path = run_path / f"rl_model_{load_checkpoint}_steps.zip"
-        saved = sorted(p.name for p in run_path.glob("rl_model_*_steps.zip"))
         why = (
-            f"checkpoints there: {', '.join(saved)}"
-            if saved
+            f"checkpoints there: {', '.join(f'rl_model_{n}_steps.zip' for n in steps)}"
+            if steps
             else "runs save checkpoints only with --save-freq"
         )
+        if not steps and load_last_checkpoint:
+            path = run_path / "rl_model_<steps>_steps.zip"
     else:
         path, why = run_path / f"{task}.zip", "the run has not finished: still training, or it was killed"
     if not path.is_file():
