@@ -370,9 +370,10 @@ def _multi_seed_argv(dataset: str, tmp_path: Path, *extra: str) -> list[str]:
     ]  # fmt: skip
 
 
-def test_multi_seed_study_tops_up_to_max_trials_with_the_defaults_first(tiny_dataset_id, tmp_path):
+def test_multi_seed_study_tops_up_to_max_trials_with_the_defaults_first(tiny_dataset_id, tmp_path, capsys):
     """--seeds 0 1: a trial is one run per seed, its value the mean of their last-3 scores, each run a
-    benchmark record; --enqueue-defaults makes trial 0 the untuned values; --max-trials tops up."""
+    benchmark record; --enqueue-defaults makes trial 0 the untuned values; --max-trials tops up. The
+    exported entry keeps the config entry's finetune: block (a trial trains offline only)."""
     optuna = pytest.importorskip("optuna")
     argv = _multi_seed_argv(tiny_dataset_id, tmp_path, "--max-trials", "2")  # alone: no --n-trials cap
     assert sweep.main([*argv, "--enqueue-defaults"]) == 0
@@ -391,6 +392,9 @@ def test_multi_seed_study_tops_up_to_max_trials_with_the_defaults_first(tiny_dat
         assert trial.user_attrs["seed_scores"] == {str(r["seed"]): r["last3_score"] for r in records}
         assert trial.value == pytest.approx(np.mean([r["last3_score"] for r in records]))
     assert second.params != first.params
+    out = capsys.readouterr().out
+    entry = yaml.safe_load(out[out.rindex("# zoo_configs/rcql.yml entry") :])[tiny_dataset_id]
+    assert entry["finetune"]["offline_fraction"] == 0.5 and "n_timesteps" not in entry["finetune"]
 
 
 def test_a_user_mistake_stops_a_multi_seed_study_at_its_first_trial(tiny_dataset_id, tmp_path, capsys):

@@ -384,8 +384,14 @@ def split_trials(n_trials: int, n_workers: int) -> list[int]:
     return [n_trials // n_workers + (i < n_trials % n_workers) for i in range(n_workers)]
 
 
-def best_params_block(study: Any, dataset: str, algo: str) -> str:
+def best_params_block(study: Any, dataset: str, algo: str, finetune: Mapping[str, Any] | None = None) -> str:
     """
+    :param study: the study
+    :param dataset: its dataset id (the entry's key)
+    :param algo: its algorithm
+    :param finetune: the ``finetune:`` block of the config entry the trials ran from (a trial trains
+        offline only, so its resolved config has none): kept, so that the pasted entry still fine-tunes
+        as the one it replaces
     :return: the best trial as a ``zoo_configs/<algo>.yml`` entry (top-level key: the dataset id),
         complete on its own: the resolved config of the trial's run, sampled values included
     """
@@ -393,6 +399,8 @@ def best_params_block(study: Any, dataset: str, algo: str) -> str:
     params = trial.user_attrs.get("hyperparams") or dict(trial.params)
     # a trial's n_timesteps is the study's budget: pasted into zoo_configs it would set every run's length
     params = {key: value for key, value in params.items() if key != "n_timesteps"}
+    if finetune:
+        params["finetune"] = dict(finetune)
     counts = {}
     for t in study.trials:
         counts[t.state.name.lower()] = counts.get(t.state.name.lower(), 0) + 1

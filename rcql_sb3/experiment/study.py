@@ -360,7 +360,8 @@ def _finish_study(study: Any, settings: StudySettings) -> tuple[Any, str]:
             f"no trial of study '{settings.study_name}' completed ({len(study.trials)} trials, "
             f"{len(failed)} failed): see the warnings above"
         )
-    block = best_params_block(study, settings.dataset, settings.algo)
+    _, entry = resolve_hyperparams(settings.algo, settings.dataset, settings.env, settings.conf_file)
+    block = best_params_block(study, settings.dataset, settings.algo, entry.get("finetune"))
     best_path = Path(settings.log_folder) / f"{settings.study_name}_best.yml"
     best_path.write_text(block)
     print(f"Number of finished trials: {len(study.trials)}")
