@@ -393,7 +393,7 @@ def test_multi_seed_study_tops_up_to_max_trials_with_the_defaults_first(tiny_dat
         assert trial.value == pytest.approx(np.mean([r["last3_score"] for r in records]))
     assert second.params != first.params
     out = capsys.readouterr().out
-    entry = yaml.safe_load(out[out.rindex("# zoo_configs/rcql.yml entry") :])[tiny_dataset_id]
+    entry = yaml.safe_load(out[out.rindex("# zoo_configs/cql.yml entry") :])[tiny_dataset_id]
     assert entry["finetune"]["offline_fraction"] == 0.5 and "n_timesteps" not in entry["finetune"]
 
 
@@ -782,3 +782,22 @@ def test_a_search_space_condition_must_follow_what_it_names(tmp_path, capsys):
     assert check_search_space("rcql", {"learning_rate": ("float", "1e-4", "1e-3", True)}, {}) == {
         "learning_rate": ("float", 1e-4, 1e-3, True)
     }
+
+
+def test_a_multi_seed_study_is_not_pruned_and_says_so_when_a_pruner_is_asked_for(tmp_path, capsys):
+    """Its objective reports no intermediate scores: a median pruner would silently do nothing."""
+    from rcql_sb3.experiment.study import describe_study, study_settings
+
+    grid = read_grid(
+        write_grid(
+            tmp_path / "g.yml", datasets=["a/hopper/x-v0"], algos=["rcql"], seeds=[0, 1], n_timesteps=100
+        )
+    )
+    assert study_settings(grid).pruner == "none"
+    with pytest.warns(UserWarning, match="--pruner median has no effect in a multi-seed study"):
+        assert study_settings(grid, pruner="median").pruner == "median"
+    single = read_grid(
+        write_grid(tmp_path / "s.yml", datasets=["a/hopper/x-v0"], algos=["rcql"], seeds=[0], n_timesteps=100)
+    )
+    describe_study(study_settings(single))
+    assert "pruner: median" in capsys.readouterr().out

@@ -104,7 +104,10 @@ def build_parser() -> argparse.ArgumentParser:
     opt.add_argument("--study-name", default=None, help="study name (default: <algo>-<task>)")
     opt.add_argument("--sampler", choices=["tpe", "random"], default="tpe", help="sampler (default: tpe)")
     opt.add_argument(
-        "--pruner", choices=["median", "halving", "none"], default="median", help="(default: median)"
+        "--pruner",
+        choices=["median", "halving", "none"],
+        default=None,
+        help="(default: median; none with several seeds per trial, which are not pruned)",
     )
     opt.add_argument("--n-startup-trials", type=int, default=5, help="trials before TPE and pruning start")
     opt.add_argument("--seed", type=int, default=0, help="seed of the trials and the sampler (default: 0)")

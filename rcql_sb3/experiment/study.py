@@ -375,7 +375,7 @@ def study_settings(
     study_name: str | None = None,
     storage: str | None = None,
     sampler: str = "tpe",
-    pruner: str = "median",
+    pruner: str | None = None,
     n_startup_trials: int = 5,
     seed: int = 0,
     score: str = "final",
@@ -389,7 +389,8 @@ def study_settings(
     :param study_name: default ``<algo label>-<task>``
     :param storage: Optuna storage URL (None: in memory)
     :param sampler: ``tpe`` or ``random``
-    :param pruner: ``median``, ``halving`` or ``none``
+    :param pruner: ``median``, ``halving`` or ``none`` (None: ``median``, or ``none`` for a multi-seed
+        study, whose trials are not pruned: a seed's intermediate scores say little about the mean)
     :param n_startup_trials: trials before TPE and pruning start
     :param seed: seed of the trials and the sampler
     :param score: ``final`` (last evaluation) or ``last3`` (mean of the last three)
@@ -414,6 +415,15 @@ def study_settings(
             UserWarning,
             stacklevel=2,
         )
+    multi_seed = len(grid.seeds) > 1
+    if multi_seed and pruner not in (None, "none"):
+        warnings.warn(
+            f"--pruner {pruner} has no effect in a multi-seed study (seeds {list(grid.seeds)}): its trials "
+            "are not pruned, as a seed's intermediate scores say little about the mean; pass --pruner none",
+            UserWarning,
+            stacklevel=2,
+        )
+    pruner = pruner or ("none" if multi_seed else "median")
     return StudySettings(
         algo=entry.algo,
         dataset=dataset,
@@ -446,9 +456,9 @@ def describe_study(settings: StudySettings) -> None:
     )
     print(f"fixed: {settings.fixed or 'nothing'}")
     if settings.seeds:
-        print(f"seeds per trial: {settings.seeds} (value: mean {settings.score} score)")
+        print(f"seeds per trial: {settings.seeds} (value: mean {settings.score} score; not pruned)")
     else:
-        print(f"seed of every trial: {settings.seed} (--seed)")
+        print(f"seed of every trial: {settings.seed} (--seed); pruner: {settings.pruner}")
     for name, spec in settings.space.items():
         print(f"sampled: {name} {'(fixed)' if name in settings.fixed else spec}")
 
