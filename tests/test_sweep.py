@@ -801,3 +801,32 @@ def test_a_multi_seed_study_is_not_pruned_and_says_so_when_a_pruner_is_asked_for
     )
     describe_study(study_settings(single))
     assert "pruner: median" in capsys.readouterr().out
+
+
+def test_a_process_that_loses_the_race_to_create_a_study_database_tries_again(tmp_path, monkeypatch):
+    """Optuna issue 1092: processes opening a new database at once race to create its tables, and the
+    loser fails with "table alembic_version already exists"; it now opens the winner's tables."""
+    optuna = pytest.importorskip("optuna")
+    from sqlalchemy.exc import OperationalError
+
+    from rcql_sb3.experiment import study as study_module
+
+    real, calls = optuna.storages.RDBStorage, []
+
+    class Racing(real):  # a subclass: create_study checks isinstance(storage, RDBStorage)
+        def __init__(self, url, **kwargs):
+            calls.append(url)
+            if len(calls) == 1:
+                real(url, **kwargs)  # the winner creates the tables meanwhile
+                cause = Exception("table alembic_version already exists")
+                raise OperationalError("CREATE TABLE alembic_version", {}, cause)
+            super().__init__(url, **kwargs)
+
+    monkeypatch.setattr(optuna.storages, "RDBStorage", Racing)
+    monkeypatch.setattr(study_module.time, "sleep", lambda s: None)
+    settings = _study_settings(tmp_path, f"sqlite:///{tmp_path / 'new.db'}")
+    assert settings.make_study().study_name == "s" and len(calls) == 2
+    monkeypatch.setattr(study_module, "STORAGE_ATTEMPTS", 1)
+    calls.clear()
+    with pytest.raises(OperationalError):  # past its attempts the error is Optuna's own
+        _study_settings(tmp_path, f"sqlite:///{tmp_path / 'other.db'}").make_storage()

@@ -9,6 +9,7 @@ import json
 import os
 import shutil
 import sys
+import time
 import warnings
 from collections.abc import Mapping
 from dataclasses import dataclass, replace
@@ -37,6 +38,9 @@ from rcql_sb3.experiment.search import (
     sample_params,
     split_trials,
 )
+
+#: How often a process tries to open a study's database whose tables another process is creating.
+STORAGE_ATTEMPTS = 5
 
 
 def record_name(trial_number: int, seed: int) -> str:
@@ -81,18 +85,31 @@ class StudySettings:
         """
         :return: the Optuna storage: ``storage`` with heartbeats for a database URL, so that a trial
             whose process was killed (a stopped session) is marked failed by the next process that
-            joins the study and retried with the same parameters (``RetryFailedTrialCallback``)
+            joins the study and retried with the same parameters (``RetryFailedTrialCallback``).
+            Processes that open a new database at the same moment race to create its tables (Optuna
+            issue 1092: "table alembic_version already exists"): the loser tries again once the
+            winner's tables are there, up to :data:`STORAGE_ATTEMPTS` times
         """
         optuna = import_optuna()
         if self.storage is None or "://" not in self.storage:
             return self.storage
+        from sqlalchemy.exc import SQLAlchemyError
+
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", optuna.exceptions.ExperimentalWarning)
             if hasattr(optuna.storages, "RetryHeartbeatStaleTrialCallback"):  # optuna >= 4.9
                 retry = {"heartbeat_stale_trial_callback": retry_callback_class()(max_retry=MAX_RETRY)}
             else:
                 retry = {"failed_trial_callback": retry_callback_class()(max_retry=MAX_RETRY)}
-            return optuna.storages.RDBStorage(self.storage, heartbeat_interval=60, grace_period=180, **retry)
+            for attempt in range(1, STORAGE_ATTEMPTS + 1):
+                try:
+                    return optuna.storages.RDBStorage(
+                        self.storage, heartbeat_interval=60, grace_period=180, **retry
+                    )
+                except SQLAlchemyError:
+                    if attempt == STORAGE_ATTEMPTS:
+                        raise
+                    time.sleep(0.5 * attempt)
 
     def make_study(self) -> Any:
         """
