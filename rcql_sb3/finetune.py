@@ -357,6 +357,7 @@ class FinetuneMixin:
         if isinstance(buffer, StaticReplayBuffer):
             buffer.device = self.device
             self.replay_buffer = buffer
+            self.dataset_info = buffer.dataset_info  # its reference scores for the evaluations
             return
         if not isinstance(buffer, ReplayBuffer):
             raise TypeError(f"{path} holds a {type(buffer).__name__}, not an SB3 ReplayBuffer.")

@@ -26,8 +26,36 @@ from stable_baselines3.common.type_aliases import MaybeCallback
 from rcql_sb3.allocator import retain_freed_memory
 from rcql_sb3.buffers import StaticReplayBuffer
 from rcql_sb3.data import DatasetInfo
-from rcql_sb3.params import check_env, check_hyperparams, check_keywords, env_spec
+from rcql_sb3.params import check_env, check_hyperparams, check_keywords, check_load_keywords, env_spec
 from rcql_sb3.saved_zip import saved_policy_class
+
+
+def refuse_episode_callbacks(callback: BaseCallback) -> None:
+    """
+    Fail at once for SB3's ``StopTrainingOnMaxEpisodes`` anywhere in ``callback`` (lists, an
+    ``EvalCallback``'s children): it counts episodes from ``dones``, and offline training has none,
+    so SB3 would assert at the first step, after the behavior pre-training.
+
+    :raises ValueError: naming the callback and what to use instead.
+    """
+    from stable_baselines3.common.callbacks import StopTrainingOnMaxEpisodes
+
+    stack = [callback]
+    while stack:
+        current = stack.pop()
+        if isinstance(current, StopTrainingOnMaxEpisodes):
+            raise ValueError(
+                "StopTrainingOnMaxEpisodes counts episodes, and offline training has none (each gradient "
+                "step is a rollout of one step, without dones): give the number of gradient steps to "
+                "learn(total_timesteps), or stop with EvalCallback(callback_after_eval="
+                "StopTrainingOnNoModelImprovement(...)); it works in model.finetune(...), which steps "
+                "the env."
+            )
+        listed = getattr(current, "callbacks", None)
+        children = [*(listed if isinstance(listed, (list, tuple)) else [])]
+        children += [getattr(current, "callback", None), getattr(current, "callback_after_eval", None)]
+        stack.extend(child for child in children if isinstance(child, BaseCallback))
+
 
 SelfOffline = TypeVar("SelfOffline", bound="OfflineAlgorithmMixin")
 
@@ -256,7 +284,8 @@ class OfflineAlgorithmMixin:
         """
         SB3's ``load``. The keyword arguments that replace saved hyperparameters are checked first, as
         the constructor checks its own (``custom_objects`` is not: it replaces what cannot be unpickled,
-        with whatever the caller needs, e.g. ``learning_rate=0.0``).
+        with whatever the caller needs, e.g. ``learning_rate=0.0``), and a near miss of an argument's
+        name (``datset=``) is refused with the name it meant.
 
         :param path: The saved model (``.zip``).
         :param env: The env of the loaded model (its spaces must be the saved ones), or its id (made
@@ -268,6 +297,7 @@ class OfflineAlgorithmMixin:
         :param kwargs: Attributes to set on the model before it is built (``dataset=...``, hyperparameters).
         :return: the model.
         """
+        check_load_keywords(cls, kwargs)
         check_hyperparams(cls.hyperparameter_table, kwargs)
         if isinstance(env, str):  # SB3's load takes only env objects; the constructors take ids too
             env = check_env(env, cls.__name__)
@@ -391,9 +421,18 @@ class OfflineAlgorithmMixin:
                 f"{type(self).__name__} has no dataset to learn from: pass dataset=... to the constructor, "
                 f"or to {type(self).__name__}.load(path, env=env, dataset=...) to continue training."
             )
+        if self.env is None:  # SB3's _setup_learn would assert, without saying what to pass
+            env_id = getattr(self.dataset_info, "env_id", None)
+            given, name = (f"env={env_id!r}" if env_id else "env=..."), type(self).__name__
+            raise ValueError(
+                f"{name} has no env: pass {given} to {name}.load(path, {given}, dataset=...), or call "
+                "model.set_env(env), before learn (offline training never steps it: it gives the spaces "
+                "and the env of evaluation callbacks)."
+            )
         total_timesteps, callback = self._setup_learn(
             total_timesteps, callback, reset_num_timesteps, tb_log_name or self.run_label, progress_bar
         )
+        refuse_episode_callbacks(callback)  # before the pre-training, which takes minutes
         retain_freed_memory()  # every step reuses the last one's pages (rcql_sb3/allocator.py)
         # Pre-training first: it shows its own progress bar, and rich shows one live bar at a time.
         internal_callbacks = self._on_offline_training_start(progress_bar)

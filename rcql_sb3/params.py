@@ -33,6 +33,7 @@ __all__ = [
     "check_env",
     "check_hyperparams",
     "check_keywords",
+    "check_load_keywords",
     "hyperparameters",
 ]
 
@@ -283,6 +284,30 @@ def check_keywords(cls: type, keywords: Mapping[str, Any]) -> None:
         public = ", ".join(a for a in accepted if not a.startswith("_"))
         hint = f"did you mean {close[0]!r}?" if close else f"it takes {public}"
         raise TypeError(f"{head}: {hint}")
+
+
+def check_load_keywords(cls: type, keywords: Mapping[str, Any]) -> None:
+    """
+    Refuse a keyword of ``cls.load`` that is a near miss of a constructor argument (``datset``): SB3's
+    ``load`` sets any name as an attribute, so a typo would pass silently and the dataset be missing
+    at ``learn``. Names that are close to no argument pass through, as in SB3.
+
+    :param cls: The algorithm class loading.
+    :param keywords: The keyword arguments of ``load``.
+    :raises TypeError: for the first near miss.
+    """
+    accepted = [
+        n
+        for n, p in inspect.signature(cls.__init__).parameters.items()
+        if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY) and n != "self"
+    ]
+    for name in keywords:
+        close = [] if name in accepted else difflib.get_close_matches(name, accepted, n=1, cutoff=0.8)
+        if close:
+            raise TypeError(
+                f"{cls.__name__}.load() got the keyword argument {name!r}, which is no argument of "
+                f"{cls.__name__}: did you mean {close[0]!r}?"
+            )
 
 
 def hyperparameters(algo: str, config: bool = False) -> dict[str, Hyperparameter]:

@@ -471,6 +471,36 @@ def test_load_checks_the_hyperparameters_it_replaces(env, tiny_dataset_id, tmp_p
         BC.load(tmp_path / "m", batch_size=0)
 
 
+def test_sb3_users_trip_ups_fail_at_once_and_say_what_to_do(env, tiny_dataset_id, tmp_path):
+    """Found by an SB3-API probe: each of these used to fail late (after the behavior pre-training) or
+    with SB3's bare assertion, or pass silently."""
+    from stable_baselines3.common.callbacks import StopTrainingOnMaxEpisodes
+
+    model = make(env, tiny_dataset_id)
+    model.save(tmp_path / "m")
+    # a typo of load's one keyword offline users must get right: refused, not set as an attribute
+    with pytest.raises(TypeError, match="'datset'.*did you mean 'dataset'"):
+        RCQL.load(tmp_path / "m", datset=tiny_dataset_id)
+    # a dataset but no env: SB3's _setup_learn asserted "You must set the environment"
+    loaded = RCQL.load(tmp_path / "m", dataset=tiny_dataset_id)
+    with pytest.raises(
+        ValueError, match=r"has no env: pass env='Hopper-v5' to RCQL.load\(path, env='Hopper-v5'"
+    ):
+        loaded.learn(2)
+    # StopTrainingOnMaxEpisodes, even inside a list: refused before the pre-training, not at step 1
+    stop = CallbackList([CheckpointCallback(10, str(tmp_path)), StopTrainingOnMaxEpisodes(1)])
+    fresh = make(env, tiny_dataset_id)
+    with pytest.raises(ValueError, match="StopTrainingOnMaxEpisodes counts episodes"):
+        fresh.learn(2, callback=stop)
+    assert fresh.needs_pretraining  # nothing ran
+    # a saved static buffer brings its dataset's reference scores with it
+    model.save_replay_buffer(tmp_path / "buffer")
+    other = make(env, tiny_dataset_id)
+    other.dataset_info = type(other.dataset_info)()  # as if trained on data without reference scores
+    other.load_replay_buffer(tmp_path / "buffer")
+    assert other.dataset_info == model.dataset_info and other.dataset_info.ref_max_score is not None
+
+
 def test_an_env_is_checked_in_one_sentence(tiny_dataset_id):
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.vec_env import VecNormalize
