@@ -147,7 +147,8 @@ def _never_holds(
         other_spec = checked[other]
         if other_spec[0] == "categorical" and value not in other_spec[1]:
             return f"search_space.{name}.when: {other} never takes {value!r} (its choices: {other_spec[1]!r})"
-        if other_spec[0] != "categorical" and not other_spec[1] <= value <= other_spec[2]:
+        number = isinstance(value, (int, float)) and not isinstance(value, bool)
+        if other_spec[0] != "categorical" and not (number and other_spec[1] <= value <= other_spec[2]):
             return (
                 f"search_space.{name}.when: {other} never takes {value!r} "
                 f"(its range: {other_spec[1]!r} to {other_spec[2]!r})"
@@ -389,9 +390,9 @@ def best_params_block(study: Any, dataset: str, algo: str, finetune: Mapping[str
     :param study: the study
     :param dataset: its dataset id (the entry's key)
     :param algo: its algorithm
-    :param finetune: the ``finetune:`` block of the config entry the trials ran from (a trial trains
-        offline only, so its resolved config has none): kept, so that the pasted entry still fine-tunes
-        as the one it replaces
+    :param finetune: the ``finetune:`` block of the config entry the trials ran from (a trial that does
+        not fine-tune drops it from its resolved config): kept, so that the pasted entry still
+        fine-tunes as the one it replaces
     :return: the best trial as a ``zoo_configs/<algo>.yml`` entry (top-level key: the dataset id),
         complete on its own: the resolved config of the trial's run, sampled values included
     """
