@@ -333,8 +333,43 @@ def test_mapping_with_conflicting_terminal_keys_is_rejected():
 
 def test_missing_key_is_named():
     mapping = _mapping()
-    del mapping["timeouts"]
-    with pytest.raises(DatasetError, match="'timeouts' / 'truncations'"):
+    del mapping["rewards"]
+    with pytest.raises(DatasetError, match="no 'rewards' array"):
+        load_dataset(mapping, action_space=BOX2)
+    mapping = _mapping()
+    del mapping["timeouts"], mapping["next_observations"]
+    with pytest.raises(DatasetError, match="neither 'timeouts' .* nor 'next_observations'"):
+        load_dataset(mapping, action_space=BOX2)
+
+
+def test_a_qlearning_dataset_mapping_without_timeouts_loads(tiny_dataset_id, tiny_d4rl_mapping):
+    """d4rl.qlearning_dataset gives next_observations and terminals, no timeouts: its episode ends are
+    found where the next observation is not the next transition's observation (was: refused)."""
+    minari_form = load_dataset(tiny_dataset_id)
+    mapping = {k: v for k, v in tiny_d4rl_mapping.items() if k != "timeouts"}
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", UserWarning)  # "taken as episode ends": the ends it found
+        data = load_dataset(mapping)
+    np.testing.assert_array_equal(data.next_indices, minari_form.next_indices)
+    np.testing.assert_array_equal(data.terminations, minari_form.terminations)
+    # every time-limit end but the very last (nothing follows it to tell) is found
+    np.testing.assert_array_equal(data.truncations[:-1], minari_form.truncations[:-1])
+
+
+@pytest.mark.parametrize("bad", [0.3, np.nan, 2])
+def test_episode_end_flags_other_than_0_or_1_are_refused(bad):
+    """A cast to bool made any such value an episode end, silently (0.3: every step terminal)."""
+    mapping = _mapping()
+    mapping["terminals"] = mapping["terminals"].astype(np.float32)
+    load_dataset(mapping, action_space=BOX2)  # float 0/1 flags are flags
+    mapping["terminals"][4] = bad
+    with pytest.raises(
+        DatasetError, match=r"'terminals' must hold 0/1 .* 1 values are neither .* at index 4"
+    ):
+        load_dataset(mapping, action_space=BOX2)
+    mapping = _mapping()
+    mapping["timeouts"] = np.full(len(mapping["timeouts"]), 0.5)
+    with pytest.raises(DatasetError, match="'timeouts' must hold 0/1"):
         load_dataset(mapping, action_space=BOX2)
 
 

@@ -38,8 +38,18 @@ def from_mapping(
     actions = _pick(mapping, ["actions"])
     rewards = _pick(mapping, ["rewards"])
     terms = _pick(mapping, ["terminals", "terminations"])
-    truncs = _pick(mapping, ["timeouts", "truncations"])
     next_obs = _pick(mapping, ["next_observations"], required=False)
+    truncs = _pick(mapping, ["timeouts", "truncations"], required=False)
+    if truncs is None and next_obs is None:
+        raise DatasetError(
+            "The dataset mapping has neither 'timeouts' (True where an episode was cut by its time limit; "
+            "'truncations' also works) nor 'next_observations', so its episode ends cannot be told: add "
+            f"one of them (keys present: {sorted(map(str, mapping))})."
+        )
+    if truncs is None:
+        # d4rl.qlearning_dataset's form: the next observations are the bootstrap targets, and the ends
+        # it does not flag are found below (_mark_unflagged_ends)
+        truncs = np.zeros(len(terms), dtype=bool)
     arrays = {
         "observations": obs,
         "actions": actions,
@@ -65,8 +75,8 @@ def from_mapping(
             f"'rewards' must hold one reward per transition, got shape {np.shape(mapping['rewards'])}."
         )
     rewards = rewards[:, 0]
-    terms = terms.reshape(len(terms)).astype(bool)
-    truncs = truncs.reshape(len(truncs)).astype(bool)
+    terms = _flags(terms.reshape(len(terms)), "terminals")
+    truncs = _flags(truncs.reshape(len(truncs)), "timeouts")
 
     env_id = mapping.get("env_id")
     obs_space = observation_space if observation_space is not None else mapping.get("observation_space")
@@ -105,6 +115,26 @@ def from_mapping(
     return TransitionData.from_arrays(
         (obs, actions, rewards, next_obs, terms, truncs), obs_space, act_space, info
     )
+
+
+def _flags(values: np.ndarray, name: str) -> np.ndarray:
+    """
+    A column of episode-end flags as booleans: only 0/1 (bool, int or float) are flags; a cast would
+    make any other value (0.3, NaN, a column mixed up with another) an episode end without a word.
+    """
+    if values.dtype == bool:
+        return values
+    try:
+        numbers = values.astype(np.float64)
+    except (TypeError, ValueError) as exc:
+        raise DatasetError(f"'{name}' must hold 0/1 or True/False flags, got dtype {values.dtype}.") from exc
+    bad = np.flatnonzero((numbers != 0) & (numbers != 1))
+    if len(bad):
+        raise DatasetError(
+            f"'{name}' must hold 0/1 or True/False flags, but {len(bad)} values are neither (the first: "
+            f"{values[bad[0]]!r} at index {int(bad[0])})."
+        )
+    return numbers.astype(bool)
 
 
 def _mark_unflagged_ends(
