@@ -255,3 +255,29 @@ def test_cli_bad_input_is_one_line(collect_root, tmp_path, capsys):
         err = capsys.readouterr().err
         assert message in err and len(err.strip().splitlines()) == 1, err
     assert not (collect_root / "mine").exists()  # nothing half-written
+
+
+def test_a_buffer_whose_action_bounds_are_not_the_envs_is_refused(collect_root, tmp_path, capsys):
+    """The buffer holds actions scaled to [-1, 1]: unscaled with another env's bounds of the same shape
+    they would be silently wrong (Pendulum's torque is in [-2, 2])."""
+    env = gym.make("Pendulum-v1")
+    buffer = ReplayBuffer(10, env.observation_space, spaces.Box(-1.0, 1.0, (1,), np.float32), n_envs=1)
+    obs, _ = env.reset(seed=0)
+    for _ in range(3):
+        action = np.zeros((1, 1), dtype=np.float32)
+        next_obs, reward, terminated, truncated, _ = env.step(action[0])
+        buffer.add(obs[None], next_obs[None], action, np.array([reward]), np.array([terminated]), [{}])
+        obs = next_obs
+    save_to_pkl(tmp_path / "b.pkl", buffer)
+    argv = [
+        "--from-replay-buffer",
+        str(tmp_path / "b.pkl"),
+        "--env",
+        "Pendulum-v1",
+        "--dataset-id",
+        "mine/p/r-v0",
+    ]
+    assert collect.main(argv) == 2
+    err = capsys.readouterr().err
+    assert "action bounds" in err and "differ from Pendulum-v1's" in err
+    assert not (collect_root / "mine").exists()
