@@ -281,3 +281,20 @@ def test_a_buffer_whose_action_bounds_are_not_the_envs_is_refused(collect_root, 
     err = capsys.readouterr().err
     assert "action bounds" in err and "differ from Pendulum-v1's" in err
     assert not (collect_root / "mine").exists()
+
+
+def test_an_env_registered_with_a_callable_is_refused_before_the_buffer_is_read(
+    collect_root, tmp_path, capsys
+):
+    """gymnasium cannot serialise a callable entry_point into the dataset's env_spec: that failed with a
+    raw ValueError only when the dataset was written, after the conversion."""
+    gym.register(id="CallablePendulum-v0", entry_point=lambda **kw: gym.make("Pendulum-v1").unwrapped)
+    try:
+        argv = ["--from-replay-buffer", str(tmp_path / "absent.pkl"), "--env", "CallablePendulum-v0"]
+        (tmp_path / "absent.pkl").write_bytes(b"")  # never read: the env is refused first
+        assert collect.main([*argv, "--dataset-id", "mine/p/r-v0"]) == 2
+        err = capsys.readouterr().err
+        assert "Minari cannot store the spec of CallablePendulum-v0" in err and "'module:Class'" in err
+        assert len(err.strip().splitlines()) == 1
+    finally:
+        gym.registry.pop("CallablePendulum-v0")

@@ -48,6 +48,23 @@ def check_new_dataset(dataset_id: str, overwrite: bool) -> bool:
     return exists
 
 
+def check_env_storable(env: gym.Env, env_id: str) -> None:
+    """
+    Fail before collecting for an env whose spec Minari cannot store (an ``entry_point`` that is a
+    Python callable, not a ``"module:Class"`` string): gymnasium refuses to serialise it only when the
+    dataset is written, after the whole collection or conversion.
+    """
+    if env.spec is None:
+        return
+    try:
+        env.spec.to_json()
+    except ValueError as e:
+        raise UserError(
+            f"Minari cannot store the spec of {env_id} ({e}): register the env with its entry_point as a "
+            "'module:Class' string (gymnasium.register(id=..., entry_point='my_pkg.envs:MyEnv'))"
+        ) from e
+
+
 def write_new_dataset(
     dataset_id: str,
     episodes: Sequence[dict[str, np.ndarray]],
@@ -362,6 +379,7 @@ def collect_dataset(
         env = gym.make(env_id, **(env_kwargs or {}))
     except gym.error.Error as e:
         raise UserError(f"cannot make env {env_id}: {e}") from e
+    check_env_storable(env, env_id)
     if not isinstance(env.action_space, gym.spaces.Box):
         raise UserError(
             f"RCQL needs a continuous (Box) action space, so rcql-collect writes only those; "

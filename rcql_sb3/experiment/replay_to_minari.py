@@ -9,7 +9,12 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 
-from rcql_sb3.experiment.collect import check_new_dataset, default_reference_scores, write_new_dataset
+from rcql_sb3.experiment.collect import (
+    check_env_storable,
+    check_new_dataset,
+    default_reference_scores,
+    write_new_dataset,
+)
 from rcql_sb3.experiment.errors import UserError
 
 
@@ -65,6 +70,7 @@ def convert_replay_buffer(
     except gym.error.Error as e:
         raise UserError(f"cannot make env {env_id}: {e}") from e
     try:
+        check_env_storable(env, env_id)
         try:
             buffer = load_from_pkl(path)
         except Exception as e:  # a truncated file or another pickle: say which file, not a traceback
