@@ -209,10 +209,15 @@ def saved_sac_buffer(tmp_path: Path, **kwargs) -> tuple[Path, list[Recorder]]:
 def test_cli_writes_a_minari_dataset_with_reference_scores(collect_root, tmp_path, capsys):
     path, (recorder,) = saved_sac_buffer(tmp_path, n_steps=200, buffer_size=1000)
     argv = ["--from-replay-buffer", str(path), "--env", "Hopper-v5", "--dataset-id", "mine/hopper/replay-v0"]
-    assert collect.main(argv) == 0
+    authorship = ["--author", "Ada", "--author-email", "ada@example.org", "--code-permalink", "https://x/y"]
+    assert collect.main([*argv, *authorship]) == 0
     assert "wrote mine/hopper/replay-v0" in capsys.readouterr().out
     ds = minari.load_dataset("mine/hopper/replay-v0")
     assert ds.total_steps == 200
+    # Minari's authorship fields, which minari.create_dataset_from_buffers asks for
+    assert set(ds.storage.metadata["author"]) == {"Ada"}  # Minari keeps authors as a set
+    assert set(ds.storage.metadata["author_email"]) == {"ada@example.org"}
+    assert ds.storage.metadata["code_permalink"] == "https://x/y"
     assert ds.storage.metadata["ref_min_score"] == D4RL_REF_SCORES["hopper"][0]
     assert ds.storage.metadata["ref_max_score"] == D4RL_REF_SCORES["hopper"][1]
     # the package's loader: next observations right across terminations and truncations

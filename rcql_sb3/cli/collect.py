@@ -89,7 +89,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--ref-min-score", type=float, default=None, help="random return (default: D4RL's)")
     parser.add_argument("--ref-max-score", type=float, default=None, help="expert return (default: D4RL's)")
-    parser.add_argument("--author", default=None)
+    parser.add_argument("--author", default=None, help="metadata author (default: rcql-sb3 collect)")
+    parser.add_argument("--author-email", default=None, help="metadata author_email")
+    parser.add_argument(
+        "--code-permalink", default=None, help="metadata code_permalink: the code that made it"
+    )
     parser.add_argument("--description", default=None)
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing dataset with this id")
@@ -118,6 +122,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             ref_min_score=args.ref_min_score,
             ref_max_score=args.ref_max_score,
             author=args.author,
+            author_email=args.author_email,
+            code_permalink=args.code_permalink,
             description=args.description,
             device=args.device,
             overwrite=args.overwrite,
@@ -155,6 +161,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             ref_min_score=args.ref_min_score,
             ref_max_score=args.ref_max_score,
             author=args.author,
+            author_email=args.author_email,
+            code_permalink=args.code_permalink,
             description=args.description,
             max_episode_steps=args.max_episode_steps,
             overwrite=args.overwrite,

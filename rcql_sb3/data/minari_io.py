@@ -321,6 +321,8 @@ def write_minari_dataset(
     ref_max_score: float | None = None,
     algorithm_name: str | None = None,
     author: str | None = None,
+    author_email: str | None = None,
+    code_permalink: str | None = None,
     description: str | None = None,
     data_path: str | os.PathLike | None = None,
     overwrite: bool = False,
@@ -342,6 +344,8 @@ def write_minari_dataset(
     :param ref_max_score: expert return, stored in the metadata as ``ref_max_score``
     :param algorithm_name: stored in the metadata
     :param author: stored in the metadata
+    :param author_email: stored in the metadata
+    :param code_permalink: stored in the metadata (a link to the code that made the data)
     :param description: stored in the metadata
     :param data_path: dataset root to write into (default: :func:`minari_root`)
     :param overwrite: replace a dataset of the same id
@@ -394,6 +398,8 @@ def write_minari_dataset(
                 action_space=act_space,
                 algorithm_name=algorithm_name,
                 author=author,
+                author_email=author_email,
+                code_permalink=code_permalink,
                 description=description,
             )
             extra = {}

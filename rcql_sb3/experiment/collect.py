@@ -80,7 +80,8 @@ def write_new_dataset(
 
     :param replace: replace the dataset of the same id (it stays whole until the new one is written)
     :param compress: gzip its data file
-    :param metadata: ``algorithm_name``, ``author`` (default: rcql-sb3 collect) and ``description``
+    :param metadata: ``algorithm_name``, ``author`` (default: rcql-sb3 collect), ``author_email``,
+        ``code_permalink`` and ``description``
     :return: ``dataset_id``, ``path``, ``n_steps``, ``n_episodes``, ``mean_return``, ``ref_min_score``,
         ``ref_max_score``, ``normalized_score`` (of the behavior data; None without reference scores)
     """
@@ -315,6 +316,8 @@ def collect_dataset(
     ref_min_score: float | None = None,
     ref_max_score: float | None = None,
     author: str | None = None,
+    author_email: str | None = None,
+    code_permalink: str | None = None,
     description: str | None = None,
     device: str = "cpu",
     overwrite: bool = False,
@@ -336,6 +339,8 @@ def collect_dataset(
     :param ref_min_score: return of a random policy for normalized scores (default: D4RL's for the env)
     :param ref_max_score: return of an expert policy (default: D4RL's for the env)
     :param author: metadata author
+    :param author_email: metadata author e-mail
+    :param code_permalink: metadata link to the code that made the data
     :param description: metadata description (default: generated from the policies)
     :param device: torch device for loaded models
     :param overwrite: replace an existing local dataset with the same id
@@ -400,6 +405,8 @@ def collect_dataset(
     metadata = dict(
         algorithm_name=f"{algorithm_name} ({mode} actions)",
         author=author,
+        author_email=author_email,
+        code_permalink=code_permalink,
         description=description
         or f"{env_id}, {n_steps_total} steps from [{mixture}]; actions {mode}; collected by rcql_sb3.collect",
     )

@@ -25,6 +25,8 @@ def convert_replay_buffer(
     ref_min_score: float | None = None,
     ref_max_score: float | None = None,
     author: str | None = None,
+    author_email: str | None = None,
+    code_permalink: str | None = None,
     description: str | None = None,
     max_episode_steps: int | None = None,
     overwrite: bool = False,
@@ -45,6 +47,8 @@ def convert_replay_buffer(
     :param ref_min_score: random-policy return (default: D4RL's for the env)
     :param ref_max_score: expert return (default: D4RL's for the env)
     :param author: metadata author
+    :param author_email: metadata author e-mail
+    :param code_permalink: metadata link to the code that made the data (the training script)
     :param description: metadata description (default: generated)
     :param max_episode_steps: the time limit, to tell truncations from terminations in buffers saved with
         ``handle_timeout_termination=False`` (default: the env's)
@@ -131,6 +135,8 @@ def convert_replay_buffer(
         metadata = dict(
             algorithm_name=f"SB3 replay buffer ({path.name})",
             author=author,
+            author_email=author_email,
+            code_permalink=code_permalink,
             description=description
             or (
                 f"{env_id}, {converted.n_transitions} transitions in {len(episodes)} episodes from the SB3 "
