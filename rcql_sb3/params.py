@@ -249,6 +249,15 @@ SAC_ONLINE_ARGUMENTS = {
 }
 
 
+def _keyword_names(cls: type) -> list[str]:
+    """:return: the arguments ``cls.__init__`` takes by keyword."""
+    return [
+        n
+        for n, p in inspect.signature(cls.__init__).parameters.items()
+        if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY) and n != "self"
+    ]
+
+
 def check_keywords(cls: type, keywords: Mapping[str, Any]) -> None:
     """
     Refuse keyword arguments that ``cls.__init__`` does not take, saying where they belong.
@@ -260,11 +269,7 @@ def check_keywords(cls: type, keywords: Mapping[str, Any]) -> None:
     :param keywords: The keyword arguments of the call.
     :raises TypeError: for the first keyword ``cls.__init__`` does not take.
     """
-    accepted = [
-        n
-        for n, p in inspect.signature(cls.__init__).parameters.items()
-        if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY) and n != "self"
-    ]
+    accepted = _keyword_names(cls)
     for name in keywords:
         if name in accepted:
             continue
@@ -296,11 +301,7 @@ def check_load_keywords(cls: type, keywords: Mapping[str, Any]) -> None:
     :param keywords: The keyword arguments of ``load``.
     :raises TypeError: for the first near miss.
     """
-    accepted = [
-        n
-        for n, p in inspect.signature(cls.__init__).parameters.items()
-        if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY) and n != "self"
-    ]
+    accepted = _keyword_names(cls)
     for name in keywords:
         close = [] if name in accepted else difflib.get_close_matches(name, accepted, n=1, cutoff=0.8)
         if close:

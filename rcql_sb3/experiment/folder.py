@@ -4,6 +4,7 @@
 from __future__ import annotations
 
 import contextlib
+import re
 import traceback
 from collections.abc import Iterator
 from pathlib import Path
@@ -178,11 +179,8 @@ def find_model(
     if load_best:
         path, why = run_path / "best_model.zip", "runs save best_model.zip only with evaluation on"
     elif load_checkpoint is not None or load_last_checkpoint:
-        steps = sorted(
-            int(p.name[len("rl_model_") : -len("_steps.zip")])
-            for p in run_path.glob("rl_model_*_steps.zip")
-            if p.name[len("rl_model_") : -len("_steps.zip")].isdigit()
-        )
+        named = (re.fullmatch(r"rl_model_(\d+)_steps\.zip", p.name) for p in run_path.iterdir())
+        steps = sorted(int(m[1]) for m in named if m)
         if load_last_checkpoint and steps:
             load_checkpoint = steps[-1]
         path = run_path / f"rl_model_{load_checkpoint}_steps.zip"

@@ -91,17 +91,17 @@ def convert_replay_buffer(
                     f"the replay buffer's {kind} space {buffer_space} does not match {env_id}'s {env_space}: "
                     "give the env the buffer was collected in with --env"
                 )
-        buffer_space = buffer.action_space
-        if isinstance(buffer_space, gym.spaces.Box) and isinstance(env.action_space, gym.spaces.Box):
-            # the buffer holds SAC's actions scaled to [-1, 1]: other bounds would unscale them wrongly
-            if not (
-                np.array_equal(buffer_space.low, env.action_space.low)
-                and np.array_equal(buffer_space.high, env.action_space.high)
-            ):
-                raise UserError(
-                    f"the replay buffer's action bounds {buffer_space} differ from {env_id}'s "
-                    f"{env.action_space}: give the env the buffer was collected in with --env"
-                )
+        buffer_space, env_space = buffer.action_space, env.action_space
+        boxes = isinstance(buffer_space, gym.spaces.Box) and isinstance(env_space, gym.spaces.Box)
+        # the buffer holds SAC's actions scaled to [-1, 1]: other bounds would unscale them wrongly
+        if boxes and not (
+            np.array_equal(buffer_space.low, env_space.low)
+            and np.array_equal(buffer_space.high, env_space.high)
+        ):
+            raise UserError(
+                f"the replay buffer's action bounds {buffer_space} differ from {env_id}'s {env_space}: "
+                "give the env the buffer was collected in with --env"
+            )
         if max_episode_steps is None and env.spec is not None:
             max_episode_steps = env.spec.max_episode_steps
         try:
