@@ -488,6 +488,31 @@ def tuning_section(db: Path) -> list[str]:
     return lines
 
 
+def reevaluation_section(path: Path) -> list[str]:
+    """The 100k runs' final models re-run for many episodes (``benchmarks/reevaluate.py``), when done."""
+    from reevaluate import table  # a sibling script: benchmarks/ is on sys.path
+
+    if not path.is_file():
+        return []
+    result = json.loads(path.read_text())
+    if not result["runs"]:
+        return []
+    episodes = sorted({r["episodes"] for r in result["runs"]})
+    return [
+        "",
+        "### Final policies re-evaluated (100k)",
+        "",
+        f"`benchmarks/reevaluate.py` ({path.name}): each finished run's final model, "
+        f"{'/'.join(map(str, episodes))} more",
+        "deterministic episodes from seeded starts, mean ± standard error, the share of episodes that reach",
+        "the time limit, and the run's own in-training numbers (10 episodes per evaluation) beside them. It",
+        "tells the final policies' difference from the luck of 10 starts; the verdict above stays the",
+        "protocol's (last-3 of the in-training evaluations).",
+        "",
+        table(result["runs"], result["differences"]),
+    ]
+
+
 def finetune_section(results: Path) -> list[str]:
     """Offline → online fine-tuning (``benchmarks/bench_finetune.py``): curves, dip at the switch, final."""
     from bench_finetune import finetune_table  # a sibling script: benchmarks/ is on sys.path
@@ -615,6 +640,7 @@ def main() -> None:
     long_dir = Path(args.long_results)
     long_runs = [r for r in load(long_dir) if r.get("normalized_scores")] if long_dir.is_dir() else []
     lines += long_section(long_runs, plots)
+    lines += reevaluation_section(long_dir.parent / "long_reevaluation.json")
     if long_dir.is_dir():
         lines += in_progress_section(in_progress(long_dir), plots)
     lines += tuning_section(Path(args.tuning))
