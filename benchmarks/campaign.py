@@ -38,12 +38,17 @@ test run started from another shell took as large a share of a core as a worker 
 fell from 9 to 5 steps/s beside the tests and two probes). With the workers' sessions at −5, work
 started beside them gets about a quarter of a core while both cores are busy.
 
-Stopping at a session's end: ``python benchmarks/campaign.py --stop`` kills each worker's process
-group (the worker and its run; workers start their own with ``setsid``) right after its run wrote its
-next checkpoint (``benchmarks/results/**/checkpoints/*/step-N``, complete once ``meta.json`` is there;
-the meta names the writing process), a worker with no run at once, and any worker after ``--max-wait``
-seconds (Linux: it reads ``/proc``). Then ``--stage`` checks the studies' database, remakes RESULTS.md
-and stages the results with ``git add``, the checkpoints too (git ignores them: ``-f``); commit them.
+Stopping at a session's end: ``python benchmarks/campaign.py --stop`` sends SIGUSR1 to each worker
+started by ``--start`` (they run with ``--checkpoint-stop``) and to its run: the run writes a checkpoint
+of its next gradient step (``rcql_sb3.checkpoint.stop_signal_checkpoints``; after that step's
+evaluation, if it has one) and exits, and the worker with it, so a stop takes seconds and loses no
+step. A worker started otherwise (by an older ``--start``) has its process group (the worker and its
+run; workers start their own with ``setsid``) killed right after its run wrote its next scheduled
+checkpoint (``benchmarks/results/**/checkpoints/*/step-N``, complete once ``meta.json`` is there; the
+meta names the writing process), up to one checkpoint interval later. A worker with no run stops at
+once, and any worker still there after ``--max-wait`` seconds is killed (Linux: it reads ``/proc``).
+Then ``--stage`` checks the studies' database, remakes RESULTS.md and stages the results with ``git
+add``, the checkpoints too (git ignores them: ``-f``); commit them.
 The next session's workers resume them; a trial whose process died is failed and retried at once.
 """
 
@@ -57,6 +62,7 @@ import shutil
 import signal
 import subprocess
 import sys
+import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -69,12 +75,18 @@ sys.path.insert(0, str(HERE))
 from run_quality import claim, lock_holder_alive, task_slug  # noqa: E402
 from run_tuning import TUNED_MARK, entry_span, pick_study, write_zoo  # noqa: E402
 
+from rcql_sb3.checkpoint import STOP_SIGNAL  # noqa: E402
+
 HOPPER = ["bench/hopper/medium-v0", "bench/hopper/random-v0"]
 HALFCHEETAH = ["bench/halfcheetah/medium-v0", "bench/halfcheetah/random-v0"]
 SEEDS = [0, 1]
 LONG = dict(budget=100_000, eval_freq=5_000, checkpoint_freq=5_000)
 # failed runs of a 100k or fine-tuning cell after which a worker leaves it (to the next session's workers)
 MAX_FAILURES = 2
+# A worker started with it takes STOP_SIGNAL (SIGUSR1) as "stop once the run has stopped": --stop sends
+# the signal to such a worker and its run, which checkpoints its next step and exits (seconds), and
+# kills the others right after their next scheduled checkpoint (up to one checkpoint interval).
+STOP_FLAG = "--checkpoint-stop"
 # one thread per run: two runs of two threads each on two cores made a step 10x slower here
 THREADS = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "TORCHINDUCTOR_COMPILE_THREADS": "1"}
 # the config of each run_quality algorithm whose tuned entry a run waits for (None: waits for nothing)
@@ -349,7 +361,9 @@ def start_workers(root: Path, count: int, minari_path: str | None, stagger: floa
     path = os.pathsep.join(p for p in (str(tree), os.environ.get("PYTHONPATH", "")) if p)
     env = dict(os.environ, PYTHONPATH=path, **THREADS)
     minari = ["--minari-path", minari_path] if minari_path else []
-    command = [sys.executable, str(tree / "benchmarks" / "campaign.py"), *minari, "--root", str(root)]
+    command = [
+        sys.executable, str(tree / "benchmarks" / "campaign.py"), *minari, "--root", str(root), STOP_FLAG,
+    ]  # fmt: skip
     (root / "logs").mkdir(exist_ok=True)
     pids = []
     for n in range(1, count + 1):
@@ -435,23 +449,74 @@ def kill(worker: int, members: set[int], table: dict[int, tuple[int, int]]) -> N
             pass
 
 
+def takes_stop_signal(pid: int) -> bool:
+    """:return: whether worker ``pid`` was started with :data:`STOP_FLAG` (read from ``/proc``)."""
+    try:
+        argv = (Path("/proc") / str(pid) / "cmdline").read_bytes().decode(errors="replace").split("\0")
+    except OSError:
+        return False
+    return STOP_FLAG in argv and STOP_SIGNAL is not None
+
+
+def alive(pid: int) -> bool:
+    """:return: whether process ``pid`` runs (a zombie, exited but not yet reaped, does not)."""
+    try:
+        state = (Path("/proc") / str(pid) / "stat").read_text().rsplit(")", 1)[1].split()[0]
+    except (OSError, IndexError):
+        return False
+    return state != "Z"
+
+
+def signal_stop(worker: int, table: dict[int, tuple[int, int]], sent: set[int]) -> None:
+    """
+    Send STOP_SIGNAL to a worker and its runs (its children; theirs, if any, are left), each once: a run
+    the worker started as the signal came is signalled at the next call.
+
+    :param sent: the pids signalled so far (updated)
+    """
+    for pid in [worker, *(p for p, (ppid, _) in table.items() if ppid == worker)]:
+        if pid not in sent:
+            sent.add(pid)
+            with contextlib.suppress(ProcessLookupError):
+                os.kill(pid, STOP_SIGNAL)
+
+
 def stop_workers(queue: Queue, max_wait: float, poll: float = 5.0) -> None:
     """
-    SIGTERM each worker of ``queue.root`` and its runs right after one of its runs writes a checkpoint;
-    a worker that runs nothing (idle, or between cells) at once; every one after ``max_wait`` seconds.
+    Stop each worker of ``queue.root`` without losing its run's steps. A worker started with
+    :data:`STOP_FLAG` is sent STOP_SIGNAL: its run checkpoints its next step and exits, and so does the
+    worker (seconds; an evaluation going on is finished first). Any other worker, and its runs, is sent
+    SIGTERM right after one of its runs writes its next scheduled checkpoint. A worker that runs nothing
+    (idle, or between cells) is stopped at once, and every one still there after ``max_wait`` seconds
+    is sent SIGTERM.
     """
     start = time.time()
     todo = set(workers(queue.root))
     results = queue.root / "benchmarks" / "results"
+    signalled, sent = {w for w in todo if takes_stop_signal(w)}, set()
+    table = process_table()
+    for worker in sorted(signalled):
+        signal_stop(worker, table, sent)
     print(
-        f"[{time.strftime('%H:%M:%S')}] stopping workers {sorted(todo)} at their next checkpoint", flush=True
+        f"[{time.strftime('%H:%M:%S')}] stopping workers {sorted(todo)}: "
+        f"{sorted(signalled) or 'none'} checkpoint at their next step, "
+        f"{sorted(todo - signalled) or 'none'} at their next scheduled checkpoint",
+        flush=True,
     )
     while todo:
         table, wrote = process_table(), checkpoint_writers(results, start)
         for worker in sorted(todo):
             members = descendants(worker, table) if worker in table else set()
             why = None
-            if len(members) <= 1:
+            if worker in signalled and not alive(worker):
+                print(f"[{time.strftime('%H:%M:%S')}] worker {worker}: stopped", flush=True)
+                todo.discard(worker)
+                continue
+            if worker in signalled:
+                signal_stop(worker, table, sent)
+                if time.time() - start > max_wait:
+                    why = f"still running after {max_wait:.0f} s"
+            elif len(members) <= 1:
                 why = "no run going"
             elif members & wrote:
                 why = "its run wrote a checkpoint"
@@ -489,7 +554,7 @@ def main() -> int:
     parser.add_argument(
         "--stop",
         action="store_true",
-        help="stop this machine's workers, each right after its run's next checkpoint (see above); exit",
+        help="stop this machine's workers, each once its run has checkpointed (see above); exit",
     )
     parser.add_argument(
         "--start",
@@ -512,6 +577,13 @@ def main() -> int:
         help="a worker's session priority (see above; needs root to go below 0)",
     )
     parser.add_argument(
+        STOP_FLAG,
+        dest="checkpoint_stop",
+        action="store_true",
+        help="SIGUSR1 stops this worker once its run has checkpointed its next step and stopped (what "
+        "--stop sends to workers started with this flag; --start passes it); none: SIGUSR1 ends it",
+    )
+    parser.add_argument(
         "--root",
         default=str(ROOT),
         help="the checkout holding benchmarks/results, logs and zoo_configs (default: this one; a worker "
@@ -532,7 +604,11 @@ def main() -> int:
         return 0
     if not args.dry_run and not set_autogroup_nice(args.autogroup_nice):
         print(f"note: could not set the session's priority to {args.autogroup_nice}", flush=True)
-    while True:
+    stopping, code = threading.Event(), None
+    if args.checkpoint_stop and STOP_SIGNAL is not None:
+        # only a flag: the run (sent the signal too) stops itself; this worker must not start another
+        signal.signal(STOP_SIGNAL, lambda signum, frame: stopping.set())
+    while not stopping.is_set():
         cell = queue.next_cell(dry_run=args.dry_run)
         if args.dry_run:
             print(f"next: {cell.name if cell else 'nothing ready'}")
@@ -546,15 +622,21 @@ def main() -> int:
                 print(f"the queue is done{left}", flush=True)
                 return 1 if queue.parked else 0
             print(f"[{time.strftime('%H:%M:%S')}] nothing ready: {queue.waiting[:3]}", flush=True)
-            time.sleep(args.idle_seconds)
+            stopping.wait(args.idle_seconds)
             continue
+        if stopping.is_set():  # signalled while asking the queue
+            break
         print(f"[{time.strftime('%H:%M:%S')}] {cell.name}", flush=True)
         code = run_cell(queue, cell, minari_path)
-        if code:
+        if code and not stopping.is_set():
             print(f"[{time.strftime('%H:%M:%S')}] {cell.name}: exit code {code}", flush=True)
             if cell.kind != "tuning":  # a study's failed trial is failed and retried by Optuna
                 queue.failures[cell] = queue.failures.get(cell, 0) + 1
-            time.sleep(args.idle_seconds)  # a failing cell is retried, not spun on
+            stopping.wait(args.idle_seconds)  # a failing cell is retried, not spun on
+    print(
+        f"[{time.strftime('%H:%M:%S')}] stopped by a signal (exit code of the last run: {code})", flush=True
+    )
+    return 0
 
 
 if __name__ == "__main__":

@@ -286,4 +286,12 @@ if __name__ == "__main__":
     # compile=True: inductor builds its kernels in a pool of one process per core by default, which
     # would take the other run's core for the length of the compile
     os.environ.setdefault("TORCHINDUCTOR_COMPILE_THREADS", "1")
-    sys.exit(main())
+    from rcql_sb3.checkpoint import stop_signal_checkpoints
+
+    # SIGUSR1 (campaign.py --stop): the trial's run checkpoints its next step and stops (retried later)
+    with stop_signal_checkpoints():
+        try:
+            code = main()
+        except KeyboardInterrupt as e:
+            raise SystemExit(f"stopped: {e}") from None
+    sys.exit(code)

@@ -17,20 +17,32 @@ checkout). :class:`TrainingCheckpointCallback` writes one every ``save_freq`` gr
 ``<checkpoint_dir>/step-<N>/`` (complete or absent: written beside, then renamed) and keeps only the
 newest; :func:`latest_checkpoint` finds it; ``rcql-train --checkpoint-dir`` and the benchmark runners
 resume from it.
+
+A stop between two checkpoints loses the steps since the last one. To lose none, send
+:data:`STOP_SIGNAL` (``SIGUSR1``; batch schedulers send it ahead of a stop, e.g. SLURM's
+``--signal=USR1@60``) to a process inside :func:`stop_signal_checkpoints` (``rcql-train`` and the
+benchmark runners are): a checkpointed training then writes a checkpoint at its next gradient step
+(after that step's evaluation, if it has one) and stops with :class:`CheckpointStop`, a
+``KeyboardInterrupt``; outside such a training (pre-training, setting up, after the last step) the
+signal interrupts at once, as Ctrl-C does.
 """
 
 from __future__ import annotations
 
+import contextlib
 import csv
 import io
 import json
 import os
 import random
 import shutil
+import signal
+import threading
 import time
+from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import torch as th
@@ -43,6 +55,8 @@ MODEL_FILE = "model.zip"
 STATE_FILE = "state.pt"
 META_FILE = "meta.json"
 BEST_MODEL_FILE = "best_model.zip"
+# "checkpoint now and stop" (POSIX; None where the platform has no SIGUSR1)
+STOP_SIGNAL: int | None = getattr(signal, "SIGUSR1", None)
 
 # EvalCallback (and NormalizedEvalCallback) attributes that make up its history
 _EVAL_ATTRS = (
@@ -198,12 +212,51 @@ def latest_checkpoint(checkpoint_dir: str | Path) -> TrainingCheckpoint | None:
     return max(found, key=lambda c: c.step) if found else None
 
 
+class CheckpointStop(KeyboardInterrupt):
+    """
+    A checkpointed training stopped by :data:`STOP_SIGNAL`, right after writing the checkpoint of the
+    step it stopped at (a ``KeyboardInterrupt``, so that whatever handles Ctrl-C handles it).
+
+    :param checkpoint: the checkpoint written at the stop; resuming from it loses no step
+    """
+
+    def __init__(self, checkpoint: TrainingCheckpoint) -> None:
+        super().__init__(f"stopped by a signal at step {checkpoint.step}, checkpoint {checkpoint.path}")
+        self.checkpoint = checkpoint
+
+
+def _stop_at_next_step(signum: int, frame: object) -> None:
+    training = TrainingCheckpointCallback.training
+    if training is None:  # nothing checkpointed going on: as Ctrl-C
+        raise KeyboardInterrupt(f"signal {signum}")
+    training.stop_requested = True  # a step stopped half-way could not be resumed exactly
+
+
+@contextlib.contextmanager
+def stop_signal_checkpoints() -> Iterator[None]:
+    """
+    Inside the block, :data:`STOP_SIGNAL` stops a training with a :class:`TrainingCheckpointCallback` at
+    its next gradient step, with a checkpoint of that step (:class:`CheckpointStop`), and interrupts
+    anything else at once (``KeyboardInterrupt``). Without the block the signal's default ends the
+    process. Only the main thread takes signals: elsewhere, or without SIGUSR1, it does nothing.
+    """
+    if STOP_SIGNAL is None or threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    previous = signal.signal(STOP_SIGNAL, _stop_at_next_step)
+    try:
+        yield
+    finally:
+        signal.signal(STOP_SIGNAL, previous)
+
+
 class TrainingCheckpointCallback(BaseCallback):
     """
     Every ``save_freq`` gradient steps, write a :class:`TrainingCheckpoint` and delete the older ones.
 
     Add it after the evaluation callback, so that a checkpoint taken at an evaluation step holds that
-    evaluation.
+    evaluation. Inside :func:`stop_signal_checkpoints`, :data:`STOP_SIGNAL` makes it write one at the
+    next step and stop the training with :class:`CheckpointStop`.
 
     :param checkpoint_dir: folder of the checkpoints (created)
     :param save_freq: gradient steps between checkpoints (counted by ``model.num_timesteps``, so a
@@ -215,6 +268,10 @@ class TrainingCheckpointCallback(BaseCallback):
     :param verbose: 1: print a line per checkpoint
     """
 
+    # The callback whose training takes the stop signal: from the first gradient step (a stop during the
+    # behavior pre-training interrupts it at once instead of waiting minutes for step 1) to the last.
+    training: ClassVar[TrainingCheckpointCallback | None] = None
+
     def __init__(
         self,
         checkpoint_dir: str | Path,
@@ -225,6 +282,7 @@ class TrainingCheckpointCallback(BaseCallback):
         verbose: int = 0,
     ) -> None:
         super().__init__(verbose)
+        self.stop_requested = False
         self.prior_train_time = prior_train_time
         self._start = time.perf_counter()
         if save_freq < 1:
@@ -239,9 +297,20 @@ class TrainingCheckpointCallback(BaseCallback):
         # here, so that a stretch's train_time_s counts that pre-training as run_training's does
         self._start = time.perf_counter()
 
+    def _on_training_start(self) -> None:
+        self.stop_requested = False
+        TrainingCheckpointCallback.training = self
+
+    def _on_training_end(self) -> None:
+        if TrainingCheckpointCallback.training is self:
+            TrainingCheckpointCallback.training = None
+
     def _on_step(self) -> bool:
-        if self.model.num_timesteps % self.save_freq == 0:
-            self.save()
+        if self.model.num_timesteps % self.save_freq == 0 or self.stop_requested:
+            checkpoint = self.save()
+            if self.stop_requested:
+                self._on_training_end()  # a signal from now on interrupts at once
+                raise CheckpointStop(checkpoint)
         return True
 
     def save(self) -> TrainingCheckpoint:

@@ -16,3 +16,18 @@ class Kill(BaseCallback):
         if self.model.num_timesteps == self.step:
             raise KeyboardInterrupt
         return True
+
+
+class Signal(BaseCallback):
+    """Sends this process ``signum`` at gradient step ``step`` (as a batch scheduler or ``kill`` would)."""
+
+    def __init__(self, step: int, signum: int) -> None:
+        super().__init__()
+        self.step, self.signum = step, signum
+
+    def _on_step(self) -> bool:
+        if self.model.num_timesteps == self.step:
+            import os
+
+            os.kill(os.getpid(), self.signum)
+        return True

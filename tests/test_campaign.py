@@ -247,6 +247,57 @@ def test_stop_kills_a_worker_right_after_its_run_checkpoints_and_an_idle_one_at_
             p.kill()
 
 
+SIGNALLED_WORKER = """
+import os, signal, subprocess, sys, threading, time
+from pathlib import Path
+# a worker started with --checkpoint-stop: its run checkpoints the step it is at when signalled and exits,
+# and the worker, told by the same signal, starts nothing more
+run = '''
+import json, os, signal, sys, time
+from pathlib import Path
+def stop(signum, frame):
+    step = Path(%r) / "benchmarks/results/long/checkpoints/rcql__hopper-medium-v0__s0/step-5123"
+    step.mkdir(parents=True)
+    (step / "meta.json").write_text(json.dumps({"step": 5123, "pid": os.getpid()}))
+    sys.exit(1)
+signal.signal(signal.SIGUSR1, stop)
+time.sleep(120)  # its next scheduled checkpoint would come long after the test
+'''
+stopping = threading.Event()
+signal.signal(signal.SIGUSR1, lambda *_: stopping.set())
+child = subprocess.Popen([sys.executable, "-c", run % sys.argv[sys.argv.index("--root") + 1]])
+child.wait()
+sys.exit(0 if stopping.is_set() else 3)
+"""
+
+
+@pytest.mark.skipif(not Path("/proc/self/stat").exists(), reason="the stop reads /proc (Linux)")
+def test_stop_signals_a_worker_started_to_take_it_and_its_run_checkpoints_the_step_it_is_at(
+    campaign, tmp_path
+):
+    import subprocess
+    import sys
+    import time
+
+    script = tmp_path / "benchmarks" / "campaign.py"
+    script.parent.mkdir(parents=True)
+    script.write_text(SIGNALLED_WORKER)
+    root = tmp_path / "main"
+    argv = [sys.executable, str(script), "--root", str(root), campaign.STOP_FLAG]
+    worker = subprocess.Popen(argv, cwd=tmp_path, start_new_session=True)
+    try:
+        time.sleep(1.0)  # its run has started
+        assert campaign.workers(root) == [worker.pid] and campaign.takes_stop_signal(worker.pid)
+        began = time.time()
+        campaign.stop_workers(campaign.Queue(root=root), max_wait=60, poll=0.1)
+        assert time.time() - began < 10
+        assert worker.wait(10) == 0  # it stopped by itself, not killed
+        step = root / "benchmarks/results/long/checkpoints/rcql__hopper-medium-v0__s0/step-5123"
+        assert (step / "meta.json").is_file()
+    finally:
+        worker.kill()
+
+
 STAND_IN = """
 import json, os, sys, time
 from pathlib import Path
@@ -287,7 +338,13 @@ def test_start_runs_one_worker_per_core_from_a_frozen_worktree_and_refuses_a_sec
         started = {int(p.stem.split("-")[1]): json.loads(p.read_text()) for p in root.glob("logs/started-*")}
         assert sorted(started) == sorted(pids) == campaign.workers(root)
         for pid, how in started.items():
-            assert how["argv"][1:] == ["--minari-path", "/data/minari", "--root", str(root)]
+            assert how["argv"][1:] == [
+                "--minari-path",
+                "/data/minari",
+                "--root",
+                str(root),
+                campaign.STOP_FLAG,
+            ]
             assert Path(how["argv"][0]) == tree / "benchmarks" / "campaign.py"  # HEAD's code, frozen
             assert how["env"]["PYTHONPATH"].split(os.pathsep)[0] == str(tree)
             assert how["env"]["OMP_NUM_THREADS"] == how["env"]["MKL_NUM_THREADS"] == "1"

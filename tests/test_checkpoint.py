@@ -10,10 +10,10 @@ from pathlib import Path
 import numpy as np
 import pytest
 import torch as th
-from stopping import Kill
+from stopping import Kill, Signal
 
 from rcql_sb3 import BC, RCQL
-from rcql_sb3.checkpoint import latest_checkpoint
+from rcql_sb3.checkpoint import STOP_SIGNAL, CheckpointStop, latest_checkpoint, stop_signal_checkpoints
 from rcql_sb3.cli.common import CLIError
 from rcql_sb3.experiment import run_training
 
@@ -120,6 +120,48 @@ def test_stop_and_resume_equals_an_uninterrupted_run(variant, lose_run_folder, t
     # ... and the same training log, continued in the same progress.csv
     assert progress(resumed["run_path"]) == progress(whole["run_path"])
     assert (Path(resumed["run_path"]) / "best_model.zip").is_file()
+
+
+@pytest.mark.skipif(STOP_SIGNAL is None, reason="no SIGUSR1 on this platform")
+def test_the_stop_signal_checkpoints_the_next_step_so_resuming_loses_nothing(tiny_dataset_id, tmp_path):
+    th.set_num_threads(1)
+    whole = train("rcql", tiny_dataset_id, tmp_path / "whole")
+    # between two checkpoints (10, 20): a kill would lose steps 21-23; the signal writes step 23's
+    with stop_signal_checkpoints(), pytest.raises(KeyboardInterrupt) as stopped:
+        train("rcql", tiny_dataset_id, tmp_path / "stopped", callbacks=[Signal(23, STOP_SIGNAL)])
+    assert isinstance(stopped.value.__cause__, CheckpointStop)
+    assert "its checkpoint is of this step" in str(stopped.value)
+    assert [p.name for p in (tmp_path / "stopped" / "checkpoints").iterdir()] == ["step-23"]
+    run_path = Path(stopped.value.__cause__.checkpoint.path).parents[1] / "logs"
+    assert any((run_path / "rcql").glob("*/INTERRUPTED"))  # not taken for a finished run
+    resumed = train("rcql", tiny_dataset_id, tmp_path / "stopped")
+    assert resumed["resumed_from"] == 23
+    a, b = parameters(whole["model_path"], "rcql"), parameters(resumed["model_path"], "rcql")
+    for key in a:
+        assert th.equal(a[key], b[key]), key
+    with np.load(whole["evaluations_path"]) as ea, np.load(resumed["evaluations_path"]) as eb:
+        assert eb["timesteps"].tolist() == [10, 20, 30]
+        for key in ea.files:
+            np.testing.assert_array_equal(ea[key], eb[key])
+    # (progress.csv differs at the dump after the stop: it averages the steps since the resume only)
+
+
+@pytest.mark.skipif(STOP_SIGNAL is None, reason="no SIGUSR1 on this platform")
+def test_the_stop_signal_interrupts_at_once_outside_a_checkpointed_training(tiny_dataset_id, tmp_path):
+    import os
+    import time
+
+    with stop_signal_checkpoints(), pytest.raises(KeyboardInterrupt):
+        os.kill(os.getpid(), STOP_SIGNAL)
+        time.sleep(5)
+    # a run without checkpoints: the signal is Ctrl-C there, the model so far saved
+    algo, params = VARIANTS["rcql"]
+    with stop_signal_checkpoints(), pytest.raises(KeyboardInterrupt) as stopped:
+        run_training(algo=algo, dataset=tiny_dataset_id, n_timesteps=30, seed=3, log_folder=tmp_path / "logs",
+                     hyperparams=dict(params), eval_freq=0, device="cpu", verbose=0,
+                     callbacks=[Signal(12, STOP_SIGNAL)])  # fmt: skip
+    assert not isinstance(stopped.value.__cause__, CheckpointStop)
+    assert "interrupted at gradient step 12 of 30" in str(stopped.value)
 
 
 def test_a_run_stopped_after_its_last_checkpoint_is_finished_without_training(

@@ -647,8 +647,9 @@ def test_a_killed_training_job_saves_its_model_like_an_interrupted_one(tiny_data
     )  # fmt: skip
     run = logs / "rcql" / f"{tiny_dataset_id.replace('/', '-')}_1"
     try:
-        for _ in range(1200):  # training has started once the run folder holds its log
-            if (run / "progress.csv").is_file() or proc.poll() is not None:
+        for _ in range(1200):  # training has started once the log has a row (a busy machine: not before)
+            log = run / "progress.csv"
+            if (log.is_file() and len(log.read_text().splitlines()) > 1) or proc.poll() is not None:
                 break
             time.sleep(0.1)
         assert proc.poll() is None, proc.communicate()

@@ -29,7 +29,9 @@ def terminate_as_interrupt() -> Iterator[None]:
     Inside the block SIGTERM (``kill``, a batch scheduler ending a job) raises ``KeyboardInterrupt``, as
     Ctrl-C does: the run saves its model so far and is marked ``INTERRUPTED`` (so that it is not taken
     for a finished run) and its checkpoints stay resumable. Python's default for SIGTERM is to
-    end at once, with no marker.
+    end at once, with no marker. SIGUSR1 stops a checkpointed run at its next gradient step with a
+    checkpoint of that step, so that resuming loses nothing
+    (:func:`rcql_sb3.checkpoint.stop_signal_checkpoints`); elsewhere it interrupts as SIGTERM does.
     """
     if threading.current_thread() is not threading.main_thread():  # only the main thread takes signals
         yield
@@ -38,9 +40,12 @@ def terminate_as_interrupt() -> Iterator[None]:
     def interrupt(signum: int, frame: object) -> None:
         raise KeyboardInterrupt(f"signal {signum}")
 
+    from rcql_sb3.checkpoint import stop_signal_checkpoints
+
     previous = signal.signal(signal.SIGTERM, interrupt)
     try:
-        yield
+        with stop_signal_checkpoints():
+            yield
     finally:
         signal.signal(signal.SIGTERM, previous)
 

@@ -15,7 +15,9 @@ config's ``finetune:`` block) and writes the same files, counted in env steps, t
 Hyperparameters are checked (rcql_sb3/params.py) before the folder is made; a run that fails once it
 exists gets a ``FAILED`` file (the error, then its traceback), and ``rcql-evaluate``, ``rcql-plot`` and
 the benchmark runner skip it. Ctrl-C or SIGTERM saves the model trained so far as ``<task>.zip`` (as
-rl_zoo3 does) and writes an ``INTERRUPTED`` file saying at which step.
+rl_zoo3 does) and writes an ``INTERRUPTED`` file saying at which step. With ``--checkpoint-dir``,
+SIGUSR1 does the same after writing a checkpoint of the next gradient step, so that rerunning the
+command resumes with no step lost.
 """
 
 from __future__ import annotations

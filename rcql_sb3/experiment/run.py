@@ -478,8 +478,12 @@ def run_training(
             )
         except KeyboardInterrupt as e:
             # as rl_zoo3: Ctrl-C keeps the model trained so far (the run folder says it was interrupted)
+            from rcql_sb3.checkpoint import CheckpointStop
+
             model.save(model_path)
-            if checkpoint_dir is None:
+            if isinstance(e, CheckpointStop):  # its checkpoint is of this very step
+                go_on = "its checkpoint is of this step: rerun the same command to resume from it"
+            elif checkpoint_dir is None:
                 go_on = f"continue it with -i {model_path}"
             elif model.num_timesteps >= checkpoint_freq:
                 go_on = "rerun the same command to resume from its last checkpoint"
