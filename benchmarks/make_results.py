@@ -490,14 +490,14 @@ def tuning_section(db: Path) -> list[str]:
 
 def reevaluation_section(path: Path) -> list[str]:
     """The 100k runs' final models re-run for many episodes (``benchmarks/reevaluate.py``), when done."""
-    from reevaluate import table  # a sibling script: benchmarks/ is on sys.path
+    from reevaluate import checkpoint_table, table  # a sibling script: benchmarks/ is on sys.path
 
     if not path.is_file():
         return []
     result = json.loads(path.read_text())
-    if not result["runs"]:
+    if not result["runs"] and not result.get("checkpoints"):
         return []
-    episodes = sorted({r["episodes"] for r in result["runs"]})
+    episodes = sorted({r["episodes"] for r in result["runs"]}) or ["no"]
     return [
         "",
         "### Final policies re-evaluated (100k)",
@@ -510,7 +510,17 @@ def reevaluation_section(path: Path) -> list[str]:
         "protocol's (last-3 of the in-training evaluations).",
         "",
         table(result["runs"], result["differences"]),
-    ]
+    ] + (
+        [
+            "",
+            "Earlier steps of the same runs (checkpoints from the git history, `--checkpoints`), beside the",
+            "in-training evaluation of their step:",
+            "",
+            checkpoint_table(result["checkpoints"]),
+        ]
+        if result.get("checkpoints")
+        else []
+    )
 
 
 def finetune_section(results: Path) -> list[str]:

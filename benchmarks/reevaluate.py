@@ -14,6 +14,13 @@ the issue asks); it says how much of a difference in them is the policies and ho
     python benchmarks/reevaluate.py --results benchmarks/results/long --episodes 100 \\
         --out benchmarks/results/long_reevaluation.json
 
+``--checkpoints`` re-evaluates checkpoint folders too (the runs' earlier steps, taken out of the git
+history), beside the in-training evaluation of their step, to see whether a high or low evaluation
+was the policy of that step or the luck of its 10 starts:
+
+    git archive <commit> benchmarks/results/long/checkpoints | tar -x -C /tmp/old
+    python benchmarks/reevaluate.py --checkpoints /tmp/old/benchmarks/results/long/checkpoints/*/step-*
+
 Run folders live under the ignored ``logs/``: on a fresh checkout there are no models, and the script
 keeps the entries of ``--out`` it cannot recompute.
 """
@@ -44,8 +51,8 @@ def final_model(record: dict) -> Path | None:
     return path if path.is_file() else None
 
 
-def evaluate_run(record: dict, path: Path, episodes: int) -> dict:
-    """``episodes`` deterministic episodes of one run's final model, seeded with ``EVAL_SEED``."""
+def evaluate_model_zip(path: Path, episodes: int) -> dict:
+    """``episodes`` deterministic episodes of one model zip, seeded with ``EVAL_SEED``."""
     import gymnasium as gym
 
     from rcql_sb3.cli.evaluate import load_model
@@ -60,10 +67,6 @@ def evaluate_run(record: dict, path: Path, episodes: int) -> dict:
     env.close()
     scores = np.asarray(result["normalized_scores"], dtype=float)
     return {
-        "algo": record["algo"],
-        "task": record["task"],
-        "seed": record["seed"],
-        "step": record["timesteps"][-1],
         "model": str(path),
         "episodes": episodes,
         "eval_seed": EVAL_SEED,
@@ -72,9 +75,45 @@ def evaluate_run(record: dict, path: Path, episodes: int) -> dict:
         "std": float(scores.std()),
         "sem": float(scores.std(ddof=1) / math.sqrt(len(scores))),
         "time_limit_share": float(np.mean(np.asarray(result["lengths"]) >= limit)),
+        "seconds": round(time.perf_counter() - started, 1),
+    }
+
+
+def evaluate_run(record: dict, path: Path, episodes: int) -> dict:
+    """A finished run's final model (``path``), beside its record's in-training scores."""
+    return {
+        "algo": record["algo"],
+        "task": record["task"],
+        "seed": record["seed"],
+        "step": record["timesteps"][-1],
+        **evaluate_model_zip(path, episodes),
         "in_training_final": record["final_score"],
         "in_training_last3": record["last3_score"],
-        "seconds": round(time.perf_counter() - started, 1),
+    }
+
+
+def evaluate_checkpoint(folder: Path, episodes: int) -> dict:
+    """
+    The model of a checkpoint folder (``<run>/step-<N>/``, e.g. one taken out of the git history with
+    ``git archive``), beside the in-training evaluation of that step when the checkpoint holds one.
+    """
+    import torch as th
+
+    from rcql_sb3.checkpoint import META_FILE, MODEL_FILE, STATE_FILE
+
+    meta = json.loads((folder / META_FILE).read_text())
+    history = th.load(folder / STATE_FILE, weights_only=False).get("eval") or {}
+    steps = list(history.get("evaluations_timesteps", []))
+    at_step = None
+    if steps and steps[-1] == meta["step"]:
+        at_step = float(np.mean(history["evaluations_normalized"][-1]))
+    return {
+        "algo": folder.parent.name.split("__", 1)[0],
+        "task": meta["dataset"],
+        "seed": int(meta["seed"]),
+        "step": int(meta["step"]),
+        **evaluate_model_zip(folder / MODEL_FILE, episodes),
+        "in_training": at_step,
     }
 
 
@@ -126,23 +165,50 @@ def table(runs: list[dict], diffs: list[dict]) -> str:
     return "\n".join(lines)
 
 
+def checkpoint_table(rows: list[dict]) -> str:
+    lines = [
+        "| dataset | algo | seed | step | episodes | re-evaluated | reach time limit "
+        "| in training (10 ep.) |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in sorted(rows, key=lambda r: (r["task"], r["algo"], r["seed"], r["step"])):
+        at_step = "–" if r["in_training"] is None else f"{r['in_training']:.1f}"
+        lines.append(
+            f"| {r['task']} | {r['algo']} | {r['seed']} | {r['step']} | {r['episodes']} | "
+            f"{r['mean']:.1f} ± {r['sem']:.1f} | {100 * r['time_limit_share']:.0f}% | {at_step} |"
+        )
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     parser.add_argument("--results", type=Path, default=HERE / "results" / "long", help="run records")
     parser.add_argument("--episodes", type=int, default=100, help="episodes per final model")
     parser.add_argument("--out", type=Path, default=HERE / "results" / "long_reevaluation.json")
+    parser.add_argument(
+        "--checkpoints",
+        type=Path,
+        nargs="*",
+        default=[],
+        help="checkpoint folders (<run>/step-<N>) to re-evaluate too, e.g. from the git history",
+    )
+    parser.add_argument("--checkpoint-episodes", type=int, default=30, help="episodes per checkpoint")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (1 leaves a core to the runs)")
     args = parser.parse_args(argv)
-    if args.episodes < 2:
-        parser.error("--episodes must be at least 2 (a standard error needs two)")
+    if min(args.episodes, args.checkpoint_episodes) < 2:
+        parser.error("--episodes and --checkpoint-episodes must be at least 2 (a standard error needs two)")
     os.environ.setdefault("OMP_NUM_THREADS", str(args.threads))
     import torch as th
 
     th.set_num_threads(args.threads)
 
-    kept = {}
+    kept, kept_checkpoints = {}, {}
     if args.out.is_file():
-        kept = {(r["algo"], r["task"], r["seed"]): r for r in json.loads(args.out.read_text())["runs"]}
+        previous = json.loads(args.out.read_text())
+        kept = {(r["algo"], r["task"], r["seed"]): r for r in previous["runs"]}
+        kept_checkpoints = {
+            (r["algo"], r["task"], r["seed"], r["step"]): r for r in previous.get("checkpoints", [])
+        }
     runs = []
     for path in sorted(args.results.glob("*.json")):
         record = json.loads(path.read_text())
@@ -161,12 +227,21 @@ def main(argv: list[str] | None = None) -> int:
             continue
         print(f"{path.name}: {args.episodes} episodes of {model}", flush=True)
         runs.append(evaluate_run(record, model, args.episodes))
+    for folder in args.checkpoints:
+        print(f"{args.checkpoint_episodes} episodes of checkpoint {folder}", flush=True)
+        row = evaluate_checkpoint(folder, args.checkpoint_episodes)
+        kept_checkpoints[(row["algo"], row["task"], row["seed"], row["step"])] = row
+    checkpoints = list(kept_checkpoints.values())
     diffs = differences(runs)
     args.out.parent.mkdir(parents=True, exist_ok=True)
     temporary = args.out.with_suffix(".tmp")
-    temporary.write_text(json.dumps({"runs": runs, "differences": diffs}, indent=1) + "\n")
+    result = {"runs": runs, "differences": diffs, "checkpoints": checkpoints}
+    temporary.write_text(json.dumps(result, indent=1) + "\n")
     temporary.replace(args.out)
     print(table(runs, diffs))
+    if checkpoints:
+        print()
+        print(checkpoint_table(checkpoints))
     print(f"wrote {args.out}")
     return 0
 

@@ -73,3 +73,30 @@ def test_reevaluation_scores_each_final_and_pairs_rcql_with_cql(
     rows = [line for line in "\n".join(lines).splitlines() if line.startswith(f"| {TASK} |")]
     assert len(rows) == 3  # cql, rcql, and their difference for seed 0
     assert benchmark_script("make_results").reevaluation_section(tmp_path / "none.json") == []
+
+
+def test_a_checkpoint_is_reevaluated_beside_its_steps_own_evaluation(
+    benchmark_script, tiny_dataset_id, tmp_path, monkeypatch
+):
+    from rcql_sb3.experiment import run_training
+
+    reevaluate = benchmark_script("reevaluate")
+    run_training(algo="cql", dataset=tiny_dataset_id, n_timesteps=20, seed=0, log_folder=tmp_path / "logs",
+                 hyperparams={"policy_kwargs": "dict(net_arch=[16])", "batch_size": 16}, eval_freq=10,
+                 eval_episodes=2, device="cpu", verbose=0, checkpoint_dir=tmp_path / "ckpt" / "cql__tiny__s0",
+                 checkpoint_freq=10)  # fmt: skip
+    (tmp_path / "records").mkdir()
+    out = tmp_path / "reevaluation.json"
+    folder = tmp_path / "ckpt" / "cql__tiny__s0" / "step-20"
+    argv = ["--results", str(tmp_path / "records"), "--out", str(out), "--checkpoints", str(folder)]
+    assert reevaluate.main([*argv, "--checkpoint-episodes", "3"]) == 0
+    (row,) = json.loads(out.read_text())["checkpoints"]
+    assert (row["algo"], row["seed"], row["step"], row["episodes"]) == ("cql", 0, 20, 3)
+    with np.load(next((tmp_path / "logs").glob("cql/*/evaluations.npz"))) as evaluations:
+        assert np.isclose(row["in_training"], evaluations["normalized_scores"][-1].mean())
+    assert reevaluate.main(argv[:4]) == 0  # a later call without it keeps it
+    assert len(json.loads(out.read_text())["checkpoints"]) == 1
+    pytest.importorskip("matplotlib")
+    monkeypatch.syspath_prepend(str(Path(reevaluate.__file__).parent))
+    text = "\n".join(benchmark_script("make_results").reevaluation_section(out))
+    assert "| rcqltest/hopper/tiny-v0 | cql | 0 | 20 | 3 |" in text
