@@ -12,7 +12,7 @@ checkout do not reach running workers), starts one worker per core from it, each
 ``logs/campaign-<n>.log``, and returns. By hand, per core, the same is:
 
     OMP_NUM_THREADS=1 PYTHONPATH=<worktree> setsid nohup python <worktree>/benchmarks/campaign.py \\
-        --minari-path ../shared/minari --root <checkout> >> logs/campaign-1.log 2>&1 &
+        --minari-path ../shared/minari --root <checkout> --checkpoint-stop >> logs/campaign-1.log 2>&1 &
 
 The queue, first ready job first (``--dry-run`` prints what would run next and why the rest waits, and
 changes nothing):
@@ -42,10 +42,12 @@ Stopping at a session's end: ``python benchmarks/campaign.py --stop`` sends SIGU
 started by ``--start`` (they run with ``--checkpoint-stop``) and to its run: the run writes a checkpoint
 of its next gradient step (``rcql_sb3.checkpoint.stop_signal_checkpoints``; after that step's
 evaluation, if it has one) and exits, and the worker with it, so a stop takes seconds and loses no
-step. A worker started otherwise (by an older ``--start``) has its process group (the worker and its
-run; workers start their own with ``setsid``) killed right after its run wrote its next scheduled
-checkpoint (``benchmarks/results/**/checkpoints/*/step-N``, complete once ``meta.json`` is there; the
-meta names the writing process), up to one checkpoint interval later. A worker with no run stops at
+step (but for two phases without checkpoints, which start again: a run's behavior pre-training, and
+the online phase of a fine-tuning cell). A worker started otherwise (by an older ``--start``) has
+its process group (the worker and its run; workers start their own with ``setsid``) killed right
+after its run wrote its next scheduled checkpoint (``benchmarks/results/**/checkpoints/*/step-N``,
+complete once ``meta.json`` is there; the meta names the writing process), up to one checkpoint
+interval later. A worker with no run stops at
 once, and any worker still there after ``--max-wait`` seconds is killed (Linux: it reads ``/proc``).
 Then ``--stage`` checks the studies' database, remakes RESULTS.md and stages the results with ``git
 add``, the checkpoints too (git ignores them: ``-f``); commit them.
@@ -62,7 +64,6 @@ import shutil
 import signal
 import subprocess
 import sys
-import threading
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -545,6 +546,28 @@ def set_autogroup_nice(value: int, path: Path = Path("/proc/self/autogroup")) ->
     return True
 
 
+class StopFlag:
+    """
+    Set by a signal handler, read by the worker's loop. Not a ``threading.Event``: its ``set`` takes a
+    lock that ``wait`` may hold at the moment the signal comes, in the same thread.
+    """
+
+    def __init__(self) -> None:
+        self._set = False
+
+    def set(self, *signal_args: object) -> None:
+        self._set = True
+
+    def is_set(self) -> bool:
+        return self._set
+
+    def wait(self, seconds: float) -> None:
+        """Sleep ``seconds``, or until the flag is set (checked every second)."""
+        end = time.monotonic() + seconds
+        while not self._set and (left := end - time.monotonic()) > 0:
+            time.sleep(min(1.0, left))
+
+
 def main() -> int:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -604,10 +627,10 @@ def main() -> int:
         return 0
     if not args.dry_run and not set_autogroup_nice(args.autogroup_nice):
         print(f"note: could not set the session's priority to {args.autogroup_nice}", flush=True)
-    stopping, code = threading.Event(), None
+    stopping, code = StopFlag(), None
     if args.checkpoint_stop and STOP_SIGNAL is not None:
         # only a flag: the run (sent the signal too) stops itself; this worker must not start another
-        signal.signal(STOP_SIGNAL, lambda signum, frame: stopping.set())
+        signal.signal(STOP_SIGNAL, stopping.set)
     while not stopping.is_set():
         cell = queue.next_cell(dry_run=args.dry_run)
         if args.dry_run:

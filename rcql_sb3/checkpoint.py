@@ -226,6 +226,8 @@ class CheckpointStop(KeyboardInterrupt):
 
 
 def _stop_at_next_step(signum: int, frame: object) -> None:
+    if TrainingCheckpointCallback.stopping:  # the checkpoint is written: let the stop finish
+        return
     training = TrainingCheckpointCallback.training
     if training is None:  # nothing checkpointed going on: as Ctrl-C
         raise KeyboardInterrupt(f"signal {signum}")
@@ -248,6 +250,8 @@ def stop_signal_checkpoints() -> Iterator[None]:
         yield
     finally:
         signal.signal(STOP_SIGNAL, previous)
+        TrainingCheckpointCallback.end_training()
+        TrainingCheckpointCallback.stopping = False
 
 
 class TrainingCheckpointCallback(BaseCallback):
@@ -271,6 +275,17 @@ class TrainingCheckpointCallback(BaseCallback):
     # The callback whose training takes the stop signal: from the first gradient step (a stop during the
     # behavior pre-training interrupts it at once instead of waiting minutes for step 1) to the last.
     training: ClassVar[TrainingCheckpointCallback | None] = None
+    # Set once a stop's checkpoint is written: a second signal then leaves the stop to finish (saving
+    # the model, marking the run) instead of interrupting it.
+    stopping: ClassVar[bool] = False
+
+    @classmethod
+    def end_training(cls) -> None:
+        """
+        No training takes the stop signal any more (learn() ended, normally or by an exception: SB3
+        calls ``on_training_end`` only when it ends normally, so callers of ``learn`` clear it too).
+        """
+        cls.training = None
 
     def __init__(
         self,
@@ -296,6 +311,9 @@ class TrainingCheckpointCallback(BaseCallback):
         # learn() sets the callbacks up before any pre-training of the behavior policy: the clock starts
         # here, so that a stretch's train_time_s counts that pre-training as run_training's does
         self._start = time.perf_counter()
+        # a new learn(): nothing of one that raised, or of a stop, is left
+        TrainingCheckpointCallback.end_training()
+        TrainingCheckpointCallback.stopping = False
 
     def _on_training_start(self) -> None:
         self.stop_requested = False
@@ -303,13 +321,14 @@ class TrainingCheckpointCallback(BaseCallback):
 
     def _on_training_end(self) -> None:
         if TrainingCheckpointCallback.training is self:
-            TrainingCheckpointCallback.training = None
+            TrainingCheckpointCallback.end_training()
 
     def _on_step(self) -> bool:
         if self.model.num_timesteps % self.save_freq == 0 or self.stop_requested:
             checkpoint = self.save()
             if self.stop_requested:
-                self._on_training_end()  # a signal from now on interrupts at once
+                TrainingCheckpointCallback.stopping = True
+                self._on_training_end()
                 raise CheckpointStop(checkpoint)
         return True
 

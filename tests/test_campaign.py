@@ -7,6 +7,7 @@ import json
 import os
 import platform
 import shutil
+import signal
 from pathlib import Path
 
 import pytest
@@ -296,6 +297,22 @@ def test_stop_signals_a_worker_started_to_take_it_and_its_run_checkpoints_the_st
         assert (step / "meta.json").is_file()
     finally:
         worker.kill()
+
+
+@pytest.mark.skipif(not hasattr(signal, "SIGUSR1"), reason="no SIGUSR1 on this platform")
+def test_a_workers_stop_flag_ends_its_idle_wait_when_the_signal_comes(campaign):
+    import threading
+    import time
+
+    flag = campaign.StopFlag()
+    previous = signal.signal(signal.SIGUSR1, flag.set)
+    try:
+        threading.Timer(0.3, os.kill, (os.getpid(), signal.SIGUSR1)).start()
+        began = time.monotonic()
+        flag.wait(30)
+        assert flag.is_set() and time.monotonic() - began < 5
+    finally:
+        signal.signal(signal.SIGUSR1, previous)
 
 
 STAND_IN = """

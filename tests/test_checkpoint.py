@@ -13,7 +13,13 @@ import torch as th
 from stopping import Kill, Signal
 
 from rcql_sb3 import BC, RCQL
-from rcql_sb3.checkpoint import STOP_SIGNAL, CheckpointStop, latest_checkpoint, stop_signal_checkpoints
+from rcql_sb3.checkpoint import (
+    STOP_SIGNAL,
+    CheckpointStop,
+    TrainingCheckpointCallback,
+    latest_checkpoint,
+    stop_signal_checkpoints,
+)
 from rcql_sb3.cli.common import CLIError
 from rcql_sb3.experiment import run_training
 
@@ -125,17 +131,23 @@ def test_stop_and_resume_equals_an_uninterrupted_run(variant, lose_run_folder, t
 @pytest.mark.skipif(STOP_SIGNAL is None, reason="no SIGUSR1 on this platform")
 def test_the_stop_signal_checkpoints_the_next_step_so_resuming_loses_nothing(tiny_dataset_id, tmp_path):
     th.set_num_threads(1)
-    whole = train("rcql", tiny_dataset_id, tmp_path / "whole")
-    # between two checkpoints (10, 20): a kill would lose steps 21-23; the signal writes step 23's
+    whole = train("rcql", tiny_dataset_id, tmp_path / "whole", save_freq=10)
+    # between two checkpoints (20, 30): a kill would lose steps 21-23; the signal writes step 23's
     with stop_signal_checkpoints(), pytest.raises(KeyboardInterrupt) as stopped:
-        train("rcql", tiny_dataset_id, tmp_path / "stopped", callbacks=[Signal(23, STOP_SIGNAL)])
+        train(
+            "rcql", tiny_dataset_id, tmp_path / "stopped", callbacks=[Signal(23, STOP_SIGNAL)], save_freq=10
+        )
     assert isinstance(stopped.value.__cause__, CheckpointStop)
     assert "its checkpoint is of this step" in str(stopped.value)
     assert [p.name for p in (tmp_path / "stopped" / "checkpoints").iterdir()] == ["step-23"]
     run_path = Path(stopped.value.__cause__.checkpoint.path).parents[1] / "logs"
     assert any((run_path / "rcql").glob("*/INTERRUPTED"))  # not taken for a finished run
-    resumed = train("rcql", tiny_dataset_id, tmp_path / "stopped")
+    resumed = train("rcql", tiny_dataset_id, tmp_path / "stopped", save_freq=10)
     assert resumed["resumed_from"] == 23
+    # SB3's --save-freq files stay at multiples of 10 (its call count goes on from the resumed step)
+    assert sorted(p.name for p in Path(resumed["run_path"]).glob("rl_model_*")) == [
+        f"rl_model_{n}_steps.zip" for n in (10, 20, 30)
+    ]
     a, b = parameters(whole["model_path"], "rcql"), parameters(resumed["model_path"], "rcql")
     for key in a:
         assert th.equal(a[key], b[key]), key
@@ -151,9 +163,21 @@ def test_the_stop_signal_interrupts_at_once_outside_a_checkpointed_training(tiny
     import os
     import time
 
+    # a checkpointed training that ended by an exception (SB3 then never ends its callbacks) leaves
+    # nothing that would swallow the signal
+    with pytest.raises(KeyboardInterrupt) as killed:
+        train("rcql", tiny_dataset_id, tmp_path / "killed", callbacks=[Kill(15)])
+    assert "resume from its last checkpoint, at step 10" in str(killed.value)
+    assert TrainingCheckpointCallback.training is None
     with stop_signal_checkpoints(), pytest.raises(KeyboardInterrupt):
         os.kill(os.getpid(), STOP_SIGNAL)
         time.sleep(5)
+    # once a stop's checkpoint is written, a second signal lets the stop finish
+    with stop_signal_checkpoints():
+        TrainingCheckpointCallback.stopping = True
+        os.kill(os.getpid(), STOP_SIGNAL)
+        time.sleep(0.1)
+    assert not TrainingCheckpointCallback.stopping  # and the block's end forgets it
     # a run without checkpoints: the signal is Ctrl-C there, the model so far saved
     algo, params = VARIANTS["rcql"]
     with stop_signal_checkpoints(), pytest.raises(KeyboardInterrupt) as stopped:

@@ -286,9 +286,11 @@ def make_callbacks(
         )
         callback_list.append(eval_callback)
     if save_freq > 0:
-        callback_list.append(
-            CheckpointCallback(save_freq, str(run_path), name_prefix="rl_model", verbose=verbose)
-        )
+        saves = CheckpointCallback(save_freq, str(run_path), name_prefix="rl_model", verbose=verbose)
+        # it counts its own calls, one per gradient step: a resumed run's go on from its step, so that
+        # rl_model_<N>_steps.zip stays at multiples of save_freq after a resume at any step
+        saves.n_calls = resume.step if resume is not None else 0
+        callback_list.append(saves)
     if checkpoint_dir is not None:
         meta = {
             "run_name": run_path.name,
@@ -469,24 +471,31 @@ def run_training(
         # start and end, the last log dump) is what a fine-tuning that follows starts from
         model_path = run_path / f"{spec.task}.zip"
         try:
-            model.learn(
-                steps_left,
-                callback=callback_list,
-                log_interval=log_interval,
-                reset_num_timesteps=trained_agent is None and resume is None,
-                progress_bar=progress,
-            )
+            try:
+                model.learn(
+                    steps_left,
+                    callback=callback_list,
+                    log_interval=log_interval,
+                    reset_num_timesteps=trained_agent is None and resume is None,
+                    progress_bar=progress,
+                )
+            finally:  # SB3 ends its callbacks only when learn ends normally: the stop signal is free again
+                if checkpoint_dir is not None:
+                    from rcql_sb3.checkpoint import TrainingCheckpointCallback
+
+                    TrainingCheckpointCallback.end_training()
         except KeyboardInterrupt as e:
             # as rl_zoo3: Ctrl-C keeps the model trained so far (the run folder says it was interrupted)
-            from rcql_sb3.checkpoint import CheckpointStop
+            from rcql_sb3.checkpoint import CheckpointStop, latest_checkpoint
 
             model.save(model_path)
+            last = latest_checkpoint(checkpoint_dir) if checkpoint_dir is not None else None
             if isinstance(e, CheckpointStop):  # its checkpoint is of this very step
                 go_on = "its checkpoint is of this step: rerun the same command to resume from it"
             elif checkpoint_dir is None:
                 go_on = f"continue it with -i {model_path}"
-            elif model.num_timesteps >= checkpoint_freq:
-                go_on = "rerun the same command to resume from its last checkpoint"
+            elif last is not None:
+                go_on = f"rerun the same command to resume from its last checkpoint, at step {last.step}"
             else:
                 go_on = (
                     f"no checkpoint yet, the first is at step {checkpoint_freq}: rerunning starts it again"
