@@ -47,10 +47,10 @@ the online phase of a fine-tuning cell). A worker started otherwise (by an older
 its process group (the worker and its run; workers start their own with ``setsid``) killed right
 after its run wrote its next scheduled checkpoint (``benchmarks/results/**/checkpoints/*/step-N``,
 complete once ``meta.json`` is there; the meta names the writing process), up to one checkpoint
-interval later. A worker with no run stops at
-once, and any worker still there after ``--max-wait`` seconds is killed (Linux: it reads ``/proc``).
-Then ``--stage`` checks the studies' database, remakes RESULTS.md and stages the results with ``git
-add``, the checkpoints too (git ignores them: ``-f``); commit them.
+interval later. A worker with no run stops at once, and any worker still there after
+``--max-wait`` seconds is killed (Linux: it reads ``/proc``). Then ``--stage`` checks the studies'
+database, remakes RESULTS.md and stages the results with ``git add``, the checkpoints too (git
+ignores them: ``-f``); commit them.
 The next session's workers resume them; a trial whose process died is failed and retried at once.
 """
 

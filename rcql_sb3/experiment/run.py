@@ -287,8 +287,8 @@ def make_callbacks(
         callback_list.append(eval_callback)
     if save_freq > 0:
         saves = CheckpointCallback(save_freq, str(run_path), name_prefix="rl_model", verbose=verbose)
-        # it counts its own calls, one per gradient step: a resumed run's go on from its step, so that
-        # rl_model_<N>_steps.zip stays at multiples of save_freq after a resume at any step
+        # it counts its own calls, one per gradient step: a resumed run's count goes on from its step, so
+        # that rl_model_<N>_steps.zip stays at multiples of save_freq after a resume at any step
         saves.n_calls = resume.step if resume is not None else 0
         callback_list.append(saves)
     if checkpoint_dir is not None:
