@@ -11,7 +11,8 @@ Every run also writes a resumable checkpoint (``rcql_sb3.checkpoint``) every ``-
 gradient steps into ``<results>/checkpoints/<run>/`` (git-ignored; only the newest is kept, and it is
 deleted once the run's record is written). Rerunning the runner resumes every unfinished run from its
 checkpoint with the same result as a run never stopped, so a stop loses at most the steps since the
-last checkpoint. To carry unfinished runs to a fresh checkout, commit the checkpoints:
+last checkpoint, and none when it is SIGUSR1 (the run then checkpoints the step it is at and exits;
+``campaign.py --stop`` sends it). To carry unfinished runs to a fresh checkout, commit the checkpoints:
 ``git add -f -A <results>/checkpoints``.
 
 The 100k-step comparison (issue 14), one runner per core:
