@@ -55,10 +55,10 @@ def evaluate_model_zip(path: Path, episodes: int) -> dict:
     """``episodes`` deterministic episodes of one model zip, seeded with ``EVAL_SEED``."""
     import gymnasium as gym
 
-    from rcql_sb3.cli.evaluate import load_model
     from rcql_sb3.evaluation import evaluate_model, model_dataset_info
+    from rcql_sb3.experiment.algos import detect_algo, get_algo_class
 
-    model = load_model(path, None, "cpu")  # the class is read from the zip
+    model = get_algo_class(detect_algo(path)).load(path, device="cpu")  # the class the zip names
     env = gym.make(model_dataset_info(model).env_id)
     limit = env.spec.max_episode_steps
     env.reset(seed=EVAL_SEED)

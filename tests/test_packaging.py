@@ -109,3 +109,16 @@ def test_modules_import_only_from_their_layer_or_below():
                 if parts[0] == "rcql_sb3" and len(parts) > 1 and layer_of[parts[1]] > layer_of[top]:
                     wrong.append(f"{path.relative_to(package)} imports {module}")
     assert not wrong, wrong
+
+
+def test_benchmarks_import_the_experiment_layer_and_below_never_the_tools():
+    import ast
+
+    wrong = []
+    for path in sorted((Path(__file__).resolve().parents[1] / "benchmarks").glob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            modules = [a.name for a in node.names] if isinstance(node, ast.Import) else []
+            if isinstance(node, ast.ImportFrom) and node.module:
+                modules = [node.module]
+            wrong += [f"{path.name} imports {m}" for m in modules if m.startswith("rcql_sb3.cli")]
+    assert not wrong, wrong
