@@ -293,12 +293,8 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    from rcql_sb3.checkpoint import stop_signal_checkpoints
+    from rcql_sb3.checkpoint import run_stoppable
 
     # SIGUSR1 (campaign.py --stop): the offline phase checkpoints its next step and stops; the online
     # phase keeps no checkpoints and stops at once
-    with stop_signal_checkpoints():
-        try:
-            main()
-        except KeyboardInterrupt as e:
-            raise SystemExit(f"stopped: {e}") from None
+    run_stoppable(main)

@@ -498,11 +498,7 @@ if __name__ == "__main__":
     # --compile: inductor builds its kernels in a pool of one process per core by default, which would
     # take the other run's core for the length of the compile
     os.environ.setdefault("TORCHINDUCTOR_COMPILE_THREADS", "1")
-    from rcql_sb3.checkpoint import stop_signal_checkpoints
+    from rcql_sb3.checkpoint import run_stoppable
 
     # SIGUSR1 (campaign.py --stop): the run checkpoints its next step and stops, losing none
-    with stop_signal_checkpoints():
-        try:
-            main()
-        except KeyboardInterrupt as e:
-            raise SystemExit(f"stopped: {e}") from None
+    run_stoppable(main)

@@ -286,12 +286,7 @@ if __name__ == "__main__":
     # compile=True: inductor builds its kernels in a pool of one process per core by default, which
     # would take the other run's core for the length of the compile
     os.environ.setdefault("TORCHINDUCTOR_COMPILE_THREADS", "1")
-    from rcql_sb3.checkpoint import stop_signal_checkpoints
+    from rcql_sb3.checkpoint import run_stoppable
 
     # SIGUSR1 (campaign.py --stop): the trial's run checkpoints its next step and stops (retried later)
-    with stop_signal_checkpoints():
-        try:
-            code = main()
-        except KeyboardInterrupt as e:
-            raise SystemExit(f"stopped: {e}") from None
-    sys.exit(code)
+    sys.exit(run_stoppable(main))

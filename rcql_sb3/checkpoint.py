@@ -39,7 +39,7 @@ import shutil
 import signal
 import threading
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar
@@ -252,6 +252,20 @@ def stop_signal_checkpoints() -> Iterator[None]:
         signal.signal(STOP_SIGNAL, previous)
         TrainingCheckpointCallback.end_training()
         TrainingCheckpointCallback.stopping = False
+
+
+def run_stoppable(main: Callable[[], Any]) -> Any:
+    """
+    Call a runner's ``main`` inside :func:`stop_signal_checkpoints`; a stop (the signal, Ctrl-C) ends the
+    process with ``stopped: <why>`` on stderr and exit code 1 instead of a traceback.
+
+    :return: what ``main`` returns
+    """
+    with stop_signal_checkpoints():
+        try:
+            return main()
+        except KeyboardInterrupt as e:
+            raise SystemExit(f"stopped: {e}") from None
 
 
 class TrainingCheckpointCallback(BaseCallback):
