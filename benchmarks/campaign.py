@@ -281,6 +281,18 @@ def descendants(pid: int, table: dict[int, tuple[int, int]]) -> set[int]:
     return found
 
 
+def process_argv(pid: int | str) -> list[str]:
+    """:return: the command line of process ``pid`` (read from ``/proc``; empty when it has gone)."""
+    try:
+        return [
+            a
+            for a in (Path("/proc") / str(pid) / "cmdline").read_bytes().decode(errors="replace").split("\0")
+            if a
+        ]
+    except OSError:
+        return []
+
+
 def workers(root: Path) -> list[int]:
     """
     :return: the pids of this machine's campaign workers on ``root`` (their ``--root``, else the
@@ -288,10 +300,9 @@ def workers(root: Path) -> list[int]:
     """
     found = []
     for cmdline in Path("/proc").glob("[0-9]*/cmdline"):
-        try:
-            argv = [a for a in cmdline.read_bytes().decode(errors="replace").split("\0") if a]
-            script = next(a for a in argv if a.endswith("campaign.py"))
-        except (OSError, StopIteration):
+        argv = process_argv(cmdline.parent.name)
+        script = next((a for a in argv if a.endswith("campaign.py")), None)
+        if script is None:
             continue
         if {"--stop", "--dry-run", "--start", "--stage"} & set(argv):
             continue
@@ -452,11 +463,7 @@ def kill(worker: int, members: set[int], table: dict[int, tuple[int, int]]) -> N
 
 def takes_stop_signal(pid: int) -> bool:
     """:return: whether worker ``pid`` was started with :data:`STOP_FLAG` (read from ``/proc``)."""
-    try:
-        argv = (Path("/proc") / str(pid) / "cmdline").read_bytes().decode(errors="replace").split("\0")
-    except OSError:
-        return False
-    return STOP_FLAG in argv and STOP_SIGNAL is not None
+    return STOP_FLAG in process_argv(pid) and STOP_SIGNAL is not None
 
 
 def alive(pid: int) -> bool:

@@ -90,9 +90,20 @@ LAYERS = [
 ]
 
 
-def test_modules_import_only_from_their_layer_or_below():
+def imported_modules(path: Path) -> list[str]:
+    """Every module a file imports, function-level imports included."""
     import ast
 
+    modules = []
+    for node in ast.walk(ast.parse(path.read_text())):
+        if isinstance(node, ast.Import):
+            modules += [alias.name for alias in node.names]
+        elif isinstance(node, ast.ImportFrom) and node.module:
+            modules.append(node.module)
+    return modules
+
+
+def test_modules_import_only_from_their_layer_or_below():
     import rcql_sb3
 
     package = Path(rcql_sb3.__file__).parent
@@ -100,25 +111,15 @@ def test_modules_import_only_from_their_layer_or_below():
     wrong = []
     for path in sorted(package.rglob("*.py")):
         top = path.relative_to(package).parts[0].removesuffix(".py")
-        for node in ast.walk(ast.parse(path.read_text())):  # function-level imports count too
-            modules = [a.name for a in node.names] if isinstance(node, ast.Import) else []
-            if isinstance(node, ast.ImportFrom) and node.module:
-                modules = [node.module]
-            for module in modules:
-                parts = module.split(".")
-                if parts[0] == "rcql_sb3" and len(parts) > 1 and layer_of[parts[1]] > layer_of[top]:
-                    wrong.append(f"{path.relative_to(package)} imports {module}")
+        for module in imported_modules(path):
+            parts = module.split(".")
+            if parts[0] == "rcql_sb3" and len(parts) > 1 and layer_of[parts[1]] > layer_of[top]:
+                wrong.append(f"{path.relative_to(package)} imports {module}")
     assert not wrong, wrong
 
 
 def test_benchmarks_import_the_experiment_layer_and_below_never_the_tools():
-    import ast
-
     wrong = []
     for path in sorted((Path(__file__).resolve().parents[1] / "benchmarks").glob("*.py")):
-        for node in ast.walk(ast.parse(path.read_text())):
-            modules = [a.name for a in node.names] if isinstance(node, ast.Import) else []
-            if isinstance(node, ast.ImportFrom) and node.module:
-                modules = [node.module]
-            wrong += [f"{path.name} imports {m}" for m in modules if m.startswith("rcql_sb3.cli")]
+        wrong += [f"{path.name} imports {m}" for m in imported_modules(path) if m.startswith("rcql_sb3.cli")]
     assert not wrong, wrong
