@@ -10,6 +10,7 @@ Alg. 1 "Require" and lines 1–2, 8–9, as a mixin of :class:`rcql_sb3.rcql.RCQ
 from __future__ import annotations
 
 import time
+import warnings
 from typing import Any
 
 import numpy as np
@@ -37,6 +38,10 @@ class BehaviorMixin:
         In CQL mode (``init_from_behavior=True``) π_ψ is a temporary network that only warm-starts the
         actor: the model keeps no behavior networks.
 
+        A model that has already been trained (a CQL-mode model loaded with the relaxation or the
+        optimality weights on) keeps its actor and critics: only π_ψ is fitted, its stored Q comes from
+        its own target critics, and ``init_from_behavior`` is ignored with a warning.
+
         :param n_steps: Gradient steps (default ``behavior_pretrain_steps``).
         :param progress_bar: Show a progress bar of these steps (tqdm + rich, as SB3's).
         :param log_interval: Dump the ``pretrain/`` statistics every this many steps (default: a tenth
@@ -48,6 +53,18 @@ class BehaviorMixin:
             )
         if getattr(self, "_logger", None) is None:  # learn() configures SB3's logger; on its own: stdout
             self._logger = configure_logger(self.verbose)
+        # Alg. 1's start (SARSA's Q^{π_β}, the warm start) is for a model before its first step.
+        trained = self._n_updates > 0
+        if trained and self.init_from_behavior:
+            kept = "only π_ψ is pre-trained" if self.uses_behavior else "nothing is pre-trained"
+            warnings.warn(
+                f"init_from_behavior=True is ignored: this model has already taken {self._n_updates} "
+                f"gradient steps, and its actor and critics are kept ({kept}).",
+                stacklevel=2,
+            )
+            if not self.uses_behavior:  # CQL mode: π_ψ would only have warm-started the actor
+                self._behavior_pretrained = True
+                return
         n_steps = self.behavior_pretrain_steps if n_steps is None else n_steps
         log_interval = log_interval or max(1, min(1000, n_steps // 10))
         bar = None
@@ -61,7 +78,7 @@ class BehaviorMixin:
             behavior = self.policy.make_behavior()
             set_obs_normalization(behavior, self.replay_buffer.obs_mean, self.replay_buffer.obs_std)
         sarsa = sarsa_target = None
-        if self.optimality_weighting:
+        if self.optimality_weighting and not trained:
             sarsa = self.policy.make_critic()
             sarsa_target = self.policy.make_critic()
             for critic in (sarsa, sarsa_target):
@@ -110,12 +127,12 @@ class BehaviorMixin:
             self.sync_behavior_target()
         if self.relaxation:
             self.logger.record("pretrain/relax_log_c", self._log_c)
-        if sarsa_target is not None:
-            q = self.refresh_stored_q(sarsa_target)
+        if sarsa_target is not None or (trained and self.optimality_weighting):
+            q = self.refresh_stored_q(sarsa_target)  # None: the model's own target critics
             self.logger.record("pretrain/stored_q_mean", float(q.mean()))
         if n_steps > 0:  # at the pre-training step: TensorBoard's pretrain/ curves are over those steps
             self.logger.dump(step=n_steps)
-        if self.init_from_behavior:
+        if self.init_from_behavior and not trained:
             self.actor.load_state_dict(behavior.state_dict())
             if sarsa is not None:
                 self.critic.load_state_dict(sarsa.state_dict())

@@ -149,7 +149,8 @@ class FinetuneMixin:
             raise ValueError(
                 f"finetune({'=True, '.join(switched_on)}=True) needs the behavior networks π_ψ/π_β', and "
                 f"this {cls_name} was trained in CQL mode (relaxation and optimality_weighting off), which "
-                "builds none: fine-tune it with both off, or train an RCQL model offline first."
+                "builds none: fine-tune it with both off, or first load it with them on and dataset=... "
+                "and learn offline (which pre-trains π_ψ)."
             )
         n_envs = self.n_envs if env is None else (env.num_envs if isinstance(env, VecEnv) else 1)
         if self.online_buffer is not None and self.online_buffer.n_envs != n_envs:

@@ -26,7 +26,14 @@ from stable_baselines3.common.type_aliases import MaybeCallback
 from rcql_sb3.allocator import retain_freed_memory
 from rcql_sb3.buffers import StaticReplayBuffer
 from rcql_sb3.data import DatasetInfo
-from rcql_sb3.params import check_env, check_hyperparams, check_keywords, check_load_keywords, env_spec
+from rcql_sb3.params import (
+    check_env,
+    check_hyperparams,
+    check_keywords,
+    check_load_keywords,
+    check_policy_kwargs,
+    env_spec,
+)
 from rcql_sb3.saved_zip import saved_policy_class
 
 
@@ -263,6 +270,7 @@ class OfflineAlgorithmMixin:
         # Runs before __init__ binds its arguments: an unknown keyword gets a message that says where it
         # belongs (a SAC online setting: finetune; a typo: the closest name), not Python's bare TypeError.
         check_keywords(cls, kwargs)
+        check_policy_kwargs(cls, kwargs.get("policy_kwargs"))
         return super().__new__(cls)
 
     @property
@@ -465,11 +473,14 @@ class OfflineAlgorithmMixin:
 
     def dump_logs(self) -> None:
         """
-        Record the reduced training statistics under ``train/`` and write the logger. The values written
-        stay in ``last_train_stats`` (the logger forgets them at the dump, before callbacks run).
+        Record the reduced training statistics under ``train/`` and write the logger. Every ``train/``
+        value written (the losses and also what was recorded directly: learning rates, refits' C and
+        stored Q) stays in ``last_train_stats`` (the logger forgets them at the dump, before callbacks run).
         """
-        self.last_train_stats = {f"train/{key}": value for key, value in self.train_stats.reduce().items()}
-        for key, value in self.last_train_stats.items():
-            self.logger.record(key, value)
+        for key, value in self.train_stats.reduce().items():
+            self.logger.record(f"train/{key}", value)
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
+        self.last_train_stats = {
+            key: value for key, value in self.logger.name_to_value.items() if key.startswith("train/")
+        }
         super().dump_logs()  # type: ignore[misc]

@@ -33,6 +33,7 @@ __all__ = [
     "check_env",
     "check_hyperparams",
     "check_keywords",
+    "check_policy_kwargs",
     "check_load_keywords",
     "hyperparameters",
 ]
@@ -289,6 +290,22 @@ def check_keywords(cls: type, keywords: Mapping[str, Any]) -> None:
         public = ", ".join(a for a in accepted if not a.startswith("_"))
         hint = f"did you mean {close[0]!r}?" if close else f"it takes {public}"
         raise TypeError(f"{head}: {hint}")
+
+
+def check_policy_kwargs(cls: type, policy_kwargs: Any) -> None:
+    """
+    Refuse ``policy_kwargs`` that SB3 would drop without a word: ``use_sde`` (``OffPolicyAlgorithm``
+    overwrites it with its own ``use_sde=False``).
+
+    :param cls: The algorithm class being constructed.
+    :param policy_kwargs: The ``policy_kwargs`` of the call (None: none).
+    :raises ValueError: for ``use_sde=True``.
+    """
+    if isinstance(policy_kwargs, Mapping) and policy_kwargs.get("use_sde"):
+        raise ValueError(
+            f"{cls.__name__} does not support gSDE (policy_kwargs use_sde=True, which SB3 would ignore "
+            "silently): its actor is SAC's plain squashed Gaussian; remove use_sde."
+        )
 
 
 def check_load_keywords(cls: type, keywords: Mapping[str, Any]) -> None:

@@ -583,7 +583,9 @@ class RCQL(OfflineAlgorithmMixin, FinetuneMixin, BehaviorMixin, CompiledStepMixi
     ) -> None:
         """
         SB3's ``set_parameters``; also loads CQL-mode models saved before CQL mode stopped building π_ψ and
-        π_β' (their behavior networks and optimizer are dropped).
+        π_β' (their behavior networks and optimizer are dropped), and CQL-mode models into a model with
+        the relaxation or the optimality weights on: its behavior networks keep their fresh initialisation
+        and the next ``learn`` pre-trains them (:meth:`pretrain_behavior`).
 
         :param load_path_or_dict: Path to a saved model, or a dict of state dicts (``get_parameters()``).
         :param exact_match: Every object of ``_get_torch_save_params`` must be set (SB3).
@@ -599,4 +601,17 @@ class RCQL(OfflineAlgorithmMixin, FinetuneMixin, BehaviorMixin, CompiledStepMixi
                 for k, v in params["policy"].items()
                 if not k.startswith(("behavior.", "behavior_target."))
             }
+        behavior = self.policy.behavior
+        if behavior is not None and not any(k.startswith("behavior.") for k in params.get("policy", {})):
+            # A CQL-mode model continued as RCQL: no π_ψ/π_β' to load; they are fitted before its next step.
+            fresh = self.policy.state_dict()
+            params = {
+                **params,
+                "policy": {
+                    **params["policy"],
+                    **{k: v for k, v in fresh.items() if k.startswith(("behavior.", "behavior_target."))},
+                },
+            }
+            params.setdefault("policy.behavior.optimizer", behavior.optimizer.state_dict())
+            self._behavior_pretrained = False
         super().set_parameters(params, exact_match=exact_match, device=device)

@@ -337,6 +337,8 @@ def assert_one_line_error(code, err, *parts):
         ("relaxation:yes", "relaxation must be True or False"),
         ("behavior_pretrain_steps:2.5", "behavior_pretrain_steps must be an integer >= 0"),
         ("no_such_argument:1", "unknown hyperparameter 'no_such_argument' for rcql: use one of"),
+        ("cql_alhpa:1", "unknown hyperparameter 'cql_alhpa' for rcql: did you mean 'cql_alpha'? (use one of"),
+        ("learning_starts:10", "set it in the entry's finetune: block, used with --finetune-steps N"),
     ],
 )
 def test_bad_hyperparameters_fail_before_anything_is_written(

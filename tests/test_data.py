@@ -299,6 +299,21 @@ def test_a_path_or_a_typo_gets_its_own_message(tiny_dataset_id, minari_root, tmp
         load_dataset(typo)
 
 
+def test_datasets_in_a_linked_folder_are_listed(tiny_dataset_id, minari_root, tmp_path):
+    from rcql_sb3.data.minari_io import local_dataset_ids
+
+    root = tmp_path / "root"
+    root.mkdir()
+    (root / "linked").symlink_to(minari_root, target_is_directory=True)  # a folder of datasets, linked
+    (root / "linked" / "loop").symlink_to(minari_root, target_is_directory=True)  # and a link back
+    try:
+        assert f"linked/{tiny_dataset_id}" in local_dataset_ids(root)
+        assert not any(i.startswith("linked/loop") for i in local_dataset_ids(root))
+        assert tiny_dataset_id in local_dataset_ids(minari_root)
+    finally:
+        (root / "linked" / "loop").unlink()
+
+
 def test_a_dataset_without_env_spec_asks_for_the_env(minari_root, tiny_episodes):
     from minari.data_collector import EpisodeBuffer
 

@@ -182,6 +182,15 @@ def test_unknown_keywords_say_where_they_belong(cls, kwargs, message, monkeypatc
 
 
 @pytest.mark.parametrize("cls", [RCQL, BC])
+def test_gsde_in_policy_kwargs_is_refused_not_dropped(cls, monkeypatch):
+    monkeypatch.setattr(cls, "_setup_model", lambda self: pytest.fail("built before the check"))
+    with pytest.raises(
+        ValueError, match=rf"^{cls.__name__} does not support gSDE \(policy_kwargs use_sde=True"
+    ):
+        cls("MlpPolicy", gym.make("Hopper-v5"), dataset="never/loaded-v0", policy_kwargs=dict(use_sde=True))
+
+
+@pytest.mark.parametrize("cls", [RCQL, BC])
 def test_discrete_action_space_is_one_clear_error(cls):
     with pytest.raises(UnsupportedSpaceError) as exc:
         cls("MlpPolicy", gym.make("CartPole-v1"))

@@ -390,6 +390,9 @@ def test_callbacks_find_the_losses_of_the_latest_dump_in_last_train_stats(env, t
     model.learn(25, callback=Peek(), log_interval=10)
     assert Peek.seen[9] == {} and Peek.seen[10] == Peek.seen[19] != {}
     assert {"train/critic_loss", "train/actor_loss", "train/cql_penalty"} <= set(Peek.seen[10])
+    # and what train() records directly, not only the averaged losses
+    assert Peek.seen[10]["train/learning_rate"] == pytest.approx(model.learning_rate)
+    assert Peek.seen[10]["train/n_updates"] == 10
     assert Peek.seen[20] != Peek.seen[10] and model.last_train_stats != Peek.seen[20]  # + the end's dump
 
 
@@ -712,6 +715,38 @@ def test_cql_mode_builds_no_clusters_and_no_behavior_networks(env, tiny_dataset_
     assert resumed.num_timesteps == 8
     # BC uses no clusters either
     BC("MlpPolicy", env, dataset=tiny_dataset_id, batch_size=32, seed=0, device="cpu").learn(2)
+
+
+def test_a_cql_mode_model_continues_as_rcql_keeping_its_actor_and_critics(env, tiny_dataset_id, tmp_path):
+    """Loaded with the switches on, a CQL-mode model gets π_ψ/π_β' pre-trained before its next step; its
+    trained actor and critics are kept (no warm start) and the stored Q comes from its target critics."""
+    cql = make(env, tiny_dataset_id, relaxation=False, optimality_weighting=False, init_from_behavior=True)
+    cql.learn(6)
+    cql.save(tmp_path / "cql.zip")
+    switched = dict(relaxation=True, optimality_weighting=True, init_from_behavior=True)
+    model = RCQL.load(tmp_path / "cql.zip", env=env, device="cpu", dataset=tiny_dataset_id, **switched)
+    assert model.needs_pretraining and model.policy.behavior is not None
+    behavior_before = {k: v.clone() for k, v in model.policy.behavior.state_dict().items()}
+    with pytest.warns(UserWarning, match=r"init_from_behavior=True is ignored: .* 6 gradient steps"):
+        model.pretrain_behavior()
+    for name in ("actor", "critic", "critic_target"):
+        for (key, kept), saved in zip(
+            getattr(model, name).state_dict().items(), getattr(cql, name).state_dict().values(), strict=True
+        ):
+            th.testing.assert_close(kept, saved, msg=f"{name}.{key} changed")
+    fitted = model.policy.behavior.state_dict()
+    assert any(not th.equal(fitted[k], behavior_before[k]) for k in behavior_before)  # π_ψ was trained
+    for key, value in model.policy.behavior_target.state_dict().items():  # π_β' <- π_ψ
+        th.testing.assert_close(value, fitted[key])
+    buffer = model.replay_buffer
+    _, obs, actions = next(buffer.iter_batches(16))
+    with th.no_grad():
+        expected = model.critic_target.q_all(obs, actions).min(dim=0).values.squeeze(-1).numpy()
+    np.testing.assert_allclose(buffer.stored_q[:16], expected, rtol=1e-5, atol=1e-5)
+    model.learn(4, reset_num_timesteps=False)
+    assert model.num_timesteps == 10 and not model.needs_pretraining
+    model.save(tmp_path / "rcql.zip")  # now an RCQL model, with its behavior networks
+    assert RCQL.load(tmp_path / "rcql.zip", env=env, device="cpu").policy.behavior is not None
 
 
 @pytest.mark.parametrize("name", ["cql", "rcql"])

@@ -124,7 +124,18 @@ def check_dataset_id(dataset_id: str, root: str | os.PathLike | None = None) -> 
 def local_dataset_ids(root: str | os.PathLike | None = None) -> list[str]:
     """:return: the ids of the datasets under the root (default: :func:`minari_root`), sorted."""
     root = Path(root) if root is not None else minari_root()
-    found = (meta.parent.parent.relative_to(root).as_posix() for meta in root.glob("**/data/metadata.json"))
+    found, seen = [], set()
+    # os.walk, not Path.glob("**"): a linked folder of datasets (ln -s /data/bench root/bench) counts,
+    # and glob follows no links before Python 3.13. seen stops a link that loops back.
+    for folder, subfolders, files in os.walk(root, followlinks=True):
+        real = os.path.realpath(folder)
+        if real in seen:
+            subfolders.clear()
+            continue
+        seen.add(real)
+        if Path(folder).name == "data" and "metadata.json" in files:
+            found.append(Path(folder).parent.relative_to(root).as_posix())
+            subfolders.clear()
     return sorted(i for i in found if not i.startswith(_STAGING))
 
 

@@ -5,6 +5,7 @@ before anything is built or written."""
 from __future__ import annotations
 
 import ast
+import difflib
 import importlib.resources
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -16,7 +17,7 @@ from stable_baselines3.common.utils import LinearSchedule
 
 from rcql_sb3.experiment.algos import ALGOS
 from rcql_sb3.experiment.errors import UserError
-from rcql_sb3.params import HyperparameterError, check_hyperparams, hyperparameters
+from rcql_sb3.params import SAC_ONLINE_ARGUMENTS, HyperparameterError, check_hyperparams, hyperparameters
 
 if TYPE_CHECKING:
     from importlib.resources.abc import Traversable
@@ -169,8 +170,16 @@ def check_config(algo: str, params: dict[str, Any]) -> dict[str, Any]:
     known = hyperparameters(algo, config=True)
 
     def unknown(name: str) -> None:
+        head = f"unknown hyperparameter '{name}' for {algo}"
+        if name in SAC_ONLINE_ARGUMENTS and SAC_ONLINE_ARGUMENTS[name] == "finetune" and algo != "bc":
+            raise HyperparameterError(
+                f"{head}: it is an online setting of SB3's SAC, and offline training takes no env steps; "
+                "set it in the entry's finetune: block, used with --finetune-steps N"
+            )
+        close = difflib.get_close_matches(name, known, n=1)
+        hint = f"did you mean '{close[0]}'? (" if close else ""
         raise HyperparameterError(
-            f"unknown hyperparameter '{name}' for {algo}: use one of {', '.join(sorted(known))}"
+            f"{head}: {hint}use one of {', '.join(sorted(known))}{')' if close else ''}"
         )
 
     params = dict(params)
