@@ -26,6 +26,7 @@ from rcql_sb3.buffers import StaticReplayBuffer
 from rcql_sb3.callbacks import BehaviorRefitCallback
 from rcql_sb3.compiled import CompiledStepMixin
 from rcql_sb3.data import DatasetInfo
+from rcql_sb3.denormals import flush_denormals
 from rcql_sb3.finetune import FinetuneMixin
 from rcql_sb3.hardware import cpu_lacks_bf16
 from rcql_sb3.losses import critic_loss_terms
@@ -407,8 +408,9 @@ class RCQL(OfflineAlgorithmMixin, FinetuneMixin, BehaviorMixin, CompiledStepMixi
             update_learning_rate(self.policy.behavior.optimizer, self.behavior_lr_schedule(progress))
         self.logger.record("train/learning_rate", learning_rate)  # the critics', as SAC logs it
         self.logger.record("train/actor_learning_rate", actor_learning_rate)
-        for _ in range(gradient_steps):
-            self._train_step(self.replay_buffer.sample(batch_size))
+        with flush_denormals():  # subnormal gradients slowed a step up to 1.5x (rcql_sb3/denormals.py)
+            for _ in range(gradient_steps):
+                self._train_step(self.replay_buffer.sample(batch_size))
 
     def _train_step(self, data: Any) -> dict[str, th.Tensor]:
         """

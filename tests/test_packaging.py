@@ -82,6 +82,7 @@ LAYERS = [
         "allocator",
         "hardware",
         "saved_zip",
+        "denormals",
     ),
     ("policies", "callbacks", "evaluation", "offline", "finetune", "checkpoint", "behavior", "compiled"),
     ("rcql", "bc"),

@@ -1,0 +1,50 @@
+"""
+Flush-to-zero for the gradient steps.
+
+The CQL penalty is a log-sum-exp over the Q values of M sampled actions per state. Where the critic
+ranks a state's samples far apart, softmax weights land below float32's smallest normal number
+(1.2e-38), and subnormal values (0.2-0.7% of the gradients flowing out of the layers' matrix products,
+in four 100k-run checkpoints) reach the backward matrix products, where every vector instruction that
+meets one takes a slow microcode path. With them flushed to zero a step ran x1.12-x1.54 as fast in
+CPU time at one thread (x1.47 eager and x1.54 compiled for CQL on hopper-random at 50k steps, where a
+state's sampled Q values spread over ~950; ``benchmarks/bench_denormal.py``, results/denormal.json).
+Flushing changes only values below 1.2e-38, which are zero for every purpose of the update (Adam's
+``eps`` is 1e-8).
+
+It is scoped to the gradient steps: the env, evaluation callbacks and the user's code between steps
+run with the floating-point settings they had, except that a flush the user turned on themselves
+(``torch.set_flush_denormal(True)``) is off after a step: torch cannot report the setting.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+from collections.abc import Iterator
+
+import torch as th
+
+#: Set to ``0`` to leave the flush-to-zero setting alone.
+OPT_OUT_VARIABLE = "RCQL_SB3_FLUSH_DENORMAL"
+
+
+@contextlib.contextmanager
+def flush_denormals() -> Iterator[bool]:
+    """
+    Flush subnormal floats to zero on this thread (``torch.set_flush_denormal``) inside the block.
+
+    Does nothing where ``RCQL_SB3_FLUSH_DENORMAL=0`` or where the CPU cannot (torch says so: x86 with
+    SSE3 can). Only the calling thread's setting changes: a step at one thread (the benchmark's runs) is
+    covered whole; at several, torch's other intra-op threads keep theirs.
+
+    :return: (as the ``with`` target) whether flushing is on inside the block.
+    """
+    if os.environ.get(OPT_OUT_VARIABLE, "1") == "0":
+        yield False
+        return
+    on = th.set_flush_denormal(True)
+    try:
+        yield on
+    finally:
+        if on:
+            th.set_flush_denormal(False)
