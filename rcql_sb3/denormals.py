@@ -8,8 +8,8 @@ in four 100k-run checkpoints) reach the backward matrix products, where every ve
 meets one takes a slow microcode path. With them flushed to zero a step ran x1.12-x1.54 as fast in
 CPU time at one thread (x1.47 eager and x1.54 compiled for CQL on hopper-random at 50k steps, where a
 state's sampled Q values spread over ~950; ``benchmarks/bench_denormal.py``, results/denormal.json).
-Flushing changes only values below 1.2e-38, which are zero for every purpose of the update (Adam's
-``eps`` is 1e-8).
+Flushing changes only values below 1.2e-38, which are below the rounding of every sum they enter: in
+all four checkpoints one step from the same state gave bitwise the same parameters either way.
 
 It is scoped to the gradient steps: the env, evaluation callbacks and the user's code between steps
 run with the floating-point settings they had, except that a flush the user turned on themselves
