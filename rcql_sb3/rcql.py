@@ -586,8 +586,8 @@ class RCQL(OfflineAlgorithmMixin, FinetuneMixin, BehaviorMixin, CompiledStepMixi
         """
         SB3's ``set_parameters``; also loads CQL-mode models saved before CQL mode stopped building π_ψ and
         π_β' (their behavior networks and optimizer are dropped), and CQL-mode models into a model with
-        the relaxation or the optimality weights on: its behavior networks keep their fresh initialisation
-        and the next ``learn`` pre-trains them (:meth:`pretrain_behavior`).
+        the relaxation or the optimality weights on: its behavior networks keep their current values
+        (fresh ones in ``load``) and the next ``learn`` pre-trains them (:meth:`pretrain_behavior`).
 
         :param load_path_or_dict: Path to a saved model, or a dict of state dicts (``get_parameters()``).
         :param exact_match: Every object of ``_get_torch_save_params`` must be set (SB3).
