@@ -22,7 +22,8 @@ changes nothing):
 3. the 100k comparison (``run_quality.py --budget 100000 --eval-freq 5000``, fp32, compiled,
    checkpointed every 5,000 steps, into ``benchmarks/results/long``): CQL and RCQL on hopper-medium and
    hopper-random, seeds 0 and 1 (CQL and RCQL of a seed side by side); the untuned RCQL on
-   hopper-medium; CQL and RCQL on halfcheetah-medium and halfcheetah-random; BC on all four. A CQL
+   hopper-medium; the untuned CQL (η = 5) on hopper-random, seed 0, whose tuned critic diverged;
+   CQL and RCQL on halfcheetah-medium and halfcheetah-random; BC on all four. A CQL
    or RCQL run waits until ``zoo_configs/`` holds its algorithm's tuned values for its dataset (a
    ``# tuned:`` entry): never a 100k run on untuned values;
 4. issue 15's 100k bf16 twin of RCQL on hopper-medium, seed 0 (tuned values, as its fp32 run);
@@ -91,7 +92,14 @@ STOP_FLAG = "--checkpoint-stop"
 # one thread per run: two runs of two threads each on two cores made a step 10x slower here
 THREADS = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "TORCHINDUCTOR_COMPILE_THREADS": "1"}
 # the config of each run_quality algorithm whose tuned entry a run waits for (None: waits for nothing)
-TUNED_CONFIG = {"cql": "cql", "rcql": "rcql", "rcql-bf16": "rcql", "rcql-untuned": None, "bc": None}
+TUNED_CONFIG = {
+    "cql": "cql",
+    "rcql": "rcql",
+    "rcql-bf16": "rcql",
+    "rcql-untuned": None,
+    "cql-untuned": None,
+    "bc": None,
+}
 
 
 @dataclass(frozen=True)
@@ -121,6 +129,8 @@ def long_cells() -> list[Cell]:
     """
     cells = [Cell("long", algo, task, seed) for task in HOPPER for seed in SEEDS for algo in ("cql", "rcql")]
     cells += [Cell("long", "rcql-untuned", "bench/hopper/medium-v0", seed) for seed in SEEDS]
+    # the tuned CQL's critic diverged on hopper-random (eta = 0.54, FINDINGS §8): CQL at its default
+    cells += [Cell("long", "cql-untuned", "bench/hopper/random-v0", 0)]
     cells += [
         Cell("long", algo, task, seed) for task in HALFCHEETAH for seed in SEEDS for algo in ("cql", "rcql")
     ]

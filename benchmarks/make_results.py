@@ -29,7 +29,16 @@ BEHAVIOR_SCORE = {
     "bench/halfcheetah/expert-v0": 93.8,
     "bench/halfcheetah/medium-expert-v0": 69.8,
 }
-ALGO_ORDER = ["bc", "cql", "rcql", "rcql-untuned", "rcql-relax-only", "rcql-weight-only", "rcql-bf16"]
+ALGO_ORDER = [
+    "bc",
+    "cql",
+    "cql-untuned",
+    "rcql",
+    "rcql-untuned",
+    "rcql-relax-only",
+    "rcql-weight-only",
+    "rcql-bf16",
+]
 # RCQL − CQL of at least this many normalized points, in every seed, counts as "RCQL beats CQL" (issue 14)
 MARGIN = 10.0
 SEEDS_FOR_VERDICT = 2  # issue 14: both seeds must agree
@@ -296,7 +305,8 @@ def long_section(runs: list[dict], plots: Path) -> list[str]:
         f"`benchmarks/run_quality.py --budget {budgets[-1]} --eval-freq 5000{precision_flag} "
         "--results benchmarks/results/long` (queued by `benchmarks/campaign.py`): evaluation every 5,000",
         "steps, 10 episodes; CQL and RCQL with the tuned",
-        "values of `zoo_configs/` (studies below), `rcql-untuned` with the config's `default` entry; mean ±",
+        "values of `zoo_configs/` (studies below), `rcql-untuned` and `cql-untuned` with the config's",
+        "`default` entry; mean ±",
         f"std over seeds (n per cell). Budgets: {', '.join(map(str, budgets))}; CQL/RCQL precision:",
         f"{', '.join(precisions) or 'no CQL/RCQL run yet'}; commits: {', '.join(sorted({r.get('commit') or '?' for r in runs}))}.",
     ]

@@ -77,6 +77,8 @@ ALGOS = {
     "rcql-bf16": ("rcql", {"precision": "bf16"}),
     # the zoo config's `default` entry, whatever the dataset's own (tuned) entry says
     "rcql-untuned": ("rcql", {"config_key": "default"}),
+    # CQL's default eta = 5: is a diverging critic under the tuned eta what CQL does on the data?
+    "cql-untuned": ("cql", {"config_key": "default"}),
 }
 RESTRICTED = {
     "rcql-relax-only": ABLATION_TASKS,

@@ -7,6 +7,7 @@ import sys
 from pathlib import Path
 
 import pytest
+import yaml
 from stopping import Kill
 
 from rcql_sb3.experiment import run_training
@@ -119,6 +120,24 @@ def test_zoo_names_the_configs_every_run_reads(run_quality, tmp_path, monkeypatc
     # the untuned run's values are the --zoo file's default entry, and the class's where it is silent
     assert seen["rcql-untuned"][1]["weight_temperature"] == 7.5
     assert seen["rcql-untuned"][1]["relax_c_quantile"] == constructor_defaults("rcql")["relax_c_quantile"]
+
+
+def test_untuned_cql_takes_the_default_entry_not_the_tuned_one(run_quality, tmp_path, monkeypatch):
+    seen = {}
+
+    def fake_run_training(algo, hyperparams, **kwargs):
+        seen.update(algo=algo, **hyperparams)
+        raise RuntimeError("stop here")
+
+    zoo = Path(__file__).resolve().parents[1] / "zoo_configs"
+    monkeypatch.setattr("rcql_sb3.experiment.run_training", fake_run_training)
+    with pytest.raises(RuntimeError, match="stop here"):
+        run_quality.run_one(
+            "cql-untuned", "bench/hopper/random-v0", 0, 10, tmp_path, tmp_path / "l", "cpu", zoo=zoo
+        )
+    default = yaml.safe_load((zoo / "cql.yml").read_text())["default"]
+    assert seen["algo"] == "cql" and seen["cql_alpha"] == default["cql_alpha"] == 5.0
+    assert seen["init_from_behavior"] is False  # the tuned entry's warm start is not inherited
 
 
 def test_a_failed_run_makes_the_runner_exit_non_zero(run_quality, tmp_path, monkeypatch):

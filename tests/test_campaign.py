@@ -155,7 +155,12 @@ def test_the_queue_ends_with_the_twin_and_the_finetuning_runs(campaign):
     assert names[:4] == [
         f"{algo} bench/hopper/medium-v0 seed {seed}" for seed in (0, 1) for algo in ("cql", "rcql")
     ]
-    assert len(cells) == len(set(names)) == 2 * (4 * 2 + 1 + 4) + 1 + 4
+    assert len(cells) == len(set(names)) == 2 * (4 * 2 + 1 + 4) + 1 + 1 + 4
+    # the untuned CQL check of hopper-random follows the untuned RCQL runs, before HalfCheetah
+    check = names.index("cql-untuned bench/hopper/random-v0 seed 0")
+    assert (
+        names[check - 1] == "rcql-untuned bench/hopper/medium-v0 seed 1" and "halfcheetah" in names[check + 1]
+    )
     assert names[-5] == "rcql-bf16 bench/hopper/medium-v0 seed 0"
     assert all(c.kind == "finetune" for c in cells[-4:])
 
