@@ -189,3 +189,25 @@ def benchmark_script():
         return module
 
     return load
+
+
+@pytest.fixture
+def tiny_rcql(tiny_dataset_id):
+    """A factory of small RCQL models on the tiny dataset (keyword arguments override)."""
+
+    def make(**kwargs):
+        import gymnasium as gym
+
+        from rcql_sb3 import RCQL
+
+        settings = dict(
+            batch_size=16,
+            n_action_samples=2,
+            behavior_pretrain_steps=2,
+            policy_kwargs=dict(net_arch=[16]),
+            seed=0,
+            device="cpu",
+        )
+        return RCQL("MlpPolicy", gym.make("Hopper-v5"), dataset=tiny_dataset_id, **{**settings, **kwargs})
+
+    return make

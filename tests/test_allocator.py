@@ -9,12 +9,10 @@ import platform
 import subprocess
 import sys
 
-import gymnasium as gym
 import pytest
 
 import rcql_sb3.finetune
 import rcql_sb3.offline
-from rcql_sb3 import RCQL
 
 GLIBC = platform.system() == "Linux" and platform.libc_ver()[0] == "glibc"
 
@@ -82,21 +80,10 @@ def test_not_glibc_is_a_no_op(monkeypatch):
 
 
 @pytest.mark.parametrize("module", [rcql_sb3.offline, rcql_sb3.finetune])
-def test_learn_and_finetune_retain_freed_memory(module, monkeypatch, tiny_dataset_id):
+def test_learn_and_finetune_retain_freed_memory(module, monkeypatch, tiny_rcql):
     calls = []
     monkeypatch.setattr(module, "retain_freed_memory", lambda: calls.append(1) or True)
-    env = gym.make("Hopper-v5")
-    model = RCQL(
-        "MlpPolicy",
-        env,
-        dataset=tiny_dataset_id,
-        batch_size=16,
-        n_action_samples=2,
-        behavior_pretrain_steps=2,
-        policy_kwargs=dict(net_arch=[16]),
-        seed=0,
-        device="cpu",
-    )
+    model = tiny_rcql()
     if module is rcql_sb3.offline:
         model.learn(2)
     else:

@@ -4,25 +4,20 @@ from __future__ import annotations
 
 import json
 
-import gymnasium as gym
 import pytest
 import torch as th
-
-from rcql_sb3 import RCQL
 
 
 @pytest.mark.parametrize("algo", ["cql", "rcql"])
 def test_it_times_both_modes_and_a_flushed_step_of_a_fresh_model_is_the_plain_one(
-    algo, benchmark_script, tiny_dataset_id, tmp_path
+    algo, benchmark_script, tiny_rcql, tiny_dataset_id, tmp_path
 ):
     if not th.set_flush_denormal(True):
         pytest.skip("this CPU cannot flush subnormals")
     th.set_flush_denormal(False)
     bench = benchmark_script("bench_denormal")
     switches = {} if algo == "rcql" else dict(relaxation=False, optimality_weighting=False)
-    model = RCQL("MlpPolicy", gym.make("Hopper-v5"), dataset=tiny_dataset_id, batch_size=16,
-                 n_action_samples=2, behavior_pretrain_steps=2, policy_kwargs={"net_arch": [16]}, seed=0,
-                 device="cpu", **switches)  # fmt: skip
+    model = tiny_rcql(**switches)
     model.learn(3)
     folder = tmp_path / f"{algo}__tiny__s0" / "step-3"
     folder.mkdir(parents=True)

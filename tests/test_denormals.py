@@ -2,12 +2,10 @@
 
 from __future__ import annotations
 
-import gymnasium as gym
 import pytest
 import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
 
-from rcql_sb3 import RCQL
 from rcql_sb3.denormals import OPT_OUT_VARIABLE, flush_denormals
 
 SUBNORMAL = 1e-39  # below float32's smallest normal number, 1.18e-38
@@ -41,18 +39,8 @@ def test_the_opt_out_leaves_the_setting_alone(monkeypatch):
         assert not on and not flushed()
 
 
-def test_gradient_steps_flush_and_callbacks_do_not(tiny_dataset_id, monkeypatch):
-    model = RCQL(
-        "MlpPolicy",
-        gym.make("Hopper-v5"),
-        dataset=tiny_dataset_id,
-        batch_size=16,
-        n_action_samples=2,
-        behavior_pretrain_steps=2,
-        policy_kwargs=dict(net_arch=[16]),
-        seed=0,
-        device="cpu",
-    )
+def test_gradient_steps_flush_and_callbacks_do_not(tiny_rcql, monkeypatch):
+    model = tiny_rcql()
     in_steps, in_callbacks = [], []
     step = model._train_step
 
