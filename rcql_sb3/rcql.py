@@ -596,13 +596,10 @@ class RCQL(OfflineAlgorithmMixin, FinetuneMixin, BehaviorMixin, CompiledStepMixi
         params = load_path_or_dict
         if not isinstance(params, dict):
             _, params, _ = load_from_zip_file(load_path_or_dict, device=device, load_data=False)
+        behavior_keys = ("behavior.", "behavior_target.")
         if self.policy.behavior is None and "policy.behavior.optimizer" in params:
             params = {k: v for k, v in params.items() if k != "policy.behavior.optimizer"}
-            params["policy"] = {
-                k: v
-                for k, v in params["policy"].items()
-                if not k.startswith(("behavior.", "behavior_target."))
-            }
+            params["policy"] = {k: v for k, v in params["policy"].items() if not k.startswith(behavior_keys)}
         behavior = self.policy.behavior
         if behavior is not None and not any(k.startswith("behavior.") for k in params.get("policy", {})):
             # A CQL-mode model continued as RCQL: no π_ψ/π_β' to load; they are fitted before its next step.
@@ -611,7 +608,7 @@ class RCQL(OfflineAlgorithmMixin, FinetuneMixin, BehaviorMixin, CompiledStepMixi
                 **params,
                 "policy": {
                     **params["policy"],
-                    **{k: v for k, v in fresh.items() if k.startswith(("behavior.", "behavior_target."))},
+                    **{k: v for k, v in fresh.items() if k.startswith(behavior_keys)},
                 },
             }
             params.setdefault("policy.behavior.optimizer", behavior.optimizer.state_dict())

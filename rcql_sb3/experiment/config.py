@@ -171,7 +171,7 @@ def check_config(algo: str, params: dict[str, Any]) -> dict[str, Any]:
 
     def unknown(name: str) -> None:
         head = f"unknown hyperparameter '{name}' for {algo}"
-        if name in SAC_ONLINE_ARGUMENTS and SAC_ONLINE_ARGUMENTS[name] == "finetune" and algo != "bc":
+        if SAC_ONLINE_ARGUMENTS.get(name) == "finetune" and algo != "bc":
             raise HyperparameterError(
                 f"{head}: it is an online setting of SB3's SAC, and offline training takes no env steps; "
                 "set it in the entry's finetune: block, used with --finetune-steps N"
