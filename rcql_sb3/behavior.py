@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import time
 import warnings
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 import torch as th
@@ -20,13 +20,18 @@ from stable_baselines3.common.utils import configure_logger, polyak_update
 from rcql_sb3.offline import TrainStats
 from rcql_sb3.policies import sample_squashed_gaussian, set_obs_normalization, squashed_gaussian_log_prob
 
+SelfBehaviorMixin = TypeVar("SelfBehaviorMixin", bound="BehaviorMixin")
+
 
 class BehaviorMixin:
     """Behavior pre-training, π_β' synchronisation, C from the data and the stored-Q refresh of RCQL."""
 
     def pretrain_behavior(
-        self, n_steps: int | None = None, progress_bar: bool = False, log_interval: int | None = None
-    ) -> None:
+        self: SelfBehaviorMixin,
+        n_steps: int | None = None,
+        progress_bar: bool = False,
+        log_interval: int | None = None,
+    ) -> SelfBehaviorMixin:
         """
         Alg. 1 "Require" and lines 1–2: BC pre-training of π_ψ and the initial stored Q.
 
@@ -46,6 +51,7 @@ class BehaviorMixin:
         :param progress_bar: Show a progress bar of these steps (tqdm + rich, as SB3's).
         :param log_interval: Dump the ``pretrain/`` statistics every this many steps (default: a tenth
             of ``n_steps``, at most 1000).
+        :return: the model itself, as ``learn`` returns it (``model.pretrain_behavior().learn(...)``).
         """
         if self.replay_buffer is None:
             raise ValueError(
@@ -64,7 +70,7 @@ class BehaviorMixin:
             )
             if not self.uses_behavior:  # CQL mode: π_ψ would only have warm-started the actor
                 self._behavior_pretrained = True
-                return
+                return self
         n_steps = self.behavior_pretrain_steps if n_steps is None else n_steps
         log_interval = log_interval or max(1, min(1000, n_steps // 10))
         bar = None
@@ -138,6 +144,7 @@ class BehaviorMixin:
                 self.critic.load_state_dict(sarsa.state_dict())
                 self.critic_target.load_state_dict(sarsa_target.state_dict())
         self._behavior_pretrained = True
+        return self
 
     @property
     def log_c(self) -> float:

@@ -12,8 +12,9 @@ Flushing changes only values below 1.2e-38, which are below the rounding of ever
 all four checkpoints one step from the same state gave bitwise the same parameters either way.
 
 It is scoped to the gradient steps: the env, evaluation callbacks and the user's code between steps
-run with the floating-point settings they had, except that a flush the user turned on themselves
-(``torch.set_flush_denormal(True)``) is off after a step: torch cannot report the setting.
+run with the floating-point settings they had, a flush the user turned on themselves
+(``torch.set_flush_denormal(True)``) included: torch cannot report the setting, so it is read off
+the arithmetic (a subnormal times two comes out as zero only while flushing).
 """
 
 from __future__ import annotations
@@ -27,6 +28,13 @@ import torch as th
 #: Set to ``0`` to leave the flush-to-zero setting alone.
 OPT_OUT_VARIABLE = "RCQL_SB3_FLUSH_DENORMAL"
 
+_SUBNORMAL = 1e-39  # below float32's smallest normal number, 1.18e-38
+
+
+def flushing() -> bool:
+    """Whether this thread flushes subnormal floats to zero now (``torch.set_flush_denormal``)."""
+    return float(th.tensor([_SUBNORMAL], dtype=th.float32).mul(2.0)[0]) == 0.0
+
 
 @contextlib.contextmanager
 def flush_denormals() -> Iterator[bool]:
@@ -37,10 +45,15 @@ def flush_denormals() -> Iterator[bool]:
     SSE3 can). Only the calling thread's setting changes: a step at one thread (the benchmark's runs) is
     covered whole; at several, torch's other intra-op threads keep theirs.
 
+    A flush already on (the user's ``torch.set_flush_denormal(True)``) stays on after the block.
+
     :return: (as the ``with`` target) whether flushing is on inside the block.
     """
     if os.environ.get(OPT_OUT_VARIABLE, "1") == "0":
-        yield False
+        yield flushing()
+        return
+    if flushing():  # the user's own setting: theirs to keep after the block
+        yield True
         return
     on = th.set_flush_denormal(True)
     try:

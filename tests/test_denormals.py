@@ -6,7 +6,7 @@ import pytest
 import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
 
-from rcql_sb3.denormals import OPT_OUT_VARIABLE, flush_denormals
+from rcql_sb3.denormals import OPT_OUT_VARIABLE, flush_denormals, flushing
 
 SUBNORMAL = 1e-39  # below float32's smallest normal number, 1.18e-38
 
@@ -37,6 +37,18 @@ def test_the_opt_out_leaves_the_setting_alone(monkeypatch):
     monkeypatch.setenv(OPT_OUT_VARIABLE, "0")
     with flush_denormals() as on:
         assert not on and not flushed()
+
+
+def test_a_flush_the_user_turned_on_stays_on():
+    th.set_flush_denormal(True)
+    try:
+        assert flushing() and flushed()
+        with flush_denormals() as on:
+            assert on and flushed()
+        assert flushing() and flushed()  # not turned off behind the user's back
+    finally:
+        th.set_flush_denormal(False)
+    assert not flushing()
 
 
 def test_gradient_steps_flush_and_callbacks_do_not(tiny_rcql, monkeypatch):

@@ -237,7 +237,8 @@ def test_another_env_with_the_same_spaces_is_a_warning(tiny_dataset_id):
 def test_pretrain_behavior_works_on_its_own_and_logs_at_an_interval(tiny_dataset_id, tmp_path, capsys):
     env = gym.make("Hopper-v5")
     model = RCQL("MlpPolicy", env, dataset=tiny_dataset_id, verbose=1, **TINY)
-    model.pretrain_behavior(n_steps=4, log_interval=2)  # before learn(): SB3 has set no logger yet
+    # before learn(): SB3 has set no logger yet; it returns the model, as learn() does
+    assert model.pretrain_behavior(n_steps=4, log_interval=2) is model
     out = capsys.readouterr().out
     assert out.count("pretrain/") == 2 and "stored_q_mean" in out
 

@@ -536,7 +536,8 @@ def run_training(
             )
             print(
                 f"Trained {spec.n_timesteps} gradient steps in {train_time:.0f} s "
-                f"({result['steps_per_second']:.1f} steps/s{this_call}). Saved model to {model_path}"
+                f"({result['steps_per_second']:.1f} steps/s, evaluations included{this_call}). "
+                f"Saved model to {model_path}"
             )
             if result["evaluations_path"]:
                 print(f"Evaluations: {result['evaluations_path']}, best model: {result['best_model_path']}")
