@@ -222,6 +222,15 @@ def score_tables(runs: list[dict]) -> dict[str, dict[str, dict[str, list[float]]
     table: dict[str, dict[str, dict[str, list[float]]]] = defaultdict(
         lambda: defaultdict(lambda: defaultdict(list))
     )
+    seen: dict[tuple, str] = {}
+    for r in runs:  # two records of one run would both count, the later one silently
+        key = (r["task"], r["algo"], r["seed"])
+        if key in seen:
+            raise ValueError(
+                f"two records of {r['algo']} on {r['task']}, seed {r['seed']} ({seen[key]} and "
+                f"{r.get('run_path', '?')}): keep one in the results folder"
+            )
+        seen[key] = r.get("run_path", "?")
     for r in sorted(runs, key=lambda r: r["seed"]):
         table[r["task"]][r["algo"]]["final"].append(r["final_score"])
         table[r["task"]][r["algo"]]["last3"].append(r["last3_score"])
@@ -242,6 +251,64 @@ DIAGNOSTIC_KEYS = (
 )
 
 
+def margin(value: float) -> str:
+    """RCQL − CQL to one decimal, but never rounded up onto the threshold (9.97 is "+9.97", not "+10.0")."""
+    if value < MARGIN <= round(value, 1):
+        return f"{np.floor(value * 100) / 100:+.2f}"
+    return f"{value:+.1f}"
+
+
+def verdict(cql: list[dict], rcql: list[dict]) -> tuple[list[int], list[str], str]:
+    """
+    Issue 14's test for one dataset: RCQL − CQL ≥ ``MARGIN`` on the last-3 score in every one of at
+    least ``SEEDS_FOR_VERDICT`` seeds, the two runs of a seed evaluated at the same steps up to the
+    same budget.
+
+    :param cql: the dataset's finished CQL records
+    :param rcql: its finished RCQL records
+    :return: the seeds both finished, the final / last-3 / all-evaluations cells (RCQL − CQL per
+        seed) and the verdict: "yes", "no" (also where a finished seed already misses the margin
+        while others still run), "not yet (n of 2 seeds)" or "not comparable: ..." (runs that did
+        not end at their budget, or were evaluated at other steps)
+    """
+    by_seed_c = {r["seed"]: r for r in cql}
+    by_seed_r = {r["seed"]: r for r in rcql}
+    seeds = sorted(set(by_seed_c) & set(by_seed_r))
+    if not seeds:
+        return seeds, ["–"] * 3, f"not yet (0 of {SEEDS_FOR_VERDICT} seeds)"
+    for s in seeds:
+        c, r = by_seed_c[s], by_seed_r[s]
+        for run in (c, r):
+            if not run["timesteps"] or run["timesteps"][-1] != run["budget"]:
+                return (
+                    seeds,
+                    ["–"] * 3,
+                    (
+                        f"not comparable: {run['algo']} seed {s} ends at step "
+                        f"{run['timesteps'][-1] if run['timesteps'] else 0}, not at its budget {run['budget']}"
+                    ),
+                )
+        if c["timesteps"] != r["timesteps"]:
+            return seeds, ["–"] * 3, f"not comparable: seed {s}'s runs were evaluated at other steps"
+
+    def diffs(stat: str) -> list[float]:
+        value = {
+            "final": lambda run: run["final_score"],
+            "last3": lambda run: run["last3_score"],
+            "all": lambda run: float(np.mean(run["normalized_scores"])),
+        }[stat]
+        return [value(by_seed_r[s]) - value(by_seed_c[s]) for s in seeds]
+
+    cells = [" / ".join(margin(d) for d in diffs(stat)) for stat in ("final", "last3", "all")]
+    last3 = diffs("last3")
+    missed = [s for s, d in zip(seeds, last3, strict=True) if d < MARGIN]
+    if missed:  # "every seed" can no longer hold, whatever the seeds still running give
+        return seeds, cells, "no"
+    if len(seeds) < SEEDS_FOR_VERDICT:  # one seed swings by tens of points: no verdict from it
+        return seeds, cells, f"not yet ({len(seeds)} of {SEEDS_FOR_VERDICT} seeds)"
+    return seeds, cells, "yes"
+
+
 def diagnostics_table(runs: list[dict], title: str, preamble: list[str]) -> list[str]:
     """The end-of-training diagnostics of every run that has them (nothing when none has)."""
     rows = sorted((r for r in runs if r.get("diagnostics")), key=lambda r: (r["task"], r["algo"], r["seed"]))
@@ -260,7 +327,7 @@ def diagnostics_table(runs: list[dict], title: str, preamble: list[str]) -> list
 def gait_table(runs: list[dict]) -> list[str]:
     """
     Episode length and where the body ended at each run's last evaluation: on hopper a whole episode
-    of standing still scores 31.7 (FINDINGS §8), so a score is read beside how far the hopper got.
+    of standing still scores about 31.4 (FINDINGS §8), so a score is read beside how far the hopper got.
     Nothing when no run recorded ``mean_x_positions`` (runs older than evaluations that kept them).
     """
     rows = sorted(
@@ -274,7 +341,8 @@ def gait_table(runs: list[dict]) -> list[str]:
         "",
         "Mean over the evaluation's episodes of the episode length and of the final `x_position`",
         "(metres from the start, MuJoCo's step info). A hopper episode of 1,000 steps that ends near x = 0",
-        "is a policy that balances in place: 31.7 normalized on hopper from the alive bonus alone.",
+        "is a policy that balances in place: on hopper the alive bonus of 1,000 steps alone is 31.35",
+        "normalized, and each 0.1 m of drift forward adds about 0.4 (Hopper's reward is its x velocity).",
         "",
         "| dataset | algo | seed | final score | episode length | x position |",
         "|---|---|---|---|---|---|",
@@ -298,6 +366,14 @@ def long_section(runs: list[dict], plots: Path) -> list[str]:
     budgets = sorted({r["budget"] for r in runs})
     precisions = sorted({str(r["hyperparams"].get("precision", "fp32")) for r in runs if r["config"] != "bc"})
     precision_flag = f" --precision {'/'.join(precisions)}" if precisions else ""
+    learners = [r for r in runs if r["config"] != "bc"]
+    if learners and all(r["hyperparams"].get("compile") for r in learners):
+        precision_flag += " --compile"
+    # every commit that trained a step of these runs: a resumed run has one per stretch
+    commits = sorted(
+        {st["commit"] for r in runs for st in r.get("stretches") or [] if st.get("commit")}
+        | {r.get("commit") or "?" for r in runs}
+    )
     lines = [
         "",
         "## 100k-step comparison (issue 14)",
@@ -308,7 +384,7 @@ def long_section(runs: list[dict], plots: Path) -> list[str]:
         "values of `zoo_configs/` (studies below), `rcql-untuned` and `cql-untuned` with the config's",
         "`default` entry; mean ±",
         f"std over seeds (n per cell). Budgets: {', '.join(map(str, budgets))}; CQL/RCQL precision:",
-        f"{', '.join(precisions) or 'no CQL/RCQL run yet'}; commits: {', '.join(sorted({r.get('commit') or '?' for r in runs}))}.",
+        f"{', '.join(precisions) or 'no CQL/RCQL run yet'}; commits (every stretch of every run): {', '.join(commits)}.",
     ]
     lines += score_table(table, algos, "final", "### Final evaluation (100k)", [])
     lines += score_table(table, algos, "last3", "### Mean of the last three evaluations (100k)", [])
@@ -324,23 +400,15 @@ def long_section(runs: list[dict], plots: Path) -> list[str]:
         "|---|---|---|---|---|---|",
     ]
     for task in dataset_order(table):
-        if "cql" not in table[task] or "rcql" not in table[task]:
+        if "cql" not in table[task] and "rcql" not in table[task]:
             continue
-        cql, rcql = table[task]["cql"], table[task]["rcql"]
-        seeds = sorted(set(cql["seeds"]) & set(rcql["seeds"]))
-        if not seeds:
-            continue
-
-        def diff(stat: str, cql=cql, rcql=rcql, seeds=seeds) -> list[float]:
-            by_seed_c = dict(zip(cql["seeds"], cql[stat], strict=True))
-            by_seed_r = dict(zip(rcql["seeds"], rcql[stat], strict=True))
-            return [by_seed_r[s] - by_seed_c[s] for s in seeds]
-
-        cells = [" / ".join(f"{d:+.1f}" for d in diff(stat)) for stat in ("final", "last3", "all")]
-        verdict = "yes" if all(d >= MARGIN for d in diff("last3")) else "no"
-        if len(seeds) < SEEDS_FOR_VERDICT:  # one seed swings by tens of points: no verdict from it
-            verdict = f"not yet ({len(seeds)} of {SEEDS_FOR_VERDICT} seeds)"
-        lines.append(f"| {task} | {', '.join(map(str, seeds))} | " + " | ".join(cells) + f" | {verdict} |")
+        of_task = [r for r in runs if r["task"] == task]
+        seeds, cells, outcome = verdict(
+            [r for r in of_task if r["algo"] == "cql"], [r for r in of_task if r["algo"] == "rcql"]
+        )
+        lines.append(
+            f"| {task} | {', '.join(map(str, seeds)) or '–'} | " + " | ".join(cells) + f" | {outcome} |"
+        )
     lines += diagnostics_table(runs, "### Diagnostics at 100k (per run)", [])
     lines += gait_table(runs)
     lines += ["", "### Learning curves (100k; band: min to max over seeds)", ""]

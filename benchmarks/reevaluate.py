@@ -216,7 +216,12 @@ def main(argv: list[str] | None = None) -> int:
         if record["algo"] == "bc" or "run_path" not in record:
             continue
         old = kept.get(key)
-        if old is not None and old["step"] == record["timesteps"][-1] and old["episodes"] == args.episodes:
+        same_run = old is not None and (old["step"], old["in_training_final"], old["in_training_last3"]) == (
+            record["timesteps"][-1],
+            record["final_score"],
+            record["last3_score"],
+        )  # a rerun of the cell ends at the same step, but not with the same evaluations
+        if same_run and old["episodes"] == args.episodes:
             runs.append(old)  # already done for this record
             continue
         model = final_model(record)

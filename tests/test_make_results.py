@@ -21,7 +21,7 @@ def record(algo: str, seed: int, scores: list[float], **extra) -> dict:
         "config": "bc" if algo == "bc" else "rcql",
         "task": TASK,
         "seed": seed,
-        "budget": 100_000,
+        "budget": 5000 * len(scores),  # evaluated every 5,000 steps up to the budget, as the 100k runs
         "timesteps": [5000 * (i + 1) for i in range(len(scores))],
         "normalized_scores": scores,
         "final_score": scores[-1],
@@ -55,6 +55,49 @@ def test_long_section_says_beats_only_when_every_seed_is_ten_points_up(make_resu
     one_seed = make_results.long_section([runs[0], runs[2]], tmp_path)  # +15 in seed 0, seed 1 not run
     row = next(line for line in one_seed if line.startswith(f"| {TASK} | 0 |"))
     assert row.endswith("| not yet (1 of 2 seeds) |")
+
+
+def row_of(lines: list[str]) -> str:
+    return next(line for line in lines if line.startswith(f"| {TASK} |") and line.count("|") == 7)
+
+
+def test_verdict_is_no_once_a_finished_seed_misses_and_not_yet_while_an_algorithm_runs(
+    make_results, tmp_path
+):
+    cql0, rcql0 = record("cql", 0, [10.0, 20.0, 30.0, 40.0]), record("rcql", 0, [10.0, 30.0, 35.0, 40.0])
+    # +6.7 in seed 0 with seed 1 still running: "every seed >= +10" cannot hold any more
+    assert row_of(make_results.long_section([cql0, rcql0], tmp_path)).endswith("| no |")
+    # only RCQL has finished: a row that says so, not a missing row
+    row = row_of(make_results.long_section([rcql0, record("bc", 0, [5.0])], tmp_path))
+    assert row.endswith("| not yet (0 of 2 seeds) |") and "| – |" in row
+
+
+def test_verdict_refuses_runs_that_are_not_comparable(make_results, tmp_path):
+    cql0, rcql0 = record("cql", 0, [10.0, 20.0, 30.0, 40.0]), record("rcql", 0, [10.0, 40.0, 50.0, 60.0])
+    short = dict(cql0, budget=25_000)  # its evaluations stop at 20k of 25k
+    assert "not comparable: cql seed 0 ends at step 20000" in row_of(
+        make_results.long_section([short, rcql0], tmp_path)
+    )
+    shifted = dict(rcql0, timesteps=[4000, 9000, 14000, 20_000])
+    assert "evaluated at other steps" in row_of(make_results.long_section([cql0, shifted], tmp_path))
+    with pytest.raises(ValueError, match="two records of cql"):
+        make_results.long_section([cql0, dict(cql0), rcql0], tmp_path)
+
+
+def test_a_margin_just_under_ten_is_not_shown_as_ten(make_results):
+    assert make_results.margin(9.97) == "+9.97" and make_results.margin(10.0) == "+10.0"
+    assert make_results.margin(-3.04) == "-3.0" and make_results.margin(9.94) == "+9.9"
+
+
+def test_long_section_names_every_stretch_commit_and_the_compiled_step(make_results, tmp_path):
+    runs = [
+        record("cql", 0, [1.0], hyperparams={"precision": "fp32", "compile": True},
+               stretches=[{"from_step": 0, "commit": "aaa1111"}, {"from_step": 500, "commit": "abc1234"}]),
+        record("rcql", 0, [2.0], hyperparams={"precision": "fp32", "compile": True}),
+    ]  # fmt: skip
+    lines = make_results.long_section(runs, tmp_path)
+    assert any("--precision fp32 --compile" in line for line in lines)
+    assert any("aaa1111, abc1234." in line for line in lines)
 
 
 def test_long_section_tells_standing_from_hopping_where_runs_recorded_positions(make_results, tmp_path):

@@ -60,6 +60,11 @@ def test_reevaluation_scores_each_final_and_pairs_rcql_with_cql(
     out.write_text(json.dumps({"runs": [], "differences": []}))
     assert reevaluate.main(argv) == 0
     assert json.loads(out.read_text())["runs"][0]["normalized_scores"] == first
+    # a rerun of the cell (same last step, other evaluations) is re-evaluated, not taken from the file
+    rerun = tmp_path / "records" / "cql__hopper-medium-v0__s0.json"
+    rerun.write_text(json.dumps(dict(json.loads(rerun.read_text()), final_score=3.0)))
+    assert reevaluate.main(argv) == 0
+    assert {r["algo"]: r for r in json.loads(out.read_text())["runs"]}["cql"]["in_training_final"] == 3.0
     for algo in ("cql", "rcql"):
         (tmp_path / algo / "run_s0" / "bench-hopper-medium-v0.zip").unlink()
     assert reevaluate.main(argv) == 0
