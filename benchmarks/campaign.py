@@ -21,8 +21,8 @@ changes nothing):
 2. ``run_tuning.py --write-zoo`` whenever a study is full (atomic, the same text from either worker);
 3. the 100k comparison (``run_quality.py --budget 100000 --eval-freq 5000``, fp32, compiled,
    checkpointed every 5,000 steps, into ``benchmarks/results/long``): CQL and RCQL on hopper-medium and
-   hopper-random, seeds 0 and 1 (CQL and RCQL of a seed side by side); the untuned RCQL on
-   hopper-medium; the untuned CQL (η = 5) on hopper-random, seed 0, whose tuned critic diverged;
+   hopper-random, seeds 0 and 1 (CQL and RCQL of a seed side by side); the untuned CQL (η = 5) on
+   hopper-random, seeds 0 and 1, whose tuned critic diverged; the untuned RCQL on hopper-medium;
    CQL and RCQL on halfcheetah-medium and halfcheetah-random; BC on all four. A CQL
    or RCQL run waits until ``zoo_configs/`` holds its algorithm's tuned values for its dataset (a
    ``# tuned:`` entry): never a 100k run on untuned values;
@@ -128,9 +128,10 @@ def long_cells() -> list[Cell]:
     algorithm's seeds.
     """
     cells = [Cell("long", algo, task, seed) for task in HOPPER for seed in SEEDS for algo in ("cql", "rcql")]
-    cells += [Cell("long", "rcql-untuned", "bench/hopper/medium-v0", seed) for seed in SEEDS]
     # the tuned CQL's critic diverged on hopper-random (eta = 0.54, FINDINGS §8): CQL at its default
-    cells += [Cell("long", "cql-untuned", "bench/hopper/random-v0", 0)]
+    # too, both seeds, so that the tier's verdict can be read against the better of CQL's two settings
+    cells += [Cell("long", "cql-untuned", "bench/hopper/random-v0", seed) for seed in SEEDS]
+    cells += [Cell("long", "rcql-untuned", "bench/hopper/medium-v0", seed) for seed in SEEDS]
     cells += [
         Cell("long", algo, task, seed) for task in HALFCHEETAH for seed in SEEDS for algo in ("cql", "rcql")
     ]

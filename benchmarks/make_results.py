@@ -395,6 +395,8 @@ def long_section(runs: list[dict], plots: Path) -> list[str]:
         "",
         "Differences of the final / last-3 / all-evaluations scores, seed by seed; *beats* where every",
         f"seed's last-3 difference is ≥ +{MARGIN:.0f} points, with at least {SEEDS_FOR_VERDICT} seeds.",
+        "Where CQL also ran at its defaults (`cql-untuned`), a second row compares the tuned RCQL with it:",
+        "RCQL beats CQL on a dataset only if it beats both.",
         "",
         "| dataset | seeds | final | last-3 | all evaluations | RCQL ≥ CQL + 10 in every seed |",
         "|---|---|---|---|---|---|",
@@ -403,12 +405,16 @@ def long_section(runs: list[dict], plots: Path) -> list[str]:
         if "cql" not in table[task] and "rcql" not in table[task]:
             continue
         of_task = [r for r in runs if r["task"] == task]
-        seeds, cells, outcome = verdict(
-            [r for r in of_task if r["algo"] == "cql"], [r for r in of_task if r["algo"] == "rcql"]
-        )
-        lines.append(
-            f"| {task} | {', '.join(map(str, seeds)) or '–'} | " + " | ".join(cells) + f" | {outcome} |"
-        )
+        rcql = [r for r in of_task if r["algo"] == "rcql"]
+        # the tuned RCQL against the tuned CQL, and against CQL at its defaults where that ran too
+        for against in ("cql", "cql-untuned"):
+            if against == "cql-untuned" and against not in table[task]:
+                continue
+            seeds, cells, outcome = verdict([r for r in of_task if r["algo"] == against], rcql)
+            label = task if against == "cql" else f"{task}, against {against}"
+            lines.append(
+                f"| {label} | {', '.join(map(str, seeds)) or '–'} | " + " | ".join(cells) + f" | {outcome} |"
+            )
     lines += diagnostics_table(runs, "### Diagnostics at 100k (per run)", [])
     lines += gait_table(runs)
     lines += ["", "### Learning curves (100k; band: min to max over seeds)", ""]

@@ -69,8 +69,8 @@ def test_tuning_trials_come_first(campaign, queue, monkeypatch):
 
 def test_untuned_cql_and_rcql_runs_wait_and_the_rest_goes_on(campaign, queue):
     cell = queue.next_cell()
-    # the untuned RCQL run needs no study: it is the first cell that is ready
-    assert (cell.algo, cell.task, cell.seed) == ("rcql-untuned", "bench/hopper/medium-v0", 0)
+    # the untuned CQL run needs no study: it is the first cell that is ready
+    assert (cell.algo, cell.task, cell.seed) == ("cql-untuned", "bench/hopper/random-v0", 0)
     assert "cql bench/hopper/medium-v0 seed 0: waits for cql's tuned values on bench/hopper/medium-v0" in (
         queue.waiting
     )
@@ -155,12 +155,16 @@ def test_the_queue_ends_with_the_twin_and_the_finetuning_runs(campaign):
     assert names[:4] == [
         f"{algo} bench/hopper/medium-v0 seed {seed}" for seed in (0, 1) for algo in ("cql", "rcql")
     ]
-    assert len(cells) == len(set(names)) == 2 * (4 * 2 + 1 + 4) + 1 + 1 + 4
-    # the untuned CQL check of hopper-random follows the untuned RCQL runs, before HalfCheetah
+    assert len(cells) == len(set(names)) == 2 * (4 * 2 + 1 + 1 + 4) + 1 + 4
+    # the untuned CQL check of hopper-random (both seeds) follows the hopper pairs, then untuned RCQL
     check = names.index("cql-untuned bench/hopper/random-v0 seed 0")
-    assert (
-        names[check - 1] == "rcql-untuned bench/hopper/medium-v0 seed 1" and "halfcheetah" in names[check + 1]
-    )
+    assert names[check - 1] == "rcql bench/hopper/random-v0 seed 1"
+    assert names[check + 1 : check + 4] == [
+        "cql-untuned bench/hopper/random-v0 seed 1",
+        "rcql-untuned bench/hopper/medium-v0 seed 0",
+        "rcql-untuned bench/hopper/medium-v0 seed 1",
+    ]
+    assert "halfcheetah" in names[check + 4]
     assert names[-5] == "rcql-bf16 bench/hopper/medium-v0 seed 0"
     assert all(c.kind == "finetune" for c in cells[-4:])
 

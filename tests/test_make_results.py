@@ -72,6 +72,18 @@ def test_verdict_is_no_once_a_finished_seed_misses_and_not_yet_while_an_algorith
     assert row.endswith("| not yet (0 of 2 seeds) |") and "| – |" in row
 
 
+def test_an_untuned_cql_gets_its_own_verdict_row(make_results, tmp_path):
+    runs = [
+        record("cql", 0, [1.0, 2.0, 3.0]),
+        record("rcql", 0, [30.0, 31.0, 32.0]),
+        record("cql-untuned", 0, [20.0, 25.0, 30.0]),
+    ]
+    lines = make_results.long_section(runs, tmp_path)
+    assert row_of(lines).startswith(f"| {TASK} | 0 | +29.0 | +29.0 |")
+    untuned = next(line for line in lines if line.startswith(f"| {TASK}, against cql-untuned | 0 |"))
+    assert untuned.endswith("| no |") and "+6.0" in untuned  # 31 vs 25
+
+
 def test_verdict_refuses_runs_that_are_not_comparable(make_results, tmp_path):
     cql0, rcql0 = record("cql", 0, [10.0, 20.0, 30.0, 40.0]), record("rcql", 0, [10.0, 40.0, 50.0, 60.0])
     short = dict(cql0, budget=25_000)  # its evaluations stop at 20k of 25k
