@@ -17,7 +17,8 @@ class BehaviorRefitCallback(BaseCallback):
     "target Q values stored in the replay buffer in batches"); the optimality weights are recomputed
     from it by the buffer (cluster-normalised, see ``StaticReplayBuffer.set_stored_q``).
 
-    :param refit_freq: Gradient steps between refits (``behavior_refit_freq``, 1000 in the thesis).
+    :param refit_freq: Gradient steps between refits (``behavior_refit_freq``, 1000 in the thesis);
+        env steps (``num_timesteps``) while fine-tuning online.
     :param batch_size: Batch size of the stored-Q pass over the dataset.
     :param verbose: Verbosity level.
     """
@@ -42,9 +43,15 @@ class BehaviorRefitCallback(BaseCallback):
             self.logger.record("train/stored_q_mean", float(q.mean()))
         self.n_refits += 1
 
+    def _init_callback(self) -> None:
+        self._refit_block = self.model.num_timesteps // self.refit_freq
+
     def _on_step(self) -> bool:
         # Count model steps, not callback calls, so a continued run (reset_num_timesteps=False) keeps
-        # the same refit schedule.
-        if self.model.num_timesteps % self.refit_freq == 0:
+        # the same refit schedule; and refit when a multiple of refit_freq is passed, not only hit:
+        # with n parallel envs (fine-tuning) num_timesteps moves n at a time.
+        block = self.model.num_timesteps // self.refit_freq
+        if block > self._refit_block:
+            self._refit_block = block
             self.refit()
         return True

@@ -23,7 +23,7 @@ from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback, CallbackList
 from stable_baselines3.common.off_policy_algorithm import OffPolicyAlgorithm
 from stable_baselines3.common.save_util import load_from_pkl, save_to_pkl
-from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback, TrainFreq
 from stable_baselines3.common.vec_env import VecEnv, unwrap_vec_normalize
 
 from rcql_sb3.allocator import retain_freed_memory
@@ -122,7 +122,6 @@ class FinetuneMixin:
         :return: the fine-tuned model.
         """
         cls_name = type(self).__name__
-        env = self._check_finetune_env(env)
         self.check_finetune_settings(
             offline_fraction=offline_fraction,
             cql_alpha=cql_alpha,
@@ -134,30 +133,16 @@ class FinetuneMixin:
             buffer_size=buffer_size,
             log_interval=log_interval,
         )
-        if self.offline_buffer is None:
-            raise ValueError(
-                f"{cls_name}.finetune mixes the offline dataset into the batches (and normalises with its "
-                f"statistics): the model has none. Load it with {cls_name}.load(path, env=env, "
-                "dataset=...) or call set_dataset(...)."
-            )
-        switched_on = [
-            name
-            for name, value in (("relaxation", relaxation), ("optimality_weighting", optimality_weighting))
-            if value and not getattr(self, name)
-        ]
-        if switched_on and getattr(self.policy, "behavior", True) is None:
-            raise ValueError(
-                f"finetune({'=True, '.join(switched_on)}=True) needs the behavior networks π_ψ/π_β', and "
-                f"this {cls_name} was trained in CQL mode (relaxation and optimality_weighting off), which "
-                "builds none: fine-tune it with both off, or first load it with them on and dataset=... "
-                "and learn offline (which pre-trains π_ψ)."
-            )
-        n_envs = self.n_envs if env is None else (env.num_envs if isinstance(env, VecEnv) else 1)
-        if self.online_buffer is not None and self.online_buffer.n_envs != n_envs:
-            raise ValueError(
-                f"The online buffer holds {self.online_buffer.n_envs} env(s), the env has {n_envs}: "
-                "fine-tune with as many envs as the buffer was collected with."
-            )
+        made_here = isinstance(env, str)
+        if made_here:  # an id, as the constructor takes it (SB3's own maker)
+            env = maybe_make_env(env, self.verbose)
+        try:
+            env = self._check_finetune_env(env)
+            self._check_finetune_model(env, optimality_weighting, relaxation, train_freq)
+        except Exception:
+            if made_here:  # the env this call made from an id is not left open
+                env.close()
+            raise
         # Everything is valid: from here on the settings are the model's.
         if env is not None:
             self.set_env(env)
@@ -213,6 +198,63 @@ class FinetuneMixin:
                 self.replay_buffer = self.replay_buffer.offline
         return self
 
+    def _check_finetune_model(
+        self,
+        env: GymEnv | None,
+        optimality_weighting: bool | None,
+        relaxation: bool | None,
+        train_freq: int | tuple[int, str] | TrainFreq | None,
+    ) -> None:
+        """One clear error for a fine-tuning this model cannot do with these settings; nothing changes."""
+        cls_name = type(self).__name__
+        if self.offline_buffer is None:
+            raise ValueError(
+                f"{cls_name}.finetune mixes the offline dataset into the batches (and normalises with its "
+                f"statistics): the model has none. Load it with {cls_name}.load(path, env=env, "
+                "dataset=...) or call set_dataset(...)."
+            )
+        switched_on = [
+            name
+            for name, value in (("relaxation", relaxation), ("optimality_weighting", optimality_weighting))
+            if value and not getattr(self, name)
+        ]
+        if switched_on and getattr(self.policy, "behavior", True) is None:
+            raise ValueError(
+                f"finetune({'=True, '.join(switched_on)}=True) needs the behavior networks π_ψ/π_β', and "
+                f"this {cls_name} was trained in CQL mode (relaxation and optimality_weighting off), which "
+                "builds none: fine-tune it with both off, or first load it with them on and dataset=... "
+                "and learn offline (which pre-trains π_ψ)."
+            )
+        n_envs = self.n_envs if env is None else (env.num_envs if isinstance(env, VecEnv) else 1)
+        if self.online_buffer is not None and self.online_buffer.n_envs != n_envs:
+            raise ValueError(
+                f"The online buffer holds {self.online_buffer.n_envs} env(s), the env has {n_envs}: "
+                "fine-tune with as many envs as the buffer was collected with."
+            )
+        if (
+            optimality_weighting
+            and not self.optimality_weighting
+            and getattr(self.offline_buffer, "cluster_size", 0) is None
+        ):
+            raise ValueError(
+                f"finetune(optimality_weighting=True) normalises the weights over the dataset's state "
+                f"clusters, and this {cls_name}'s dataset was loaded without them (optimality_weighting "
+                f"was off): load the model with it on, {cls_name}.load(path, env=env, dataset=..., "
+                "optimality_weighting=True), which clusters the dataset, then fine-tune."
+            )
+        frequency = self.train_freq if train_freq is None else train_freq
+        unit = (
+            frequency.unit.value
+            if isinstance(frequency, TrainFreq)
+            else (frequency[1] if isinstance(frequency, (tuple, list)) else "step")
+        )
+        if unit == "episode" and n_envs > 1:
+            raise ValueError(
+                f"train_freq={tuple(frequency) if isinstance(frequency, list) else frequency} trains per "
+                f"episode, which SB3 does with one env only, and the env has {n_envs}: use "
+                "train_freq=<n steps> with parallel envs, or one env."
+            )
+
     @staticmethod
     def check_finetune_settings(
         offline_fraction: float | None = None,
@@ -220,7 +262,7 @@ class FinetuneMixin:
         relaxation: bool | None = None,
         optimality_weighting: bool | None = None,
         learning_starts: int | None = None,
-        train_freq: int | tuple[int, str] | None = None,
+        train_freq: int | tuple[int, str] | TrainFreq | None = None,
         gradient_steps: int | None = None,
         buffer_size: int = 1_000_000,
         log_interval: int | None = 4,
@@ -243,6 +285,8 @@ class FinetuneMixin:
                 raise ValueError(f"{name} must be true or false, got {value!r}.")
         if learning_starts is not None and not (isinstance(learning_starts, int) and learning_starts >= 0):
             raise ValueError(f"learning_starts must be an integer >= 0, got {learning_starts!r}.")
+        if isinstance(train_freq, TrainFreq):  # the model's own (SB3 converts the tuple)
+            train_freq = (train_freq.frequency, train_freq.unit.value)
         if train_freq is not None:
             frequency, unit = train_freq if isinstance(train_freq, (tuple, list)) else (train_freq, "step")
             if not (isinstance(frequency, int) and frequency >= 1 and unit in ("step", "episode")):
@@ -282,8 +326,10 @@ class FinetuneMixin:
         self.replay_buffer = MixedReplayBuffer(self.offline_buffer, self.online_buffer, self.offline_fraction)
         if internal:
             # The algorithm's own callbacks (behavior refits) run before the user's at every env step.
+            # Both are initialised already (SB3's _setup_learn did the user's): initialising the list
+            # would initialise the user's callbacks a second time, so it only gets its model.
             callback = CallbackList([*internal, callback])
-            callback.init_callback(self)  # type: ignore[arg-type]
+            callback.model = self  # type: ignore[assignment]
         return total_timesteps, callback
 
     def _check_finetune_env(self, env: GymEnv | str | None) -> GymEnv | None:

@@ -235,6 +235,9 @@ class ReplayEpisodes(NamedTuple):
         of the last observation stands in; no target bootstraps from it)
     :param n_inferred_truncations: episode ends taken for time-limit truncations from their length
         (buffers without ``timeouts``)
+    :param n_cut: episodes cut (truncated) where the env was reset without an episode end: the next
+        stored observation is not the transition's next observation (a second ``learn`` call, or a
+        ``load`` that reset the env)
     """
 
     episodes: list[dict[str, np.ndarray]]
@@ -242,6 +245,7 @@ class ReplayEpisodes(NamedTuple):
     n_dropped: int
     n_placeholder_obs: int
     n_inferred_truncations: int
+    n_cut: int = 0
 
 
 def replay_buffer_episodes(
@@ -258,7 +262,15 @@ def replay_buffer_episodes(
       terminations. Without it (required by ``optimize_memory_usage``), an end after exactly
       ``max_episode_steps`` steps is taken for a truncation, every other end for a termination.
     - The transitions after the last end (an episode still running when the buffer was saved) form a
-      truncated episode. In a full buffer the oldest episode starts where it was overwritten.
+      truncated episode. In a full buffer the oldest episode starts where it was overwritten (so
+      without ``timeouts`` its length is not its episode's, and a time-limit end of it cannot be
+      told from a termination: it is recorded as one).
+    - An episode is also cut, truncated, where the env was reset without an end: SB3's ``learn``
+      resets the env at its start (a second ``learn`` call, ``load`` then ``learn(...,
+      reset_num_timesteps=False)``) and stores no ``done`` for the unfinished episode, so there the
+      stored next observation differs from the next transition's observation. In the
+      ``optimize_memory_usage`` layout such a reset cannot be seen (the next observation is the next
+      slot's observation by construction).
     - Next observations are the stored ones, so they are right across episode ends. In SB3's
       ``optimize_memory_usage`` layout the observation after an episode's last step is overwritten by
       the next episode's first observation (it is not in the buffer): a terminated episode keeps its
@@ -298,7 +310,7 @@ def replay_buffer_episodes(
     high = action_space.high.astype(np.float64)
 
     episodes: list[dict[str, np.ndarray]] = []
-    n_dropped = n_placeholder = n_inferred = 0
+    n_dropped = n_placeholder = n_inferred = n_cut = 0
     for env_index in range(n_envs):
         obs = buffer.observations[order, env_index]
         if optimized:
@@ -312,6 +324,13 @@ def replay_buffer_episodes(
             buffer.timeouts[order, env_index].astype(bool) if has_timeouts else np.zeros(len(order), bool)
         )
         ends = buffer.dones[order, env_index].astype(bool) | timeouts
+        if not optimized:  # a reset without an end: the stored next observation is not the next one
+            gaps = np.zeros(len(order), dtype=bool)
+            flat = obs.reshape(len(order), -1)
+            gaps[:-1] = np.any(next_obs.reshape(len(order), -1)[:-1] != flat[1:], axis=1) & ~ends[:-1]
+            n_cut += int(gaps.sum())
+            ends = ends | gaps
+            timeouts = timeouts | gaps  # cut, not terminated: a target may bootstrap from its next obs
         # Where each episode ends (inclusive); the transitions after the last end are an open episode.
         end_positions = list(np.flatnonzero(ends))
         if not end_positions or end_positions[-1] != len(order) - 1:
@@ -362,4 +381,4 @@ def replay_buffer_episodes(
             stacklevel=2,
         )
     n_transitions = int(sum(len(ep["actions"]) for ep in episodes))
-    return ReplayEpisodes(episodes, n_transitions, n_dropped, n_placeholder, n_inferred)
+    return ReplayEpisodes(episodes, n_transitions, n_dropped, n_placeholder, n_inferred, n_cut)

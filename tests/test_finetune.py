@@ -176,6 +176,13 @@ def test_refits_continue_online_and_can_be_switched_off(tiny_dataset_id, monkeyp
     assert not np.array_equal(model.replay_buffer.stored_q, stored_q)
     assert "behavior_nll" in model.train_stats.reduce()
     refits.clear()
+    two_envs = make(DummyVecEnv([hopper, hopper]), tiny_dataset_id, behavior_refit_freq=3)
+    two_envs.learn(3)
+    refits.clear()
+    # num_timesteps 5, 7, ..., 15 with two envs: past 6, 9, 12 and 15, a refit each (not only at 9 and 15)
+    two_envs.finetune(12, reset_num_timesteps=False)
+    assert two_envs.num_timesteps == 15 and len(refits) == 4
+    refits.clear()
     model.finetune(16, relaxation=False, optimality_weighting=False)
     assert refits == [] and not model.uses_behavior
     assert "behavior_nll" not in model.train_stats.reduce()
@@ -282,6 +289,61 @@ def test_discrete_env_or_mismatched_spaces_get_one_clear_error(tiny_dataset_id):
     assert model.env.observation_space == env.observation_space and model.num_timesteps == 0
     model.finetune(3, env="Hopper-v5", learning_starts=10)  # an id as the constructor takes it
     assert model.num_timesteps == 3
+
+
+def test_settings_finetune_cannot_use_are_refused_before_anything_changes(tiny_dataset_id, monkeypatch):
+    model = make(hopper(), tiny_dataset_id, optimality_weighting=False)  # relaxation only: no clusters
+    model.learn(3)
+    two_envs = DummyVecEnv([hopper, hopper])
+    cases = [
+        (dict(optimality_weighting=True), "dataset was loaded without them"),
+        (dict(env=two_envs, train_freq=(1, "episode"), offline_fraction=0.3), "SB3 does with one env only"),
+    ]
+    model_two = make(two_envs, tiny_dataset_id, **CQL)
+    for target, (settings, message) in zip((model, model_two), cases, strict=True):
+        before = (
+            target.train_freq,
+            target.offline_fraction,
+            target.num_timesteps,
+            target.optimality_weighting,
+        )
+        with pytest.raises(ValueError, match=message):
+            target.finetune(10, **settings)
+        after = (
+            target.train_freq,
+            target.offline_fraction,
+            target.num_timesteps,
+            target.optimality_weighting,
+        )
+        assert after == before and target.online_buffer is None
+    # an env made from an id for a refused call is closed again
+    closed = []
+    monkeypatch.setattr(gym.Wrapper, "close", lambda self: closed.append(type(self).__name__))
+    with pytest.raises(ValueError, match="dataset was loaded without them"):
+        model.finetune(10, env="Hopper-v5", optimality_weighting=True)
+    assert closed
+
+
+def test_the_models_own_train_freq_is_a_valid_setting(tiny_dataset_id):
+    model = make(hopper(), tiny_dataset_id, **CQL)
+    model.finetune(3, train_freq=model.train_freq)  # a TrainFreq, as SAC's learn accepts it
+    assert model.num_timesteps == 3
+
+
+def test_user_callbacks_are_initialised_once(tiny_dataset_id):
+    class Inits(BaseCallback):
+        n_inits = 0
+
+        def _init_callback(self) -> None:
+            self.n_inits += 1
+
+        def _on_step(self) -> bool:
+            return True
+
+    for kwargs in ({}, CQL):  # with and without the algorithm's own refit callback
+        callback = Inits()
+        make(hopper(), tiny_dataset_id, **kwargs).finetune(4, callback=callback)
+        assert callback.n_inits == 1 and callback.n_calls == 4
 
 
 def test_without_dataset_the_error_says_how_to_load_one(tiny_dataset_id, tmp_path):

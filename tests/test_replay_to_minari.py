@@ -27,9 +27,13 @@ class Recorder(gym.Wrapper):
     def __init__(self, env: gym.Env):
         super().__init__(env)
         self.steps: list[tuple] = []
+        self.cuts = 0  # resets in the middle of an episode (recorded as a truncation of its last step)
 
     def reset(self, **kwargs):
         obs, info = self.env.reset(**kwargs)
+        if self.steps and not (self.steps[-1][3] or self.steps[-1][4]):  # reset mid-episode: a cut
+            self.steps[-1] = (*self.steps[-1][:4], True, self.steps[-1][5])
+            self.cuts += 1
         self._obs = obs
         return obs, info
 
@@ -127,6 +131,20 @@ def test_standard_layout_gives_every_episode_exactly():
     assert converted.n_transitions == 300
     assert (converted.n_dropped, converted.n_placeholder_obs, converted.n_inferred_truncations) == (0, 0, 0)
     assert_same_episodes(converted.episodes, expected_episodes(steps))
+
+
+def test_a_reset_without_an_episode_end_cuts_the_episode_there():
+    """A second learn() resets the env and SB3 stores no end for the unfinished episode: the episode is
+    cut there, truncated, with its own next observation (not the reset's)."""
+    recorder = Recorder(gym.make("Pendulum-v1", max_episode_steps=200))  # no end in 2 x 30 steps
+    model = SAC("MlpPolicy", recorder, learning_starts=1000, policy_kwargs=dict(net_arch=[8]), seed=0,
+                device="cpu")  # fmt: skip
+    model.learn(30)
+    model.learn(30)  # reset_num_timesteps=True: SB3 resets the env
+    assert recorder.cuts == 1
+    converted = replay_buffer_episodes(model.replay_buffer)
+    assert converted.n_cut == 1 and [len(ep["actions"]) for ep in converted.episodes] == [30, 30]
+    assert_same_episodes(converted.episodes, expected_episodes(recorder.steps))
 
 
 def test_full_buffer_starts_at_the_oldest_transition():

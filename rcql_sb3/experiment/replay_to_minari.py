@@ -57,7 +57,7 @@ def convert_replay_buffer(
     :param verbose: 0 silent, 1 notes
     :return: summary with ``dataset_id``, ``path``, ``n_steps``, ``n_episodes``, ``mean_return``,
         ``normalized_score``, ``ref_min_score``, ``ref_max_score``, ``n_dropped``, ``n_placeholder_obs``,
-        ``n_inferred_truncations``
+        ``n_inferred_truncations``, ``n_cut`` (episodes cut where the env was reset without an end)
     """
     from stable_baselines3.common.buffers import BaseBuffer
     from stable_baselines3.common.save_util import load_from_pkl
@@ -124,6 +124,10 @@ def convert_replay_buffer(
             notes.append(
                 f"{converted.n_placeholder_obs} terminated episodes end on a copy of their last observation"
             )
+        if converted.n_cut:
+            notes.append(
+                f"{converted.n_cut} episodes cut (truncated) where the env was reset without an episode end"
+            )
         if converted.n_inferred_truncations:
             notes.append(
                 f"{converted.n_inferred_truncations} truncations inferred from the time limit "
@@ -154,5 +158,6 @@ def convert_replay_buffer(
         n_dropped=converted.n_dropped,
         n_placeholder_obs=converted.n_placeholder_obs,
         n_inferred_truncations=converted.n_inferred_truncations,
+        n_cut=converted.n_cut,
     )
     return summary
