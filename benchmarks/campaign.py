@@ -26,7 +26,8 @@ changes nothing):
    CQL and RCQL on halfcheetah-medium and halfcheetah-random; BC on all four. A CQL
    or RCQL run waits until ``zoo_configs/`` holds its algorithm's tuned values for its dataset (a
    ``# tuned:`` entry): never a 100k run on untuned values;
-4. issue 15's 100k bf16 twin of RCQL on hopper-medium, seed 0 (tuned values, as its fp32 run);
+4. issue 15's 100k bf16 twin of RCQL on hopper-medium, seed 0 (tuned values, as its fp32 run), left
+   to a machine with AVX-512 (with AVX2 only a bf16 step is ~15x slower than fp32, FINDINGS §7);
 5. issue 18's offline → online benchmark (``bench_finetune.py``, CQL and RCQL, seeds 0–1; its offline
    phase resumes from checkpoints, its online phase starts again when stopped).
 
@@ -77,6 +78,7 @@ sys.path.insert(0, str(HERE))
 from run_quality import claim, lock_holder_alive, task_slug  # noqa: E402
 from run_tuning import TUNED_MARK, entry_span, pick_study, write_zoo  # noqa: E402
 
+from rcql_sb3 import hardware  # noqa: E402
 from rcql_sb3.checkpoint import STOP_SIGNAL  # noqa: E402
 
 HOPPER = ["bench/hopper/medium-v0", "bench/hopper/random-v0"]
@@ -170,6 +172,8 @@ class Queue:
     failures: dict[Cell, int] = field(default_factory=dict)
     #: the cells left alone after failing, as the last :meth:`next_cell` found them
     parked: list[str] = field(default_factory=list)
+    #: the cells this machine leaves to another (the bf16 twin on a CPU without AVX-512)
+    held: list[str] = field(default_factory=list)
 
     @property
     def tuning(self) -> Path:
@@ -205,7 +209,7 @@ class Queue:
         :param dry_run: change nothing: no dead trial failed (and retried), no study's values written
         :return: the first cell that is ready, not done and not held by a live worker (None: none)
         """
-        self.waiting, self.studies, self.parked = [], [], []
+        self.waiting, self.studies, self.parked, self.held = [], [], [], []
         if pick_study(self.storage, self.trials, settle=not dry_run) is not None:
             return Cell("tuning")
         # a study that filled meanwhile gets its values written; the others say how far they are
@@ -222,6 +226,13 @@ class Queue:
                 continue
             if lock_holder_alive(path.with_suffix(".lock")):
                 self.waiting.append(f"{cell.name}: running in another worker")
+                continue
+            if cell.algo == "rcql-bf16" and hardware.cpu_lacks_avx512():
+                # AVX2 only: bf16 matrix products take a scalar path, a 100k run would take ~3 days
+                self.held.append(
+                    f"{cell.name}: left for a CPU with AVX-512 ({hardware.cpu_model()} has AVX2 only, where "
+                    "a bf16 step is ~15x slower than fp32, FINDINGS §7)"
+                )
                 continue
             config = cell.algo if cell.kind == "finetune" else TUNED_CONFIG[cell.algo]
             if config is not None and not is_tuned(self.zoo, config, cell.task):
@@ -654,12 +665,16 @@ def main() -> int:
         if args.dry_run:
             print(f"next: {cell.name if cell else 'nothing ready'}")
             print(
-                "\n".join(f"  {line}" for line in [*(f"tuning: {s}" for s in queue.studies), *queue.waiting])
+                "\n".join(
+                    f"  {line}"
+                    for line in [*(f"tuning: {s}" for s in queue.studies), *queue.waiting, *queue.held]
+                )
             )
             return 0
         if cell is None:
             if not queue.waiting:
                 left = f"; left alone after failing: {queue.parked}" if queue.parked else ""
+                left += f"; left for another machine: {queue.held}" if queue.held else ""
                 print(f"the queue is done{left}", flush=True)
                 return 1 if queue.parked else 0
             print(f"[{time.strftime('%H:%M:%S')}] nothing ready: {queue.waiting[:3]}", flush=True)

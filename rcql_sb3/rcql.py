@@ -269,8 +269,8 @@ class RCQL(OfflineAlgorithmMixin, FinetuneMixin, BehaviorMixin, CompiledStepMixi
         if self.precision == "bf16" and self.device.type == "cpu" and cpu_lacks_bf16():
             warnings.warn(
                 "precision='bf16' on a CPU without AVX-512-bf16 or AMX: its bf16 matrix products are "
-                "emulated, so a step is slower than in fp32 (2.4x here, benchmarks/FINDINGS.md §5); "
-                "precision='fp32' is the faster choice on this machine",
+                "emulated, so a step is slower than in fp32 (2.4x with AVX-512, ~15x with AVX2 only, "
+                "benchmarks/FINDINGS.md §5 and §7); precision='fp32' is the faster choice on this machine",
                 UserWarning,
                 stacklevel=2,
             )

@@ -102,13 +102,27 @@ def test_tuned_runs_go_in_order_skipping_done_and_running_ones(campaign, queue, 
 
 
 def test_a_cell_that_keeps_failing_is_left_alone_and_the_queue_goes_on(campaign, queue):
-    first = queue.next_cell()  # the untuned RCQL run (the others wait for tuned values)
+    first = queue.next_cell()  # the untuned CQL run (the others wait for tuned values)
     queue.failures[first] = campaign.MAX_FAILURES - 1
     assert queue.next_cell() == first  # one more try
     queue.failures[first] = campaign.MAX_FAILURES
     cell = queue.next_cell()
     assert cell != first and (cell.algo, cell.seed) == (first.algo, 1)
     assert queue.parked == [f"{first.name}: failed {campaign.MAX_FAILURES} times in this worker"]
+
+
+def test_the_bf16_twin_is_left_for_a_cpu_with_avx512(campaign, queue, monkeypatch):
+    for algo in ("cql", "rcql"):
+        tune(queue, algo, "bench/hopper/medium-v0")
+    twin = next(c for c in campaign.long_cells() if c.algo == "rcql-bf16")
+    for cell in campaign.long_cells():
+        if cell != twin:
+            queue.record(cell).write_text("{}")  # done
+    monkeypatch.setattr(campaign.hardware, "cpu_lacks_avx512", lambda: True)
+    cell = queue.next_cell()
+    assert cell.kind == "finetune" and len(queue.held) == 1 and queue.held[0].startswith(twin.name)
+    monkeypatch.setattr(campaign.hardware, "cpu_lacks_avx512", lambda: False)
+    assert queue.next_cell() == twin and not queue.held
 
 
 def test_a_lock_of_another_boot_or_a_dead_process_is_stale(run_quality, tmp_path):

@@ -549,8 +549,10 @@ def test_bf16_on_a_cpu_without_bf16_units_warns_that_fp32_is_faster(env, tiny_da
     assert hardware.cpu_lacks_bf16()
     monkeypatch.setattr(hardware, "cpu_flags", lambda: ["avx512f", "avx512_bf16"])
     assert not hardware.cpu_lacks_bf16()
-    monkeypatch.setattr(hardware, "cpu_flags", lambda: [])  # unknown (not Linux): no claim
-    assert not hardware.cpu_lacks_bf16()
+    monkeypatch.setattr(hardware, "cpu_flags", lambda: [])  # AVX2 only: no AVX-512 or AMX flag at all
+    assert hardware.cpu_lacks_bf16() and hardware.cpu_lacks_avx512()
+    monkeypatch.setattr(hardware, "cpu_flags", lambda: None)  # unknown (not Linux): no claim
+    assert not hardware.cpu_lacks_bf16() and not hardware.cpu_lacks_avx512()
 
     monkeypatch.setattr(rcql_sb3.rcql, "cpu_lacks_bf16", lambda: True)
     with pytest.warns(UserWarning, match="precision='fp32' is the faster choice on this machine"):
