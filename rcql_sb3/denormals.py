@@ -28,12 +28,14 @@ import torch as th
 #: Set to ``0`` to leave the flush-to-zero setting alone.
 OPT_OUT_VARIABLE = "RCQL_SB3_FLUSH_DENORMAL"
 
-_SUBNORMAL = 1e-39  # below float32's smallest normal number, 1.18e-38
+# A subnormal double. torch's flush sets the thread's MXCSR (flush-to-zero, denormals-are-zero), which
+# Python's own float arithmetic obeys too: no tensor is made or read back inside a training step.
+_SUBNORMAL = 1e-310
 
 
 def flushing() -> bool:
     """Whether this thread flushes subnormal floats to zero now (``torch.set_flush_denormal``)."""
-    return float(th.tensor([_SUBNORMAL], dtype=th.float32).mul(2.0)[0]) == 0.0
+    return _SUBNORMAL * 2.0 == 0.0
 
 
 @contextlib.contextmanager
