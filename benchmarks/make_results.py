@@ -217,6 +217,14 @@ def penalty_diagnosis(path: Path) -> list[str]:
     return lines
 
 
+#: the three scores of a run that the tables and the verdict read: final, last-3, mean over evaluations
+STATS = {
+    "final": lambda run: run["final_score"],
+    "last3": lambda run: run["last3_score"],
+    "all": lambda run: float(np.mean(run["normalized_scores"])),
+}
+
+
 def score_tables(runs: list[dict]) -> dict[str, dict[str, dict[str, list[float]]]]:
     """:return: ``table[task][algo][stat]``: the final, last-3 and all-evaluations scores of each run."""
     table: dict[str, dict[str, dict[str, list[float]]]] = defaultdict(
@@ -232,9 +240,8 @@ def score_tables(runs: list[dict]) -> dict[str, dict[str, dict[str, list[float]]
             )
         seen[key] = r.get("run_path", "?")
     for r in sorted(runs, key=lambda r: r["seed"]):
-        table[r["task"]][r["algo"]]["final"].append(r["final_score"])
-        table[r["task"]][r["algo"]]["last3"].append(r["last3_score"])
-        table[r["task"]][r["algo"]]["all"].append(float(np.mean(r["normalized_scores"])))
+        for stat, value in STATS.items():
+            table[r["task"]][r["algo"]][stat].append(value(r))
         table[r["task"]][r["algo"]]["seeds"].append(r["seed"])
     return table
 
@@ -292,12 +299,7 @@ def verdict(cql: list[dict], rcql: list[dict]) -> tuple[list[int], list[str], st
             return seeds, ["–"] * 3, f"not comparable: seed {s}'s runs were evaluated at other steps"
 
     def diffs(stat: str) -> list[float]:
-        value = {
-            "final": lambda run: run["final_score"],
-            "last3": lambda run: run["last3_score"],
-            "all": lambda run: float(np.mean(run["normalized_scores"])),
-        }[stat]
-        return [value(by_seed_r[s]) - value(by_seed_c[s]) for s in seeds]
+        return [STATS[stat](by_seed_r[s]) - STATS[stat](by_seed_c[s]) for s in seeds]
 
     cells = [" / ".join(margin(d) for d in diffs(stat)) for stat in ("final", "last3", "all")]
     last3 = diffs("last3")

@@ -14,7 +14,7 @@ from __future__ import annotations
 
 import io
 import pathlib
-from typing import TypeVar
+from typing import Any, TypeVar
 
 import numpy as np
 from gymnasium import spaces
@@ -31,6 +31,13 @@ from rcql_sb3.buffers import StaticReplayBuffer
 from rcql_sb3.online_buffers import MixedReplayBuffer, check_offline_fraction
 
 SelfFinetune = TypeVar("SelfFinetune", bound="FinetuneMixin")
+
+
+def train_freq_parts(train_freq: int | tuple | list | TrainFreq) -> tuple[Any, Any]:
+    """:return: (frequency, unit) of a ``train_freq`` as SAC takes it: n, (n, unit), or SB3's TrainFreq."""
+    if isinstance(train_freq, TrainFreq):  # the model's own (SB3 converts the tuple)
+        return train_freq.frequency, train_freq.unit.value
+    return tuple(train_freq) if isinstance(train_freq, (tuple, list)) else (train_freq, "step")
 
 
 class FinetuneMixin:
@@ -137,7 +144,7 @@ class FinetuneMixin:
         if made_here:  # an id, as the constructor takes it (SB3's own maker)
             env = maybe_make_env(env, self.verbose)
         try:
-            env = self._check_finetune_env(env)
+            self._check_finetune_env(env)
             self._check_finetune_model(env, optimality_weighting, relaxation, train_freq)
         except Exception:
             if made_here:  # the env this call made from an id is not left open
@@ -242,17 +249,11 @@ class FinetuneMixin:
                 f"was off): load the model with it on, {cls_name}.load(path, env=env, dataset=..., "
                 "optimality_weighting=True), which clusters the dataset, then fine-tune."
             )
-        frequency = self.train_freq if train_freq is None else train_freq
-        unit = (
-            frequency.unit.value
-            if isinstance(frequency, TrainFreq)
-            else (frequency[1] if isinstance(frequency, (tuple, list)) else "step")
-        )
+        frequency, unit = train_freq_parts(self.train_freq if train_freq is None else train_freq)
         if unit == "episode" and n_envs > 1:
             raise ValueError(
-                f"train_freq={tuple(frequency) if isinstance(frequency, list) else frequency} trains per "
-                f"episode, which SB3 does with one env only, and the env has {n_envs}: use "
-                "train_freq=<n steps> with parallel envs, or one env."
+                f"train_freq=({frequency}, 'episode') trains per episode, which SB3 does with one env "
+                f"only, and the env has {n_envs}: use train_freq=<n steps> with parallel envs, or one env."
             )
 
     @staticmethod
@@ -285,10 +286,8 @@ class FinetuneMixin:
                 raise ValueError(f"{name} must be true or false, got {value!r}.")
         if learning_starts is not None and not (isinstance(learning_starts, int) and learning_starts >= 0):
             raise ValueError(f"learning_starts must be an integer >= 0, got {learning_starts!r}.")
-        if isinstance(train_freq, TrainFreq):  # the model's own (SB3 converts the tuple)
-            train_freq = (train_freq.frequency, train_freq.unit.value)
         if train_freq is not None:
-            frequency, unit = train_freq if isinstance(train_freq, (tuple, list)) else (train_freq, "step")
+            frequency, unit = train_freq_parts(train_freq)
             if not (isinstance(frequency, int) and frequency >= 1 and unit in ("step", "episode")):
                 raise ValueError(
                     f"train_freq must be an integer >= 1 or (n, 'step' | 'episode'), got {train_freq!r}."
@@ -332,7 +331,7 @@ class FinetuneMixin:
             callback.model = self  # type: ignore[assignment]
         return total_timesteps, callback
 
-    def _check_finetune_env(self, env: GymEnv | str | None) -> GymEnv | None:
+    def _check_finetune_env(self, env: GymEnv | None) -> None:
         """One clear error for an env fine-tuning cannot use; nothing is changed before it."""
         cls_name = type(self).__name__
         if env is None and self.env is None:
@@ -340,8 +339,6 @@ class FinetuneMixin:
                 f"{cls_name}.finetune needs an env to step: pass env=..., or load the model with "
                 f"{cls_name}.load(path, env=env, dataset=...)."
             )
-        if isinstance(env, str):  # an id, as the constructor takes it (SB3's own maker)
-            env = maybe_make_env(env, self.verbose)
         candidate = self.env if env is None else env
         obs_space, act_space = candidate.observation_space, candidate.action_space
         if not isinstance(act_space, spaces.Box) or not isinstance(obs_space, spaces.Box):
@@ -372,7 +369,6 @@ class FinetuneMixin:
                 f"{cls_name} normalises observations with the dataset's statistics: fine-tune in an env "
                 "without VecNormalize (raw observations and rewards, as in the dataset)."
             )
-        return env
 
     # ------------------------------------------------------------------------- buffers
 
