@@ -9,6 +9,7 @@ a failure to compile falls back to the same eager step with one warning.
 from __future__ import annotations
 
 import copy
+import logging
 import time
 import types
 import warnings
@@ -79,6 +80,7 @@ class CompiledStepMixin:
         The compiled (backward, optimize) pair. Two functions, called one after the other: the optimizers'
         ``step`` breaks Dynamo's graph on purpose, and resuming after it inside the losses' frame fails.
         """
+        _quiet_optimizer_profiler_warning()
         mode = self.compile if isinstance(self.compile, str) else None
         if mode is None and self.device.type == "cuda":
             mode = "reduce-overhead"
@@ -119,6 +121,28 @@ class CompiledStepMixin:
         th.random.set_rng_state(state["rng"])
         if state["cuda_rng"] is not None:
             th.cuda.set_rng_state_all(state["cuda_rng"])
+
+
+class _DropProfilerRecordWarning(logging.Filter):
+    """Drops Dynamo's "Profiler record function ... will be ignored" (see the function below)."""
+
+    def filter(self, record: logging.LogRecord) -> bool:
+        return not str(record.msg).startswith("Profiler record function")
+
+
+_PROFILER_WARNING_LOGGER = "torch._dynamo.variables.ctx_manager"
+
+
+def _quiet_optimizer_profiler_warning() -> None:
+    """
+    Every ``Optimizer.step`` opens a ``torch.autograd.profiler.record_function`` span, which Dynamo drops
+    from the compiled graph with a warning in every run's log. The span only labels profiler traces, so
+    dropping it changes nothing in training and the warning reads like a problem where there is none.
+    Only that message of that logger is filtered; Dynamo's other warnings still show.
+    """
+    logger = logging.getLogger(_PROFILER_WARNING_LOGGER)
+    if not any(isinstance(f, _DropProfilerRecordWarning) for f in logger.filters):
+        logger.addFilter(_DropProfilerRecordWarning())
 
 
 def _own_code(method: types.MethodType) -> types.MethodType:

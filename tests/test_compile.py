@@ -6,6 +6,7 @@ Compiling takes tens of seconds, so the networks are tiny and each precision com
 
 from __future__ import annotations
 
+import logging
 import warnings
 import zipfile
 
@@ -155,3 +156,28 @@ def test_compile_takes_a_bool_or_a_torch_compile_mode(env):
         RCQL("MlpPolicy", env, dataset=tiny_data(), compile="fastest", **TINY)
     model = RCQL("MlpPolicy", env, dataset=tiny_data(), compile="max-autotune-no-cudagraphs", **TINY)
     assert model.compile == "max-autotune-no-cudagraphs"
+
+
+def test_compiling_silences_only_dynamos_profiler_span_warning(env, monkeypatch):
+    from rcql_sb3.compiled import _PROFILER_WARNING_LOGGER
+
+    logger = logging.getLogger(_PROFILER_WARNING_LOGGER)
+    monkeypatch.setattr(logger, "filters", list(logger.filters))  # the filter stays this test's
+    seen: list[str] = []
+
+    class Collect(logging.Handler):
+        def emit(self, record: logging.LogRecord) -> None:
+            seen.append(record.getMessage())
+
+    handler = Collect(level=logging.WARNING)
+    logger.addHandler(handler)
+    try:
+        model = RCQL("MlpPolicy", env, dataset=tiny_data(), compile=True, **TINY)
+        model._compile_gradient_step()  # torch.compile is lazy: this only wraps the two halves
+        model._compile_gradient_step()  # installs its filter once
+        logger.warning("Profiler record function %s will be ignored", th.autograd.profiler.record_function)
+        logger.warning("Graph break from %s", "somewhere")
+    finally:
+        logger.removeHandler(handler)
+    assert seen == ["Graph break from somewhere"]
+    assert sum(type(f).__name__ == "_DropProfilerRecordWarning" for f in logger.filters) == 1
