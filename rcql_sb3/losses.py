@@ -29,13 +29,13 @@ def critic_loss_terms(
 
     [reading] ``penalty_form="weighted"`` (RCQL's default). CQL(H) pushes Q down under p =
     softmax_a(Q(s,a) − log μ(a)) over the importance-sampled proposals, the maximiser of
-    E_p[Q] + H(p); Eq. 17's E_{a~π}[k·Q] is taken with π := p, so each sampled action's share p_a of
-    the push-down is scaled by k_a, and its value is written as LSE + E_p[(k − 1)·Q] (H_p above:
-    LSE − E_p[Q], detached p) so that k ≡ 1 gives CQL(H)'s value exactly. The compensation's E_π[k]
-    is taken under the same p, so the mass pushed down, E_p[k], equals the mass pushed up on
-    Q(s, a_D), k_D + (E_p[k] − k_D), for every state: Eq. 13's balance. Where the policy's own
-    actions dominate p and lie where π_β' is dense (k ≈ 0), neither push acts, which is the
-    relaxation the thesis intends.
+    E_p[Q − log μ] + H(p); Eq. 17's E_{a~π}[k·Q] is taken with π := p, so each sampled action's
+    share p_a of the push-down is scaled by k_a, and its value is written as LSE + E_p[(k − 1)·Q]
+    (H_p above: LSE − E_p[Q] = H(p) − E_p[log μ], detached p) so that k ≡ 1 gives CQL(H)'s value
+    exactly. The compensation's E_π[k] is taken under the same p, so the mass pushed down, E_p[k],
+    equals the mass pushed up on Q(s, a_D), k_D + (E_p[k] − k_D), for every state: Eq. 13's
+    balance. Where the policy's own actions dominate p and lie where π_β' is dense (k ≈ 0), neither
+    push acts, which is the relaxation the thesis intends.
 
     ``penalty_form="logits_mean"`` (the SPEC's first reading) puts k inside the log-sum-exp,
     LSE_a[k·Q − log μ], and takes E_μ[k] as the plain mean over the proposals. k then also removes

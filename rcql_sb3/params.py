@@ -213,7 +213,8 @@ HYPERPARAMETERS: dict[str, Hyperparameter] = {
         Hyperparameter("cql_alpha", float, low=0.0),
         Hyperparameter("n_action_samples", int, low=1),
         Hyperparameter("relaxation", bool),
-        Hyperparameter("relax_alpha", float, low=0.0),
+        # > 0: at α_r = 0, 0^0 = 1 would make k ≡ 1 everywhere, CQL under RCQL's name (relaxation=False)
+        Hyperparameter("relax_alpha", float, **_POSITIVE),
         # None: log of the uniform density; "auto": C as a quantile of π_β'(a|s) at the dataset's actions
         Hyperparameter("relax_log_c", float, choices=("auto",), nullable=True),
         Hyperparameter("relax_c_quantile", float, low=0.0, high=1.0, low_open=True, high_open=True),

@@ -83,7 +83,8 @@ class RCQL(OfflineAlgorithmMixin, FinetuneMixin, BehaviorMixin, CompiledStepMixi
     :param n_action_samples: Actions sampled per state from each of the three CQL(H) proposals
         (uniform, π_φ(·|s), π_φ(·|s')).
     :param relaxation: Use the relaxation factor k(s,a) = (1 − π_β'(a|s)/C)_+^α_r; False ⇒ k ≡ 1.
-    :param relax_alpha: α_r, exponent of the relaxation factor.
+    :param relax_alpha: α_r, exponent of the relaxation factor (> 0; for k ≡ 1, CQL's penalty, set
+        ``relaxation=False``).
     :param relax_log_c: log C, the relaxation constant in log space; None ⇒ log ρ = −|A|·log 2, the
         uniform density on [-1, 1]^|A|. Larger C (stronger penalty) suits expert data. ``"auto"``:
         [reading] C adapts to the data (the thesis says it should, without a rule): at every refit

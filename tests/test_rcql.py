@@ -430,6 +430,8 @@ def test_bad_hyperparameters_are_rejected(env, tiny_dataset_id):
         make(env, tiny_dataset_id, precision="fp16")
     with pytest.raises(ValueError, match="weight_temperature"):
         make(env, tiny_dataset_id, weight_temperature=0.0)
+    with pytest.raises(ValueError, match=r"relax_alpha=0\.0 is invalid: relax_alpha must be a number > 0"):
+        make(env, tiny_dataset_id, relax_alpha=0.0)
     with pytest.raises(ValueError, match="penalty_form"):
         make(env, tiny_dataset_id, penalty_form="median")
 
