@@ -359,8 +359,35 @@ def gait_table(runs: list[dict]) -> list[str]:
     return lines
 
 
-def long_section(runs: list[dict], plots: Path) -> list[str]:
-    """The 100k-step comparison: score tables, RCQL − CQL per seed, diagnostics, learning curves."""
+def planned_long_runs() -> set[tuple[str, str]]:
+    """(algo, dataset) of every 100k run ``benchmarks/campaign.py`` queues, run or not."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from campaign import long_cells
+
+    return {(cell.algo, cell.task) for cell in long_cells()}
+
+
+def dataset_verdict(outcomes: list[str]) -> str:
+    """One dataset's verdict from its rows' (RCQL beats it only where every row says yes)."""
+    if any(o == "no" for o in outcomes):
+        return "no"
+    if all(o == "yes" for o in outcomes):
+        return "yes"
+    return "not yet"
+
+
+def long_section(runs: list[dict], plots: Path, planned: set[tuple[str, str]] = frozenset()) -> list[str]:
+    """
+    The 100k-step comparison: score tables, RCQL − CQL per seed, diagnostics, learning curves.
+
+    :param runs: the finished runs' records
+    :param plots: where the curves go
+    :param planned: (algo, dataset) of the runs queued, finished or not (:func:`planned_long_runs`): a
+        CQL setting queued for a dataset gets its verdict row before any of its runs finishes, so that
+        the dataset's verdict waits for it
+    """
     if not runs:
         return []
     table = score_tables(runs)
@@ -397,26 +424,37 @@ def long_section(runs: list[dict], plots: Path) -> list[str]:
         "",
         "Differences of the final / last-3 / all-evaluations scores, seed by seed; *beats* where every",
         f"seed's last-3 difference is ≥ +{MARGIN:.0f} points, with at least {SEEDS_FOR_VERDICT} seeds.",
-        "Where CQL also ran at its defaults (`cql-untuned`), a second row compares the tuned RCQL with it:",
+        "Where CQL runs at its defaults too (`cql-untuned`, from when the campaign queues it), a second row",
+        "compares the tuned RCQL with it:",
         "RCQL beats CQL on a dataset only if it beats both.",
         "",
         "| dataset | seeds | final | last-3 | all evaluations | RCQL ≥ CQL + 10 in every seed |",
         "|---|---|---|---|---|---|",
     ]
+    per_dataset = []
     for task in dataset_order(table):
         if "cql" not in table[task] and "rcql" not in table[task]:
             continue
         of_task = [r for r in runs if r["task"] == task]
         rcql = [r for r in of_task if r["algo"] == "rcql"]
-        # the tuned RCQL against the tuned CQL, and against CQL at its defaults where that ran too
+        outcomes = []
+        # the tuned RCQL against the tuned CQL, and against CQL at its defaults where that runs too
         for against in ("cql", "cql-untuned"):
-            if against == "cql-untuned" and against not in table[task]:
+            if against == "cql-untuned" and against not in table[task] and (against, task) not in planned:
                 continue
             seeds, cells, outcome = verdict([r for r in of_task if r["algo"] == against], rcql)
             label = task if against == "cql" else f"{task}, against {against}"
             lines.append(
                 f"| {label} | {', '.join(map(str, seeds)) or '–'} | " + " | ".join(cells) + f" | {outcome} |"
             )
+            outcomes.append(outcome)
+        per_dataset.append(f"{task}: **{dataset_verdict(outcomes)}**")
+    lines += [
+        "",
+        "RCQL beats CQL, per dataset (yes only where each of its rows says yes): "
+        + "; ".join(per_dataset)
+        + ".",
+    ]
     lines += diagnostics_table(runs, "### Diagnostics at 100k (per run)", [])
     lines += gait_table(runs)
     lines += ["", "### Learning curves (100k; band: min to max over seeds)", ""]
@@ -735,7 +773,7 @@ def main() -> None:
         lines.append(f"![{task}](plots/{png.name})")
     long_dir = Path(args.long_results)
     long_runs = [r for r in load(long_dir) if r.get("normalized_scores")] if long_dir.is_dir() else []
-    lines += long_section(long_runs, plots)
+    lines += long_section(long_runs, plots, planned_long_runs())
     lines += reevaluation_section(long_dir.parent / "long_reevaluation.json")
     if long_dir.is_dir():
         lines += in_progress_section(in_progress(long_dir), plots)

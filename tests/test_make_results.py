@@ -82,6 +82,21 @@ def test_an_untuned_cql_gets_its_own_verdict_row(make_results, tmp_path):
     assert row_of(lines).startswith(f"| {TASK} | 0 | +29.0 | +29.0 |")
     untuned = next(line for line in lines if line.startswith(f"| {TASK}, against cql-untuned | 0 |"))
     assert untuned.endswith("| no |") and "+6.0" in untuned  # 31 vs 25
+    assert any(line.endswith(f"{TASK}: **no**.") for line in lines)  # the dataset's verdict
+
+
+def test_a_queued_untuned_cql_holds_the_dataset_verdict_before_it_reports(make_results, tmp_path):
+    runs = [record("cql", s, [1.0, 2.0, 3.0]) for s in (0, 1)] + [
+        record("rcql", s, [30.0, 31.0, 32.0]) for s in (0, 1)
+    ]
+    assert any(line.endswith(f"{TASK}: **yes**.") for line in make_results.long_section(runs, tmp_path))
+    lines = make_results.long_section(runs, tmp_path, {("cql-untuned", TASK)})
+    assert row_of(lines).endswith("| yes |")  # against the tuned CQL
+    untuned = next(line for line in lines if line.startswith(f"| {TASK}, against cql-untuned |"))
+    assert untuned.endswith("| – | – | – | – | not yet (0 of 2 seeds) |")
+    assert any(line.endswith(f"{TASK}: **not yet**.") for line in lines)
+    # the campaign's own queue plans the untuned CQL on hopper-random
+    assert ("cql-untuned", "bench/hopper/random-v0") in make_results.planned_long_runs()
 
 
 def test_verdict_refuses_runs_that_are_not_comparable(make_results, tmp_path):
