@@ -12,6 +12,7 @@ from __future__ import annotations
 import argparse
 import json
 from collections import defaultdict
+from collections.abc import Collection
 from pathlib import Path
 
 import numpy as np
@@ -378,7 +379,9 @@ def dataset_verdict(outcomes: list[str]) -> str:
     return "not yet"
 
 
-def long_section(runs: list[dict], plots: Path, planned: set[tuple[str, str]] = frozenset()) -> list[str]:
+def long_section(
+    runs: list[dict], plots: Path, planned: Collection[tuple[str, str]] = frozenset()
+) -> list[str]:
     """
     The 100k-step comparison: score tables, RCQL − CQL per seed, diagnostics, learning curves.
 
