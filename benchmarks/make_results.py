@@ -362,10 +362,7 @@ def gait_table(runs: list[dict]) -> list[str]:
 
 def planned_long_runs() -> set[tuple[str, str]]:
     """(algo, dataset) of every 100k run ``benchmarks/campaign.py`` queues, run or not."""
-    import sys
-
-    sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from campaign import long_cells
+    from campaign import long_cells  # a sibling script: benchmarks/ is on sys.path
 
     return {(cell.algo, cell.task) for cell in long_cells()}
 

@@ -85,7 +85,9 @@ def test_an_untuned_cql_gets_its_own_verdict_row(make_results, tmp_path):
     assert any(line.endswith(f"{TASK}: **no**.") for line in lines)  # the dataset's verdict
 
 
-def test_a_queued_untuned_cql_holds_the_dataset_verdict_before_it_reports(make_results, tmp_path):
+def test_a_queued_untuned_cql_holds_the_dataset_verdict_before_it_reports(
+    make_results, benchmark_script, tmp_path
+):
     runs = [record("cql", s, [1.0, 2.0, 3.0]) for s in (0, 1)] + [
         record("rcql", s, [30.0, 31.0, 32.0]) for s in (0, 1)
     ]
@@ -95,7 +97,9 @@ def test_a_queued_untuned_cql_holds_the_dataset_verdict_before_it_reports(make_r
     untuned = next(line for line in lines if line.startswith(f"| {TASK}, against cql-untuned |"))
     assert untuned.endswith("| – | – | – | – | not yet (0 of 2 seeds) |")
     assert any(line.endswith(f"{TASK}: **not yet**.") for line in lines)
-    # the campaign's own queue plans the untuned CQL on hopper-random
+    # the campaign's own queue plans the untuned CQL on hopper-random (the sibling script, as a run
+    # of make_results finds it on sys.path)
+    benchmark_script("campaign")
     assert ("cql-untuned", "bench/hopper/random-v0") in make_results.planned_long_runs()
 
 

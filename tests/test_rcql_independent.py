@@ -49,6 +49,7 @@ import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
 
 from rcql_sb3 import RCQL
+from rcql_sb3.checkpoint import latest_checkpoint
 
 F64 = th.float64
 # The package's documented conventions that the reference follows (not algorithm choices of the SPEC):
@@ -871,14 +872,6 @@ def test_a_wrong_term_is_caught(model, mutation):
 # ---------------------------------------------------------------------------------------------------
 
 
-def _latest_checkpoint(root: Path) -> Path | None:
-    found = sorted(
-        (p for p in root.glob("step-*") if (p / "meta.json").is_file() and (p / "model.zip").is_file()),
-        key=lambda p: int(p.name.split("-")[1]),
-    )
-    return found[-1] if found else None
-
-
 def test_real_data_checkpoint_matches_reference(env, tmp_path, monkeypatch):
     """The long hopper-random RCQL run (256×256 networks, η = 5, α_r ≈ 0.88, τ ≈ 7.6, C = ρ, weighted
     penalty, init from behavior) at its latest checkpoint: one step on a batch of 256 real transitions,
@@ -888,9 +881,10 @@ def test_real_data_checkpoint_matches_reference(env, tmp_path, monkeypatch):
         pytest.skip("the shared-data comparison is opt-in: set RCQL_INDEPENDENT_REAL_DATA=1 (about a minute)")
     if not (SHARED_MINARI / "bench/hopper/random-v0").is_dir():
         pytest.skip(f"no shared Minari data at {SHARED_MINARI}")
-    checkpoint = _latest_checkpoint(CHECKPOINT_DIR) if CHECKPOINT_DIR.is_dir() else None
-    if checkpoint is None:
+    latest = latest_checkpoint(CHECKPOINT_DIR)
+    if latest is None:
         pytest.skip(f"no RCQL checkpoint under {CHECKPOINT_DIR}")
+    checkpoint = latest.path
     # read the checkpoint from a copy: the running benchmark replaces its folder every few thousand steps
     local = tmp_path / "checkpoint"
     try:
