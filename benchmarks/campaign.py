@@ -23,7 +23,8 @@ changes nothing):
    checkpointed every 5,000 steps, into ``benchmarks/results/long``): CQL and RCQL on hopper-medium and
    hopper-random, seeds 0 and 1 (CQL and RCQL of a seed side by side); the untuned CQL (η = 5) on
    hopper-random, seeds 0 and 1, whose tuned critic diverged; the untuned RCQL on hopper-medium;
-   CQL and RCQL on halfcheetah-medium and halfcheetah-random; BC on all four. A CQL
+   CQL and RCQL on halfcheetah-medium and halfcheetah-random; the untuned CQL on halfcheetah-random,
+   whose CQL takes the same tuned value as hopper-random's; BC on all four. A CQL
    or RCQL run waits until ``zoo_configs/`` holds its algorithm's tuned values for its dataset (a
    ``# tuned:`` entry): never a 100k run on untuned values;
 4. issue 15's 100k bf16 twin of RCQL on hopper-medium, seed 0 (tuned values, as its fp32 run), left
@@ -137,6 +138,10 @@ def long_cells() -> list[Cell]:
     cells += [
         Cell("long", algo, task, seed) for task in HALFCHEETAH for seed in SEEDS for algo in ("cql", "rcql")
     ]
+    # halfcheetah-random's CQL takes hopper-random's eta = 0.54 too: judged against CQL at its default
+    # as well, decided before any halfcheetah run reported, so that every tier has CQL at eta = 5 (the
+    # medium tiers' tuned CQL is the default itself)
+    cells += [Cell("long", "cql-untuned", "bench/halfcheetah/random-v0", seed) for seed in SEEDS]
     cells += [Cell("long", "bc", task, seed) for task in HOPPER + HALFCHEETAH for seed in SEEDS]
     return [*cells, Cell("long", "rcql-bf16", "bench/hopper/medium-v0", 0)]
 

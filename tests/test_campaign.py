@@ -169,7 +169,7 @@ def test_the_queue_ends_with_the_twin_and_the_finetuning_runs(campaign):
     assert names[:4] == [
         f"{algo} bench/hopper/medium-v0 seed {seed}" for seed in (0, 1) for algo in ("cql", "rcql")
     ]
-    assert len(cells) == len(set(names)) == 2 * (4 * 2 + 1 + 1 + 4) + 1 + 4
+    assert len(cells) == len(set(names)) == 2 * (4 * 2 + 1 + 1 + 1 + 4) + 1 + 4
     # the untuned CQL check of hopper-random (both seeds) follows the hopper pairs, then untuned RCQL
     check = names.index("cql-untuned bench/hopper/random-v0 seed 0")
     assert names[check - 1] == "rcql bench/hopper/random-v0 seed 1"
@@ -179,6 +179,12 @@ def test_the_queue_ends_with_the_twin_and_the_finetuning_runs(campaign):
         "rcql-untuned bench/hopper/medium-v0 seed 1",
     ]
     assert "halfcheetah" in names[check + 4]
+    # halfcheetah-random's CQL shares hopper-random's tuned value, so it gets the same check, after
+    # the halfcheetah pairs and before BC
+    second = names.index("cql-untuned bench/halfcheetah/random-v0 seed 0")
+    assert names[second - 1] == "rcql bench/halfcheetah/random-v0 seed 1"
+    assert names[second + 1] == "cql-untuned bench/halfcheetah/random-v0 seed 1"
+    assert names[second + 2].startswith("bc ")
     assert names[-5] == "rcql-bf16 bench/hopper/medium-v0 seed 0"
     assert all(c.kind == "finetune" for c in cells[-4:])
 
