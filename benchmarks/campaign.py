@@ -1,4 +1,4 @@
-"""The long runs of issues 14, 15 and 18 as one queue: what a core should run next, in the issues' order.
+"""The long runs of issues 14, 15 and 18, then a held-out seed, as one queue: what a core runs next.
 
 Start one worker per core in a session's first minutes; each runs one piece of work at a time (a
 tuning trial, a 100k run, a fine-tuning run) as a child process, then asks the queue again, so both
@@ -30,7 +30,11 @@ changes nothing):
 4. issue 15's 100k bf16 twin of RCQL on hopper-medium, seed 0 (tuned values, as its fp32 run), left
    to a machine with AVX-512 (with AVX2 only a bf16 step is ~15x slower than fp32, FINDINGS §7);
 5. issue 18's offline → online benchmark (``bench_finetune.py``, CQL and RCQL, seeds 0–1; its offline
-   phase resumes from checkpoints, its online phase starts again when stopped).
+   phase resumes from checkpoints, its online phase starts again when stopped);
+6. a held-out seed (2) of the hopper verdicts' runs, into ``benchmarks/results/heldout``: the tuning
+   studies tuned on hopper with seeds 0 and 1, so the hopper verdicts rest on the seeds that chose the
+   values; seed 2 ran no trial (halfcheetah's runs need none: no study ran on halfcheetah). RCQL, CQL
+   and CQL at η = 5 on hopper-random, then CQL and RCQL on hopper-medium.
 
 A worker with nothing ready (the other worker is running the last trial of a study that the next
 runs wait for) sleeps and asks again; it exits when every job is done or held by a live worker.
@@ -85,6 +89,8 @@ from rcql_sb3.checkpoint import STOP_SIGNAL  # noqa: E402
 HOPPER = ["bench/hopper/medium-v0", "bench/hopper/random-v0"]
 HALFCHEETAH = ["bench/halfcheetah/medium-v0", "bench/halfcheetah/random-v0"]
 SEEDS = [0, 1]
+# a seed no tuning trial ran: the check of the hopper verdicts, which rest on the tuning seeds
+HELDOUT_SEED = 2
 LONG = dict(budget=100_000, eval_freq=5_000, checkpoint_freq=5_000)
 # failed runs of a 100k or fine-tuning cell after which a worker leaves it (to the next session's workers)
 MAX_FAILURES = 2
@@ -109,7 +115,7 @@ TUNED_CONFIG = {
 class Cell:
     """One run of the queue."""
 
-    kind: str  # "tuning", "long" or "finetune"
+    kind: str  # "tuning", "long", "finetune" or "heldout" (a 100k run of the held-out seed)
     algo: str = ""
     task: str = ""
     seed: int = 0
@@ -120,7 +126,8 @@ class Cell:
             return "a tuning trial"
         if self.kind == "finetune":
             return f"finetune {self.algo} seed {self.seed}"
-        return f"{self.algo} {self.task} seed {self.seed}"
+        held_out = " (held out)" if self.kind == "heldout" else ""
+        return f"{self.algo} {self.task} seed {self.seed}{held_out}"
 
 
 def long_cells() -> list[Cell]:
@@ -149,6 +156,18 @@ def long_cells() -> list[Cell]:
 def finetune_cells() -> list[Cell]:
     task = "bench/hopper/medium-v0"
     return [Cell("finetune", algo, task, seed) for seed in SEEDS for algo in ("cql", "rcql")]
+
+
+def heldout_cells() -> list[Cell]:
+    """
+    Seed 2 of the runs behind the hopper verdicts, after everything the issues ask for. Queued on
+    2026-12-23, before any of these runs started, with its reading fixed in FINDINGS §8: hopper-random
+    first (its "yes" rests on the tuning seeds), RCQL and CQL side by side, then CQL at η = 5, then
+    the hopper-medium pair.
+    """
+    random_tier, medium = HOPPER[1], HOPPER[0]
+    cells = [Cell("heldout", algo, random_tier, HELDOUT_SEED) for algo in ("cql", "rcql", "cql-untuned")]
+    return cells + [Cell("heldout", algo, medium, HELDOUT_SEED) for algo in ("cql", "rcql")]
 
 
 def is_tuned(zoo: Path, config: str, task: str) -> bool:
@@ -193,6 +212,10 @@ class Queue:
         return self.root / "benchmarks" / "results" / "finetune"
 
     @property
+    def heldout(self) -> Path:
+        return self.root / "benchmarks" / "results" / "heldout"
+
+    @property
     def zoo(self) -> Path:
         return self.root / "zoo_configs"
 
@@ -207,7 +230,8 @@ class Queue:
     def record(self, cell: Cell) -> Path:
         if cell.kind == "finetune":
             return self.finetune / f"{cell.algo}__s{cell.seed}.json"
-        return self.long / f"{cell.algo}__{task_slug(cell.task)}__s{cell.seed}.json"
+        results = self.heldout if cell.kind == "heldout" else self.long
+        return results / f"{cell.algo}__{task_slug(cell.task)}__s{cell.seed}.json"
 
     def next_cell(self, dry_run: bool = False) -> Cell | None:
         """
@@ -220,7 +244,7 @@ class Queue:
         # a study that filled meanwhile gets its values written; the others say how far they are
         said = write_zoo(self.storage, self.trials, self.zoo, write=not dry_run)
         self.studies = [line for line in said if "->" not in line]
-        for cell in long_cells() + finetune_cells():
+        for cell in long_cells() + finetune_cells() + heldout_cells():
             path = self.record(cell)
             if path.exists():
                 continue
@@ -260,11 +284,12 @@ class Queue:
                 "--seeds", str(cell.seed), "--results", str(self.finetune), "--zoo", str(self.zoo),
                 "--logs", str(self.logs / "bench_finetune"),
             ]  # fmt: skip
+        results = self.heldout if cell.kind == "heldout" else self.long
         return [
             sys.executable, str(HERE / "run_quality.py"), *minari, "--tasks", cell.task, "--algos", cell.algo,
             "--seeds", str(cell.seed), "--budget", str(LONG["budget"]), "--eval-freq", str(LONG["eval_freq"]),
             "--checkpoint-freq", str(LONG["checkpoint_freq"]), "--precision", "fp32", "--compile",
-            "--results", str(self.long), "--logs", str(self.logs / "long"), "--zoo", str(self.zoo),
+            "--results", str(results), "--logs", str(self.logs / results.name), "--zoo", str(self.zoo),
             "--max-runs", "1",
         ]  # fmt: skip
 
@@ -421,7 +446,12 @@ def start_workers(root: Path, count: int, minari_path: str | None, stagger: floa
 
 # what a session's runs change, for --stage: the studies, records and checkpoints, the report made from
 # them, and the zoo configs that write_zoo fills
-RESULTS = ["benchmarks/results/tuning", "benchmarks/results/long", "benchmarks/results/finetune"]
+RESULTS = [
+    "benchmarks/results/tuning",
+    "benchmarks/results/long",
+    "benchmarks/results/finetune",
+    "benchmarks/results/heldout",
+]
 REPORT = ["benchmarks/RESULTS.md", "benchmarks/plots", "zoo_configs"]
 
 

@@ -266,24 +266,27 @@ def margin(value: float) -> str:
     return f"{value:+.1f}"
 
 
-def verdict(cql: list[dict], rcql: list[dict]) -> tuple[list[int], list[str], str]:
+def verdict(
+    cql: list[dict], rcql: list[dict], seeds_needed: int = SEEDS_FOR_VERDICT
+) -> tuple[list[int], list[str], str]:
     """
     Issue 14's test for one dataset: RCQL − CQL ≥ ``MARGIN`` on the last-3 score in every one of at
-    least ``SEEDS_FOR_VERDICT`` seeds, the two runs of a seed evaluated at the same steps up to the
+    least ``seeds_needed`` seeds, the two runs of a seed evaluated at the same steps up to the
     same budget.
 
     :param cql: the dataset's finished CQL records
     :param rcql: its finished RCQL records
+    :param seeds_needed: how many seeds the verdict needs (1: the held-out seed's reading)
     :return: the seeds both finished, the final / last-3 / all-evaluations cells (RCQL − CQL per
         seed) and the verdict: "yes", "no" (also where a finished seed already misses the margin
-        while others still run), "not yet (n of 2 seeds)" or "not comparable: ..." (runs that did
+        while others still run), "not yet (n of m seeds)" or "not comparable: ..." (runs that did
         not end at their budget, or were evaluated at other steps)
     """
     by_seed_c = {r["seed"]: r for r in cql}
     by_seed_r = {r["seed"]: r for r in rcql}
     seeds = sorted(set(by_seed_c) & set(by_seed_r))
     if not seeds:
-        return seeds, ["–"] * 3, f"not yet (0 of {SEEDS_FOR_VERDICT} seeds)"
+        return seeds, ["–"] * 3, f"not yet (0 of {seeds_needed} seeds)"
     for s in seeds:
         c, r = by_seed_c[s], by_seed_r[s]
         for run in (c, r):
@@ -307,8 +310,8 @@ def verdict(cql: list[dict], rcql: list[dict]) -> tuple[list[int], list[str], st
     missed = [s for s, d in zip(seeds, last3, strict=True) if d < MARGIN]
     if missed:  # "every seed" can no longer hold, whatever the seeds still running give
         return seeds, cells, "no"
-    if len(seeds) < SEEDS_FOR_VERDICT:  # one seed swings by tens of points: no verdict from it
-        return seeds, cells, f"not yet ({len(seeds)} of {SEEDS_FOR_VERDICT} seeds)"
+    if len(seeds) < seeds_needed:  # one seed swings by tens of points: no verdict from it
+        return seeds, cells, f"not yet ({len(seeds)} of {seeds_needed} seeds)"
     return seeds, cells, "yes"
 
 
@@ -376,6 +379,35 @@ def dataset_verdict(outcomes: list[str]) -> str:
     return "not yet"
 
 
+def verdict_rows(
+    runs: list[dict],
+    planned: Collection[tuple[str, str]] = frozenset(),
+    seeds_needed: int = SEEDS_FOR_VERDICT,
+) -> dict[str, list[tuple[str, list[int], list[str], str]]]:
+    """
+    :param runs: finished records
+    :param planned: (algo, dataset) queued (:func:`long_section`)
+    :param seeds_needed: seeds a verdict needs (:func:`verdict`)
+    :return: per dataset with CQL or RCQL runs, in BENCH.md's order, one row per CQL setting the tuned
+        RCQL is judged against: (that setting, the seeds, the final / last-3 / all cells, the outcome);
+        the tuned CQL always, CQL at its defaults (``cql-untuned``) where it ran or is queued
+    """
+    rows: dict[str, list[tuple[str, list[int], list[str], str]]] = {}
+    for task in dataset_order({r["task"]: None for r in runs}):
+        of_task = [r for r in runs if r["task"] == task]
+        algos = {r["algo"] for r in of_task}
+        if "cql" not in algos and "rcql" not in algos:
+            continue
+        rcql = [r for r in of_task if r["algo"] == "rcql"]
+        rows[task] = []
+        for against in ("cql", "cql-untuned"):
+            if against == "cql-untuned" and against not in algos and (against, task) not in planned:
+                continue
+            cql = [r for r in of_task if r["algo"] == against]
+            rows[task].append((against, *verdict(cql, rcql, seeds_needed)))
+    return rows
+
+
 def long_section(
     runs: list[dict], plots: Path, planned: Collection[tuple[str, str]] = frozenset()
 ) -> list[str]:
@@ -432,23 +464,14 @@ def long_section(
         "|---|---|---|---|---|---|",
     ]
     per_dataset = []
-    for task in dataset_order(table):
-        if "cql" not in table[task] and "rcql" not in table[task]:
-            continue
-        of_task = [r for r in runs if r["task"] == task]
-        rcql = [r for r in of_task if r["algo"] == "rcql"]
-        outcomes = []
-        # the tuned RCQL against the tuned CQL, and against CQL at its defaults where that runs too
-        for against in ("cql", "cql-untuned"):
-            if against == "cql-untuned" and against not in table[task] and (against, task) not in planned:
-                continue
-            seeds, cells, outcome = verdict([r for r in of_task if r["algo"] == against], rcql)
+    # the tuned RCQL against the tuned CQL, and against CQL at its defaults where that runs too
+    for task, rows in verdict_rows(runs, planned).items():
+        for against, seeds, cells, outcome in rows:
             label = task if against == "cql" else f"{task}, against {against}"
             lines.append(
                 f"| {label} | {', '.join(map(str, seeds)) or '–'} | " + " | ".join(cells) + f" | {outcome} |"
             )
-            outcomes.append(outcome)
-        per_dataset.append(f"{task}: **{dataset_verdict(outcomes)}**")
+        per_dataset.append(f"{task}: **{dataset_verdict([row[3] for row in rows])}**")
     lines += [
         "",
         "RCQL beats CQL, per dataset (yes only where each of its rows says yes): "
@@ -560,6 +583,97 @@ def in_progress_section(runs: list[dict], plots: Path) -> list[str]:
         plot_curves(task, by_task[task], png, spread="range", title=f"{task} (in progress)")
         lines += ["", f"![{task} in progress](plots/{png.name})"]
     return lines
+
+
+def heldout_section(
+    heldout: list[dict],
+    running: list[dict],
+    comparison: list[dict],
+    planned: Collection[tuple[str, str]] = frozenset(),
+    comparison_planned: Collection[tuple[str, str]] = frozenset(),
+) -> list[str]:
+    """
+    The held-out seed (``benchmarks/results/heldout``): the hopper verdicts' runs at a seed no tuning
+    trial ran, read by the rule fixed before they started (FINDINGS §8): on each dataset, does seed 2's
+    RCQL − CQL (last-3, against every CQL setting of the verdict) land on the verdict's side of +10?
+
+    :param heldout: its finished records
+    :param running: its unfinished runs, from their checkpoints (:func:`in_progress`)
+    :param comparison: the 100k comparison's finished records (seeds 0 and 1), for their verdicts
+    :param planned: (algo, dataset) the campaign queues at the held-out seed (``heldout_cells``)
+    :param comparison_planned: (algo, dataset) queued for the comparison (:func:`planned_long_runs`)
+    """
+    tasks = dataset_order({task: None for _, task in planned} | {r["task"]: None for r in heldout + running})
+    if not tasks:
+        return []
+    lines = [
+        "",
+        "### Held-out seed (100k, seed 2)",
+        "",
+        "The tuning studies tuned on hopper with seeds 0 and 1, the seeds of the verdicts above; seed 2 ran",
+        "no trial. `benchmarks/campaign.py` queues it last (after the fine-tuning runs), into",
+        "`benchmarks/results/heldout`, with the comparison's protocol. Its reading was fixed before any of",
+        "its runs started: seed 2 *agrees* with a dataset's verdict where its RCQL − CQL last-3 difference,",
+        "against every CQL setting of the verdict, falls on the verdict's side of +10.",
+        "",
+        "| dataset | algo | state | final | last-3 | all evaluations |",
+        "|---|---|---|---|---|---|",
+    ]
+    order = {a: i for i, a in enumerate(ALGO_ORDER)}
+    finished = {(r["task"], r["algo"]): r for r in heldout}
+    unfinished = {(r["task"], r["algo"]): r for r in running}
+    algos_of = defaultdict(set)
+    for task, algo in [*((t, a) for a, t in planned), *finished, *unfinished]:
+        algos_of[task].add(algo)
+    for task in tasks:
+        for algo in sorted(algos_of[task], key=lambda a: order.get(a, len(order))):
+            if (task, algo) in finished:
+                r = finished[(task, algo)]
+                state, scores = f"done, {r['budget']:,} steps", r["normalized_scores"]
+                final, last3 = r["final_score"], r["last3_score"]
+            elif (task, algo) in unfinished:
+                r = unfinished[(task, algo)]
+                state, scores = f"step {r['step']:,} of {r['budget']:,} (so far)", r["normalized_scores"]
+                final = scores[-1] if scores else None
+                last3 = float(np.mean(scores[-3:])) if scores else None
+            else:
+                state, scores, final, last3 = "queued", [], None, None
+            cells = [f"{v:.1f}" if v is not None else "–" for v in (final, last3)]
+            cells.append(f"{np.mean(scores):.1f}" if scores else "–")
+            lines.append(f"| {task} | {algo} | {state} | " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        "| dataset | RCQL against | final | last-3 | all evaluations | seed 2: RCQL ≥ CQL + 10 | seeds 0, 1 |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    held = verdict_rows(heldout, planned, seeds_needed=1)
+    seen = verdict_rows(comparison, comparison_planned)
+    readings = []
+    for task in tasks:
+        rows = held.get(task) or [
+            (a, [], ["–"] * 3, "not yet (0 of 1 seeds)")
+            for a in ("cql", "cql-untuned")
+            if (a, task) in planned
+        ]
+        main = {against: outcome for against, _, _, outcome in seen.get(task, [])}
+        for against, _, cells, outcome in rows:
+            lines.append(
+                f"| {task} | {against} | " + " | ".join(cells) + f" | {outcome} | {main.get(against, '–')} |"
+            )
+        said, before = dataset_verdict([row[3] for row in rows]), dataset_verdict(list(main.values()))
+        if said == "not yet" or before == "not yet":
+            reading = "not yet"
+        else:
+            reading = "agrees" if said == before else "disagrees"
+        readings.append(f"{task}: seed 2 says **{said}**, seeds 0 and 1 **{before}**: {reading}")
+    return lines + ["", *(f"- {line}." for line in readings)]
+
+
+def planned_heldout_runs() -> set[tuple[str, str]]:
+    """(algo, dataset) of the held-out seed's runs that ``benchmarks/campaign.py`` queues."""
+    from campaign import heldout_cells  # a sibling script: benchmarks/ is on sys.path
+
+    return {(cell.algo, cell.task) for cell in heldout_cells()}
 
 
 def tuning_section(db: Path) -> list[str]:
@@ -701,6 +815,7 @@ def main() -> None:
     parser.add_argument("--long-results", default="benchmarks/results/long")
     parser.add_argument("--tuning", default="benchmarks/results/tuning/studies.db")
     parser.add_argument("--finetune-results", default="benchmarks/results/finetune")
+    parser.add_argument("--heldout-results", default="benchmarks/results/heldout")
     args = parser.parse_args()
     runs = [r for r in load(Path(args.results)) if r.get("normalized_scores")]
     out = Path(args.out)
@@ -777,6 +892,13 @@ def main() -> None:
     lines += reevaluation_section(long_dir.parent / "long_reevaluation.json")
     if long_dir.is_dir():
         lines += in_progress_section(in_progress(long_dir), plots)
+    heldout_dir = Path(args.heldout_results)
+    if heldout_dir.is_dir():
+        heldout_runs = [r for r in load(heldout_dir) if r.get("normalized_scores")]
+        running = in_progress(heldout_dir)
+    else:
+        heldout_runs, running = [], []
+    lines += heldout_section(heldout_runs, running, long_runs, planned_heldout_runs(), planned_long_runs())
     lines += tuning_section(Path(args.tuning))
     lines += finetune_section(Path(args.finetune_results))
     out.write_text("\n".join(lines) + "\n")

@@ -38,7 +38,7 @@ def run_quality(benchmark_script):
 @pytest.fixture()
 def queue(campaign, tmp_path, monkeypatch):
     untuned_zoo(tmp_path / "zoo_configs")
-    for folder in ("tuning", "long", "finetune"):
+    for folder in ("tuning", "long", "finetune", "heldout"):
         (tmp_path / "benchmarks" / "results" / folder).mkdir(parents=True)
     # the studies are full and no study's values are written unless a test writes them
     monkeypatch.setattr(campaign, "pick_study", lambda storage, trials, settle: None)
@@ -165,6 +165,7 @@ def test_runners_that_find_one_stale_lock_at_once_take_it_over_one_at_a_time(run
 
 def test_the_queue_ends_with_the_twin_and_the_finetuning_runs(campaign):
     cells = campaign.long_cells() + campaign.finetune_cells()
+    assert campaign.HELDOUT_SEED not in {c.seed for c in cells}
     names = [c.name for c in cells]
     assert names[:4] == [
         f"{algo} bench/hopper/medium-v0 seed {seed}" for seed in (0, 1) for algo in ("cql", "rcql")
@@ -187,6 +188,44 @@ def test_the_queue_ends_with_the_twin_and_the_finetuning_runs(campaign):
     assert names[second + 2].startswith("bc ")
     assert names[-5] == "rcql-bf16 bench/hopper/medium-v0 seed 0"
     assert all(c.kind == "finetune" for c in cells[-4:])
+
+
+def test_the_held_out_seed_runs_last_into_its_own_folder_with_the_verdicts_settings(campaign, queue):
+    for algo in ("cql", "rcql"):
+        for task in campaign.HOPPER:
+            tune(queue, algo, task)
+    heldout = campaign.heldout_cells()
+    # hopper-random's yes is checked first, against both CQL settings, then hopper-medium's pair
+    assert [c.name for c in heldout] == [
+        "cql bench/hopper/random-v0 seed 2 (held out)",
+        "rcql bench/hopper/random-v0 seed 2 (held out)",
+        "cql-untuned bench/hopper/random-v0 seed 2 (held out)",
+        "cql bench/hopper/medium-v0 seed 2 (held out)",
+        "rcql bench/hopper/medium-v0 seed 2 (held out)",
+    ]
+    # every algorithm of a hopper verdict row runs at the held-out seed: none is left out
+    verdict_algos = {(c.algo, c.task) for c in campaign.long_cells() if c.task in campaign.HOPPER}
+    verdict_algos -= {(a, t) for a, t in verdict_algos if a in ("bc", "rcql-untuned", "rcql-bf16")}
+    assert {(c.algo, c.task) for c in heldout} == verdict_algos
+    done = campaign.long_cells() + campaign.finetune_cells()
+    for cell in done[:-1]:
+        queue.record(cell).write_text("{}")
+    assert queue.next_cell() == done[-1]  # the issues' cells first, the last fine-tuning run too
+    queue.record(done[-1]).write_text("{}")
+    cell = queue.next_cell()
+    assert cell == heldout[0]
+    record = queue.record(cell)
+    assert record == queue.heldout / "cql__hopper-random-v0__s2.json"
+    command = queue.command(cell, None)
+    for flag, value in [
+        ("--results", str(queue.heldout)), ("--logs", str(queue.logs / "heldout")), ("--seeds", "2"),
+        ("--budget", "100000"), ("--algos", "cql"), ("--tasks", "bench/hopper/random-v0"),
+    ]:  # fmt: skip
+        assert command[command.index(flag) + 1] == value
+    record.write_text("{}")
+    assert queue.next_cell() == heldout[1]
+    # seed 2's records never land among the comparison's (its tables are for seeds 0 and 1)
+    assert not list(queue.long.glob("*__s2.json"))
 
 
 def test_a_dry_run_changes_neither_the_studies_nor_the_zoo_configs(campaign, tmp_path):

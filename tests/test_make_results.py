@@ -211,3 +211,43 @@ def test_in_progress_section_shows_unfinished_runs_from_their_checkpoints(make_r
     assert (tmp_path / "progress-hopper-medium-v0.png").stat().st_size > 0
     assert make_results.in_progress_section([], tmp_path) == []
     assert not (tmp_path / "progress-hopper-medium-v0.png").exists()  # no run left in progress
+
+
+def test_heldout_section_reads_seed_2_against_the_verdict_of_seeds_0_and_1(make_results, tmp_path):
+    planned = {("cql", TASK), ("rcql", TASK), ("cql-untuned", TASK)}
+    comparison = [record("cql", s, [1.0, 2.0, 3.0]) for s in (0, 1)] + [
+        record(algo, s, [30.0, 31.0, 32.0]) for s in (0, 1) for algo in ("rcql",)
+    ]
+    comparison += [record("cql-untuned", s, [5.0, 5.0, 5.0]) for s in (0, 1)]  # "yes" against both
+    # nothing of seed 2 has run: every planned run is listed as queued, and there is no reading yet
+    lines = make_results.heldout_section([], [], comparison, planned)
+    assert f"| {TASK} | cql-untuned | queued | – | – | – |" in lines
+    assert lines[-1] == f"- {TASK}: seed 2 says **not yet**, seeds 0 and 1 **yes**: not yet."
+    held = [record("cql", 2, [1.0, 2.0, 3.0]), record("rcql", 2, [20.0, 25.0, 30.0])]  # last-3 +23
+    running = [
+        {"algo": "cql-untuned", "task": TASK, "seed": 2, "budget": 15000, "step": 10_000,
+         "timesteps": [5000, 10000], "normalized_scores": [4.0, 6.0]}
+    ]  # fmt: skip
+    lines = make_results.heldout_section(held, running, comparison, planned)
+    assert f"| {TASK} | rcql | done, 15,000 steps | 30.0 | 25.0 | 25.0 |" in lines
+    assert f"| {TASK} | cql-untuned | step 10,000 of 15,000 (so far) | 6.0 | 5.0 | 5.0 |" in lines
+    assert f"| {TASK} | cql | +27.0 | +23.0 | +23.0 | yes | yes |" in lines
+    assert f"| {TASK} | cql-untuned | – | – | – | not yet (0 of 1 seeds) | yes |" in lines
+    assert lines[-1].endswith("seed 2 says **not yet**, seeds 0 and 1 **yes**: not yet.")
+    held.append(record("cql-untuned", 2, [20.0, 22.0, 24.0]))  # last-3 +3 against RCQL's 25
+    lines = make_results.heldout_section(held, [], comparison, planned)
+    assert f"| {TASK} | cql-untuned | +6.0 | +3.0 | +3.0 | no | yes |" in lines
+    assert lines[-1] == f"- {TASK}: seed 2 says **no**, seeds 0 and 1 **yes**: disagrees."
+    held[-1] = record("cql-untuned", 2, [1.0, 1.0, 1.0])
+    lines = make_results.heldout_section(held, [], comparison, planned)
+    assert lines[-1] == f"- {TASK}: seed 2 says **yes**, seeds 0 and 1 **yes**: agrees."
+    assert make_results.heldout_section([], [], comparison, set()) == []  # nothing queued: no section
+
+
+def test_the_campaign_queues_the_heldout_runs_that_make_results_reads(make_results, benchmark_script):
+    benchmark_script("campaign")
+    assert make_results.planned_heldout_runs() == {
+        ("cql", "bench/hopper/random-v0"), ("rcql", "bench/hopper/random-v0"),
+        ("cql-untuned", "bench/hopper/random-v0"), ("cql", "bench/hopper/medium-v0"),
+        ("rcql", "bench/hopper/medium-v0"),
+    }  # fmt: skip
