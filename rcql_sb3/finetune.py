@@ -129,6 +129,15 @@ class FinetuneMixin:
         :return: the fine-tuned model.
         """
         cls_name = type(self).__name__
+        if isinstance(env, BaseCallback) or (
+            isinstance(env, (list, tuple)) and any(isinstance(e, BaseCallback) for e in env)
+        ):
+            # learn's second argument is the callback, finetune's the env: a learn call copied over
+            raise TypeError(
+                f"{cls_name}.finetune(total_timesteps, env=None, callback=None, ...) got a callback "
+                f"({type(env).__name__}) as its env argument: pass it by keyword, "
+                f"finetune({total_timesteps}, callback=...)"
+            )
         self.check_finetune_settings(
             offline_fraction=offline_fraction,
             cql_alpha=cql_alpha,

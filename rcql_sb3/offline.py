@@ -31,6 +31,7 @@ from rcql_sb3.params import (
     check_hyperparams,
     check_keywords,
     check_load_keywords,
+    check_policy,
     check_policy_kwargs,
     env_spec,
 )
@@ -60,7 +61,11 @@ def refuse_episode_callbacks(callback: BaseCallback) -> None:
             )
         listed = getattr(current, "callbacks", None)
         children = [*(listed if isinstance(listed, (list, tuple)) else [])]
-        children += [getattr(current, "callback", None), getattr(current, "callback_after_eval", None)]
+        # an EvalCallback keeps callback_on_new_best apart from its EventCallback.callback
+        children += [
+            getattr(current, name, None)
+            for name in ("callback", "callback_after_eval", "callback_on_new_best")
+        ]
         stack.extend(child for child in children if isinstance(child, BaseCallback))
 
 
@@ -270,7 +275,8 @@ class OfflineAlgorithmMixin:
         # Runs before __init__ binds its arguments: an unknown keyword gets a message that says where it
         # belongs (a SAC online setting: finetune; a typo: the closest name), not Python's bare TypeError.
         check_keywords(cls, kwargs)
-        check_policy_kwargs(cls, kwargs.get("policy_kwargs"))
+        policy_class = check_policy(cls, args[0] if args else kwargs.get("policy"))
+        check_policy_kwargs(cls, kwargs.get("policy_kwargs"), policy_class)
         return super().__new__(cls)
 
     @property
@@ -319,8 +325,9 @@ class OfflineAlgorithmMixin:
                 force_reset=force_reset,
                 **kwargs,
             )
-        except (KeyError, AttributeError) as error:
-            # what SB3 raises for another algorithm's zip (a missing optimizer, a policy method)
+        except (KeyError, AttributeError, TypeError) as error:
+            # what SB3 raises for another algorithm's zip (a missing optimizer, a policy method), and the
+            # constructor's refusal of a policy that is not this algorithm's (check_policy)
             saved = saved_policy_class(path)
             expected = cls.policy_aliases["MlpPolicy"]  # type: ignore[attr-defined]
             if saved is None or saved[1] == expected.__name__:

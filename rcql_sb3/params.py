@@ -33,6 +33,7 @@ __all__ = [
     "check_env",
     "check_hyperparams",
     "check_keywords",
+    "check_policy",
     "check_policy_kwargs",
     "check_load_keywords",
     "hyperparameters",
@@ -260,6 +261,59 @@ def _keyword_names(cls: type) -> list[str]:
     ]
 
 
+def online_argument_message(cls: type, name: str, head: str) -> str:
+    """:return: ``head`` and why SAC's online argument ``name`` has no place here, and where it goes."""
+    where = SAC_ONLINE_ARGUMENTS[name] if hasattr(cls, "finetune") else None
+    why = (
+        f"it is an online setting of SB3's SAC, and {cls.__name__} trains from the dataset without env steps"
+    )
+    if where is not None:
+        return f"{head}: {why}; pass it to model.{where}(total_timesteps, {name}=...) instead"
+    return f"{head}: {why}, so it has no use here"
+
+
+def policy_keyword_names(policy_class: type) -> set[str]:
+    """
+    :return: the keyword arguments ``policy_class`` takes, following ``**kwargs`` up to the base class
+        that receives them (RCQLPolicy passes its own to SB3's SACPolicy)
+    """
+    names: set[str] = set()
+    for klass in policy_class.__mro__:
+        init = klass.__dict__.get("__init__")
+        if init is None:
+            continue
+        parameters = inspect.signature(init).parameters.values()
+        names |= {p.name for p in parameters if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY)}
+        if not any(p.kind == p.VAR_KEYWORD for p in parameters):
+            break
+    return names - {"self", "observation_space", "action_space", "lr_schedule"}
+
+
+def check_policy(cls: type, policy: Any) -> type | None:
+    """
+    Refuse a policy class that is not the algorithm's own (SB3's ``SACPolicy``, say): the algorithm
+    needs its policy's observation standardisation by the dataset (and RCQL its behavior networks),
+    and would fail later with an ``AttributeError``.
+
+    :param cls: The algorithm class being constructed.
+    :param policy: Its ``policy`` argument (an alias such as ``"MlpPolicy"``, or a class).
+    :return: the policy class (None: an alias SB3 will refuse itself, or no alias table)
+    :raises TypeError: for a class that is not the algorithm's policy or a subclass of it.
+    """
+    aliases = getattr(cls, "policy_aliases", {})
+    own = aliases.get("MlpPolicy")
+    policy_class = aliases.get(policy) if isinstance(policy, str) else policy
+    if own is None or not isinstance(policy_class, type):
+        return None
+    if not issubclass(policy_class, own):
+        raise TypeError(
+            f'{cls.__name__} needs its own policy, {own.__name__} ("MlpPolicy") or a subclass of it, which '
+            f"standardises observations by the dataset; got {policy_class.__module__}."
+            f'{policy_class.__qualname__}. Pass "MlpPolicy".'
+        )
+    return policy_class
+
+
 def check_keywords(cls: type, keywords: Mapping[str, Any]) -> None:
     """
     Refuse keyword arguments that ``cls.__init__`` does not take, saying where they belong.
@@ -277,43 +331,50 @@ def check_keywords(cls: type, keywords: Mapping[str, Any]) -> None:
             continue
         head = f"{cls.__name__}() got an unexpected keyword argument {name!r}"
         if name in SAC_ONLINE_ARGUMENTS:
-            where = SAC_ONLINE_ARGUMENTS[name] if hasattr(cls, "finetune") else None
-            why = (
-                f"it is an online setting of SB3's SAC, and {cls.__name__} trains from the dataset "
-                "without env steps"
-            )
-            if where is not None:
-                raise TypeError(
-                    f"{head}: {why}; pass it to model.{where}(total_timesteps, {name}=...) instead"
-                )
-            raise TypeError(f"{head}: {why}, so it has no use here")
+            raise TypeError(online_argument_message(cls, name, head))
         close = difflib.get_close_matches(name, accepted, n=1)
         public = ", ".join(a for a in accepted if not a.startswith("_"))
         hint = f"did you mean {close[0]!r}?" if close else f"it takes {public}"
         raise TypeError(f"{head}: {hint}")
 
 
-def check_policy_kwargs(cls: type, policy_kwargs: Any) -> None:
+def check_policy_kwargs(cls: type, policy_kwargs: Any, policy_class: type | None = None) -> None:
     """
     Refuse ``policy_kwargs`` that SB3 would drop without a word: ``use_sde`` (``OffPolicyAlgorithm``
-    overwrites it with its own ``use_sde=False``).
+    overwrites it with its own ``use_sde=False``); and names the policy does not take, with the one a
+    typo meant (Python's own error would name SB3's ``SACPolicy.__init__`` and suggest nothing).
 
     :param cls: The algorithm class being constructed.
     :param policy_kwargs: The ``policy_kwargs`` of the call (None: none).
+    :param policy_class: The policy they go to (None: the algorithm's ``"MlpPolicy"``).
     :raises ValueError: for ``use_sde=True``.
+    :raises TypeError: for a name the policy does not take.
     """
-    if isinstance(policy_kwargs, Mapping) and policy_kwargs.get("use_sde"):
+    if not isinstance(policy_kwargs, Mapping):
+        return
+    if policy_kwargs.get("use_sde"):
         raise ValueError(
             f"{cls.__name__} does not support gSDE (policy_kwargs use_sde=True, which SB3 would ignore "
             "silently): its actor is SAC's plain squashed Gaussian; remove use_sde."
         )
+    policy_class = policy_class or getattr(cls, "policy_aliases", {}).get("MlpPolicy")
+    if policy_class is None:
+        return
+    accepted = sorted(policy_keyword_names(policy_class))
+    for name in policy_kwargs:
+        if name in accepted:
+            continue
+        close = difflib.get_close_matches(str(name), accepted, n=1)
+        hint = f"did you mean {close[0]!r}?" if close else f"it takes {', '.join(accepted)}"
+        raise TypeError(f"policy_kwargs has {name!r}, which {policy_class.__name__} does not take: {hint}")
 
 
 def check_load_keywords(cls: type, keywords: Mapping[str, Any]) -> None:
     """
-    Refuse a keyword of ``cls.load`` that is a near miss of a constructor argument (``datset``): SB3's
-    ``load`` sets any name as an attribute, so a typo would pass silently and the dataset be missing
-    at ``learn``. Names that are close to no argument pass through, as in SB3.
+    Refuse a keyword of ``cls.load`` that is a near miss of a constructor argument (``datset``), or one
+    of SAC's online settings (``buffer_size``: it belongs to ``finetune``): SB3's ``load`` sets any name
+    as an attribute, so either would pass silently, and a misspelt dataset be missing at ``learn``.
+    Other names pass through, as in SB3.
 
     :param cls: The algorithm class loading.
     :param keywords: The keyword arguments of ``load``.
@@ -321,6 +382,11 @@ def check_load_keywords(cls: type, keywords: Mapping[str, Any]) -> None:
     """
     accepted = _keyword_names(cls)
     for name in keywords:
+        if name in SAC_ONLINE_ARGUMENTS and name not in accepted:
+            # SB3's load would set it as an attribute that nothing reads
+            raise TypeError(
+                online_argument_message(cls, name, f"{cls.__name__}.load() got the keyword argument {name!r}")
+            )
         close = [] if name in accepted else difflib.get_close_matches(name, accepted, n=1, cutoff=0.8)
         if close:
             raise TypeError(

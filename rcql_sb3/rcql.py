@@ -30,7 +30,7 @@ from rcql_sb3.denormals import flush_denormals
 from rcql_sb3.finetune import FinetuneMixin
 from rcql_sb3.hardware import cpu_lacks_bf16
 from rcql_sb3.losses import critic_loss_terms
-from rcql_sb3.offline import OfflineAlgorithmMixin, TrainStats, build_static_buffer
+from rcql_sb3.offline import OfflineAlgorithmMixin, TrainStats, build_static_buffer, warn_if_other_env
 from rcql_sb3.params import check_env, check_hyperparams
 from rcql_sb3.policies import (
     RCQLPolicy,
@@ -289,9 +289,14 @@ class RCQL(OfflineAlgorithmMixin, FinetuneMixin, BehaviorMixin, CompiledStepMixi
         """
         Attach a dataset (e.g. after ``load`` without one) so that ``learn`` can continue.
 
+        A model that has not trained yet standardises observations by this dataset's statistics, as
+        one given ``dataset=`` in the constructor does. A trained one keeps the statistics its networks
+        were trained with (new ones would change what every network computes), also when the dataset
+        is another one.
+
         :param dataset: Any form accepted by the constructor's ``dataset``.
         """
-        self.replay_buffer = build_static_buffer(
+        buffer = build_static_buffer(
             dataset,
             self.observation_space,
             self.action_space,
@@ -299,7 +304,11 @@ class RCQL(OfflineAlgorithmMixin, FinetuneMixin, BehaviorMixin, CompiledStepMixi
             self._buffer_cluster_size(),
             self.dataset_kwargs,
         )
-        self.dataset_info = self.replay_buffer.dataset_info
+        self.replay_buffer = buffer
+        self.dataset_info = buffer.dataset_info
+        if self.num_timesteps == 0 and not self._behavior_pretrained:
+            self.policy.set_obs_normalization(buffer.obs_mean, buffer.obs_std)
+        warn_if_other_env(self.env, self.dataset_info)
 
     def _autocast(self) -> contextlib.AbstractContextManager:
         if self.precision == "bf16":

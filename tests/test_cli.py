@@ -132,13 +132,17 @@ def test_flags_that_trip_rl_zoo_users_fail_or_say_so_before_a_run_folder(
     tiny_dataset_id, tmp_path, capsys, monkeypatch
 ):
     logs = tmp_path / "logs"
-    # --env alone does not pick a dataset: the default one (Hopper's) does not fit HalfCheetah
-    code, _, err = run_main(train, ["--env", "HalfCheetah-v5", "-n", "2", "-f", str(logs)], capsys)
+    # --env alone does not pick a dataset: the default one (Hopper's) does not fit HalfCheetah, which
+    # is said before the shipped dataset is copied into the (here empty) Minari root
+    with monkeypatch.context() as patch:
+        patch.setenv("MINARI_DATASETS_PATH", str(tmp_path / "empty_root"))
+        code, _, err = run_main(train, ["--env", "HalfCheetah-v5", "-n", "2", "-f", str(logs)], capsys)
     assert_one_line_error(
         code,
         err,
         "--env HalfCheetah-v5 without --dataset: the default dataset rcql/hopper/medium-v0 is Hopper-v5's",
     )
+    assert not (tmp_path / "empty_root").exists() or not any((tmp_path / "empty_root").iterdir())
     # a misspelt dataset id gets the close local ones
     misspelt = tiny_dataset_id.replace("hopper", "hoper")
     code, _, err = run_main(train, ["--dataset", misspelt, "-n", "2", "-f", str(logs)], capsys)
@@ -339,6 +343,13 @@ def assert_one_line_error(code, err, *parts):
         ("no_such_argument:1", "unknown hyperparameter 'no_such_argument' for rcql: use one of"),
         ("cql_alhpa:1", "unknown hyperparameter 'cql_alhpa' for rcql: did you mean 'cql_alpha'? (use one of"),
         ("learning_starts:10", "set it in the entry's finetune: block, used with --finetune-steps N"),
+        # rl-zoo's env keys say why they have no use, not a look-alike ("n_envs" -> "env")
+        ("n_envs:2", "unknown hyperparameter 'n_envs' for rcql: offline training steps no envs"),
+        ("normalize:True", "VecNormalize would scale them twice: remove it"),
+        (
+            'policy_kwargs:"dict(net_arc=[64])"',
+            "policy_kwargs has 'net_arc', which RCQLPolicy does not take: did you mean 'net_arch'?",
+        ),  # fmt: skip
     ],
 )
 def test_bad_hyperparameters_fail_before_anything_is_written(

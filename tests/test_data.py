@@ -250,6 +250,34 @@ def test_space_bounds_mismatch_is_rejected_for_actions_and_a_warning_for_observa
     assert len(data) > 0
 
 
+def test_a_mapping_without_next_observations_is_checked_as_passed():
+    # 10 rows of one time-limited episode; the last is dropped when next observations are derived,
+    # and the errors still name the arrays as the caller passed them
+    mapping = {
+        "observations": np.zeros((10, 3)),
+        "actions": np.zeros((10, 2)),
+        "rewards": np.zeros(10),
+        "terminals": np.zeros(10),
+        "timeouts": np.eye(1, 10, 9)[0],
+    }
+    pendulum = gym.make("Pendulum-v1")
+    with pytest.raises(
+        DatasetError, match=r"actions have shape \(10, 2\) but the action space .* needs \(N, 1\)"
+    ):
+        load_dataset(
+            mapping, observation_space=pendulum.observation_space, action_space=pendulum.action_space
+        )
+    mapping["actions"] = np.zeros((10, 1))
+    mapping["rewards"][9] = np.nan  # the dropped row: refused like a NaN anywhere else
+    with pytest.raises(DatasetError, match=r"rewards contain NaN or inf .* the first at index 9"):
+        load_dataset(
+            mapping, observation_space=pendulum.observation_space, action_space=pendulum.action_space
+        )
+    mapping["rewards"][9] = 0.0
+    spaces_of = dict(observation_space=pendulum.observation_space, action_space=pendulum.action_space)
+    assert len(load_dataset(mapping, **spaces_of)) == 9
+
+
 def test_unflagged_episode_ends_of_a_mapping_become_timeouts():
     # two episodes of 3 steps, the first one's end without a flag: obs jump from 3 to 10
     obs = np.array([[0.0], [1.0], [2.0], [10.0], [11.0], [12.0]], dtype=np.float64)

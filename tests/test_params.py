@@ -17,7 +17,9 @@ from rcql_sb3.params import (
     UnsupportedSpaceError,
     check_hyperparams,
     hyperparameters,
+    policy_keyword_names,
 )
+from rcql_sb3.policies import RCQLPolicy
 
 # constructor arguments that are not hyperparameters
 NOT_HYPERPARAMETERS = {"self", "policy", "env", "dataset", "device", "_init_setup_model"}
@@ -188,6 +190,22 @@ def test_gsde_in_policy_kwargs_is_refused_not_dropped(cls, monkeypatch):
         ValueError, match=rf"^{cls.__name__} does not support gSDE \(policy_kwargs use_sde=True"
     ):
         cls("MlpPolicy", gym.make("Hopper-v5"), dataset="never/loaded-v0", policy_kwargs=dict(use_sde=True))
+
+
+@pytest.mark.parametrize("cls", [RCQL, BC])
+def test_a_foreign_policy_class_or_a_policy_kwargs_typo_is_named(cls, monkeypatch):
+    from stable_baselines3.sac.policies import SACPolicy
+
+    monkeypatch.setattr(cls, "_setup_model", lambda self: pytest.fail("built before the check"))
+    own = cls.policy_aliases["MlpPolicy"].__name__
+    with pytest.raises(TypeError, match=rf'^{cls.__name__} needs its own policy, {own} \("MlpPolicy"\)'):
+        cls(SACPolicy, gym.make("Hopper-v5"), dataset="never/loaded-v0")
+    typo = rf"policy_kwargs has 'net_arc', which {own} does not take: did you mean 'net_arch'"
+    with pytest.raises(TypeError, match=typo):
+        cls("MlpPolicy", gym.make("Hopper-v5"), dataset="never/loaded-v0", policy_kwargs=dict(net_arc=[64]))
+    # names the policy passes on to its base class are its own too (RCQLPolicy -> SACPolicy)
+    if cls is RCQL:
+        assert {"net_arch", "log_std_init", "n_critics", "behavior_lr"} <= policy_keyword_names(RCQLPolicy)
 
 
 @pytest.mark.parametrize("cls", [RCQL, BC])

@@ -506,6 +506,40 @@ def test_sb3_users_trip_ups_fail_at_once_and_say_what_to_do(env, tiny_dataset_id
     assert other.dataset_info == model.dataset_info and other.dataset_info.ref_max_score is not None
 
 
+def test_second_probe_set_dataset_callbacks_and_load_keywords(env, tiny_dataset_id, tmp_path):
+    """Found by a second SB3-user probe (2026-12-23): each passed silently or failed late or bare."""
+    from stable_baselines3.common.callbacks import StopTrainingOnMaxEpisodes
+
+    # a model given its dataset later standardises by it, as one given it in the constructor
+    given = make(env, tiny_dataset_id)
+    later = RCQL("MlpPolicy", env, **SMALL)
+    later.set_dataset(tiny_dataset_id)
+    for model in (given, later):
+        extractor = model.policy.actor.features_extractor
+        assert th.allclose(extractor.obs_mean, th.as_tensor(model.replay_buffer.obs_mean, dtype=th.float32))
+        assert not th.allclose(extractor.obs_std, th.ones_like(extractor.obs_std))
+    # a trained one keeps the statistics its networks learned with
+    given.learn(2)
+    kept = given.policy.actor.features_extractor.obs_mean.clone()
+    other = {"observations": np.zeros((40, 11)) + 5.0, "actions": np.zeros((40, 3)), "rewards": np.zeros(40),
+             "terminals": np.zeros(40), "timeouts": np.eye(1, 40, 39)[0]}  # fmt: skip
+    given.set_dataset(other)
+    assert th.equal(given.policy.actor.features_extractor.obs_mean, kept)
+    # learn(N, callback) copied to finetune, whose second argument is the env
+    with pytest.raises(TypeError, match=r"got a callback \(CheckpointCallback\) as its env argument"):
+        given.finetune(5, CheckpointCallback(10, str(tmp_path)))
+    # an EvalCallback's callback_on_new_best is searched too, before the pre-training
+    fresh = make(env, tiny_dataset_id)
+    evaluation = EvalCallback(env, callback_on_new_best=StopTrainingOnMaxEpisodes(1), eval_freq=2)
+    with pytest.raises(ValueError, match="StopTrainingOnMaxEpisodes counts episodes"):
+        fresh.learn(2, callback=evaluation)
+    assert fresh.needs_pretraining
+    # SAC's online settings in load: refused with where they go, not set as an attribute nothing reads
+    given.save(tmp_path / "m")
+    with pytest.raises(TypeError, match=r"load\(\) got the keyword argument 'buffer_size'.*model.finetune"):
+        RCQL.load(tmp_path / "m", env=env, buffer_size=10)
+
+
 def test_an_env_is_checked_in_one_sentence(tiny_dataset_id):
     from stable_baselines3.common.env_util import make_vec_env
     from stable_baselines3.common.vec_env import VecNormalize

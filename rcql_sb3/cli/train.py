@@ -72,7 +72,8 @@ def build_parser() -> argparse.ArgumentParser:
         "--eval-freq",
         type=int,
         default=5000,
-        help="evaluate every N gradient steps, env steps while fine-tuning (<= 0: never; default: 5000)",
+        help="evaluate every N gradient steps, env steps while fine-tuning, and at the last step (so that "
+        "a run's final score is its final model's); <= 0: never; default: 5000",
     )
     parser.add_argument("--eval-episodes", type=int, default=10, help="episodes per evaluation (default: 10)")
     parser.add_argument(

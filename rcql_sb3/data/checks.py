@@ -73,7 +73,7 @@ def _as_float32(x: np.ndarray) -> np.ndarray:
     return np.ascontiguousarray(x, dtype=np.float32)
 
 
-def _check_finite(name: str, x: np.ndarray) -> None:
+def check_finite_values(name: str, x: np.ndarray) -> None:
     finite = np.isfinite(x)
     if not finite.all():
         bad_rows = np.flatnonzero(~finite.reshape(len(x), -1).all(axis=1))
@@ -137,7 +137,7 @@ def validate(
         ("actions", actions),
         ("rewards", rewards),
     ):
-        _check_finite(name, arr)
+        check_finite_values(name, arr)
 
     actions = _clip_actions(actions, act_space)
 

@@ -157,6 +157,21 @@ def resolve_hyperparams(
     return key, hyperparams
 
 
+# rl-zoo's keys for the env it trains in, which offline training has no use for: why, for the error
+# (difflib would offer a look-alike, "n_envs" -> "env")
+RL_ZOO_ONLY = {
+    "n_envs": "offline training steps no envs (it samples the dataset); rl-zoo's n_envs has no use here",
+    "normalize": "the policy standardises observations by the dataset's statistics itself, so "
+    "VecNormalize would scale them twice: remove it",
+    "env_wrapper": "the training env is only for spaces and evaluation, and a wrapper that changes "
+    "observations would no longer match the dataset: remove it",
+    "frame_stack": "the dataset's observations are single frames, so stacked ones would not match "
+    "it: remove it",
+    "callback": "pass callbacks to learn(callback=...) in Python; rcql-train adds its own evaluation "
+    "and checkpoints (--eval-freq, --save-freq)",
+}
+
+
 def check_config(algo: str, params: dict[str, Any]) -> dict[str, Any]:
     """
     Check a resolved config entry against the hyperparameter table (rcql_sb3/params.py) before
@@ -171,6 +186,8 @@ def check_config(algo: str, params: dict[str, Any]) -> dict[str, Any]:
 
     def unknown(name: str) -> None:
         head = f"unknown hyperparameter '{name}' for {algo}"
+        if name in RL_ZOO_ONLY:
+            raise HyperparameterError(f"{head}: {RL_ZOO_ONLY[name]}")
         if SAC_ONLINE_ARGUMENTS.get(name) == "finetune" and algo != "bc":
             raise HyperparameterError(
                 f"{head}: it is an online setting of SB3's SAC, and offline training takes no env steps; "

@@ -115,6 +115,36 @@ def make_env(dataset: minari.MinariDataset, env_id: str | None = None) -> gym.En
     return dataset.recover_environment()
 
 
+def check_default_dataset_fits(dataset_id: str, env_id: str) -> None:
+    """
+    Refuse ``--env`` without ``--dataset`` where the default dataset does not fit the env, reading the
+    package's own copy: nothing is copied into the Minari root for a run that is refused.
+
+    :param dataset_id: the default dataset's id (shipped with the package)
+    :param env_id: the ``--env`` given
+    :raises UserError: when the env's observation or action shape differs from the dataset's
+    """
+    from rcql_sb3.data import open_minari
+    from rcql_sb3.datasets import shipped_dataset_path
+
+    shipped = shipped_dataset_path(dataset_id)
+    data = open_minari(shipped if shipped is not None else dataset_id)
+    probe = make_env(data, env_id)
+    try:
+        fits = (
+            probe.observation_space.shape == data.observation_space.shape
+            and probe.action_space.shape == data.action_space.shape
+        )
+    finally:
+        probe.close()
+    if not fits:
+        raise UserError(
+            f"--env {env_id} without --dataset: the default dataset {dataset_id} is "
+            f"{getattr(data.env_spec, 'id', 'another env')}'s and does not fit {env_id}; pass --dataset "
+            f"with a dataset of {env_id} (a Minari id)"
+        )
+
+
 def find_resume(
     checkpoint_dir: str | Path | None,
     checkpoint_freq: int,
@@ -389,21 +419,10 @@ def run_training(
         th.set_num_threads(num_threads)
     defaulted = dataset is None
     dataset = dataset or DEFAULT_DATASET_ID
+    if defaulted and env is not None:
+        check_default_dataset_fits(dataset, env)
     data = open_dataset(dataset)
     train_env = make_env(data, env)
-    if (
-        defaulted
-        and env is not None
-        and (
-            train_env.observation_space.shape != data.observation_space.shape
-            or train_env.action_space.shape != data.action_space.shape
-        )
-    ):
-        raise UserError(
-            f"--env {env} without --dataset: the default dataset {dataset} is "
-            f"{getattr(data.env_spec, 'id', 'another env')}'s and does not fit {env}; pass --dataset with a "
-            f"dataset of {env} (a Minari id)"
-        )
     env_id = train_env.spec.id if train_env.spec is not None else env
     if not isinstance(train_env.action_space, gym.spaces.Box):
         raise UserError(
