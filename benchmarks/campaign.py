@@ -284,7 +284,7 @@ class Queue:
                 "--seeds", str(cell.seed), "--results", str(self.finetune), "--zoo", str(self.zoo),
                 "--logs", str(self.logs / "bench_finetune"),
             ]  # fmt: skip
-        results = self.heldout if cell.kind == "heldout" else self.long
+        results = self.record(cell).parent  # results/long, or results/heldout for the held-out seed
         return [
             sys.executable, str(HERE / "run_quality.py"), *minari, "--tasks", cell.task, "--algos", cell.algo,
             "--seeds", str(cell.seed), "--budget", str(LONG["budget"]), "--eval-freq", str(LONG["eval_freq"]),

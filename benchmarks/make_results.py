@@ -651,9 +651,7 @@ def heldout_section(
     readings = []
     for task in tasks:
         rows = held.get(task) or [
-            (a, [], ["–"] * 3, "not yet (0 of 1 seeds)")
-            for a in ("cql", "cql-untuned")
-            if (a, task) in planned
+            (a, *verdict([], [], seeds_needed=1)) for a in ("cql", "cql-untuned") if (a, task) in planned
         ]
         main = {against: outcome for against, _, _, outcome in seen.get(task, [])}
         for against, _, cells, outcome in rows:

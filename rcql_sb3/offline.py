@@ -343,24 +343,35 @@ class OfflineAlgorithmMixin:
         """SB3's setup with the static buffer built from ``self.dataset`` (kept out of the saved model)."""
         if isinstance(self.dataset_info, dict):  # loaded from a zip: a mapping (DatasetInfo.to_dict)
             self.dataset_info = DatasetInfo.from_dict(self.dataset_info)
-        buffer = None
-        if self.dataset is not None:
-            buffer = build_static_buffer(
-                self.dataset,
-                self.observation_space,
-                self.action_space,
-                self.device,
-                self._buffer_cluster_size(),
-                self.dataset_kwargs,
-            )
+        buffer = self._build_buffer(self.dataset) if self.dataset is not None else None
         self.replay_buffer = buffer if buffer is not None else NoBuffer()  # type: ignore[assignment]
         super()._setup_model()  # type: ignore[misc]
         self.replay_buffer = buffer
         self.dataset = None  # the buffer holds it; a model never saves its dataset
         if buffer is not None:
+            self._attach_buffer(buffer, standardise=True)
+
+    def _build_buffer(self, dataset: Any) -> StaticReplayBuffer:
+        """:return: the static buffer of ``dataset`` for this model's spaces, device and clusters."""
+        return build_static_buffer(
+            dataset,
+            self.observation_space,
+            self.action_space,
+            self.device,
+            self._buffer_cluster_size(),
+            self.dataset_kwargs,
+        )
+
+    def _attach_buffer(self, buffer: StaticReplayBuffer, standardise: bool) -> None:
+        """
+        Make ``buffer`` the model's dataset: its description, a warning if its env is not the
+        model's, and with ``standardise`` the policy's observation statistics from it.
+        """
+        self.replay_buffer = buffer
+        if standardise:
             self.policy.set_obs_normalization(buffer.obs_mean, buffer.obs_std)
-            self.dataset_info = buffer.dataset_info
-            warn_if_other_env(self.env, self.dataset_info)
+        self.dataset_info = buffer.dataset_info
+        warn_if_other_env(self.env, self.dataset_info)
 
     def _buffer_cluster_size(self) -> int | None:
         """Cluster size of the buffer's state clusters; None (the default) builds none: only the optimality

@@ -30,7 +30,7 @@ from rcql_sb3.denormals import flush_denormals
 from rcql_sb3.finetune import FinetuneMixin
 from rcql_sb3.hardware import cpu_lacks_bf16
 from rcql_sb3.losses import critic_loss_terms
-from rcql_sb3.offline import OfflineAlgorithmMixin, TrainStats, build_static_buffer, warn_if_other_env
+from rcql_sb3.offline import OfflineAlgorithmMixin, TrainStats
 from rcql_sb3.params import check_env, check_hyperparams
 from rcql_sb3.policies import (
     RCQLPolicy,
@@ -296,19 +296,8 @@ class RCQL(OfflineAlgorithmMixin, FinetuneMixin, BehaviorMixin, CompiledStepMixi
 
         :param dataset: Any form accepted by the constructor's ``dataset``.
         """
-        buffer = build_static_buffer(
-            dataset,
-            self.observation_space,
-            self.action_space,
-            self.device,
-            self._buffer_cluster_size(),
-            self.dataset_kwargs,
-        )
-        self.replay_buffer = buffer
-        self.dataset_info = buffer.dataset_info
-        if self.num_timesteps == 0 and not self._behavior_pretrained:
-            self.policy.set_obs_normalization(buffer.obs_mean, buffer.obs_std)
-        warn_if_other_env(self.env, self.dataset_info)
+        untrained = self.num_timesteps == 0 and not self._behavior_pretrained
+        self._attach_buffer(self._build_buffer(dataset), standardise=untrained)
 
     def _autocast(self) -> contextlib.AbstractContextManager:
         if self.precision == "bf16":

@@ -83,6 +83,17 @@ def check_finite_values(name: str, x: np.ndarray) -> None:
         )
 
 
+def check_array_shape(name: str, arr: np.ndarray, space: spaces.Space) -> None:
+    """Refuse an array of ``name`` that is not (N, dim) for ``space`` (a flat Box), naming its shape."""
+    dim = space.shape[0]
+    if arr.ndim != 2 or arr.shape[1] != dim:
+        kind = "action" if name == "actions" else "observation"
+        raise DatasetError(
+            f"The dataset's {name} have shape {arr.shape} but the {kind} space {space} needs "
+            f"(N, {dim}); use the env the dataset was collected in."
+        )
+
+
 def validate(
     data: TransitionData, observation_space: spaces.Space | None, action_space: spaces.Space | None
 ) -> TransitionData:
@@ -110,25 +121,19 @@ def validate(
     if n == 0:
         raise DatasetError("The dataset is empty (0 transitions).")
 
-    obs_dim, act_dim = obs_space.shape[0], act_space.shape[0]
+    act_dim = act_space.shape[0]
     obs = _as_float32(data.observations)
     next_obs = _as_float32(data.next_observations)
     actions = _as_float32(data.actions)
     if actions.ndim == 1 and act_dim == 1:
         actions = actions[:, None]
     rewards = _as_float32(data.rewards).reshape(-1)
-    for name, arr, dim in (
-        ("observations", obs, obs_dim),
-        ("next_observations", next_obs, obs_dim),
-        ("actions", actions, act_dim),
+    for name, arr, space in (
+        ("observations", obs, obs_space),
+        ("next_observations", next_obs, obs_space),
+        ("actions", actions, act_space),
     ):
-        if arr.ndim != 2 or arr.shape[1] != dim:
-            space = act_space if name == "actions" else obs_space
-            kind = "action" if name == "actions" else "observation"
-            raise DatasetError(
-                f"The dataset's {name} have shape {arr.shape} but the {kind} space {space} needs "
-                f"(N, {dim}); use the env the dataset was collected in."
-            )
+        check_array_shape(name, arr, space)
     if rewards.shape != (n,):
         raise DatasetError(f"rewards must hold one value per transition, got shape {np.shape(data.rewards)}.")
     for name, arr in (

@@ -9,7 +9,7 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from rcql_sb3.data.checks import check_finite_values, check_lengths
+from rcql_sb3.data.checks import check_array_shape, check_finite_values, check_lengths
 from rcql_sb3.data.info import DatasetError, DatasetInfo, optional_float
 from rcql_sb3.data.transitions import TransitionData
 
@@ -100,20 +100,16 @@ def from_mapping(
     if obs_space is None:
         obs_space = spaces.Box(-np.inf, np.inf, shape=obs.shape[1:], dtype=np.float32)
 
-    # the arrays as the caller passed them, before the last transition of each time-limited episode
-    # is dropped below: an error names their own shapes, and a NaN there is refused like one elsewhere
-    for name, arr, space in (("observations", obs, obs_space), ("actions", actions, act_space)):
-        shape = getattr(space, "shape", None)
-        if shape is not None and len(shape) == 1 and arr.shape[1:] != shape:
-            kind = "action" if name == "actions" else "observation"
-            raise DatasetError(
-                f"The dataset's {name} have shape {arr.shape} but the {kind} space {space} needs "
-                f"(N, {shape[0]}); use the env the dataset was collected in."
-            )
-    for name, arr in (("observations", obs), ("actions", actions), ("rewards", rewards)):
-        if np.issubdtype(arr.dtype, np.number):
-            check_finite_values(name, arr)
     if next_obs is None:
+        # validate() checks the transitions left once the last one of each time-limited episode is
+        # dropped: these checks see the arrays as passed, so that an error names their own shapes and
+        # a NaN in a dropped row is refused like one elsewhere
+        for name, arr, space in (("observations", obs, obs_space), ("actions", actions, act_space)):
+            if len(getattr(space, "shape", None) or ()) == 1:
+                check_array_shape(name, arr, space)
+        for name, arr in (("observations", obs), ("actions", actions), ("rewards", rewards)):
+            if np.issubdtype(arr.dtype, np.number):
+                check_finite_values(name, arr)
         obs, actions, rewards, next_obs, terms, truncs = _derive_next_observations(
             obs, actions, rewards, terms, truncs
         )
