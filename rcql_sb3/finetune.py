@@ -12,8 +12,10 @@ saved mid-way continues after ``load``.
 
 from __future__ import annotations
 
+import functools
 import io
 import pathlib
+from collections.abc import Callable
 from typing import Any, TypeVar
 
 import numpy as np
@@ -29,6 +31,7 @@ from stable_baselines3.common.vec_env import VecEnv, unwrap_vec_normalize
 from rcql_sb3.allocator import retain_freed_memory
 from rcql_sb3.buffers import StaticReplayBuffer
 from rcql_sb3.online_buffers import MixedReplayBuffer, check_offline_fraction
+from rcql_sb3.params import check_method_keywords
 
 SelfFinetune = TypeVar("SelfFinetune", bound="FinetuneMixin")
 
@@ -38,6 +41,37 @@ def train_freq_parts(train_freq: int | tuple | list | TrainFreq) -> tuple[Any, A
     if isinstance(train_freq, TrainFreq):  # the model's own (SB3 converts the tuple)
         return train_freq.frequency, train_freq.unit.value
     return tuple(train_freq) if isinstance(train_freq, (tuple, list)) else (train_freq, "step")
+
+
+def name_unknown_keywords(method: Callable[..., Any]) -> Callable[..., Any]:
+    """
+    Wrap a method so that a keyword it does not take is refused with the name a typo meant
+    (``learning_start`` -> ``learning_starts``), under the model's class name.
+    """
+
+    @functools.wraps(method)
+    def checked(self: Any, *args: Any, **kwargs: Any) -> Any:
+        check_method_keywords(f"{type(self).__name__}.{method.__name__}", method, kwargs)
+        return method(self, *args, **kwargs)
+
+    return checked
+
+
+class RecordTrainMeans(BaseCallback):
+    """
+    While fine-tuning, record the means of the latest ``train()`` call under ``train/`` at the start of
+    each rollout, right after that call: SAC's ``train()`` records its own values, so every dump (an
+    ``EvalCallback``'s too) carries the latest losses. Offline they are reduced at the logging interval
+    instead; online every env step fetches an action from the device anyway, so this adds no sync that
+    matters.
+    """
+
+    def _on_rollout_start(self) -> None:
+        for key, value in self.model.train_stats.reduce().items():
+            self.logger.record(f"train/{key}", value)
+
+    def _on_step(self) -> bool:
+        return True
 
 
 class FinetuneMixin:
@@ -64,6 +98,7 @@ class FinetuneMixin:
         buffer = self.replay_buffer
         return buffer.offline if isinstance(buffer, MixedReplayBuffer) else buffer
 
+    @name_unknown_keywords
     def finetune(
         self: SelfFinetune,
         total_timesteps: int,
@@ -332,12 +367,13 @@ class FinetuneMixin:
         if hasattr(self, "_on_offline_training_start"):
             internal = self._on_offline_training_start()
         self.replay_buffer = MixedReplayBuffer(self.offline_buffer, self.online_buffer, self.offline_fraction)
-        if internal:
-            # The algorithm's own callbacks (behavior refits) run before the user's at every env step.
-            # Both are initialised already (SB3's _setup_learn did the user's): initialising the list
-            # would initialise the user's callbacks a second time, so it only gets its model.
-            callback = CallbackList([*internal, callback])
-            callback.model = self  # type: ignore[assignment]
+        recorder = RecordTrainMeans()
+        recorder.init_callback(self)  # type: ignore[arg-type]
+        # The algorithm's own callbacks (the means' recorder, behavior refits) run before the user's at
+        # every env step. Both are initialised already (SB3's _setup_learn did the user's): initialising
+        # the list would initialise the user's callbacks a second time, so it only gets its model.
+        callback = CallbackList([recorder, *internal, callback])
+        callback.model = self  # type: ignore[assignment]
         return total_timesteps, callback
 
     def _check_finetune_env(self, env: GymEnv | None) -> None:

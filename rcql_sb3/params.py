@@ -36,6 +36,7 @@ __all__ = [
     "check_policy",
     "check_policy_kwargs",
     "check_load_keywords",
+    "check_method_keywords",
     "hyperparameters",
 ]
 
@@ -254,11 +255,35 @@ SAC_ONLINE_ARGUMENTS = {
 
 def _keyword_names(cls: type) -> list[str]:
     """:return: the arguments ``cls.__init__`` takes by keyword."""
+    return _function_keyword_names(cls.__init__)
+
+
+def _function_keyword_names(function: Callable[..., Any]) -> list[str]:
+    """:return: the arguments ``function`` takes by keyword (``self`` aside)."""
     return [
         n
-        for n, p in inspect.signature(cls.__init__).parameters.items()
+        for n, p in inspect.signature(function).parameters.items()
         if p.kind in (p.POSITIONAL_OR_KEYWORD, p.KEYWORD_ONLY) and n != "self"
     ]
+
+
+def check_method_keywords(owner: str, method: Callable[..., Any], keywords: Mapping[str, Any]) -> None:
+    """
+    Refuse keyword arguments that ``method`` does not take, with the name a typo meant: Python's own
+    error names the mixin that defines the method and suggests nothing.
+
+    :param owner: What the call is called in the message (``"RCQL.finetune"``).
+    :param method: The function whose signature decides (unbound).
+    :param keywords: The keyword arguments of the call.
+    :raises TypeError: for the first keyword ``method`` does not take.
+    """
+    accepted = _function_keyword_names(method)
+    for name in keywords:
+        if name in accepted:
+            continue
+        close = difflib.get_close_matches(name, accepted, n=1)
+        hint = f"did you mean {close[0]!r}?" if close else f"it takes {', '.join(accepted)}"
+        raise TypeError(f"{owner}() got an unexpected keyword argument {name!r}: {hint}")
 
 
 def online_argument_message(cls: type, name: str, head: str) -> str:

@@ -15,6 +15,7 @@ import yaml
 from stable_baselines3 import SAC
 from stable_baselines3.common.buffers import ReplayBuffer
 from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback, EvalCallback
+from stable_baselines3.common.logger import KVWriter, Logger
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
 
@@ -284,6 +285,14 @@ def test_discrete_env_or_mismatched_spaces_get_one_clear_error(tiny_dataset_id):
     ]:
         with pytest.raises(ValueError, match=message):
             model.finetune(10, **settings)
+    # a misspelt setting is named with the one it meant, under the model's class, not the mixin's
+    with pytest.raises(
+        TypeError, match=r"RCQL\.finetune\(\) .* 'learning_start': did you mean 'learning_starts'"
+    ):
+        model.finetune(10, learning_start=5)
+    with pytest.raises(TypeError, match=r"'action_noise': it takes total_timesteps, env, callback"):
+        model.finetune(10, action_noise=None)  # SAC's, no near name: the whole list
+    assert inspect.signature(RCQL.finetune).parameters["offline_fraction"].kind.name == "KEYWORD_ONLY"
     # nothing changed by a refused call
     assert model.online_buffer is None and model.offline_fraction == 0.5 and model.cql_alpha == 5.0
     assert model.env.observation_space == env.observation_space and model.num_timesteps == 0
@@ -376,6 +385,28 @@ def test_eval_callback_and_progress_bar_count_env_steps(tiny_dataset_id, tmp_pat
     assert list(np.load(tmp_path / "evaluations.npz")["timesteps"]) == [15, 30]
 
 
+def test_every_dump_while_finetuning_carries_the_latest_losses_as_in_sac(tiny_dataset_id):
+    """SAC's train() records its values, so an EvalCallback's dump has them too; so must finetune's."""
+
+    class Dumps(KVWriter):
+        def __init__(self):
+            self.dumps = []
+
+        def write(self, key_values, key_excluded, step=0):
+            self.dumps.append((step, dict(key_values)))
+
+    for settings in (CQL, {}):  # without and with the algorithm's own callbacks (refits)
+        model = make(hopper(10), tiny_dataset_id, **settings)
+        writer = Dumps()
+        model.set_logger(Logger(None, [writer]))
+        evaluation = EvalCallback(Monitor(hopper(10)), eval_freq=7, n_eval_episodes=1)
+        model.finetune(30, callback=evaluation, log_interval=1, learning_starts=3)
+        evaluation_dumps = [values for _, values in writer.dumps if "eval/mean_reward" in values]
+        assert len(evaluation_dumps) == 4
+        for values in evaluation_dumps:
+            assert {"train/critic_loss", "train/actor_loss", "train/learning_rate"} <= set(values)
+
+
 def test_finetune_of_an_untrained_model_pretrains_the_behavior_first(tiny_dataset_id, monkeypatch):
     """BC-initialised start: init_from_behavior copies π_ψ into the actor before the first env step."""
     model = make(hopper(), tiny_dataset_id, init_from_behavior=True)
@@ -445,10 +476,12 @@ def test_rcql_train_finetune_steps(tiny_dataset_id, tmp_path, capsys):
         ).read_text()
     )
     assert config["finetune"]["offline_fraction"] == 0.25
-    # the block's log_interval (episodes, SAC's) reaches finetune: every episode's end logs train/ rows
+    # the block's log_interval (episodes, SAC's) reaches finetune: episode ends log (SAC's default, 4,
+    # would log none in 20 steps), and the losses are in the log
     with open(Path(finetuned["model_path"]).parent / "progress.csv") as f:
-        rows = [row for row in csv.DictReader(f) if row.get("train/critic_loss")]
-    assert rows and all(row["rollout/ep_rew_mean"] for row in rows)
+        rows = list(csv.DictReader(f))
+    assert any(row.get("rollout/ep_rew_mean") for row in rows)
+    assert any(row.get("train/critic_loss") for row in rows)
 
     # without --finetune-steps nothing fine-tunes, and the block is not recorded
     plain = train.run_training(
