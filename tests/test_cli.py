@@ -18,7 +18,7 @@ from rcql_sb3 import BC, RCQL
 from rcql_sb3.cli import evaluate, plot, train
 from rcql_sb3.cli.common import CLIError
 from rcql_sb3.experiment import config as run_config
-from rcql_sb3.experiment.config import NON_ALGO_KEYS, parse_params, resolve_hyperparams
+from rcql_sb3.experiment.config import NON_ALGO_KEYS, eval_policy_kwargs, parse_params, resolve_hyperparams
 from rcql_sb3.params import HyperparameterError
 
 REPO = Path(__file__).resolve().parents[1]
@@ -750,3 +750,34 @@ def test_evaluate_takes_rl_zoo_enjoy_flags_and_the_last_checkpoint(tmp_path, cap
             evaluate.main([*common, *clash])
         assert exc.value.code == 2
         assert "not allowed with argument" in capsys.readouterr().err
+
+
+def test_a_continued_run_records_the_network_it_trains(tiny_dataset_id, tiny_model_zips, tmp_path, capsys):
+    """-i keeps the zip's network (as rl-zoo): config.yml says so, not the config's policy_kwargs."""
+    logs = tmp_path / "logs"
+    small = [p for p in TINY if not p.startswith("policy_kwargs")]
+    argv = ["--dataset", tiny_dataset_id, "-f", str(logs), "-n", "2", "--eval-freq", "-1", "--seed", "0"]
+    argv += ["-i", str(tiny_model_zips["rcql"]), "-params", "policy_kwargs:dict(net_arch=[64, 64])", *small]
+    code, out, err = run_main(train, argv, capsys)
+    assert code == 0, err
+    assert "keeps its own network, policy_kwargs dict(net_arch=[16, 16])" in out
+    task = tiny_dataset_id.replace("/", "-")
+    config = yaml.safe_load((logs / "rcql" / f"{task}_1" / task / "config.yml").read_text())
+    assert eval_policy_kwargs(config["policy_kwargs"]) == {"net_arch": [16, 16]}
+    assert RCQL.load(logs / "rcql" / f"{task}_1" / f"{task}.zip").policy.net_arch == [16, 16]
+
+
+def test_policy_kwargs_text_reads_back_as_the_models_network(tiny_dataset_id):
+    import gymnasium as gym
+    from torch import nn
+
+    from rcql_sb3.experiment.config import policy_kwargs_text
+
+    asked = {"net_arch": {"pi": [8], "qf": [8, 8]}, "activation_fn": nn.Tanh}
+    model = RCQL("MlpPolicy", gym.make("Hopper-v5"), dataset=tiny_dataset_id, policy_kwargs=dict(asked))
+    text = policy_kwargs_text(model)
+    assert eval_policy_kwargs(text) == asked  # SB3's and RCQL's own entries (use_sde, behavior_lr) left out
+    default = RCQL("MlpPolicy", gym.make("Hopper-v5"), dataset=tiny_dataset_id)
+    assert eval_policy_kwargs(policy_kwargs_text(default)) == {
+        "net_arch": {"pi": [256, 256], "qf": [256, 256]}
+    }

@@ -96,6 +96,40 @@ def eval_policy_kwargs(value: Any) -> dict[str, Any]:
     return result
 
 
+#: policy_kwargs the algorithms set themselves (SB3's use_sde; RCQL's behavior-network switches, which
+#: come from top-level hyperparameters): not the user's, so not written back into a config
+ALGORITHM_POLICY_KWARGS = frozenset({"use_sde", "behavior_lr", "use_behavior"})
+
+
+def policy_kwargs_text(model: Any) -> str:
+    """
+    A built model's ``policy_kwargs`` in rl-zoo's string form, with the network it really has: a
+    model continued with ``-i`` keeps its saved network, whatever the config says, and its saved
+    ``policy_kwargs`` lack ``net_arch`` where it was the default. :func:`eval_policy_kwargs` reads the
+    text back (``torch.nn`` classes are written ``nn.Name``).
+
+    :param model: an algorithm with its policy built
+    :return: e.g. ``"dict(net_arch=[64, 64])"``
+    """
+    import inspect
+
+    from torch import nn
+
+    def text(value: Any) -> str:
+        if inspect.isclass(value) and getattr(nn, value.__name__, None) is value:
+            return f"nn.{value.__name__}"
+        if isinstance(value, dict):
+            return "{" + ", ".join(f"{k!r}: {text(v)}" for k, v in value.items()) + "}"
+        if isinstance(value, (list, tuple)):
+            items = ", ".join(text(v) for v in value)
+            return f"[{items}]" if isinstance(value, list) else f"({items}{',' if len(value) == 1 else ''})"
+        return repr(value)
+
+    kwargs = {k: v for k, v in (model.policy_kwargs or {}).items() if k not in ALGORITHM_POLICY_KWARGS}
+    kwargs["net_arch"] = model.policy.net_arch
+    return "dict(" + ", ".join(f"{k}={text(v)}" for k, v in sorted(kwargs.items())) + ")"
+
+
 def config_dir() -> Traversable:
     """
     :return: the folder of the shipped ``<algo>.yml`` files, the package data ``rcql_sb3.zoo_configs``: in

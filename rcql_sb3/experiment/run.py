@@ -27,7 +27,7 @@ from rcql_sb3.experiment.callbacks import (
     make_eval_callback,
     make_logger,
 )
-from rcql_sb3.experiment.config import RunSpec, resolve_run
+from rcql_sb3.experiment.config import RunSpec, eval_policy_kwargs, policy_kwargs_text, resolve_run
 from rcql_sb3.experiment.errors import TrainingInterrupted, UserError
 from rcql_sb3.experiment.finetune import run_finetune
 from rcql_sb3.experiment.folder import make_run_folder, marks_failure, write_run_config
@@ -271,6 +271,28 @@ def build_model(
         raise
 
 
+def keep_loaded_network(spec: RunSpec, model: Any, trained_agent: str | Path, verbose: int) -> RunSpec:
+    """
+    The run as ``config.yml`` records it when it continues ``-i`` model.zip: with the ``policy_kwargs``
+    of the network the model has, which the zip decides (as in rl-zoo), not the config's; a note says
+    so when the config asked for another.
+
+    :param spec: the run as resolved from the config
+    :param model: the loaded model
+    :param trained_agent: the ``-i`` zip
+    :param verbose: 1 prints the note
+    :return: the run with the model's ``policy_kwargs``
+    """
+    loaded = policy_kwargs_text(model)
+    asked = spec.hyperparams.get("policy_kwargs")
+    if asked is not None and verbose >= 1 and eval_policy_kwargs(asked) != eval_policy_kwargs(loaded):
+        print(
+            f"note: -i {trained_agent} keeps its own network, policy_kwargs {loaded}; the config's "
+            f"policy_kwargs {asked} are not used (config.yml records the model's)"
+        )
+    return dataclasses.replace(spec, hyperparams={**spec.hyperparams, "policy_kwargs": loaded})
+
+
 def stretches(resume: TrainingCheckpoint | None) -> list[dict[str, Any]]:
     """
     The stretches of a run, as its checkpoints keep them: for each, the step it started from and the
@@ -447,6 +469,9 @@ def run_training(
     if resume is not None:
         check_resume_matches(resume, spec)
     model = build_model(spec, train_env, data, device, trained_agent, resume)
+    # config.yml says which network the run trains; the checkpoints keep the config's spec, which a
+    # resumed run is checked against
+    recorded = spec if trained_agent is None else keep_loaded_network(spec, model, trained_agent, verbose)
     run_path = make_run_folder(log_folder, spec, resume.meta["run_name"] if resume is not None else None)
     finished = run_path / "finetune" / f"{spec.task}.zip"
     if resume is not None and spec.finetune_steps > 0 and finished.is_file():
@@ -457,7 +482,7 @@ def run_training(
     # from here on a failure leaves the folder marked FAILED (rcql-evaluate and rcql-plot skip it), an
     # interruption saves the model so far and marks it INTERRUPTED (they take it)
     with marks_failure(run_path):
-        config_path = write_run_config(run_path, spec, cli_args)
+        config_path = write_run_config(run_path, recorded, cli_args)
         if verbose >= 1:
             before = pretraining(model) if resume is None else ""
             print(
@@ -535,7 +560,7 @@ def run_training(
             "run_path": str(run_path),
             "model_path": str(model_path),
             "config_path": str(config_path),
-            "hyperparams": spec.hyperparams,
+            "hyperparams": recorded.hyperparams,
             "resolved_hyperparams": resolved_hyperparams(spec),
             "n_timesteps": spec.n_timesteps,
             "train_time_s": train_time,
