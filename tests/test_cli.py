@@ -208,7 +208,11 @@ def test_train_evaluate_plot_end_to_end(tiny_dataset_id, tmp_path, capsys):
         assert (run / name).is_file(), name
     config = yaml.safe_load((run / task / "config.yml").read_text())
     assert config["n_timesteps"] == 30 and config["batch_size"] == 16 and config["dataset"] == tiny_dataset_id
-    assert yaml.safe_load((run / task / "args.yml").read_text())["seed"] == 1
+    args = yaml.safe_load((run / task / "args.yml").read_text())
+    assert args["seed"] == 1
+    # -params as the mapping they mean, as rl-zoo's args.yml holds them
+    assert args["hyperparams"]["batch_size"] == 16 and args["hyperparams"]["n_action_samples"] == 2
+    assert args["hyperparams"]["policy_kwargs"] == "dict(net_arch=[16, 16])"
     with np.load(run / "evaluations.npz") as data:
         np.testing.assert_array_equal(data["timesteps"], [10, 20, 30])
         assert data["results"].shape == (3, 2) and "normalized_scores" in data

@@ -30,6 +30,7 @@ from rcql_sb3.cli.common import OneLineArgumentParser, run_cli, terminate_as_int
 from rcql_sb3.datasets import DEFAULT_DATASET_ID
 from rcql_sb3.experiment.algos import ALGOS
 from rcql_sb3.experiment.config import parse_params
+from rcql_sb3.experiment.records import jsonable
 from rcql_sb3.experiment.run import run_training
 
 __all__ = ["build_parser", "main", "run_training"]  # run_training: the library function, kept importable here
@@ -124,6 +125,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
 
     def run(args: argparse.Namespace) -> int:
+        hyperparams = parse_params(args.hyperparams)
+        # args.yml keeps -params as the mapping they mean, as rl-zoo's does, not as the typed strings
+        cli_args = {**vars(args), "hyperparams": jsonable(hyperparams)}
         # a killed job saves its model so far, as Ctrl-C does
         with terminate_as_interrupt():
             run_training(
@@ -132,7 +136,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 n_timesteps=args.n_timesteps,
                 seed=None if args.seed < 0 else args.seed,
                 log_folder=args.log_folder,
-                hyperparams=parse_params(args.hyperparams),
+                hyperparams=hyperparams,
                 env=args.env,
                 conf_file=args.conf_file,
                 eval_freq=args.eval_freq,
@@ -145,7 +149,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 log_interval=1000 if args.log_interval < 0 else args.log_interval,
                 num_threads=args.num_threads,
                 verbose=args.verbose,
-                cli_args=vars(args),
+                cli_args=cli_args,
                 checkpoint_dir=args.checkpoint_dir,
                 checkpoint_freq=args.checkpoint_freq,
                 finetune_steps=args.finetune_steps,
