@@ -19,6 +19,7 @@ from stable_baselines3.common.utils import configure_logger, polyak_update
 
 from rcql_sb3.offline import TrainStats
 from rcql_sb3.policies import sample_squashed_gaussian, set_obs_normalization, squashed_gaussian_log_prob
+from rcql_sb3.stacklevel import user_stacklevel
 
 SelfBehaviorMixin = TypeVar("SelfBehaviorMixin", bound="BehaviorMixin")
 
@@ -66,7 +67,7 @@ class BehaviorMixin:
             warnings.warn(
                 f"init_from_behavior=True is ignored: this model has already taken {self._n_updates} "
                 f"gradient steps, and its actor and critics are kept ({kept}).",
-                stacklevel=2,
+                stacklevel=user_stacklevel(),
             )
             if not self.uses_behavior:  # CQL mode: π_ψ would only have warm-started the actor
                 self._behavior_pretrained = True

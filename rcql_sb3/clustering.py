@@ -100,6 +100,8 @@ from pathlib import Path
 
 import numpy as np
 
+from rcql_sb3.stacklevel import user_stacklevel
+
 __all__ = ["cluster_states", "default_cache_dir", "knn_search", "ALGORITHM_VERSION"]
 
 # Bump when the algorithm changes, so stale cache files are not reused.
@@ -215,7 +217,7 @@ def resolve_method(method: str, n: int, exact_below: int = 50_000) -> str:
                 warnings.warn(
                     f"faiss is not installed: clustering {n} states with scikit-learn's exact search "
                     "will take long. `pip install faiss-cpu` makes it fast.",
-                    stacklevel=3,
+                    stacklevel=user_stacklevel(),
                 )
             return "sklearn"
         return "faiss-exact" if n < exact_below else "faiss-ivf"

@@ -17,6 +17,8 @@ from typing import Any
 
 import torch as th
 
+from rcql_sb3.stacklevel import user_stacklevel
+
 
 class CompiledStepMixin:
     """``_compiled_gradient_step``: RCQL's ``_backward`` and ``_optimize`` under ``torch.compile``."""
@@ -60,7 +62,7 @@ class CompiledStepMixin:
                 f"({type(error).__name__}: {message[:300]}); training {redo} in eager mode (same losses and "
                 "updates, without the speed-up).",
                 RuntimeWarning,
-                stacklevel=2,
+                stacklevel=user_stacklevel(),
             )
             for optimizer in self._optimizers().values():
                 optimizer.zero_grad()

@@ -21,6 +21,7 @@ from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import VecEnv
 
 from rcql_sb3.data import DatasetInfo, normalized_score
+from rcql_sb3.stacklevel import user_stacklevel
 
 __all__ = [
     "D4RL_REF_SCORES",
@@ -281,7 +282,7 @@ class NormalizedEvalCallback(EvalCallback):
                 f"(ref_min_score={self.ref_min_score}, ref_max_score={self.ref_max_score}), so no "
                 "eval/normalized_score: pass ref_min_score= and ref_max_score=, or add them to the "
                 "dataset's metadata.",
-                stacklevel=2,
+                stacklevel=user_stacklevel(),
             )
 
     def _log_success_callback(self, locals_: dict[str, Any], globals_: dict[str, Any]) -> None:

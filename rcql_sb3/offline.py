@@ -36,6 +36,7 @@ from rcql_sb3.params import (
     env_spec,
 )
 from rcql_sb3.saved_zip import saved_policy_class
+from rcql_sb3.stacklevel import user_stacklevel
 
 
 def refuse_episode_callbacks(callback: BaseCallback) -> None:
@@ -241,7 +242,7 @@ def warn_if_other_env(env: Any, info: DatasetInfo) -> None:
             f"{made_as(spec)}: their spaces match, their dynamics or rewards may not. Train with the "
             "dataset's env (rcql_sb3.data.recover_env) unless that is what you mean.",
             UserWarning,
-            stacklevel=5,  # the constructor's caller
+            stacklevel=user_stacklevel(),
         )
 
 
@@ -372,6 +373,15 @@ class OfflineAlgorithmMixin:
             self.policy.set_obs_normalization(buffer.obs_mean, buffer.obs_std)
         self.dataset_info = buffer.dataset_info
         warn_if_other_env(self.env, self.dataset_info)
+        if self.batch_size > buffer.size():
+            # SB3's sampling is with replacement, so this trains, but every batch repeats transitions
+            warnings.warn(
+                f"batch_size {self.batch_size} is larger than the dataset ({buffer.size()} transitions): "
+                "every batch repeats transitions. Use a batch_size of at most the dataset's size, or more "
+                "data.",
+                UserWarning,
+                stacklevel=user_stacklevel(),
+            )
 
     def _buffer_cluster_size(self) -> int | None:
         """Cluster size of the buffer's state clusters; None (the default) builds none: only the optimality

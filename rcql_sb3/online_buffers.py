@@ -19,6 +19,7 @@ from gymnasium import spaces
 from stable_baselines3.common.buffers import DictReplayBuffer, ReplayBuffer
 
 from rcql_sb3.buffers import StaticReplayBuffer
+from rcql_sb3.stacklevel import user_stacklevel
 
 __all__ = ["MixedReplayBuffer", "MixedReplayBufferSamples", "replay_buffer_episodes"]
 
@@ -378,7 +379,7 @@ def replay_buffer_episodes(
         warnings.warn(
             "The replay buffer has no timeouts (handle_timeout_termination=False) and no "
             "max_episode_steps was given: every episode end is recorded as a termination.",
-            stacklevel=2,
+            stacklevel=user_stacklevel(),
         )
     n_transitions = int(sum(len(ep["actions"]) for ep in episodes))
     return ReplayEpisodes(episodes, n_transitions, n_dropped, n_placeholder, n_inferred, n_cut)

@@ -22,6 +22,8 @@ from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from typing import Any
 
+from rcql_sb3.stacklevel import user_stacklevel
+
 __all__ = [
     "HYPERPARAMETERS",
     "COMPILE_MODES",
@@ -520,6 +522,6 @@ def check_env(env: Any, algo: str, verbose: int = 0, needed: bool = True) -> Any
             "wrapped in VecNormalize(norm_obs=True): observations it gives the model are scaled twice. "
             "Pass the env without VecNormalize (raw observations, as in the dataset).",
             UserWarning,
-            stacklevel=3,
+            stacklevel=user_stacklevel(),
         )
     return env

@@ -20,6 +20,8 @@ from stable_baselines3.common.type_aliases import PyTorchObs, Schedule
 from stable_baselines3.sac.policies import Actor, SACPolicy
 from torch import nn
 
+from rcql_sb3.stacklevel import user_stacklevel
+
 # Actions are clamped this far inside (-1, 1) before atanh: data collected by clipping a Gaussian
 # (PPO) sits exactly on the bounds, where the squashed density is infinite.
 ACTION_EPS = 1e-4
@@ -76,7 +78,7 @@ def warn_if_unnormalized(features_extractor_class: type[BaseFeaturesExtractor]) 
             "NormalizedFlattenExtractor: it gets the observations as the env gives them. The dataset's "
             "mean and std are applied by NormalizedFlattenExtractor (or a subclass of it) alone.",
             UserWarning,
-            stacklevel=3,
+            stacklevel=user_stacklevel(),
         )
 
 

@@ -37,6 +37,7 @@ from rcql_sb3.policies import (
     sample_squashed_gaussian,
     squashed_gaussian_log_prob,
 )
+from rcql_sb3.stacklevel import user_stacklevel
 
 
 class CriticLoss(NamedTuple):
@@ -273,7 +274,7 @@ class RCQL(OfflineAlgorithmMixin, FinetuneMixin, BehaviorMixin, CompiledStepMixi
                 "emulated, so a step is slower than in fp32 (2.4x with AVX-512, ~15x with AVX2 only, "
                 "benchmarks/FINDINGS.md §5 and §7); precision='fp32' is the faster choice on this machine",
                 UserWarning,
-                stacklevel=2,
+                stacklevel=user_stacklevel(),
             )
         self.train_stats = TrainStats("RCQL")
         self._refit_callback: BehaviorRefitCallback | None = None

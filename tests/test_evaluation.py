@@ -108,8 +108,10 @@ def test_eval_callback_without_references_keeps_sb3_file(tmp_path, pendulum_mode
     )
     with pytest.warns(
         UserWarning, match="no reference scores .*so no eval/normalized_score: pass ref_min_score"
-    ):
+    ) as warned:
         pendulum_model.learn(4, callback=callback)  # said before training, not found out after it
+    # at the user's learn call, not in SB3's callbacks.py that calls the callback
+    assert {w.filename for w in warned if "reference scores" in str(w.message)} == {__file__}
     with np.load(tmp_path / "evaluations.npz") as data:
         assert set(data.files) == {"timesteps", "results", "ep_lengths"}
     assert not callback.has_reference_scores

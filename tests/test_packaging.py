@@ -83,6 +83,7 @@ LAYERS = [
         "hardware",
         "saved_zip",
         "denormals",
+        "stacklevel",
     ),
     ("policies", "callbacks", "evaluation", "offline", "finetune", "checkpoint", "behavior", "compiled"),
     ("rcql", "bc"),

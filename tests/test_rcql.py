@@ -899,3 +899,19 @@ def test_cql_mode_runs_are_named_cql_by_default(env, tiny_dataset_id, monkeypatc
     make(env, tiny_dataset_id).learn(1)
     make(env, tiny_dataset_id).learn(1, tb_log_name="mine")
     assert names == ["CQL", "RCQL", "mine"]
+
+
+def test_a_batch_larger_than_the_dataset_is_warned_of(tiny_dataset_id):
+    import warnings
+
+    n = RCQL("MlpPolicy", "Hopper-v5", dataset=tiny_dataset_id, batch_size=16).replay_buffer.size()
+    message = rf"batch_size {n + 1} is larger than the dataset \({n} transitions\)"
+    with pytest.warns(UserWarning, match=message) as warned:
+        BC("MlpPolicy", "Hopper-v5", dataset=tiny_dataset_id, batch_size=n + 1)
+    with pytest.warns(UserWarning, match=message) as warned_again:
+        RCQL("MlpPolicy", "Hopper-v5", batch_size=n + 1).set_dataset(tiny_dataset_id)
+    # each at the line that asked for it, through SB3's constructor or not (rcql_sb3/stacklevel.py)
+    assert {w.filename for w in [*warned, *warned_again] if "batch_size" in str(w.message)} == {__file__}
+    with warnings.catch_warnings():
+        warnings.filterwarnings("error", message="batch_size")
+        RCQL("MlpPolicy", "Hopper-v5", dataset=tiny_dataset_id, batch_size=n)

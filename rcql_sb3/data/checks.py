@@ -11,6 +11,7 @@ from gymnasium import spaces
 
 from rcql_sb3.data.info import DatasetError
 from rcql_sb3.data.transitions import TransitionData
+from rcql_sb3.stacklevel import user_stacklevel
 
 # Actions this far outside the bounds (relative to the bound width) are float noise: clip silently.
 _ACTION_TOLERANCE = 1e-5
@@ -64,7 +65,9 @@ def _check_space_match(dataset_space: spaces.Box, env_space: spaces.Box, kind: s
                 raise DatasetError(f"{message}; use the env the dataset was collected in.")
             # observations are standardised with the dataset's statistics, never scaled by the bounds
             warnings.warn(
-                f"{message}: is it the env the dataset was collected in?", UserWarning, stacklevel=4
+                f"{message}: is it the env the dataset was collected in?",
+                UserWarning,
+                stacklevel=user_stacklevel(),
             )
             return
 
@@ -182,6 +185,6 @@ def _clip_actions(actions: np.ndarray, action_space: spaces.Box) -> np.ndarray:
             "they are clipped to the bounds (the env applies clipped controls too). Check that the dataset "
             "matches the env if this is unexpected.",
             UserWarning,
-            stacklevel=4,
+            stacklevel=user_stacklevel(),
         )
     return np.clip(actions, low, high)

@@ -12,6 +12,7 @@ from gymnasium import spaces
 from rcql_sb3.data.checks import check_array_shape, check_finite_values, check_lengths
 from rcql_sb3.data.info import DatasetError, DatasetInfo, optional_float
 from rcql_sb3.data.transitions import TransitionData
+from rcql_sb3.stacklevel import user_stacklevel
 
 
 def _pick(mapping: Mapping, names: Sequence[str], required: bool = True) -> np.ndarray | None:
@@ -171,7 +172,7 @@ def _mark_unflagged_ends(
         "start at their next observation, and carry no terminal or timeout flag: taken as episode ends "
         "(timeouts). Add the flags to the mapping to silence this.",
         UserWarning,
-        stacklevel=4,
+        stacklevel=user_stacklevel(),
     )
     truncs = truncs.copy()
     truncs[where] = True
