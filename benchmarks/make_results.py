@@ -724,8 +724,13 @@ def tuning_section(db: Path) -> list[str]:
     return lines
 
 
-def reevaluation_section(path: Path) -> list[str]:
-    """The 100k runs' final models re-run for many episodes (``benchmarks/reevaluate.py``), when done."""
+def reevaluation_section(path: Path, title: str = "Final policies re-evaluated (100k)") -> list[str]:
+    """
+    The 100k runs' final models re-run for many episodes (``benchmarks/reevaluate.py``), when done.
+
+    :param path: the script's ``--out`` file
+    :param title: the section's heading (the held-out seed's re-evaluation has its own)
+    """
     from reevaluate import checkpoint_table, table  # a sibling script: benchmarks/ is on sys.path
 
     if not path.is_file():
@@ -736,7 +741,7 @@ def reevaluation_section(path: Path) -> list[str]:
     episodes = sorted({r["episodes"] for r in result["runs"]}) or ["no"]
     return [
         "",
-        "### Final policies re-evaluated (100k)",
+        f"### {title}",
         "",
         f"`benchmarks/reevaluate.py` ({path.name}): each finished run's final model, "
         f"{'/'.join(map(str, episodes))} more",
@@ -897,6 +902,10 @@ def main() -> None:
     else:
         heldout_runs, running = [], []
     lines += heldout_section(heldout_runs, running, long_runs, planned_heldout_runs(), planned_long_runs())
+    # python benchmarks/reevaluate.py --results benchmarks/results/heldout --out <this file>
+    lines += reevaluation_section(
+        heldout_dir.parent / "heldout_reevaluation.json", "Held-out seed's final policies re-evaluated"
+    )
     lines += tuning_section(Path(args.tuning))
     lines += finetune_section(Path(args.finetune_results))
     out.write_text("\n".join(lines) + "\n")

@@ -78,6 +78,8 @@ def test_reevaluation_scores_each_final_and_pairs_rcql_with_cql(
     rows = [line for line in "\n".join(lines).splitlines() if line.startswith(f"| {TASK} |")]
     assert len(rows) == 3  # cql, rcql, and their difference for seed 0
     assert benchmark_script("make_results").reevaluation_section(tmp_path / "none.json") == []
+    heldout = benchmark_script("make_results").reevaluation_section(out, "Held-out seed's final policies")
+    assert heldout[1] == "### Held-out seed's final policies" and heldout[2:] == lines[2:]
 
 
 def test_a_checkpoint_is_reevaluated_beside_its_steps_own_evaluation(
