@@ -478,6 +478,7 @@ def long_section(
         + "; ".join(per_dataset)
         + ".",
     ]
+    lines += defaults_section(runs)
     lines += diagnostics_table(runs, "### Diagnostics at 100k (per run)", [])
     lines += gait_table(runs)
     lines += ["", "### Learning curves (100k; band: min to max over seeds)", ""]
@@ -489,6 +490,44 @@ def long_section(
         plot_curves(task, by_task[task], png, spread="range")
         lines.append(f"![{task} at 100k](plots/{png.name})")
     return lines
+
+
+def defaults_section(runs: list[dict]) -> list[str]:
+    """
+    RCQL at its defaults (``rcql-untuned``, what a user gets out of the box) against each CQL setting
+    that ran on its dataset, by the verdict's measure: a report beside the verdict, not part of it (the
+    verdict compares the tuned values, as the issue asks).
+
+    :param runs: the 100k comparison's finished records
+    """
+    rows = []
+    for task in dataset_order({r["task"]: None for r in runs}):
+        of_task = [r for r in runs if r["task"] == task]
+        defaults = [r for r in of_task if r["algo"] == "rcql-untuned"]
+        if not defaults:
+            continue
+        for against in ("cql", "cql-untuned"):
+            cql = [r for r in of_task if r["algo"] == against]
+            if cql:
+                seeds, cells, outcome = verdict(cql, defaults)
+                seeds_text = ", ".join(map(str, seeds)) or "–"
+                rows.append(f"| {task} | {against} | {seeds_text} | " + " | ".join(cells) + f" | {outcome} |")
+    if not rows:
+        return []
+    return [
+        "",
+        "### RCQL at its defaults − CQL per seed (100k; beside the verdict, not part of it)",
+        "",
+        "`rcql-untuned` (the config's `default` entry: what `rcql-train --algo rcql` gets for a dataset",
+        "without an entry of its own) against each CQL setting of its dataset, by the verdict's measure.",
+        "On the medium tiers the tuned",
+        "CQL's values are CQL's defaults (η = 5, no warm start), so there this row is defaults against",
+        "defaults; the verdict above compares the tuned RCQL, as the issue asks.",
+        "",
+        "| dataset | against | seeds | final | last-3 | all evaluations | ≥ CQL + 10 in every seed |",
+        "|---|---|---|---|---|---|---|",
+        *rows,
+    ]
 
 
 def in_progress(long_dir: Path) -> list[dict]:

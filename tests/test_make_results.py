@@ -251,3 +251,20 @@ def test_the_campaign_queues_the_heldout_runs_that_make_results_reads(make_resul
         ("cql-untuned", "bench/hopper/random-v0"), ("cql", "bench/hopper/medium-v0"),
         ("rcql", "bench/hopper/medium-v0"),
     }  # fmt: skip
+
+
+def test_rcql_at_its_defaults_is_reported_beside_the_verdict_not_in_it(make_results, tmp_path):
+    runs = [record("cql", s, [10.0, 20.0, 30.0]) for s in (0, 1)]
+    runs += [record("rcql", s, [10.0, 20.0, 31.0]) for s in (0, 1)]  # the tuned: +0.3, "no"
+    runs += [record("rcql-untuned", 0, [10.0, 40.0, 50.0]), record("rcql-untuned", 1, [10.0, 35.0, 45.0])]
+    lines = make_results.long_section(runs, tmp_path)
+    assert verdict_row(lines).endswith("| no |")
+    assert any(line.endswith(f"{TASK}: **no**.") for line in lines)  # the defaults do not change it
+    row = next(line for line in lines if line.startswith(f"| {TASK} | cql | 0, 1 |"))
+    assert row.endswith("| yes |") and "+13.3 / +10.0" in row  # last-3: 33.3 / 30 against 20
+    runs[-1] = record("rcql-untuned", 1, [10.0, 30.0, 45.0])  # +8.3 in seed 1
+    row = next(
+        line for line in make_results.long_section(runs, tmp_path) if line.startswith(f"| {TASK} | cql |")
+    )
+    assert row.endswith("| no |")
+    assert make_results.defaults_section(runs[:4]) == []  # no run at the defaults: no section
