@@ -31,10 +31,13 @@ changes nothing):
    to a machine with AVX-512 (with AVX2 only a bf16 step is ~15x slower than fp32, FINDINGS §7);
 5. issue 18's offline → online benchmark (``bench_finetune.py``, CQL and RCQL, seeds 0–1; its offline
    phase resumes from checkpoints, its online phase starts again when stopped);
-6. a held-out seed (2) of the hopper verdicts' runs, into ``benchmarks/results/heldout``: the tuning
+6. RCQL at its defaults on halfcheetah-medium, seeds 0 and 1 (into ``benchmarks/results/long``): does
+   the defaults' lead over CQL on hopper-medium hold on another medium tier?
+7. a held-out seed (2) of the hopper verdicts' runs, into ``benchmarks/results/heldout``: the tuning
    studies tuned on hopper with seeds 0 and 1, so the hopper verdicts rest on the seeds that chose the
    values; seed 2 ran no trial (halfcheetah's runs need none: no study ran on halfcheetah). RCQL, CQL
-   and CQL at η = 5 on hopper-random, then CQL and RCQL on hopper-medium.
+   and CQL at η = 5 on hopper-random, then CQL and RCQL on hopper-medium, then RCQL at its defaults
+   on hopper-medium (a third seed for its lead over CQL).
 
 A worker with nothing ready (the other worker is running the last trial of a study that the next
 runs wait for) sleeps and asks again; it exits when every job is done or held by a live worker.
@@ -158,6 +161,17 @@ def finetune_cells() -> list[Cell]:
     return [Cell("finetune", algo, task, seed) for seed in SEEDS for algo in ("cql", "rcql")]
 
 
+def defaults_cells() -> list[Cell]:
+    """
+    RCQL at its defaults on halfcheetah-medium, seeds 0 and 1, after everything the issues ask for.
+    Queued on 2026-12-23, when the untuned RCQL on hopper-medium had finished (last-3 +41.2 and +34.3
+    over CQL, whose tuned values there are its defaults) and before any of these runs started, with
+    their reading fixed in FINDINGS §8: does the defaults' lead over CQL hold on another medium tier,
+    whose tuned RCQL took hopper-medium's values?
+    """
+    return [Cell("long", "rcql-untuned", "bench/halfcheetah/medium-v0", seed) for seed in SEEDS]
+
+
 def heldout_cells() -> list[Cell]:
     """
     Seed 2 of the runs behind the hopper verdicts, after everything the issues ask for. Queued on
@@ -167,7 +181,10 @@ def heldout_cells() -> list[Cell]:
     """
     random_tier, medium = HOPPER[1], HOPPER[0]
     cells = [Cell("heldout", algo, random_tier, HELDOUT_SEED) for algo in ("cql", "rcql", "cql-untuned")]
-    return cells + [Cell("heldout", algo, medium, HELDOUT_SEED) for algo in ("cql", "rcql")]
+    cells += [Cell("heldout", algo, medium, HELDOUT_SEED) for algo in ("cql", "rcql")]
+    # added on 2026-12-23, when the untuned RCQL's two seeds had finished, before any held-out run: a
+    # third seed for its lead over CQL (the same held-out CQL run), read by the same rule
+    return [*cells, Cell("heldout", "rcql-untuned", medium, HELDOUT_SEED)]
 
 
 def is_tuned(zoo: Path, config: str, task: str) -> bool:
@@ -244,7 +261,7 @@ class Queue:
         # a study that filled meanwhile gets its values written; the others say how far they are
         said = write_zoo(self.storage, self.trials, self.zoo, write=not dry_run)
         self.studies = [line for line in said if "->" not in line]
-        for cell in long_cells() + finetune_cells() + heldout_cells():
+        for cell in long_cells() + finetune_cells() + defaults_cells() + heldout_cells():
             path = self.record(cell)
             if path.exists():
                 continue

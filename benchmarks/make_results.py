@@ -365,9 +365,9 @@ def gait_table(runs: list[dict]) -> list[str]:
 
 def planned_long_runs() -> set[tuple[str, str]]:
     """(algo, dataset) of every 100k run ``benchmarks/campaign.py`` queues, run or not."""
-    from campaign import long_cells  # a sibling script: benchmarks/ is on sys.path
+    from campaign import defaults_cells, long_cells  # a sibling script: benchmarks/ is on sys.path
 
-    return {(cell.algo, cell.task) for cell in long_cells()}
+    return {(cell.algo, cell.task) for cell in long_cells() + defaults_cells()}
 
 
 def dataset_verdict(outcomes: list[str]) -> str:
@@ -703,6 +703,21 @@ def heldout_section(
         else:
             reading = "agrees" if said == before else "disagrees"
         readings.append(f"{task}: seed 2 says **{said}**, seeds 0 and 1 **{before}**: {reading}")
+        if ("rcql-untuned", task) in planned or (task, "rcql-untuned") in finished:
+            # RCQL at its defaults against CQL (defaults_section), by the same rule, beside the verdict
+            def of(runs: list[dict], algo: str, task: str = task) -> list[dict]:
+                return [r for r in runs if r["task"] == task and r["algo"] == algo]
+
+            _, cells, said = verdict(of(heldout, "cql"), of(heldout, "rcql-untuned"), seeds_needed=1)
+            before = verdict(of(comparison, "cql"), of(comparison, "rcql-untuned"))[2]
+            if said.startswith("not") or before.startswith("not"):
+                reading = "not yet"
+            else:
+                reading = "agrees" if said == before else "disagrees"
+            readings.append(
+                f"{task}, RCQL at its defaults against cql (final / last-3 / all: {' / '.join(cells)}): "
+                f"seed 2 says **{said}**, seeds 0 and 1 **{before}**: {reading}"
+            )
     return lines + ["", *(f"- {line}." for line in readings)]
 
 

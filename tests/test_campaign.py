@@ -202,15 +202,22 @@ def test_the_held_out_seed_runs_last_into_its_own_folder_with_the_verdicts_setti
         "cql-untuned bench/hopper/random-v0 seed 2 (held out)",
         "cql bench/hopper/medium-v0 seed 2 (held out)",
         "rcql bench/hopper/medium-v0 seed 2 (held out)",
+        "rcql-untuned bench/hopper/medium-v0 seed 2 (held out)",  # a third seed for the defaults' row
     ]
     # every algorithm of a hopper verdict row runs at the held-out seed: none is left out
     verdict_algos = {(c.algo, c.task) for c in campaign.long_cells() if c.task in campaign.HOPPER}
     verdict_algos -= {(a, t) for a, t in verdict_algos if a in ("bc", "rcql-untuned", "rcql-bf16")}
-    assert {(c.algo, c.task) for c in heldout} == verdict_algos
-    done = campaign.long_cells() + campaign.finetune_cells()
+    assert {(c.algo, c.task) for c in heldout[:-1]} == verdict_algos
+    # RCQL at its defaults on halfcheetah-medium comes after the issues' cells, before the held-out seed
+    defaults = campaign.defaults_cells()
+    assert [c.name for c in defaults] == [
+        f"rcql-untuned bench/halfcheetah/medium-v0 seed {s}" for s in (0, 1)
+    ]
+    assert all(queue.record(c).parent == queue.long for c in defaults)
+    done = campaign.long_cells() + campaign.finetune_cells() + defaults
     for cell in done[:-1]:
         queue.record(cell).write_text("{}")
-    assert queue.next_cell() == done[-1]  # the issues' cells first, the last fine-tuning run too
+    assert queue.next_cell() == done[-1]  # the issues' cells first, then the defaults' halfcheetah runs
     queue.record(done[-1]).write_text("{}")
     cell = queue.next_cell()
     assert cell == heldout[0]

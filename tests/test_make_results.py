@@ -249,7 +249,7 @@ def test_the_campaign_queues_the_heldout_runs_that_make_results_reads(make_resul
     assert make_results.planned_heldout_runs() == {
         ("cql", "bench/hopper/random-v0"), ("rcql", "bench/hopper/random-v0"),
         ("cql-untuned", "bench/hopper/random-v0"), ("cql", "bench/hopper/medium-v0"),
-        ("rcql", "bench/hopper/medium-v0"),
+        ("rcql", "bench/hopper/medium-v0"), ("rcql-untuned", "bench/hopper/medium-v0"),
     }  # fmt: skip
 
 
@@ -268,3 +268,20 @@ def test_rcql_at_its_defaults_is_reported_beside_the_verdict_not_in_it(make_resu
     )
     assert row.endswith("| no |")
     assert make_results.defaults_section(runs[:4]) == []  # no run at the defaults: no section
+
+
+def test_the_held_out_seed_reads_rcql_at_its_defaults_by_the_same_rule(make_results, tmp_path):
+    comparison = [record("cql", s, [10.0, 20.0, 30.0]) for s in (0, 1)]
+    comparison += [record("rcql", s, [10.0, 20.0, 30.0]) for s in (0, 1)]
+    comparison += [record("rcql-untuned", s, [40.0, 50.0, 60.0]) for s in (0, 1)]  # +30 in each seed
+    planned = {("cql", TASK), ("rcql", TASK), ("rcql-untuned", TASK)}
+    lines = make_results.heldout_section([], [], comparison, planned)
+    assert lines[-1] == (
+        f"- {TASK}, RCQL at its defaults against cql (final / last-3 / all: – / – / –): "
+        "seed 2 says **not yet (0 of 1 seeds)**, seeds 0 and 1 **yes**: not yet."
+    )
+    held = [record("cql", 2, [10.0, 20.0, 30.0]), record("rcql-untuned", 2, [10.0, 25.0, 35.0])]  # +5
+    lines = make_results.heldout_section(held, [], comparison, planned)
+    assert lines[-1].endswith("seed 2 says **no**, seeds 0 and 1 **yes**: disagrees.") and "+5.0" in lines[-1]
+    held[-1] = record("rcql-untuned", 2, [30.0, 40.0, 50.0])
+    assert make_results.heldout_section(held, [], comparison, planned)[-1].endswith(": agrees.")
