@@ -74,7 +74,11 @@ class BC(OfflineAlgorithmMixin, OffPolicyAlgorithm):
             buffer_size=1,
             learning_starts=0,
             batch_size=batch_size,
-            policy_kwargs=policy_kwargs,
+            # a copy without SB3's use_sde=False (a dict that went through SAC or RCQL has it; BC has no
+            # gSDE to switch off, and its policy does not take the argument)
+            policy_kwargs=None
+            if policy_kwargs is None
+            else {k: v for k, v in policy_kwargs.items() if not (k == "use_sde" and not v)},
             stats_window_size=stats_window_size,
             tensorboard_log=tensorboard_log,
             verbose=verbose,

@@ -363,6 +363,21 @@ class OfflineAlgorithmMixin:
             self.dataset_kwargs,
         )
 
+    def set_dataset(self, dataset: Any) -> None:
+        """
+        Attach a dataset (e.g. after ``load`` without one) so that ``learn`` can continue.
+
+        A model that has not trained yet standardises observations by this dataset's statistics, as
+        one given ``dataset=`` in the constructor does. A trained one keeps the statistics its networks
+        were trained with (new ones would change what every network computes), also when the dataset
+        is another one.
+
+        :param dataset: Any form accepted by the constructor's ``dataset``.
+        """
+        # RCQL's behavior pre-training trains before the first gradient step counts
+        untrained = self.num_timesteps == 0 and not getattr(self, "_behavior_pretrained", False)
+        self._attach_buffer(self._build_buffer(dataset), standardise=untrained)
+
     def _attach_buffer(self, buffer: StaticReplayBuffer, standardise: bool) -> None:
         """
         Make ``buffer`` the model's dataset: its description, a warning if its env is not the
@@ -455,7 +470,8 @@ class OfflineAlgorithmMixin:
         if self.replay_buffer is None:
             raise ValueError(
                 f"{type(self).__name__} has no dataset to learn from: pass dataset=... to the constructor, "
-                f"or to {type(self).__name__}.load(path, env=env, dataset=...) to continue training."
+                f"or to {type(self).__name__}.load(path, env=env, dataset=...) to continue training, or "
+                "call model.set_dataset(dataset)."
             )
         if self.env is None:  # SB3's _setup_learn would assert, without saying what to pass
             env_id = getattr(self.dataset_info, "env_id", None)

@@ -389,7 +389,7 @@ def check_policy_kwargs(cls: type, policy_kwargs: Any, policy_class: type | None
         return
     accepted = sorted(policy_keyword_names(policy_class))
     for name in policy_kwargs:
-        if name in accepted:
+        if name in accepted or name == "use_sde":  # False, as SB3 itself adds it: the algorithm drops it
             continue
         close = difflib.get_close_matches(str(name), accepted, n=1)
         hint = f"did you mean {close[0]!r}?" if close else f"it takes {', '.join(accepted)}"

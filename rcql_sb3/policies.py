@@ -459,6 +459,8 @@ class BCPolicy(BasePolicy):
                 features_extractor_kwargs=self.features_extractor_kwargs,
             )
         )
+        # SB3's BaseModel records it, and this policy does not take it (its extractor standardises)
+        data.pop("normalize_images", None)
         return data
 
     def forward(self, obs: PyTorchObs, deterministic: bool = False) -> th.Tensor:

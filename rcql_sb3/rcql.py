@@ -219,7 +219,8 @@ class RCQL(OfflineAlgorithmMixin, FinetuneMixin, BehaviorMixin, CompiledStepMixi
             target_entropy=target_entropy,
             stats_window_size=stats_window_size,
             tensorboard_log=tensorboard_log,
-            policy_kwargs=policy_kwargs,
+            # a copy: SB3 and _setup_model add their own entries, which must not reach the caller's dict
+            policy_kwargs=None if policy_kwargs is None else dict(policy_kwargs),
             verbose=verbose,
             seed=seed,
             device=device,
@@ -285,20 +286,6 @@ class RCQL(OfflineAlgorithmMixin, FinetuneMixin, BehaviorMixin, CompiledStepMixi
         self._log_c = value
         # The step reads C from this tensor, so a new C (relax_log_c="auto") needs no recompilation.
         self._log_c_tensor.fill_(value)
-
-    def set_dataset(self, dataset: Any) -> None:
-        """
-        Attach a dataset (e.g. after ``load`` without one) so that ``learn`` can continue.
-
-        A model that has not trained yet standardises observations by this dataset's statistics, as
-        one given ``dataset=`` in the constructor does. A trained one keeps the statistics its networks
-        were trained with (new ones would change what every network computes), also when the dataset
-        is another one.
-
-        :param dataset: Any form accepted by the constructor's ``dataset``.
-        """
-        untrained = self.num_timesteps == 0 and not self._behavior_pretrained
-        self._attach_buffer(self._build_buffer(dataset), standardise=untrained)
 
     def _autocast(self) -> contextlib.AbstractContextManager:
         if self.precision == "bf16":

@@ -915,3 +915,34 @@ def test_a_batch_larger_than_the_dataset_is_warned_of(tiny_dataset_id):
     with warnings.catch_warnings():
         warnings.filterwarnings("error", message="batch_size")
         RCQL("MlpPolicy", "Hopper-v5", dataset=tiny_dataset_id, batch_size=n)
+
+
+def test_third_probe_policy_kwargs_policy_round_trip_and_bc_set_dataset(env, tiny_dataset_id, tmp_path):
+    from rcql_sb3.policies import BCPolicy
+
+    # the caller's policy_kwargs stay as given, and a dict that went through SB3's SAC (use_sde=False)
+    # is accepted by BC too, as by every SB3 algorithm
+    asked = dict(net_arch=[16, 16])
+    RCQL("MlpPolicy", env, dataset=tiny_dataset_id, policy_kwargs=asked, batch_size=16)
+    assert asked == {"net_arch": [16, 16]}
+    bc = BC(
+        "MlpPolicy", env, dataset=tiny_dataset_id, batch_size=16, policy_kwargs=dict(asked, use_sde=False)
+    )
+    with pytest.raises(TypeError, match="did you mean 'net_arch'"):
+        BC("MlpPolicy", env, dataset=tiny_dataset_id, policy_kwargs=dict(net_arc=[8]))
+    # SB3's policy.save / Policy.load round trip, for BC's policy as for RCQL's
+    bc.learn(2)
+    bc.policy.save(tmp_path / "bc_policy.pth")
+    loaded = BCPolicy.load(tmp_path / "bc_policy.pth")
+    obs = np.stack([env.observation_space.sample() for _ in range(4)])
+    np.testing.assert_allclose(
+        loaded.predict(obs, deterministic=True)[0], bc.predict(obs, deterministic=True)[0]
+    )
+    # BC takes a dataset later, as RCQL does (set_dataset is the offline mixin's)
+    bc.save(tmp_path / "bc.zip")
+    again = BC.load(tmp_path / "bc.zip", env=env)
+    with pytest.raises(ValueError, match=r"set_dataset\(dataset\)"):
+        again.learn(1)
+    again.set_dataset(tiny_dataset_id)
+    again.learn(1, reset_num_timesteps=False)
+    assert again.num_timesteps == 3
