@@ -172,7 +172,7 @@ def test_without_ray_or_optuna_the_error_names_the_extra(tmp_path, capsys, monke
     assert err.count("\n") == 1 and 'pip install "rcql-sb3[optuna]"' in err
 
 
-def test_grid_of_four_runs_on_local_ray(local_ray, tiny_dataset_id, tmp_path, capsys):
+def test_grid_of_four_runs_on_local_ray(local_ray, tiny_dataset_id, tmp_path, capsys, monkeypatch):
     grid_file = write_grid(
         tmp_path / "grid.yml",
         datasets=[tiny_dataset_id],
@@ -185,9 +185,18 @@ def test_grid_of_four_runs_on_local_ray(local_ray, tiny_dataset_id, tmp_path, ca
     )
     results, logs = tmp_path / "results", tmp_path / "logs"
     argv = [str(grid_file), "--results", str(results), "-f", str(logs)]
+    from rcql_sb3.experiment import runner
+
+    said, fit = [], runner.fit
+    monkeypatch.setattr(runner, "_log", lambda message, verbose: said.append(message))
+    monkeypatch.setattr(runner, "fit", lambda tuner: (fit(tuner), said.append("fit returned"))[0])
     assert sweep.main(argv) == 0
     out = capsys.readouterr().out
     assert "4 finished, 0 skipped (already done), 0 failed, of 4 run(s)" in out
+    # each run's line comes as it ends, while the grid still runs, once (not again after it)
+    done = [i for i, message in enumerate(said) if message.startswith("done ")]
+    assert len(done) == 4 and max(done) < said.index("fit returned")
+    monkeypatch.undo()
     task = tiny_dataset_id.replace("/", "-")
     names = sorted(f"{a}__{task}__s{s}" for a in ("rcql", "cql") for s in (0, 1))
     assert sorted(p.stem for p in results.glob("*.json")) == names
@@ -830,3 +839,29 @@ def test_a_process_that_loses_the_race_to_create_a_study_database_tries_again(tm
     calls.clear()
     with pytest.raises(OperationalError):  # past its attempts the error is Optuna's own
         _study_settings(tmp_path, f"sqlite:///{tmp_path / 'other.db'}").make_storage()
+
+
+def test_the_dry_run_refuses_what_every_worker_would_refuse(tiny_dataset_id, tmp_path, capsys):
+    """The config entry a grid names, its run flags and its run names are checked before Ray starts."""
+    conf = tmp_path / "conf.yml"
+    conf.write_text(yaml.safe_dump({"default": {"n_timesteps": 5, "batch_size": 16, "learnin_rate": 0.001}}))
+    common = dict(datasets=[tiny_dataset_id], algos=["bc"], n_timesteps=5)
+    cases = [
+        (
+            dict(conf_file=str(conf)),
+            "unknown hyperparameter 'learnin_rate' for bc: did you mean 'learning_rate'",
+        ),
+        (dict(conf_file=str(tmp_path / "none.yml")), "none.yml"),
+        (dict(device="cdua"), "--device cdua: not a torch device"),
+        (dict(eval_episodes=0), "--eval-episodes must be >= 1"),
+        (dict(seeds=[0, 0]), "run names must be unique, repeated: bc__"),
+    ]
+    for extra, message in cases:
+        grid = write_grid(tmp_path / "g.yml", **{**common, **extra})
+        assert sweep.main([str(grid), "--dry-run", "--results", str(tmp_path / "res")]) == 2, extra
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and message in err, (extra, err)
+    # a dataset that is not here: a note in the dry run (a cluster may have it), refused by the real run
+    grid = write_grid(tmp_path / "g.yml", datasets=["nobody/nothing/here-v0"], algos=["bc"], n_timesteps=5)
+    assert sweep.main([str(grid), "--dry-run", "--results", str(tmp_path / "res")]) == 0
+    assert "note: dataset nobody/nothing/here-v0 is not in the local Minari root" in capsys.readouterr().out

@@ -38,9 +38,10 @@ from typing import Any
 
 from rcql_sb3.cli.common import CLIError, OneLineArgumentParser, run_cli, terminate_as_interrupt
 from rcql_sb3.experiment.algos import ALGOS
-from rcql_sb3.experiment.config import check_config, parse_params
+from rcql_sb3.experiment.config import check_config, parse_params, resolve_run
 from rcql_sb3.experiment.errors import USER_ERRORS, UserError
 from rcql_sb3.experiment.grid import AlgoEntry, Grid, read_grid, run_grid_cell
+from rcql_sb3.experiment.run import check_run_flags
 from rcql_sb3.experiment.runner import import_ray, install_shipped_datasets, print_report, run_on_ray
 from rcql_sb3.experiment.search import import_optuna
 from rcql_sb3.experiment.study import describe_study, optimize_grid, study_settings
@@ -182,7 +183,9 @@ def main(argv: Sequence[str] | None = None) -> int:
                 return _run_optimize(args, grid)
         results = Path(grid.results or Path("sweeps") / "results" / grid.name)
         runs = grid.runs(grid.log_folder or Path("logs") / "sweeps" / grid.name, results / "checkpoints")
-        check_runs(runs)
+        check_runs(runs, dataset_env_ids(grid.datasets))  # --dry-run checks what the real run does
+        if args.ray_address is None:  # the runs start on this machine: so must their datasets be here
+            check_local_datasets(grid.datasets, refuse=not args.dry_run)
         if args.dry_run:
             for r in runs:
                 done = (results / f"{r.name}.json").is_file()
@@ -190,8 +193,6 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"{len(runs)} run(s); results in {results.resolve()}")
             return 0
         import_ray()  # fail before anything is written when Ray is missing
-        if args.ray_address is None:  # the runs start on this machine: so must their datasets be here
-            check_local_datasets(grid.datasets)
         install_shipped_datasets(grid.datasets)
         with terminate_as_interrupt():  # as Ctrl-C: Ray is shut down, the finished runs' records kept
             report = run_on_ray(
@@ -214,13 +215,59 @@ def main(argv: Sequence[str] | None = None) -> int:
     return run_cli(parser, run, argv)
 
 
-def check_runs(runs: Sequence[Any]) -> None:
-    """Refuse, before Ray starts, a run whose hyperparameters every worker would reject."""
+def check_runs(runs: Sequence[Any], env_ids: dict[str, str | None] | None = None) -> None:
+    """
+    Refuse, before Ray starts, a run that every worker would reject: repeated run names, flags that
+    cannot work (``device``, ``eval_episodes``), and hyperparameters as the worker resolves them, the
+    config entry (``conf_file``) under the grid's values.
+
+    :param runs: the grid's runs
+    :param env_ids: each dataset's env id where it is known here (the config's second lookup key, as
+        the worker finds it; :func:`dataset_env_ids`)
+    """
+    names = [run.name for run in runs]
+    duplicates = sorted({name for name in names if names.count(name) > 1})
+    if duplicates:
+        raise UserError(f"run names must be unique, repeated: {', '.join(duplicates)}")
+    env_ids = env_ids or {}
     for run in runs:
+        k = run.kwargs
         try:
-            check_config(run.kwargs["algo"], run.kwargs["hyperparams"])
+            check_config(k["algo"], k["hyperparams"])
+            check_run_flags(k["algo"], k["eval_freq"], k["eval_episodes"], k.get("device", "cpu"), None)
+            resolve_run(
+                k["algo"],
+                k["dataset"],
+                env_ids.get(k["dataset"]),
+                k["seed"],
+                k.get("conf_file"),
+                dict(k["hyperparams"]),
+                k["n_timesteps"],
+            )
         except USER_ERRORS as e:
             raise UserError(f"run {run.name}: {e}") from e
+
+
+def dataset_env_ids(datasets: Sequence[str]) -> dict[str, str | None]:
+    """
+    :param datasets: the grid's dataset ids (or folders)
+    :return: the id of the env each was collected in, read from its metadata where it is on this
+        machine (the local Minari root, a folder, or a dataset the package ships; nothing is copied),
+        else None
+    """
+    from rcql_sb3.data.minari_io import is_local, open_minari, shipped_dataset_path
+
+    env_ids: dict[str, str | None] = {}
+    for dataset in datasets:
+        source = dataset if is_local(dataset) or Path(dataset).is_dir() else shipped_dataset_path(dataset)
+        env_ids[dataset] = None
+        if source is not None:
+            try:
+                spec = open_minari(source).env_spec
+            except Exception:  # unreadable here: the worker says what is wrong with it
+                continue
+            env_ids[dataset] = spec.id if spec is not None else None
+    return env_ids
 
 
 def drop_finished_checkpoints(runs: Sequence[Any], results: Path) -> None:
@@ -231,15 +278,23 @@ def drop_finished_checkpoints(runs: Sequence[Any], results: Path) -> None:
             shutil.rmtree(folder, ignore_errors=True)
 
 
-def check_local_datasets(datasets: Sequence[str]) -> None:
-    """Refuse, before Ray starts, a dataset that is neither in the local Minari root nor shipped."""
-    from rcql_sb3.data.minari_io import ensure_dataset, is_local
+def check_local_datasets(datasets: Sequence[str], refuse: bool = True) -> None:
+    """
+    Refuse, before Ray starts, a dataset that is neither in the local Minari root nor shipped.
+
+    :param datasets: the grid's datasets
+    :param refuse: False (``--dry-run``, which needs no datasets): a note per missing dataset instead
+    """
+    from rcql_sb3.data.minari_io import is_local, shipped_dataset_path
 
     for dataset in datasets:
-        if not (ensure_dataset(dataset) or is_local(dataset) or Path(dataset).is_dir()):
-            raise UserError(
-                f"dataset {dataset} is not in the local Minari root (MINARI_DATASETS_PATH): "
-                f"`minari download {dataset}` first, or pass --minari-path"
+        if not (is_local(dataset) or shipped_dataset_path(dataset) is not None or Path(dataset).is_dir()):
+            where = f"dataset {dataset} is not in the local Minari root (MINARI_DATASETS_PATH)"
+            if refuse:
+                raise UserError(f"{where}: `minari download {dataset}` first, or pass --minari-path")
+            print(
+                f"note: {where}: its runs would be refused here (not with --ray-address on a cluster "
+                "that has it)"
             )
 
 

@@ -317,6 +317,22 @@ def run_on_ray(
         {"cpu": cpus_per_run, "gpu": gpus_per_run},
     )
 
+    class Progress(tune.Callback):
+        """A line as each run ends (Tune reports the results only when the whole grid has ended)."""
+
+        def __init__(self) -> None:
+            self.said: set[str] = set()
+
+        def on_trial_complete(self, iteration: int, trials: list, trial: Any, **info: Any) -> None:
+            record = (trial.last_result or {}).get("record")
+            if record is not None:
+                self.said.add(trial.config["name"])
+                _log(f"done {trial.config['name']}{_summary(record)}", verbose)
+
+        def on_trial_error(self, iteration: int, trials: list, trial: Any, **info: Any) -> None:
+            _log(f"FAILED {trial.config['name']} (its error is listed at the end)", verbose)
+
+    progress = Progress()
     try:
         if _pending_trials(experiment) == {run.name for run in todo}:
             _log(f"continuing the stopped sweep in {experiment} (Tuner.restore)", verbose)
@@ -332,6 +348,7 @@ def run_on_ray(
                     storage_path=str(experiment.parent),
                     failure_config=tune.FailureConfig(max_failures=max_retries),
                     verbose=0 if verbose < 2 else 1,
+                    callbacks=[progress],
                 ),
             )
         cpus = ray.cluster_resources().get("CPU", 0)
@@ -351,7 +368,8 @@ def run_on_ray(
             (results_dir / f"{name}.failed.txt").unlink(missing_ok=True)
             report.finished.append(name)
             report.records[name] = record
-            _log(f"done {name}{_summary(record)}", verbose)
+            if name not in progress.said:  # a restored sweep's runs have no progress lines
+                _log(f"done {name}{_summary(record)}", verbose)
         elif result.error is not None:
             report.failed[name] = describe_error(result.error)
             (results_dir / f"{name}.failed.txt").write_text(f"{name}\n{_ANSI.sub('', str(result.error))}\n")
