@@ -111,6 +111,17 @@ def test_grid_file_is_the_cartesian_product(tmp_path, capsys):
     write_grid(tmp_path / "bad.yml", datasets=["a/b-v0"], algos=["sac"], n_timesteps=5)
     assert sweep.main([str(tmp_path / "bad.yml"), "--dry-run"]) == 2
     assert "unknown algorithm 'sac'" in capsys.readouterr().err
+    # a value of the wrong type is named with its key
+    for key, value, shown in [
+        ("cpus_per_run", "one", "'one'"),
+        ("n_timesteps", "lots", "'lots'"),
+        ("seeds", ["abc"], "'abc'"),
+    ]:
+        write_grid(
+            tmp_path / "bad.yml", **{"datasets": ["a/b-v0"], "algos": ["bc"], "n_timesteps": 5, key: value}
+        )
+        assert sweep.main([str(tmp_path / "bad.yml"), "--dry-run"]) == 2
+        assert f"bad.yml: {key} must be a number, got {shown}" in capsys.readouterr().err
 
 
 @pytest.mark.parametrize("name", ["example", "table1", "optimize-hopper", "tune-rcql", "tune-cql"])
@@ -348,8 +359,9 @@ def test_optuna_study_in_sqlite_prints_a_zoo_config_block(tiny_dataset_id, tmp_p
     study = optuna.load_study(study_name="tiny", storage=f"sqlite:///{tmp_path / 'study.db'}")
     assert len(study.trials) == 2
     best = study.best_trial
-    # the trial's budget is left out: pasted into zoo_configs it would set every run's length
-    assert entry["cql_alpha"] == best.params["cql_alpha"] and "n_timesteps" not in entry
+    # the trial's budget (20) is left out: the entry keeps the run length of the entry it replaces
+    # (here `default`'s 1e6), so that rcql-train -conf takes the block as it is
+    assert entry["cql_alpha"] == best.params["cql_alpha"] and entry["n_timesteps"] == 1e6
     assert entry["batch_size"] == 16 and entry["relaxation"] is True  # fixed and config values kept
     assert "batch_size" not in best.params  # -params are not sampled
     assert sorted(best.intermediate_values) == [10, 20]  # one report per evaluation (for the pruner)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import itertools
 import re
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -255,24 +255,41 @@ def read_grid(path: str | Path) -> Grid:
         known = ", ".join(GRID_KEYS)
         raise UserError(f"{path}: unknown key(s) {', '.join(sorted(unknown))} (known: {known})")
     p = str(path)
+
+    def number(key: str, convert: Callable[[Any], Any], value: Any) -> Any:
+        # Python's own message ("could not convert string to float: 'one'") names no key
+        try:
+            return convert(value)
+        except (TypeError, ValueError):
+            raise UserError(f"{path}: {key} must be a number, got {value!r}") from None
+
+    def whole(value: Any) -> int:
+        return int(float(value))
+
     try:
         return Grid(
             name=path.stem,
             datasets=[str(d) for d in _as_list(data.get("datasets", []), "datasets", p)],
             algos=_parse_algos(data.get("algos", []), p),
-            seeds=[int(s) for s in _as_list(data.get("seeds", [0]), "seeds", p)],
-            n_timesteps=int(float(data["n_timesteps"])) if data.get("n_timesteps") else None,
-            eval_freq=int(data["eval_freq"]) if data.get("eval_freq") is not None else None,
-            n_evaluations=int(data["n_evaluations"]) if data.get("n_evaluations") else None,
-            eval_episodes=int(data.get("eval_episodes", 10)),
+            seeds=[number("seeds", int, s) for s in _as_list(data.get("seeds", [0]), "seeds", p)],
+            n_timesteps=number("n_timesteps", whole, data["n_timesteps"])
+            if data.get("n_timesteps")
+            else None,
+            eval_freq=number("eval_freq", int, data["eval_freq"])
+            if data.get("eval_freq") is not None
+            else None,
+            n_evaluations=number("n_evaluations", int, data["n_evaluations"])
+            if data.get("n_evaluations")
+            else None,
+            eval_episodes=number("eval_episodes", int, data.get("eval_episodes", 10)),
             hyperparams=_as_mapping(data.get("hyperparams"), "hyperparams", p),
             grid=_as_grid(data.get("grid"), "grid", p),
             search_space=_as_mapping(data.get("search_space"), "search_space", p),
             conf_file=data.get("conf_file"),
             device=str(data.get("device", "cpu")),
-            checkpoint_freq=int(float(data.get("checkpoint_freq", 10_000))),
-            cpus_per_run=float(data.get("cpus_per_run", 1.0)),
-            gpus_per_run=float(data.get("gpus_per_run", 0.0)),
+            checkpoint_freq=number("checkpoint_freq", whole, data.get("checkpoint_freq", 10_000)),
+            cpus_per_run=number("cpus_per_run", float, data.get("cpus_per_run", 1.0)),
+            gpus_per_run=number("gpus_per_run", float, data.get("gpus_per_run", 0.0)),
             results=data.get("results"),
             log_folder=data.get("log_folder"),
         )

@@ -385,7 +385,13 @@ def split_trials(n_trials: int, n_workers: int) -> list[int]:
     return [n_trials // n_workers + (i < n_trials % n_workers) for i in range(n_workers)]
 
 
-def best_params_block(study: Any, dataset: str, algo: str, finetune: Mapping[str, Any] | None = None) -> str:
+def best_params_block(
+    study: Any,
+    dataset: str,
+    algo: str,
+    finetune: Mapping[str, Any] | None = None,
+    n_timesteps: int | float | None = None,
+) -> str:
     """
     :param study: the study
     :param dataset: its dataset id (the entry's key)
@@ -393,6 +399,8 @@ def best_params_block(study: Any, dataset: str, algo: str, finetune: Mapping[str
     :param finetune: the ``finetune:`` block of the config entry the trials ran from (a trial that does
         not fine-tune drops it from its resolved config): kept, so that the pasted entry still
         fine-tunes as the one it replaces
+    :param n_timesteps: that entry's ``n_timesteps``: kept, so that the pasted entry trains as long as
+        the one it replaces (None: the block has none, and ``rcql-train`` needs ``-n``)
     :return: the best trial as a ``zoo_configs/<algo>.yml`` entry (top-level key: the dataset id),
         complete on its own: the resolved config of the trial's run, sampled values included
     """
@@ -400,6 +408,8 @@ def best_params_block(study: Any, dataset: str, algo: str, finetune: Mapping[str
     params = trial.user_attrs.get("hyperparams") or dict(trial.params)
     # a trial's n_timesteps is the study's budget: pasted into zoo_configs it would set every run's length
     params = {key: value for key, value in params.items() if key != "n_timesteps"}
+    if n_timesteps is not None:
+        params = {"n_timesteps": n_timesteps, **params}
     if finetune:
         params["finetune"] = dict(finetune)
     counts = {}

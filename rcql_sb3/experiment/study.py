@@ -378,7 +378,9 @@ def _finish_study(study: Any, settings: StudySettings) -> tuple[Any, str]:
             f"{len(failed)} failed): see the warnings above"
         )
     _, entry = resolve_hyperparams(settings.algo, settings.dataset, settings.env, settings.conf_file)
-    block = best_params_block(study, settings.dataset, settings.algo, entry.get("finetune"))
+    block = best_params_block(
+        study, settings.dataset, settings.algo, entry.get("finetune"), entry.get("n_timesteps")
+    )
     best_path = Path(settings.log_folder) / f"{settings.study_name}_best.yml"
     best_path.write_text(block)
     print(f"Number of finished trials: {len(study.trials)}")
