@@ -249,7 +249,7 @@ def test_another_env_with_the_same_spaces_is_a_warning(tiny_dataset_id):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         BC("MlpPolicy", gym.make("Hopper-v5", render_mode="rgb_array"), dataset=tiny_dataset_id,
-           policy_kwargs={"net_arch": [8]})  # fmt: skip
+           batch_size=16, policy_kwargs={"net_arch": [8]})  # fmt: skip
 
 
 def test_pretrain_behavior_works_on_its_own_and_logs_at_an_interval(tiny_dataset_id, tmp_path, capsys):

@@ -184,15 +184,18 @@ def main(argv: Sequence[str] | None = None) -> int:
         results = Path(grid.results or Path("sweeps") / "results" / grid.name)
         runs = grid.runs(grid.log_folder or Path("logs") / "sweeps" / grid.name, results / "checkpoints")
         check_runs(runs, dataset_env_ids(grid.datasets))  # --dry-run checks what the real run does
-        if args.ray_address is None:  # the runs start on this machine: so must their datasets be here
-            check_local_datasets(grid.datasets, refuse=not args.dry_run)
+        local = args.ray_address is None  # the runs start on this machine: so must their datasets be here
         if args.dry_run:
+            if local:
+                check_local_datasets(grid.datasets, refuse=False)
             for r in runs:
                 done = (results / f"{r.name}.json").is_file()
                 print(f"{r.name}{'  (finished: skipped)' if done else ''}")
             print(f"{len(runs)} run(s); results in {results.resolve()}")
             return 0
         import_ray()  # fail before anything is written when Ray is missing
+        if local:
+            check_local_datasets(grid.datasets)
         install_shipped_datasets(grid.datasets)
         with terminate_as_interrupt():  # as Ctrl-C: Ray is shut down, the finished runs' records kept
             report = run_on_ray(
