@@ -785,3 +785,12 @@ def test_policy_kwargs_text_reads_back_as_the_models_network(tiny_dataset_id):
     assert eval_policy_kwargs(policy_kwargs_text(default)) == {
         "net_arch": {"pi": [256, 256], "qf": [256, 256]}
     }
+
+
+def test_a_model_path_without_its_zip_suffix_loads_as_in_sb3(tiny_model_zips):
+    from rcql_sb3.cli.evaluate import load_model
+
+    stem = str(tiny_model_zips["rcql"])[: -len(".zip")]
+    assert isinstance(load_model(stem), RCQL)  # SB3's load appends .zip too
+    with pytest.raises(CLIError, match="no model at"):
+        load_model(stem + "-missing")

@@ -39,6 +39,8 @@ def load_model(path: str | Path, algo: str | None = None, device: str = "auto") 
     :param device: torch device
     :return: the model, without its dataset (enough for ``predict``)
     """
+    if not Path(path).is_file() and Path(f"{path}.zip").is_file():
+        path = f"{path}.zip"  # as SB3's load: a path without its .zip
     if not Path(path).is_file():
         raise CLIError(f"no model at {path}")
     saved_by = detect_algo(path)  # also: a file that is not a model zip
