@@ -165,8 +165,16 @@ class Hyperparameter:
         return not (self.high is not None and (value >= self.high if self.high_open else value > self.high))
 
     def _fail(self, value: Any) -> None:
+        hint = ""
+        if isinstance(value, str) and self.kind in (int, float):
+            try:
+                float(value)
+            except ValueError:
+                pass
+            else:  # YAML 1.1 (PyYAML) reads 1e-3 as a string: it needs a dot, 1.0e-3, or rl-zoo's !!float
+                hint = f" (YAML read {value} as text: write !!float {value}, as rl-zoo's configs do)"
         raise HyperparameterError(
-            f"hyperparameter {self.name}={value!r} is invalid: {self.name} must be {self.allowed()}"
+            f"hyperparameter {self.name}={value!r} is invalid: {self.name} must be {self.allowed()}{hint}"
         )
 
 

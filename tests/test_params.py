@@ -282,3 +282,15 @@ def test_pretraining_shows_its_own_progress_bar(tiny_dataset_id, capsys):
     model.learn(2, progress_bar=True)
     out = capsys.readouterr().out
     assert "pre-training" in out and "3/3" in out and "2/2" in out
+
+
+def test_a_number_that_yaml_read_as_text_gets_the_float_tag_hint():
+    import yaml
+
+    value = yaml.safe_load("learning_rate: 1e-3")["learning_rate"]
+    assert value == "1e-3"  # PyYAML (YAML 1.1) needs a dot in the mantissa
+    with pytest.raises(HyperparameterError, match=r"YAML read 1e-3 as text: write !!float 1e-3"):
+        check_hyperparams("rcql", {"cql_alpha": value})
+    with pytest.raises(HyperparameterError) as error:
+        check_hyperparams("rcql", {"cql_alpha": "three"})
+    assert "YAML" not in str(error.value)
