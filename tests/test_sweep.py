@@ -111,6 +111,11 @@ def test_grid_file_is_the_cartesian_product(tmp_path, capsys):
     write_grid(tmp_path / "bad.yml", datasets=["a/b-v0"], algos=["sac"], n_timesteps=5)
     assert sweep.main([str(tmp_path / "bad.yml"), "--dry-run"]) == 2
     assert "unknown algorithm 'sac'" in capsys.readouterr().err
+    # --algo filters the file's labels: one the file lacks is refused, not added
+    assert sweep.main([str(grid_file), "--dry-run", "--algo", "bc"]) == 2
+    assert "has no algorithm label 'bc': its labels are cql, rcql-relax-only" in capsys.readouterr().err
+    assert sweep.main([str(grid_file), "--dry-run", "--algo", "rcql-relax-only"]) == 0
+    assert "2 run(s)" in capsys.readouterr().out
     # a value of the wrong type is named with its key
     for key, value, shown in [
         ("cpus_per_run", "one", "'one'"),

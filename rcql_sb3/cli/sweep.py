@@ -140,6 +140,11 @@ def _grid_from_args(args: argparse.Namespace) -> Grid:
     if args.algo:
         entries = [e for e in grid.algos if e.label == args.algo]
         if not entries:
+            if grid.algos and not args.optimize:  # "only this label": a run the file lacks is no filter
+                labels = ", ".join(e.label for e in grid.algos)
+                raise CLIError(
+                    f"grid {grid.name} has no algorithm label '{args.algo}': its labels are {labels}"
+                )
             if args.algo not in ALGOS:
                 raise CLIError(f"unknown algorithm '{args.algo}': use one of {', '.join(ALGOS)}")
             entries = [AlgoEntry(label=args.algo, algo=args.algo)]
