@@ -116,6 +116,11 @@ def test_grid_file_is_the_cartesian_product(tmp_path, capsys):
     assert "has no algorithm label 'bc': its labels are cql, rcql-relax-only" in capsys.readouterr().err
     assert sweep.main([str(grid_file), "--dry-run", "--algo", "rcql-relax-only"]) == 0
     assert "2 run(s)" in capsys.readouterr().out
+    write_grid(
+        tmp_path / "bad.yml", datasets=["a/b-v0"], algos=["bc"], n_timesteps=5, eval_freq=1, n_evaluations=2
+    )
+    assert sweep.main([str(tmp_path / "bad.yml"), "--dry-run"]) == 2
+    assert "give eval_freq or n_evaluations, not both" in capsys.readouterr().err
     # a value of the wrong type is named with its key
     for key, value, shown in [
         ("cpus_per_run", "one", "'one'"),

@@ -254,6 +254,9 @@ def read_grid(path: str | Path) -> Grid:
     if unknown:
         known = ", ".join(GRID_KEYS)
         raise UserError(f"{path}: unknown key(s) {', '.join(sorted(unknown))} (known: {known})")
+    if data.get("eval_freq") is not None and data.get("n_evaluations"):
+        # one would silently win over the other
+        raise UserError(f"{path}: give eval_freq or n_evaluations, not both")
     p = str(path)
 
     def number(key: str, convert: Callable[[Any], Any], value: Any) -> Any:
