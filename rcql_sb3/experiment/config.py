@@ -106,7 +106,8 @@ def policy_kwargs_text(model: Any) -> str:
     A built model's ``policy_kwargs`` in rl-zoo's string form, with the network it really has: a
     model continued with ``-i`` keeps its saved network, whatever the config says, and its saved
     ``policy_kwargs`` lack ``net_arch`` where it was the default. :func:`eval_policy_kwargs` reads the
-    text back (``torch.nn`` classes are written ``nn.Name``).
+    text back (``torch.nn`` classes are written ``nn.Name``; other classes, an optimizer's, by their
+    ``repr``, which a config cannot read: the config's namespace is ``dict`` and ``nn``, as rl-zoo's).
 
     :param model: an algorithm with its policy built
     :return: e.g. ``"dict(net_arch=[64, 64])"``

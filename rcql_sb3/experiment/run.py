@@ -285,7 +285,11 @@ def keep_loaded_network(spec: RunSpec, model: Any, trained_agent: str | Path, ve
     """
     loaded = policy_kwargs_text(model)
     asked = spec.hyperparams.get("policy_kwargs")
-    if asked is not None and verbose >= 1 and eval_policy_kwargs(asked) != eval_policy_kwargs(loaded):
+    try:
+        same = asked is None or eval_policy_kwargs(asked) == eval_policy_kwargs(loaded)
+    except UserError:  # a value the text cannot spell so that it reads back (an optimizer class)
+        same = False
+    if not same and verbose >= 1:
         print(
             f"note: -i {trained_agent} keeps its own network, policy_kwargs {loaded}; the config's "
             f"policy_kwargs {asked} are not used (config.yml records the model's)"
