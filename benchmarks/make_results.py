@@ -698,27 +698,36 @@ def heldout_section(
                 f"| {task} | {against} | " + " | ".join(cells) + f" | {outcome} | {main.get(against, '–')} |"
             )
         said, before = dataset_verdict([row[3] for row in rows]), dataset_verdict(list(main.values()))
-        if said == "not yet" or before == "not yet":
-            reading = "not yet"
-        else:
-            reading = "agrees" if said == before else "disagrees"
-        readings.append(f"{task}: seed 2 says **{said}**, seeds 0 and 1 **{before}**: {reading}")
+        readings.append(
+            f"{task}: seed 2 says **{said}**, seeds 0 and 1 **{before}**: {agreement(said, before)}"
+        )
         if ("rcql-untuned", task) in planned or (task, "rcql-untuned") in finished:
             # RCQL at its defaults against CQL (defaults_section), by the same rule, beside the verdict
-            def of(runs: list[dict], algo: str, task: str = task) -> list[dict]:
-                return [r for r in runs if r["task"] == task and r["algo"] == algo]
-
-            _, cells, said = verdict(of(heldout, "cql"), of(heldout, "rcql-untuned"), seeds_needed=1)
-            before = verdict(of(comparison, "cql"), of(comparison, "rcql-untuned"))[2]
-            if said.startswith("not") or before.startswith("not"):
-                reading = "not yet"
-            else:
-                reading = "agrees" if said == before else "disagrees"
+            _, cells, said = verdict(
+                runs_of(heldout, task, "cql"), runs_of(heldout, task, "rcql-untuned"), seeds_needed=1
+            )
+            before = verdict(runs_of(comparison, task, "cql"), runs_of(comparison, task, "rcql-untuned"))[2]
             readings.append(
                 f"{task}, RCQL at its defaults against cql (final / last-3 / all: {' / '.join(cells)}): "
-                f"seed 2 says **{said}**, seeds 0 and 1 **{before}**: {reading}"
+                f"seed 2 says **{said}**, seeds 0 and 1 **{before}**: {agreement(said, before)}"
             )
     return lines + ["", *(f"- {line}." for line in readings)]
+
+
+def runs_of(runs: list[dict], task: str, algo: str) -> list[dict]:
+    """:return: the records of ``algo`` on ``task``."""
+    return [r for r in runs if r["task"] == task and r["algo"] == algo]
+
+
+def agreement(said: str, before: str) -> str:
+    """
+    :param said: the held-out seed's outcome ("yes", "no", or "not yet" / "not comparable: ...")
+    :param before: seeds 0 and 1's outcome, alike
+    :return: "agrees", "disagrees", or "not yet" while either has no yes or no
+    """
+    if said.startswith("not") or before.startswith("not"):
+        return "not yet"
+    return "agrees" if said == before else "disagrees"
 
 
 def planned_heldout_runs() -> set[tuple[str, str]]:

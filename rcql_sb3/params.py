@@ -277,6 +277,21 @@ def _function_keyword_names(function: Callable[..., Any]) -> list[str]:
     ]
 
 
+def _closest_or_all(name: str, accepted: list[str], listed: list[str] | None = None) -> str:
+    """
+    :param name: a keyword that is not accepted
+    :param accepted: the names that are
+    :param listed: the names to list when none is close (default: ``accepted``)
+    :return: ``did you mean 'x'?`` for the closest accepted name, else ``it takes a, b, ...``
+    """
+    close = difflib.get_close_matches(name, accepted, n=1)
+    return (
+        f"did you mean {close[0]!r}?"
+        if close
+        else f"it takes {', '.join(accepted if listed is None else listed)}"
+    )
+
+
 def check_method_keywords(owner: str, method: Callable[..., Any], keywords: Mapping[str, Any]) -> None:
     """
     Refuse keyword arguments that ``method`` does not take, with the name a typo meant: Python's own
@@ -291,9 +306,9 @@ def check_method_keywords(owner: str, method: Callable[..., Any], keywords: Mapp
     for name in keywords:
         if name in accepted:
             continue
-        close = difflib.get_close_matches(name, accepted, n=1)
-        hint = f"did you mean {close[0]!r}?" if close else f"it takes {', '.join(accepted)}"
-        raise TypeError(f"{owner}() got an unexpected keyword argument {name!r}: {hint}")
+        raise TypeError(
+            f"{owner}() got an unexpected keyword argument {name!r}: {_closest_or_all(name, accepted)}"
+        )
 
 
 def online_argument_message(cls: type, name: str, head: str) -> str:
@@ -367,9 +382,7 @@ def check_keywords(cls: type, keywords: Mapping[str, Any]) -> None:
         head = f"{cls.__name__}() got an unexpected keyword argument {name!r}"
         if name in SAC_ONLINE_ARGUMENTS:
             raise TypeError(online_argument_message(cls, name, head))
-        close = difflib.get_close_matches(name, accepted, n=1)
-        public = ", ".join(a for a in accepted if not a.startswith("_"))
-        hint = f"did you mean {close[0]!r}?" if close else f"it takes {public}"
+        hint = _closest_or_all(name, accepted, [a for a in accepted if not a.startswith("_")])
         raise TypeError(f"{head}: {hint}")
 
 
@@ -399,8 +412,7 @@ def check_policy_kwargs(cls: type, policy_kwargs: Any, policy_class: type | None
     for name in policy_kwargs:
         if name in accepted or name == "use_sde":  # False, as SB3 itself adds it: the algorithm drops it
             continue
-        close = difflib.get_close_matches(str(name), accepted, n=1)
-        hint = f"did you mean {close[0]!r}?" if close else f"it takes {', '.join(accepted)}"
+        hint = _closest_or_all(str(name), accepted)
         raise TypeError(f"policy_kwargs has {name!r}, which {policy_class.__name__} does not take: {hint}")
 
 

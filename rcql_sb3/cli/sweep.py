@@ -38,11 +38,17 @@ from typing import Any
 
 from rcql_sb3.cli.common import CLIError, OneLineArgumentParser, run_cli, terminate_as_interrupt
 from rcql_sb3.experiment.algos import ALGOS
-from rcql_sb3.experiment.config import check_config, parse_params, resolve_run
+from rcql_sb3.experiment.config import parse_params, resolve_run
 from rcql_sb3.experiment.errors import USER_ERRORS, UserError
 from rcql_sb3.experiment.grid import AlgoEntry, Grid, read_grid, run_grid_cell
 from rcql_sb3.experiment.run import check_run_flags
-from rcql_sb3.experiment.runner import import_ray, install_shipped_datasets, print_report, run_on_ray
+from rcql_sb3.experiment.runner import (
+    check_unique_names,
+    import_ray,
+    install_shipped_datasets,
+    print_report,
+    run_on_ray,
+)
 from rcql_sb3.experiment.search import import_optuna
 from rcql_sb3.experiment.study import describe_study, optimize_grid, study_settings
 
@@ -233,15 +239,11 @@ def check_runs(runs: Sequence[Any], env_ids: dict[str, str | None] | None = None
     :param env_ids: each dataset's env id where it is known here (the config's second lookup key, as
         the worker finds it; :func:`dataset_env_ids`)
     """
-    names = [run.name for run in runs]
-    duplicates = sorted({name for name in names if names.count(name) > 1})
-    if duplicates:
-        raise UserError(f"run names must be unique, repeated: {', '.join(duplicates)}")
+    check_unique_names(runs)
     env_ids = env_ids or {}
     for run in runs:
         k = run.kwargs
         try:
-            check_config(k["algo"], k["hyperparams"])
             check_run_flags(k["algo"], k["eval_freq"], k["eval_episodes"], k.get("device", "cpu"), None)
             resolve_run(
                 k["algo"],

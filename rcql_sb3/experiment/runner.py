@@ -278,10 +278,7 @@ def run_on_ray(
     :param experiment_dir: the Tune experiment's folder (default: ``<results_dir>/.tune/sweep``)
     :return: the report
     """
-    names = [run.name for run in runs]
-    duplicates = sorted({name for name in names if names.count(name) > 1})
-    if duplicates:
-        raise UserError(f"run names must be unique, repeated: {', '.join(duplicates)}")
+    check_unique_names(runs)
     results_dir = Path(results_dir).resolve()
     results_dir.mkdir(parents=True, exist_ok=True)
     report = SweepReport(results_dir=results_dir)
@@ -377,6 +374,14 @@ def run_on_ray(
     for name in sorted(pending - set(report.finished) - set(report.failed)):  # no record, no error
         report.failed[name] = f"ended without a record (see the Tune experiment in {experiment})"
     return report
+
+
+def check_unique_names(runs: Sequence[RayRun]) -> None:
+    """Refuse runs that share a name: their result files (``<name>.json``) would overwrite each other."""
+    names = [run.name for run in runs]
+    duplicates = sorted({name for name in names if names.count(name) > 1})
+    if duplicates:
+        raise UserError(f"run names must be unique, repeated: {', '.join(duplicates)}")
 
 
 def _summary(record: Mapping[str, Any]) -> str:
