@@ -887,3 +887,15 @@ def test_the_dry_run_refuses_what_every_worker_would_refuse(tiny_dataset_id, tmp
     grid = write_grid(tmp_path / "g.yml", datasets=["nobody/nothing/here-v0"], algos=["bc"], n_timesteps=5)
     assert sweep.main([str(grid), "--dry-run", "--results", str(tmp_path / "res")]) == 0
     assert "note: dataset nobody/nothing/here-v0 is not in the local Minari root" in capsys.readouterr().out
+
+
+def test_the_tune_tensorboard_log_holds_the_records_numbers_without_warning(local_ray, tmp_path, caplog):
+    def job() -> dict:
+        return {"final_score": 12.5, "normalized_scores": [1.0, 12.5], "stretches": [{"from": 0, "to": 10}]}
+
+    with caplog.at_level("WARNING"):
+        report = run_on_ray(job, [RayRun("curve", {})], tmp_path / "res", max_retries=0, verbose=0)
+    assert report.finished == ["curve"]
+    assert not [r for r in caplog.records if "invalid value" in r.getMessage()]
+    events = list((tmp_path / "res" / ".tune").rglob("events.out.tfevents.*"))
+    assert events and b"ray/tune/record/final_score" in b"".join(p.read_bytes() for p in events)

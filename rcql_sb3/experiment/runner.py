@@ -345,7 +345,7 @@ def run_on_ray(
                     storage_path=str(experiment.parent),
                     failure_config=tune.FailureConfig(max_failures=max_retries),
                     verbose=0 if verbose < 2 else 1,
-                    callbacks=[progress],
+                    callbacks=[progress, *numbers_only_tensorboard()],
                 ),
             )
         cpus = ray.cluster_resources().get("CPU", 0)
@@ -374,6 +374,28 @@ def run_on_ray(
     for name in sorted(pending - set(report.finished) - set(report.failed)):  # no record, no error
         report.failed[name] = f"ended without a record (see the Tune experiment in {experiment})"
     return report
+
+
+def numbers_only_tensorboard() -> list:
+    """
+    Ray Tune's TensorBoard logger, given only the record's numbers (``ray/tune/record/final_score``,
+    ``.../steps_per_second``, ...), as a one-element list, or none without tensorboardX. Tune adds its
+    own logger otherwise, which tries every list of the record as a histogram: the evaluation curve and
+    the list of dicts beside it fail, and each sweep warned "You are trying to log an invalid value".
+    """
+    from ray.tune.logger import TBXLoggerCallback
+    from ray.tune.utils import flatten_dict
+
+    class NumbersOnly(TBXLoggerCallback):
+        def log_trial_result(self, iteration: int, trial: Any, result: dict) -> None:
+            flat = flatten_dict(result, delimiter="/")
+            numbers = {key: value for key, value in flat.items() if not isinstance(value, (list, tuple))}
+            super().log_trial_result(iteration, trial, numbers)
+
+    try:
+        return [NumbersOnly()]
+    except ImportError:  # Tune then warns that tensorboardX is missing, as without this logger
+        return []
 
 
 def check_unique_names(runs: Sequence[RayRun]) -> None:
