@@ -376,6 +376,10 @@ def test_bad_config_entry_and_whole_float_steps(tiny_dataset_id, tmp_path, capsy
     conf.write_text("- a list, not a mapping\n")
     code, _, err = run_main(train, argv, capsys)
     assert_one_line_error(code, err, "must map task names to hyperparameters")
+    conf.write_text("default:\n  batch_size: 16\n  policy_kwargs: [1, 2\n")  # where, not only what
+    code, _, err = run_main(train, argv, capsys)
+    where = "while parsing a flow sequence at line 3, column 18: expected ',' or ']'"
+    assert_one_line_error(code, err, where, "line 4, column 1")
     assert not (tmp_path / "logs").exists()
     # rl-zoo writes step counts as floats (n_timesteps: !!float 1e6): whole ones are taken as ints
     conf.write_text(yaml.safe_dump({"default": {"n_timesteps": 3.0, "behavior_pretrain_steps": 4.0}}))

@@ -100,7 +100,7 @@ def test_grid_file_is_the_cartesian_product(tmp_path, capsys):
     # --dry-run lists them (and needs neither Ray nor the datasets)
     assert sweep.main([str(grid_file), "--dry-run", "--results", str(tmp_path / "res"), "--seeds", "3"]) == 0
     out = capsys.readouterr().out
-    assert "5 run(s)" in out and "cql__a-walker-y-v0__cql_alpha=5.0__s3" in out
+    assert "5 run(s) of 100 steps" in out and "cql__a-walker-y-v0__cql_alpha=5.0__s3" in out
 
     assert sweep.main([str(grid_file), "--dry-run", "-params", "cql_alpha:2"]) == 2
     assert "-params cql_alpha: swept by the grid of cql" in capsys.readouterr().err
@@ -121,6 +121,12 @@ def test_grid_file_is_the_cartesian_product(tmp_path, capsys):
     )
     assert sweep.main([str(tmp_path / "bad.yml"), "--dry-run"]) == 2
     assert "give eval_freq or n_evaluations, not both" in capsys.readouterr().err
+    (tmp_path / "syntax.yml").write_text("datasets: [a\nseeds: 0\n")
+    assert sweep.main([str(tmp_path / "syntax.yml"), "--dry-run"]) == 2
+    assert "syntax.yml: while parsing a flow sequence at line 1, column 11" in capsys.readouterr().err
+    # a negative step count is refused, not read as rl-zoo's -n -1 (the config's n_timesteps)
+    assert sweep.main([str(grid_file), "--dry-run", "-n", "-5"]) == 2
+    assert "n_timesteps must be > 0, got -5" in capsys.readouterr().err
     # a value of the wrong type is named with its key
     for key, value, shown in [
         ("cpus_per_run", "one", "'one'"),

@@ -202,7 +202,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             for r in runs:
                 done = (results / f"{r.name}.json").is_file()
                 print(f"{r.name}{'  (finished: skipped)' if done else ''}")
-            print(f"{len(runs)} run(s); results in {results.resolve()}")
+            print(f"{len(runs)} run(s) of {grid.n_timesteps} steps; results in {results.resolve()}")
             return 0
         import_ray()  # fail before anything is written when Ray is missing
         if local:

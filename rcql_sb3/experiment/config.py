@@ -16,7 +16,7 @@ import yaml
 from stable_baselines3.common.utils import LinearSchedule
 
 from rcql_sb3.experiment.algos import ALGOS
-from rcql_sb3.experiment.errors import UserError
+from rcql_sb3.experiment.errors import UserError, yaml_error
 from rcql_sb3.params import SAC_ONLINE_ARGUMENTS, HyperparameterError, check_hyperparams, hyperparameters
 
 if TYPE_CHECKING:
@@ -174,7 +174,7 @@ def resolve_hyperparams(
     except (OSError, UnicodeDecodeError) as e:
         raise UserError(f"cannot read {path}: {e}") from e
     except yaml.YAMLError as e:
-        raise UserError(f"cannot parse {path}: {str(e).splitlines()[0]}") from e
+        raise yaml_error(path, e) from e
     if not isinstance(config, dict):
         raise UserError(f"{path} must map task names to hyperparameters, got a {type(config).__name__}")
     for key in (dataset_id, env_id, "default"):

@@ -16,6 +16,24 @@ class UserError(Exception):
 USER_ERRORS = (UserError, DatasetError, HyperparameterError, UnsupportedSpaceError, FloatingPointError)
 
 
+def yaml_error(path: object, error: Exception) -> UserError:
+    """
+    A YAML syntax error of ``path`` in one line, each part with where PyYAML found it ("while parsing a
+    flow sequence at line 3, column 9: expected ',' or ']', but got '<stream end>' at line 4, column
+    1"): PyYAML's own message spreads that over several lines, whose first alone says neither.
+    """
+
+    def at(text: object, mark: object) -> str:
+        return f"{text} at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else str(text)
+
+    parts = [
+        at(text, getattr(error, f"{part}_mark", None))
+        for part in ("context", "problem")
+        if (text := getattr(error, part, None))
+    ]
+    return UserError(f"cannot parse {path}: {': '.join(parts) if parts else str(error).splitlines()[0]}")
+
+
 class TrainingInterrupted(KeyboardInterrupt):
     """Ctrl-C (or SIGTERM) during a run once its folder exists: the model trained so far is saved, as
     rl_zoo3 saves it, and the message says where it is and how to go on. A ``KeyboardInterrupt``, so

@@ -13,7 +13,7 @@ import yaml
 
 from rcql_sb3.experiment.algos import ALGOS
 from rcql_sb3.experiment.config import task_name
-from rcql_sb3.experiment.errors import UserError
+from rcql_sb3.experiment.errors import UserError, yaml_error
 from rcql_sb3.experiment.records import run_record
 from rcql_sb3.experiment.run import run_training
 from rcql_sb3.experiment.runner import RayRun
@@ -102,6 +102,8 @@ class Grid:
         """
         if not self.n_timesteps:
             raise UserError(f"grid {self.name}: give n_timesteps (in the file or with -n)")
+        if self.n_timesteps < 0:  # rl-zoo's -n -1 ("the config's") would leave eval_freq without a base
+            raise UserError(f"grid {self.name}: n_timesteps must be > 0, got {self.n_timesteps}")
         log_root = Path(log_folder).resolve()
         conf = str(Path(self.conf_file).resolve()) if self.conf_file else None
 
@@ -247,7 +249,7 @@ def read_grid(path: str | Path) -> Grid:
     try:
         data = yaml.safe_load(path.read_text()) or {}
     except yaml.YAMLError as e:
-        raise UserError(f"cannot parse {path}: {str(e).splitlines()[0]}") from e
+        raise yaml_error(path, e) from e
     if not isinstance(data, Mapping):
         raise UserError(f"{path}: a grid file is a mapping with keys {', '.join(GRID_KEYS)}")
     unknown = set(data) - set(GRID_KEYS)
