@@ -125,7 +125,11 @@ def test_bad_input_gives_one_line_errors(tmp_path, capsys, monkeypatch):
     code, _, err = run_main(evaluate, ["--algo", "rcql", "--dataset", "a/b-v0", "-f", str(tmp_path)], capsys)
     assert code == 2 and "train one" in err
     code, _, err = run_main(plot, [str(tmp_path)], capsys)
-    assert code == 2 and "no evaluations.npz" in err
+    assert code == 2 and "no evaluations.npz" in err and "--eval-freq > 0" in err
+    (tmp_path / "records").mkdir()
+    (tmp_path / "records" / "rcql__t-v0__s0.json").write_text("{}")  # a sweep's results folder
+    code, _, err = run_main(plot, [str(tmp_path / "records")], capsys)
+    assert code == 2 and "holds result records (*.json): rcql-plot reads run folders" in err
 
 
 def test_flags_that_trip_rl_zoo_users_fail_or_say_so_before_a_run_folder(
@@ -698,6 +702,8 @@ def test_plot_keeps_grid_points_and_study_trials_apart_and_merges_only_seeds():
     ] * 2
     study = [Path(f"optimize/trial_{n}/s{seed}/rcql/t-v0_1") / npz for n in (0, 1) for seed in (0, 1)]
     assert [group_label(p) for p in study] == ["trial_0 rcql t-v0"] * 2 + ["trial_1 rcql t-v0"] * 2
+    single_seed = [Path(f"optimize/trial_{n}/rcql/t-v0_1") / npz for n in (0, 1)]
+    assert [group_label(p) for p in single_seed] == ["trial_0 rcql t-v0", "trial_1 rcql t-v0"]
 
 
 def test_plot_leaves_fine_tuning_phases_out_of_a_folder_search_unless_asked(tmp_path):

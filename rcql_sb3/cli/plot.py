@@ -59,7 +59,8 @@ def group_label(path: Path) -> str:
       bench-hopper-medium-v0`` (the run number is the seed's place);
     - a sweep's grid run, ``<log folder>/<label>__<task>[__<point>]__s<seed>/rcql/<task>_1/...``: the run
       name without its seed, ``rcql__bench-hopper-medium-v0__cql_alpha=1.0`` (each grid point a curve);
-    - a study's trial, ``<log folder>/trial_<n>/s<seed>/rcql/<task>_1/...``: ``trial_<n> rcql <task>``;
+    - a study's trial, ``<log folder>/trial_<n>/s<seed>/rcql/<task>_1/...`` (``trial_<n>/rcql/...`` in a
+      single-seed study): ``trial_<n> rcql <task>``;
     - a run's fine-tuning phase, ``<run>/finetune/evaluations.npz``: the run's label and ``fine-tuning``.
     """
     run = path.parent
@@ -70,6 +71,8 @@ def group_label(path: Path) -> str:
     above = run.parent.parent.name
     if re.fullmatch(r"s\d+", above):
         return f"{run.parent.parent.parent.name} {label}"
+    if re.fullmatch(r"trial_\d+", above):  # a single-seed study's trial: its own curve
+        return f"{above} {label}"
     if re.search(r"__s\d+$", above):
         return re.sub(r"__s\d+$", "", above)
     return label
@@ -137,7 +140,13 @@ def plot_learning_curves(
             f"({'; '.join(f'{run}: {why}' for run, why in skipped.items())}): see their FAILED files"
         )
     if not files:
-        raise CLIError(f"no evaluations.npz under {', '.join(map(str, paths))}: train with --eval-freq > 0")
+        where = ", ".join(map(str, paths))
+        if any(Path(path).is_dir() and any(Path(path).glob("*.json")) for path in paths):
+            raise CLIError(
+                f"no evaluations.npz under {where}, which holds result records (*.json): rcql-plot reads "
+                "run folders, such as a sweep's log folder (logs/sweeps/<grid>)"
+            )
+        raise CLIError(f"no evaluations.npz under {where}: train with --eval-freq > 0")
     has_scores = []
     for f in files:
         try:
