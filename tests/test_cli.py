@@ -779,6 +779,16 @@ def test_a_continued_run_records_the_network_it_trains(tiny_dataset_id, tiny_mod
     config = yaml.safe_load((logs / "rcql" / f"{task}_1" / task / "config.yml").read_text())
     assert eval_policy_kwargs(config["policy_kwargs"]) == {"net_arch": [16, 16]}
     assert RCQL.load(logs / "rcql" / f"{task}_1" / f"{task}.zip").policy.net_arch == [16, 16]
+    # stopped and resumed (without -i, as a resume asks), it still records the zip's network
+    argv[argv.index("-f") + 1] = str(tmp_path / "resumed")
+    checkpoints = ["--checkpoint-dir", str(tmp_path / "ckpt"), "--checkpoint-freq", "1"]
+    assert run_main(train, [*argv, *checkpoints], capsys)[0] == 0
+    resume = [a for a in argv if a != "-i" and a != str(tiny_model_zips["rcql"])]
+    resume[resume.index("-n") + 1] = "3"
+    code, out, err = run_main(train, [*resume, *checkpoints], capsys)
+    assert code == 0 and "Resuming from the checkpoint at step 2" in out, err
+    config = yaml.safe_load((tmp_path / "resumed" / "rcql" / f"{task}_1" / task / "config.yml").read_text())
+    assert eval_policy_kwargs(config["policy_kwargs"]) == {"net_arch": [16, 16]}
 
 
 def test_policy_kwargs_text_reads_back_as_the_models_network(tiny_dataset_id):

@@ -322,12 +322,15 @@ def make_callbacks(
     callback_after_eval: Any = None,
     verbose: int = 1,
     run_stretches: list[dict[str, Any]] | None = None,
+    trained_agent: str | Path | None = None,
 ) -> tuple[list[Any], Any]:
     """
     The run's callbacks, in order: the caller's, the evaluation, SB3's checkpoints, the resumable
     checkpoints (after the evaluation, so that a checkpoint holds its step's evaluation).
 
     :param run_stretches: the run's :func:`stretches` for the checkpoints' meta (default: derived here)
+    :param trained_agent: the ``-i`` zip the run continued, kept in the checkpoints' meta: a resumed run
+        records that zip's network, not the config's (:func:`keep_loaded_network`)
     :return: (the callbacks, the evaluation callback or None)
     """
     from stable_baselines3.common.callbacks import CheckpointCallback
@@ -357,6 +360,8 @@ def make_callbacks(
             "hyperparams": json_values(spec.hyperparams),
             "stretches": stretches(resume) if run_stretches is None else run_stretches,
         }
+        if trained_agent is not None:
+            meta["trained_agent"] = str(trained_agent)
         prior = resume.meta.get("train_time_s", 0.0) if resume is not None else 0.0
         callback_list.append(
             TrainingCheckpointCallback(checkpoint_dir, checkpoint_freq, eval_callback, meta, prior, verbose)
@@ -475,7 +480,10 @@ def run_training(
     model = build_model(spec, train_env, data, device, trained_agent, resume)
     # config.yml says which network the run trains; the checkpoints keep the config's spec, which a
     # resumed run is checked against
-    recorded = spec if trained_agent is None else keep_loaded_network(spec, model, trained_agent, verbose)
+    # resumed, a run continued with -i (which a resume drops) still trains the zip's network
+    continued = trained_agent if resume is None else resume.meta.get("trained_agent")
+    quiet = 0 if resume is not None else verbose  # said when the run began
+    recorded = spec if continued is None else keep_loaded_network(spec, model, continued, quiet)
     run_path = make_run_folder(log_folder, spec, resume.meta["run_name"] if resume is not None else None)
     finished = run_path / "finetune" / f"{spec.task}.zip"
     if resume is not None and spec.finetune_steps > 0 and finished.is_file():
@@ -504,7 +512,7 @@ def run_training(
         run_stretches = stretches(resume) if checkpoint_dir is not None else None
         callback_list, eval_callback = make_callbacks(
             spec, run_path, make_eval_env, eval_freq, eval_episodes, save_freq, checkpoint_dir,
-            checkpoint_freq, resume, callbacks, callback_after_eval, verbose, run_stretches,
+            checkpoint_freq, resume, callbacks, callback_after_eval, verbose, run_stretches, continued,
         )  # fmt: skip
         if resume is not None:
             resume.restore(model, eval_callback)
