@@ -274,6 +274,26 @@ def test_run_training_in_process_returns_results(tiny_dataset_id, tmp_path):
     assert model.relaxation is False and model.optimality_weighting is False
 
 
+def test_a_cql_run_that_turns_relaxation_on_says_so(tiny_dataset_id, tmp_path, capsys):
+    argv = [
+        "--algo",
+        "cql",
+        "--dataset",
+        tiny_dataset_id,
+        "-f",
+        str(tmp_path),
+        "-n",
+        "1",
+        "--eval-freq",
+        "-1",
+    ]
+    code, out, err = run_main(train, [*argv, "-params", *TINY, "relaxation:True"], capsys)
+    assert code == 0, err
+    assert "set relaxation=True, which --algo cql fixes at relaxation=False" in out
+    assert "optimality_weighting" not in out.split("note: the config")[1].splitlines()[0]
+    assert RCQL.load(next(tmp_path.glob("cql/*/*.zip"))).relaxation is True
+
+
 def test_run_folders_of_a_dataset_path_do_not_start_with_a_dash():
     assert run_config.task_name("bench/hopper/medium-v0") == "bench-hopper-medium-v0"
     assert run_config.task_name("/data/minari/mine/x-v0/") == "data-minari-mine-x-v0"

@@ -466,6 +466,14 @@ def run_training(
             f"note: {conf_file or f'zoo_configs/{algo}.yml'} has no entry for {dataset} or {env_id}: "
             "its 'default' entry is used"
         )
+    fixed = ALGOS[algo][1]
+    unlike = {k: spec.algo_kwargs[k] for k in fixed if spec.algo_kwargs.get(k) != fixed[k]}
+    if unlike and verbose >= 1:  # the entry and -params win, but the folder and records say algo
+        print(
+            f"note: the config or -params set {', '.join(f'{k}={v!r}' for k, v in unlike.items())}, which "
+            f"--algo {algo} fixes at {', '.join(f'{k}={fixed[k]!r}' for k in unlike)}: the run trains "
+            f"with the former and is filed as {algo}"
+        )
     resume = find_resume(checkpoint_dir, checkpoint_freq, spec.n_timesteps, trained_agent)
     if seed is None:
         # drawn here, as rl_zoo3 draws it, so that the run records the seed it used; a resumed run
