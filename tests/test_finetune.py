@@ -448,7 +448,17 @@ TINY = [
 ]
 
 
-def test_rcql_train_finetune_steps(tiny_dataset_id, tmp_path, capsys):
+def test_rcql_train_finetune_steps(tiny_dataset_id, tmp_path, capsys, monkeypatch):
+    from rcql_sb3.experiment import run
+
+    # the TensorBoard runs each logger writes (tensorboard itself need not be installed)
+    tb_names, make_logger = [], run.make_logger
+    monkeypatch.setattr(run, "check_tensorboard", lambda tensorboard_log: None)
+    monkeypatch.setattr(
+        run,
+        "make_logger",
+        lambda path, tb, name, verbose: (tb_names.append(name), make_logger(path, None, name, 0))[1],
+    )
     params = train.parse_params(
         [*TINY, "finetune:{'offline_fraction': 0.25, 'cql_alpha': 1.0, 'log_interval': 1}"]
     )
@@ -462,7 +472,13 @@ def test_rcql_train_finetune_steps(tiny_dataset_id, tmp_path, capsys):
         eval_episodes=1,
         verbose=0,
         finetune_steps=20,
+        tensorboard_log=str(tmp_path / "tb"),
     )
+    # as rl-zoo's <tb>/<env>/<ALGO>_<N>: apart from RCQL's first run of the dataset, also numbered 1
+    task = tiny_dataset_id.replace("/", "-")
+    assert tb_names == [f"{task}/CQL_1", f"{task}/CQL_1_finetune"]
+    assert run.tensorboard_name(task, "rcql", tmp_path / "rcql" / f"{task}_1") == f"{task}/RCQL_1"
+    monkeypatch.undo()
     finetuned = result["finetune"]
     assert Path(finetuned["model_path"]).parent == Path(result["run_path"]) / "finetune"
     assert list(np.load(finetuned["evaluations_path"])["timesteps"]) == [10, 20]

@@ -297,6 +297,20 @@ def keep_loaded_network(spec: RunSpec, model: Any, trained_agent: str | Path, ve
     return dataclasses.replace(spec, hyperparams={**spec.hyperparams, "policy_kwargs": loaded})
 
 
+def tensorboard_name(task: str, algo: str, run_path: Path) -> str:
+    """
+    A run's TensorBoard folder under ``-tb``, named as rl-zoo names it (``<tb>/<env>/<ALGO>_<N>``):
+    ``<task>/<ALGO>_<N>``, N the run folder's number. Runs are numbered within their algorithm's
+    folder, so the algorithm must be in the name: RCQL's and CQL's first runs of a dataset are both
+    ``_1``. A run's fine-tuning phase writes beside it, ``<ALGO>_<N>_finetune``.
+
+    :param task: the dataset's task name (``bench-hopper-medium-v0``)
+    :param algo: ``rcql``, ``cql`` or ``bc``
+    :param run_path: the run folder, ``<log folder>/<algo>/<task>_<N>``
+    """
+    return f"{task}/{algo.upper()}_{run_path.name.rsplit('_', 1)[1]}"
+
+
 def stretches(resume: TrainingCheckpoint | None) -> list[dict[str, Any]]:
     """
     The stretches of a run, as its checkpoints keep them: for each, the step it started from and the
@@ -509,9 +523,8 @@ def run_training(
                 f"{algo} on {dataset} ({env_id}), {spec.n_timesteps} gradient steps{before}, "
                 f"seed {spec.seed}, config '{spec.config_key}': {run_path}"
             )
-        model.set_logger(
-            make_logger(run_path, tensorboard_log, f"{spec.task}_{run_path.name.rsplit('_', 1)[1]}", verbose)
-        )
+        tb_name = tensorboard_name(spec.task, algo, run_path)
+        model.set_logger(make_logger(run_path, tensorboard_log, tb_name, verbose))
 
         def make_eval_env() -> gym.Env:
             return Monitor(make_env(data, env))
@@ -626,7 +639,7 @@ def run_training(
                     spec.task,
                     make_eval_env=make_eval_env,
                     make_logger=lambda path: make_logger(
-                        path, tensorboard_log, f"{spec.task}_finetune", verbose
+                        path, tensorboard_log, f"{tb_name}_finetune", verbose
                     ),
                     seed=seed,
                     eval_freq=eval_freq,
