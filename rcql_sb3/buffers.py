@@ -21,6 +21,7 @@ a ratio of 1.15. The float32 observation arrays of the loaded dataset are used i
 
 from __future__ import annotations
 
+import copy
 import warnings
 from collections.abc import Iterator
 from typing import Any, NamedTuple
@@ -33,6 +34,7 @@ from stable_baselines3.common.utils import get_device
 
 from rcql_sb3.clustering import cluster_states
 from rcql_sb3.data import DatasetInfo, load_dataset
+from rcql_sb3.data.checks import check_space_match
 
 __all__ = ["RCQLReplayBufferSamples", "StaticReplayBuffer"]
 
@@ -234,6 +236,31 @@ class StaticReplayBuffer(ReplayBuffer):
             std_floor=std_floor,
             cluster_kwargs=cluster_kwargs,
         )
+
+    def for_model(
+        self, observation_space: spaces.Space, action_space: spaces.Space, device: th.device | str
+    ) -> StaticReplayBuffer:
+        """
+        The buffer as a model takes it for its dataset: the same transitions and clusters (shared, and
+        never written), on ``device``, with stored Q values and weights of its own, not computed yet
+        (the model computes them from its critics before its first step). Two models given one buffer
+        therefore never train with each other's weights.
+
+        :param observation_space: the model's observation space; the buffer's must match it
+        :param action_space: the model's action space; the buffer's must match it
+        :param device: torch device of the sampled tensors
+        :return: the model's buffer
+        :raises DatasetError: where the spaces differ
+        """
+        check_space_match(self.observation_space, observation_space, "observation")
+        check_space_match(self.action_space, action_space, "action")
+        other = copy.copy(self)
+        other.stored_q = np.zeros_like(self.stored_q)
+        other.weights = np.ones_like(self.weights)
+        other.has_stored_q = False
+        other.weight_temperature = other.weight_clip = None
+        other.device = device  # and its tensors, over its own weights
+        return other
 
     # --------------------------------------------------------------------------------------------
     # storage

@@ -436,16 +436,18 @@ class FinetuneMixin:
         """
         Load a replay buffer saved by ``save_replay_buffer``: an SB3 ``ReplayBuffer`` becomes the online
         buffer that the next ``finetune`` continues from (SAC's saved buffers too); a
-        ``StaticReplayBuffer`` becomes the offline dataset.
+        ``StaticReplayBuffer`` becomes the offline dataset, as with ``set_dataset`` (checked against the
+        model's spaces, standardising an untrained model's observations by it, stored Q values computed
+        anew from the model's critics).
 
         :param path: Path to the pickled replay buffer.
         :param truncate_last_traj: Unused (SB3's HER buffers only).
         """
         buffer = load_from_pkl(path, self.verbose)
-        if isinstance(buffer, StaticReplayBuffer):
-            buffer.device = self.device
-            self.replay_buffer = buffer
-            self.dataset_info = buffer.dataset_info  # its reference scores for the evaluations
+        if isinstance(
+            buffer, StaticReplayBuffer
+        ):  # as set_dataset: checked, standardising an untrained model
+            self.set_dataset(buffer)  # type: ignore[attr-defined]
             return
         if not isinstance(buffer, ReplayBuffer):
             raise TypeError(f"{path} holds a {type(buffer).__name__}, not an SB3 ReplayBuffer.")

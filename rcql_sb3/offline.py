@@ -25,7 +25,7 @@ from stable_baselines3.common.type_aliases import MaybeCallback
 
 from rcql_sb3.allocator import retain_freed_memory
 from rcql_sb3.buffers import StaticReplayBuffer
-from rcql_sb3.data import DatasetInfo
+from rcql_sb3.data import DatasetError, DatasetInfo
 from rcql_sb3.params import (
     check_env,
     check_hyperparams,
@@ -199,9 +199,18 @@ def build_static_buffer(
     :param device: Torch device of the sampled tensors.
     :param cluster_size: Maximum members per state cluster (None: no clusters, the weights stay 1).
     :param dataset_kwargs: Extra arguments of ``StaticReplayBuffer.from_dataset`` (``download``, ...).
+    :return: a new buffer; from a buffer, :meth:`StaticReplayBuffer.for_model` (its transitions and
+        clusters, its own stored Q and weights)
     """
     if isinstance(dataset, StaticReplayBuffer):
-        return dataset
+        if cluster_size is not None and dataset.cluster_size is None:  # its weights would all be 1
+            raise DatasetError(
+                "This StaticReplayBuffer was built without state clusters (cluster_size=None, as BC and "
+                "CQL mode build theirs), and optimality_weighting normalises the weights over them: pass "
+                "the dataset itself, or a buffer from StaticReplayBuffer.from_dataset(..., "
+                f"cluster_size={cluster_size})."
+            )
+        return dataset.for_model(observation_space, action_space, device)
     return StaticReplayBuffer.from_dataset(
         dataset,
         observation_space=observation_space,
@@ -252,6 +261,7 @@ _POLICY_OWNERS = {
     "BCPolicy": "rcql_sb3.BC.load",
     "SACPolicy": "stable_baselines3.SAC.load",
     "TD3Policy": "stable_baselines3.TD3.load (or DDPG.load)",
+    "TQCPolicy": "sb3_contrib.TQC.load",
 }
 
 
@@ -314,6 +324,14 @@ class OfflineAlgorithmMixin:
         """
         check_load_keywords(cls, kwargs)
         check_hyperparams(cls.hyperparameter_table, kwargs)
+        saved = saved_policy_class(path)
+        expected = cls.policy_aliases["MlpPolicy"].__name__  # type: ignore[attr-defined]
+        if saved is not None and saved[1] in _POLICY_OWNERS and saved[1] != expected:
+            # before unpickling: an rl-zoo zip's objects need the old gym, and would fail on that instead
+            raise ValueError(
+                f"{path} holds a model with policy {saved[1]} ({saved[0]}), which {cls.__name__} cannot "
+                f"load: load it with {_POLICY_OWNERS[saved[1]]}"
+            )
         if isinstance(env, str):  # SB3's load takes only env objects; the constructors take ids too
             env = check_env(env, cls.__name__)
         try:
@@ -326,12 +344,10 @@ class OfflineAlgorithmMixin:
                 force_reset=force_reset,
                 **kwargs,
             )
-        except (KeyError, AttributeError, TypeError) as error:
-            # what SB3 raises for another algorithm's zip (a missing optimizer, a policy method), and the
-            # constructor's refusal of a policy that is not this algorithm's (check_policy)
-            saved = saved_policy_class(path)
-            expected = cls.policy_aliases["MlpPolicy"]  # type: ignore[attr-defined]
-            if saved is None or saved[1] == expected.__name__:
+        except (KeyError, AttributeError, TypeError, ImportError) as error:
+            # what SB3 raises for another algorithm's zip (a missing optimizer, a policy method, the old
+            # gym of rl-zoo's zips), and the constructor's refusal of a policy not this algorithm's
+            if saved is None or saved[1] == expected:
                 raise
             module, name = saved
             owner = _POLICY_OWNERS.get(name, f"the algorithm of {module}")

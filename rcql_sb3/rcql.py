@@ -67,7 +67,9 @@ class RCQL(OfflineAlgorithmMixin, FinetuneMixin, BehaviorMixin, CompiledStepMixi
     :param env: The environment of the dataset (used for its spaces and for evaluation only).
     :param dataset: D, the offline dataset: a Minari id (``"mujoco/hopper/medium-v0"``), a
         ``minari.MinariDataset``, a D4RL-style mapping of arrays, a ``TransitionData`` or a
-        ``StaticReplayBuffer``. May be None only to load a model for ``predict``.
+        ``StaticReplayBuffer`` (its transitions and clusters are shared, its stored Q values and weights
+        are the model's own: one buffer serves several models). May be None only to load a model for
+        ``predict``.
     :param learning_rate: η_Q, the critic learning rate (CORL: 3e-4); may be a schedule.
     :param actor_learning_rate: η_π, the actor (and entropy coefficient) learning rate (CORL: 3e-5);
         may be a schedule.

@@ -34,6 +34,7 @@ def saved_policy_class(path: str | pathlib.Path | io.BufferedIOBase) -> tuple[st
     :param path: a model zip as SB3's ``load`` takes it (a path with or without ``.zip``, or a file)
     :return: (module, class name) of the policy the zip was saved with; None if it cannot be read
     """
+    position = path.tell() if isinstance(path, io.BufferedIOBase) else None
     try:
         if isinstance(path, io.BufferedIOBase):
             path.seek(0)
@@ -45,3 +46,6 @@ def saved_policy_class(path: str | pathlib.Path | io.BufferedIOBase) -> tuple[st
         return policy_class_of(read_saved_data(source))
     except (OSError, KeyError, ValueError, zipfile.BadZipFile):
         return None
+    finally:
+        if position is not None:  # a file is left where it was, for SB3's load to read it
+            path.seek(position)

@@ -873,9 +873,9 @@ def test_loading_another_algorithms_zip_names_the_class_that_loads_it(env, tiny_
     )
     with pytest.raises(ValueError, match=r"policy SACPolicy \(stable_baselines3.sac.policies\).*SAC.load"):
         RCQL.load(tmp_path / "sac.zip")
-    with pytest.raises(ValueError, match=r"policy BCPolicy .* RCQL cannot load .*rcql_sb3.BC.load"):
+    with pytest.raises(ValueError, match=r"policy BCPolicy .* RCQL cannot load.*rcql_sb3.BC.load"):
         RCQL.load(tmp_path / "bc", dataset=tiny_dataset_id)  # SB3's path without ".zip"
-    with pytest.raises(ValueError, match=r"policy RCQLPolicy .* BC cannot load .*rcql_sb3.RCQL.load"):
+    with pytest.raises(ValueError, match=r"policy RCQLPolicy .* BC cannot load.*rcql_sb3.RCQL.load"):
         BC.load(tmp_path / "rcql.zip")
     with open(tmp_path / "rcql.zip", "rb") as file, pytest.raises(ValueError, match="rcql_sb3.RCQL.load"):
         BC.load(file)
@@ -946,3 +946,73 @@ def test_third_probe_policy_kwargs_policy_round_trip_and_bc_set_dataset(env, tin
     again.set_dataset(tiny_dataset_id)
     again.learn(1, reset_num_timesteps=False)
     assert again.num_timesteps == 3
+
+
+def test_a_buffer_given_as_dataset_is_checked_and_each_model_keeps_its_own_weights(
+    env, tiny_dataset_id, tmp_path
+):
+    from rcql_sb3 import StaticReplayBuffer
+    from rcql_sb3.data import DatasetError
+
+    buffer = StaticReplayBuffer.from_dataset(tiny_dataset_id, cluster_size=8, device="cpu")
+    a, b = make(env, buffer), make(env, buffer, weight_temperature=1.0)
+    b.learn(2)
+    q_b, w_b = b.replay_buffer.stored_q.copy(), b.replay_buffer.weights.copy()
+    a.learn(2)  # its refits write its own stored Q and weights, not b's
+    assert a.replay_buffer.has_stored_q and not buffer.has_stored_q
+    np.testing.assert_array_equal(b.replay_buffer.stored_q, q_b)
+    np.testing.assert_array_equal(b.replay_buffer.weights, w_b)
+    assert not np.array_equal(a.replay_buffer.weights, w_b)  # another temperature: other weights
+    assert np.shares_memory(a.replay_buffer._obs, buffer._obs)  # the transitions are not copied
+    assert b.last_train_stats["train/weight_max"] > 1
+
+    # a buffer without clusters (BC's, CQL mode's) would give optimality weights of 1 everywhere
+    cql = make(env, tiny_dataset_id, relaxation=False, optimality_weighting=False)
+    with pytest.raises(DatasetError, match=r"without state clusters .* cluster_size=50"):
+        make(env, cql.replay_buffer)
+    make(env, cql.replay_buffer, optimality_weighting=False).learn(1)  # relaxation alone needs none
+    # other spaces: the dataset forms' own message, not a torch shape error at the first step
+    cheetah = gym.make("HalfCheetah-v5")
+    with pytest.raises(DatasetError, match=r"observation space has shape \(11,\) but the env's has \(17,\)"):
+        make(cheetah, buffer)
+
+    # a pickled buffer loaded into an untrained model is its dataset as set_dataset makes it: standardised
+    a.save_replay_buffer(tmp_path / "buffer.pkl")
+    fresh = make(env, None)
+    fresh.load_replay_buffer(tmp_path / "buffer.pkl")
+    mean = fresh.policy.actor.features_extractor.obs_mean.numpy()
+    np.testing.assert_allclose(mean, buffer.obs_mean)
+    fresh.learn(2)
+    assert fresh.replay_buffer.has_stored_q
+    with pytest.raises(DatasetError, match="observation space has shape"):
+        RCQL("MlpPolicy", cheetah, **SMALL).load_replay_buffer(tmp_path / "buffer.pkl")
+
+
+def test_an_rl_zoo_zip_is_named_before_its_old_gym_objects_fail_to_unpickle(env, tmp_path, capsys):
+    import base64
+    import json
+
+    from stable_baselines3 import SAC
+
+    from rcql_sb3.cli import evaluate
+
+    # as rl-zoo's agents: a SAC zip whose pickled spaces name the old gym package
+    SAC("MlpPolicy", env, policy_kwargs={"net_arch": [8]}, device="cpu").save(tmp_path / "sac.zip")
+    with zipfile.ZipFile(tmp_path / "sac.zip") as archive:
+        entries = {name: archive.read(name) for name in archive.namelist()}
+    data = json.loads(entries["data"])
+    data["observation_space"][":serialized:"] = base64.b64encode(b"cgym.spaces.box\nBox\n.").decode()
+    entries["data"] = json.dumps(data).encode()
+    with zipfile.ZipFile(tmp_path / "zoo.zip", "w") as archive:
+        for name, content in entries.items():
+            archive.writestr(name, content)
+    with pytest.raises(ModuleNotFoundError):
+        SAC.load(tmp_path / "zoo.zip")  # what SB3 itself does
+    for cls in (RCQL, BC):
+        with pytest.raises(
+            ValueError, match=r"policy SACPolicy .* cannot load: load it with stable_baselines3"
+        ):
+            cls.load(tmp_path / "zoo.zip")
+    assert evaluate.main(["--model", str(tmp_path / "zoo.zip"), "-n", "1"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "No module named 'gym'" in err and "rcql-collect --policy" in err

@@ -51,6 +51,11 @@ def load_model(path: str | Path, algo: str | None = None, device: str = "auto") 
         )
     try:
         return get_algo_class(name).load(path, device=device)
+    except ImportError as e:  # rl-zoo's zips pickle the old gym's spaces
+        raise CLIError(
+            f"cannot load {path}: {e}, which it was saved with (rl-zoo's agents were): rcql-evaluate "
+            "evaluates the models of rcql-train; rcql-collect --policy acts with rl-zoo agents"
+        ) from e
     except (KeyError, ValueError, EOFError, RuntimeError, zipfile.BadZipFile) as e:
         raise CLIError(f"cannot load {path}: {' '.join(str(e).split())} (the zip looks damaged)") from e
 

@@ -45,7 +45,13 @@ def require_box(space: Any, kind: str, whose: str) -> None:
         )
 
 
-def _check_space_match(dataset_space: spaces.Box, env_space: spaces.Box, kind: str) -> None:
+def check_space_match(dataset_space: spaces.Box, env_space: spaces.Box, kind: str) -> None:
+    """
+    Fail with a :class:`DatasetError` where the dataset's space differs from the env's in shape, or in
+    its action bounds (which scale the actions); warn where observation bounds differ.
+
+    :param kind: ``observation`` or ``action``
+    """
     if dataset_space.shape != env_space.shape:
         raise DatasetError(
             f"The dataset's {kind} space has shape {dataset_space.shape} but the env's has {env_space.shape} "
@@ -103,9 +109,9 @@ def validate(
     require_box(data.observation_space, "observation", "The dataset's")
     require_box(data.action_space, "action", "The dataset's")
     if observation_space is not None:
-        _check_space_match(data.observation_space, observation_space, "observation")
+        check_space_match(data.observation_space, observation_space, "observation")
     if action_space is not None:
-        _check_space_match(data.action_space, action_space, "action")
+        check_space_match(data.action_space, action_space, "action")
     obs_space = observation_space if observation_space is not None else data.observation_space
     act_space = action_space if action_space is not None else data.action_space
 
