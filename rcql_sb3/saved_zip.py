@@ -49,3 +49,18 @@ def saved_policy_class(path: str | pathlib.Path | io.BufferedIOBase) -> tuple[st
     finally:
         if position is not None:  # a file is left where it was, for SB3's load to read it
             path.seek(position)
+
+
+def saved_space_shapes(data: dict[str, Any]) -> dict[str, tuple[int, ...] | None]:
+    """
+    :param data: :func:`read_saved_data`'s dict
+    :return: the shapes of the model's ``observation`` and ``action`` spaces, read from the JSON SB3
+        writes beside each pickled space (``shape``, ``_shape`` in newer versions), so also for zips
+        whose pickles need the old ``gym``; None where the zip does not say
+    """
+    shapes: dict[str, tuple[int, ...] | None] = {}
+    for kind in ("observation", "action"):
+        space = data.get(f"{kind}_space")
+        shape = (space.get("_shape") or space.get("shape")) if isinstance(space, dict) else None
+        shapes[kind] = tuple(int(n) for n in shape) if isinstance(shape, list) else None
+    return shapes

@@ -97,6 +97,26 @@ def test_bad_collect_input(collect_root, capsys):
     assert "one per policy" in capsys.readouterr().err
     assert collect.main(["--env", "NoSuchEnv-v0", "-n", "5", "--dataset-id", "tt/x-v0"]) == 2
     assert "NoSuchEnv-v0" in capsys.readouterr().err
+    # an agent of another env: one line comparing the spaces, not the networks' shape mismatch
+    from stable_baselines3 import SAC
+
+    SAC("MlpPolicy", "Pendulum-v1", policy_kwargs={"net_arch": [8]}, device="cpu").save(
+        collect_root.parent / "pend"
+    )
+    argv = [
+        "--env",
+        "Hopper-v5",
+        "--policy",
+        str(collect_root.parent / "pend.zip"),
+        "-n",
+        "5",
+        "--dataset-id",
+        "tt/x-v0",
+    ]
+    assert collect.main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "observation space of shape (3,), Hopper-v5's has shape (11,)" in err
+    assert not (collect_root / "tt").exists()
 
 
 def test_random_is_an_untrained_sac_policy_sampled_and_uniform_is_uniform():

@@ -19,6 +19,7 @@ from rcql_sb3.data import check_dataset_id, dataset_path, is_local, minari_root,
 from rcql_sb3.evaluation import d4rl_reference_scores, episode_returns, normalized_score
 from rcql_sb3.experiment.algos import OWN_ALGOS, detect_algo, get_algo_class
 from rcql_sb3.experiment.errors import UserError
+from rcql_sb3.saved_zip import read_saved_data, saved_space_shapes
 
 
 def default_reference_scores(
@@ -127,6 +128,16 @@ def load_agent(path: str | Path, env: gym.Env, algo: str | None = None, device: 
     :return: the loaded model
     """
     algo = algo or detect_algo(path)
+    # the env's spaces replace the zip's below: with other shapes, loading would fail on the networks'
+    # weights in a torch traceback
+    for kind, shape in saved_space_shapes(read_saved_data(path)).items():
+        ours = getattr(env, f"{kind}_space").shape
+        if shape is not None and shape != ours:
+            env_id = env.spec.id if env.spec is not None else "the env"
+            raise UserError(
+                f"{path} acts in an {kind} space of shape {shape}, {env_id}'s has shape {ours}: use an "
+                f"agent trained in {env_id}, or collect in the env the agent was trained in"
+            )
     custom_objects = {
         "observation_space": env.observation_space,
         "action_space": env.action_space,
