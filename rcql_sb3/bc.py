@@ -11,7 +11,7 @@ from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, Schedule
 
 from rcql_sb3.buffers import StaticReplayBuffer
-from rcql_sb3.data import DatasetInfo
+from rcql_sb3.data import DatasetInfo, dataset_env_id
 from rcql_sb3.offline import OfflineAlgorithmMixin, TrainStats
 from rcql_sb3.params import check_env, check_hyperparams
 from rcql_sb3.policies import BCPolicy
@@ -63,7 +63,8 @@ class BC(OfflineAlgorithmMixin, OffPolicyAlgorithm):
         _init_setup_model: bool = True,
     ) -> None:
         check_hyperparams(self.hyperparameter_table, locals())  # types and ranges: rcql_sb3/params.py
-        env = check_env(env, "BC", verbose, needed=_init_setup_model)
+        named = dataset_env_id(dataset) if env is None and _init_setup_model else None
+        env = check_env(env, "BC", verbose, needed=_init_setup_model, env_id=named)
         self.dataset = dataset
         self.dataset_kwargs = dataset_kwargs
         self.dataset_info = DatasetInfo()
@@ -83,7 +84,7 @@ class BC(OfflineAlgorithmMixin, OffPolicyAlgorithm):
             tensorboard_log=tensorboard_log,
             verbose=verbose,
             device=device,
-            seed=seed,
+            seed=None if seed is None else int(seed),  # a numpy integer too (random.seed takes no other)
             sde_support=False,
             supported_action_spaces=(spaces.Box,),
         )

@@ -379,6 +379,18 @@ class OfflineAlgorithmMixin:
             self.dataset_kwargs,
         )
 
+    def set_env(self, env: Any, force_reset: bool = True) -> None:
+        """
+        SB3's ``set_env``, with the constructor's checks of the env: an id is made, other spaces than
+        Box are refused, and a ``VecNormalize(norm_obs=True)`` wrapper is warned of (the policy
+        standardises observations itself).
+
+        :param env: The new env (its spaces must be the model's), or its id.
+        :param force_reset: Reset the env before the next ``learn``.
+        """
+        env = check_env(env, type(self).__name__, self.verbose)  # type: ignore[attr-defined]
+        super().set_env(env, force_reset)  # type: ignore[misc]
+
     def set_dataset(self, dataset: Any) -> None:
         """
         Attach a dataset (e.g. after ``load`` without one) so that ``learn`` can continue.

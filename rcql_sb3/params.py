@@ -493,7 +493,7 @@ def env_spec(env: Any) -> Any:
     return spec
 
 
-def check_env(env: Any, algo: str, verbose: int = 0, needed: bool = True) -> Any:
+def check_env(env: Any, algo: str, verbose: int = 0, needed: bool = True, env_id: str | None = None) -> Any:
     """
     Fail early, in one sentence, for an env the algorithm cannot use (SB3 would assert later, or fail
     on a missing attribute), and warn about one it would use wrongly.
@@ -504,6 +504,7 @@ def check_env(env: Any, algo: str, verbose: int = 0, needed: bool = True) -> Any
     :param verbose: Passed to ``maybe_make_env``.
     :param needed: The model is built now and takes its spaces from the env (False: ``load`` builds
         the model from a zip, which holds the spaces, so the env may be None).
+    :param env_id: The dataset's env, named in the message when ``env`` is None but needed.
     :return: the env (made, when ``env`` is an id)
     :raises UnsupportedSpaceError: when the action space is not a ``gymnasium.spaces.Box``, or the
         observation space not a 1-D one.
@@ -517,9 +518,14 @@ def check_env(env: Any, algo: str, verbose: int = 0, needed: bool = True) -> Any
 
     if env is None:
         if needed:
+            make = (
+                f"gym.make({env_id!r}), or {env_id!r}"
+                if env_id
+                else "gym.make(<the dataset's env id>), or the env id"
+            )
             raise ValueError(
                 f"{algo} needs an env for its observation and action spaces (offline it is never stepped): "
-                "pass env=gym.make(<the dataset's env id>), or the env id itself."
+                f"pass env={make} itself."
             )
         return env
     env = maybe_make_env(env, verbose)

@@ -25,7 +25,7 @@ from rcql_sb3.behavior import BehaviorMixin
 from rcql_sb3.buffers import StaticReplayBuffer
 from rcql_sb3.callbacks import BehaviorRefitCallback
 from rcql_sb3.compiled import CompiledStepMixin
-from rcql_sb3.data import DatasetInfo
+from rcql_sb3.data import DatasetInfo, dataset_env_id
 from rcql_sb3.denormals import flush_denormals
 from rcql_sb3.finetune import FinetuneMixin
 from rcql_sb3.hardware import cpu_lacks_bf16
@@ -181,7 +181,8 @@ class RCQL(OfflineAlgorithmMixin, FinetuneMixin, BehaviorMixin, CompiledStepMixi
         _init_setup_model: bool = True,
     ) -> None:
         check_hyperparams(self.hyperparameter_table, locals())  # types and ranges: rcql_sb3/params.py
-        env = check_env(env, "RCQL", verbose, needed=_init_setup_model)
+        named = dataset_env_id(dataset) if env is None and _init_setup_model else None
+        env = check_env(env, "RCQL", verbose, needed=_init_setup_model, env_id=named)
         self.dataset = dataset
         self.dataset_kwargs = dataset_kwargs
         self.dataset_info = DatasetInfo()
@@ -224,7 +225,7 @@ class RCQL(OfflineAlgorithmMixin, FinetuneMixin, BehaviorMixin, CompiledStepMixi
             # a copy: SB3 and _setup_model add their own entries, which must not reach the caller's dict
             policy_kwargs=None if policy_kwargs is None else dict(policy_kwargs),
             verbose=verbose,
-            seed=seed,
+            seed=None if seed is None else int(seed),  # a numpy integer too (random.seed takes no other)
             device=device,
             _init_setup_model=False,
         )

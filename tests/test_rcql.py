@@ -551,11 +551,23 @@ def test_an_env_is_checked_in_one_sentence(tiny_dataset_id):
             UnsupportedSpaceError, match="RCQL needs a continuous .Box. action space; CartPole"
         ):
             RCQL("MlpPolicy", env, dataset=tiny_dataset_id, **SMALL)
-    with pytest.raises(ValueError, match="needs an env for its observation and action spaces"):
-        RCQL("MlpPolicy", None, dataset=tiny_dataset_id, **SMALL)
+    with pytest.raises(ValueError, match=r"needs an env .* pass env=gym.make\('Hopper-v5'\), or 'Hopper-v5'"):
+        RCQL("MlpPolicy", None, dataset=tiny_dataset_id, **SMALL)  # the dataset says which
+    with pytest.raises(ValueError, match=r"pass env=gym.make\(<the dataset's env id>\)"):
+        BC("MlpPolicy", None, dataset="nobody/nothing-v0")  # one it cannot tell (not on this machine)
     assert RCQL("MlpPolicy", "Hopper-v5", dataset=tiny_dataset_id, **SMALL).env.num_envs == 1
     with pytest.warns(UserWarning, match="VecNormalize"):
-        RCQL("MlpPolicy", VecNormalize(make_vec_env("Hopper-v5")), dataset=tiny_dataset_id, **SMALL)
+        model = RCQL("MlpPolicy", VecNormalize(make_vec_env("Hopper-v5")), dataset=tiny_dataset_id, **SMALL)
+    with pytest.warns(UserWarning, match="VecNormalize"):  # set_env checks as the constructor does
+        model.set_env(VecNormalize(make_vec_env("Hopper-v5")))
+    model.set_env("Hopper-v5")  # and takes an id as the constructor does
+    # a seed drawn from a numpy array of seeds: taken as the int it is (SB3 passes it to random.seed)
+    for cls in (RCQL, BC):
+        assert (
+            cls("MlpPolicy", "Hopper-v5", dataset=tiny_dataset_id, batch_size=16, seed=np.int64(3)).seed == 3
+        )
+    with pytest.raises(UnsupportedSpaceError, match="CartPole"):
+        model.set_env("CartPole-v1")
 
 
 def test_a_custom_features_extractor_gets_raw_observations_and_learns(env, tiny_dataset_id):

@@ -56,6 +56,7 @@ __all__ = [
     "TransitionData",
     "check_dataset_id",
     "compress_minari_dataset",
+    "dataset_env_id",
     "dataset_path",
     "is_local",
     "load_dataset",
@@ -117,3 +118,31 @@ def load_dataset(
             "a D4RL-style mapping of arrays or a TransitionData."
         )
     return validate(data, observation_space, action_space)
+
+
+def dataset_env_id(dataset: Any) -> str | None:
+    """
+    The id of the env a dataset was collected in, where the dataset says so without reading its
+    transitions: a Minari id or folder on this machine, a ``minari.MinariDataset``, a mapping's
+    ``env_id``, a :class:`TransitionData`'s or a buffer's ``info``. For messages: never raises.
+
+    :param dataset: any form :func:`load_dataset` takes, or a ``StaticReplayBuffer``
+    :return: e.g. ``"Hopper-v5"``, or None
+    """
+    try:
+        if isinstance(dataset, TransitionData):
+            return dataset.info.env_id
+        info = getattr(dataset, "dataset_info", None)  # a StaticReplayBuffer's
+        if isinstance(info, DatasetInfo):
+            return info.env_id
+        if isinstance(dataset, Mapping):
+            return str(dataset["env_id"]) if dataset.get("env_id") else None
+        if isinstance(dataset, (str, os.PathLike)):
+            if not (os.path.isdir(dataset) or is_local(str(dataset))):
+                return None  # nothing is downloaded or copied for a message
+            dataset = open_minari(dataset)
+        if is_minari_dataset(dataset):
+            return minari_dataset_info(dataset).env_id
+    except Exception:  # a hint only: the dataset's own loading reports what is wrong with it
+        return None
+    return None
