@@ -453,6 +453,13 @@ class OfflineAlgorithmMixin:
             if isinstance(path, (str, os.PathLike)):
                 final = pathlib.Path(path)
                 final = final.with_suffix(".zip") if final.suffix == "" else final  # as SB3's open_path
+                if final.is_dir():  # as SB3's open_path too
+                    warnings.warn(
+                        f"Path '{final}' is a folder. Will save instead to {final}_2",
+                        UserWarning,
+                        stacklevel=user_stacklevel(),
+                    )
+                    final = pathlib.Path(f"{final}_2")
                 temporary = final.with_name(f".{final.name}.{os.getpid()}.partial")
                 try:
                     super().save(temporary, exclude, include)  # type: ignore[misc]

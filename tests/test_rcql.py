@@ -463,6 +463,10 @@ def test_save_is_all_or_nothing(cls, env, tiny_dataset_id, tmp_path, monkeypatch
     buffer = io.BytesIO()  # a file object is written directly
     model.save(buffer)
     assert buffer.getvalue()[:2] == b"PK"
+    (tmp_path / "taken.zip").mkdir()  # a folder of that name: SB3 saves beside it, and says so
+    with pytest.warns(UserWarning, match=r"is a folder. Will save instead to .*taken.zip_2"):
+        model.save(tmp_path / "taken")
+    assert cls.load(tmp_path / "taken.zip_2").learning_rate == 1e-5
 
 
 def test_load_checks_the_hyperparameters_it_replaces(env, tiny_dataset_id, tmp_path):

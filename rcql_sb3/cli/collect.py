@@ -86,7 +86,11 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument(
         "--deterministic", action="store_true", help="deterministic actions (default: sampled)"
     )
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--seed", type=int, default=0,
+        help="seed of the env and the policies (default 0: a collection is reproducible; collections to "
+        "merge need different seeds, or their episodes repeat)",
+    )  # fmt: skip
     parser.add_argument("--ref-min-score", type=float, default=None, help="random return (default: D4RL's)")
     parser.add_argument("--ref-max-score", type=float, default=None, help="expert return (default: D4RL's)")
     parser.add_argument("--author", default=None, help="metadata author (default: rcql-sb3 collect)")

@@ -176,7 +176,9 @@ def build_parser() -> argparse.ArgumentParser:
         action="store_true",
         help="accepted for rl-zoo's enjoy.py: rcql-evaluate never opens a window (--video records)",
     )
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--seed", type=int, default=0, help="seed of the evaluation env (default 0, as rl-zoo's enjoy)"
+    )
     parser.add_argument(
         "--ref-min-score", type=float, default=None, help="random return (default: the model's)"
     )
