@@ -17,6 +17,7 @@ import yaml
 from rcql_sb3 import BC, RCQL
 from rcql_sb3.cli import evaluate, plot, train
 from rcql_sb3.cli.common import CLIError
+from rcql_sb3.datasets import DEFAULT_DATASET_ID
 from rcql_sb3.experiment import config as run_config
 from rcql_sb3.experiment.config import NON_ALGO_KEYS, eval_policy_kwargs, parse_params, resolve_hyperparams
 from rcql_sb3.params import HyperparameterError
@@ -124,6 +125,8 @@ def test_bad_input_gives_one_line_errors(tmp_path, capsys, monkeypatch):
     assert code == 2 and err.count("\n") == 1 and "no model at" in err
     code, _, err = run_main(evaluate, ["--algo", "rcql", "--dataset", "a/b-v0", "-f", str(tmp_path)], capsys)
     assert code == 2 and "train one" in err
+    code, _, err = run_main(evaluate, ["--algo", "rcql", "-f", str(tmp_path)], capsys)  # rcql-train's dataset
+    assert code == 2 and "train one" in err and DEFAULT_DATASET_ID in err
     code, _, err = run_main(plot, [str(tmp_path)], capsys)
     assert code == 2 and "no evaluations.npz" in err and "--eval-freq > 0" in err
     (tmp_path / "records").mkdir()

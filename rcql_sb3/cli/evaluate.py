@@ -27,6 +27,7 @@ from typing import Any
 import numpy as np
 
 from rcql_sb3.cli.common import CLIError, OneLineArgumentParser, run_cli
+from rcql_sb3.datasets import DEFAULT_DATASET_ID
 from rcql_sb3.evaluation import model_dataset_info
 from rcql_sb3.experiment.algos import ALGOS, detect_algo, get_algo_class
 from rcql_sb3.experiment.folder import find_model
@@ -157,7 +158,10 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("--model", default=None, help="model .zip (else found from -f/--algo/--dataset)")
     parser.add_argument("--algo", default=None, choices=list(ALGOS), help="algorithm of the run / model")
     parser.add_argument("-f", "--log-folder", default="logs", help="log folder of the runs (default: logs)")
-    parser.add_argument("--dataset", default=None, help="dataset id of the run (default: the model's)")
+    parser.add_argument(
+        "--dataset", default=None,
+        help=f"dataset id of the run (default: the model's; with --algo, rcql-train's: {DEFAULT_DATASET_ID})",
+    )  # fmt: skip
     parser.add_argument("--env", default=None, help="env id (default: the model's dataset env)")
     parser.add_argument("--exp-id", type=int, default=0, help="run number (default: 0, the latest)")
     load = parser.add_mutually_exclusive_group()
@@ -213,8 +217,9 @@ def run_evaluation(args: argparse.Namespace) -> dict[str, Any]:
     if args.model is not None:
         model_path = Path(args.model)
     else:
-        if args.algo is None or args.dataset is None:
+        if args.algo is None:
             raise CLIError("give --model PATH.zip, or --algo and --dataset (with -f LOG_FOLDER) of a run")
+        args.dataset = args.dataset or DEFAULT_DATASET_ID  # as rcql-train's default
         model_path = find_model(
             args.log_folder,
             args.algo,
