@@ -13,6 +13,7 @@ import io
 import json
 import os
 import pathlib
+import time
 import warnings
 from collections.abc import Iterable
 from typing import Any, TypeVar
@@ -523,6 +524,9 @@ class OfflineAlgorithmMixin:
         retain_freed_memory()  # every step reuses the last one's pages (rcql_sb3/allocator.py)
         # Pre-training first: it shows its own progress bar, and rich shows one live bar at a time.
         internal_callbacks = self._on_offline_training_start(progress_bar)
+        # SB3's time/fps and time/time_elapsed count from here: gradient steps per second, without the
+        # pre-training's minutes (its own time is pretrain/time_elapsed)
+        self.start_time = time.time_ns()
         callback.on_training_start(locals(), globals())
         self.policy.set_training_mode(True)
         while self.num_timesteps < total_timesteps:

@@ -1032,3 +1032,15 @@ def test_an_rl_zoo_zip_is_named_before_its_old_gym_objects_fail_to_unpickle(env,
     assert evaluate.main(["--model", str(tmp_path / "zoo.zip"), "-n", "1"]) == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "No module named 'gym'" in err and "rcql-collect --policy" in err
+
+
+def test_fps_counts_the_gradient_steps_without_the_pretraining(env, tiny_dataset_id, monkeypatch):
+    import time
+
+    model = make(env, tiny_dataset_id)
+    ended, pretrain = [], model.pretrain_behavior
+    monkeypatch.setattr(
+        model, "pretrain_behavior", lambda **kw: (pretrain(**kw), ended.append(time.time_ns()))[0]
+    )
+    model.learn(2)
+    assert ended and model.start_time >= ended[0]  # SB3's time/fps divides by the time since start_time
