@@ -500,9 +500,9 @@ def run_training(
     if resume is not None:
         check_resume_matches(resume, spec)
     model = build_model(spec, train_env, data, device, trained_agent, resume)
-    # config.yml says which network the run trains; the checkpoints keep the config's spec, which a
-    # resumed run is checked against
-    # resumed, a run continued with -i (which a resume drops) still trains the zip's network
+    # config.yml says which network the run trains: a run continued with -i keeps the zip's, also when
+    # resumed (without -i; its checkpoints say which zip). The checkpoints keep the config's spec,
+    # which a resumed run is checked against
     continued = trained_agent if resume is None else resume.meta.get("trained_agent")
     quiet = 0 if resume is not None else verbose  # said when the run began
     recorded = spec if continued is None else keep_loaded_network(spec, model, continued, quiet)
