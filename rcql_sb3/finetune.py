@@ -444,9 +444,8 @@ class FinetuneMixin:
         :param truncate_last_traj: Unused (SB3's HER buffers only).
         """
         buffer = load_from_pkl(path, self.verbose)
-        if isinstance(
-            buffer, StaticReplayBuffer
-        ):  # as set_dataset: checked, standardising an untrained model
+        if isinstance(buffer, StaticReplayBuffer):
+            # as set_dataset: checked, and standardising an untrained model
             self.set_dataset(buffer)  # type: ignore[attr-defined]
             return
         if not isinstance(buffer, ReplayBuffer):

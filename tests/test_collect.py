@@ -117,6 +117,10 @@ def test_bad_collect_input(collect_root, capsys):
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "observation space of shape (3,), Hopper-v5's has shape (11,)" in err
     assert not (collect_root / "tt").exists()
+    (collect_root.parent / "notzip.zip").write_text("x")  # with --algo, nothing else looked inside it
+    argv = ["--env", "Hopper-v5", "--policy", str(collect_root.parent / "notzip.zip"), "--algo", "sac"]
+    assert collect.main([*argv, "-n", "5", "--dataset-id", "tt/x-v0"]) == 2
+    assert "is not a Stable-Baselines3 model zip" in capsys.readouterr().err
 
 
 def test_random_is_an_untrained_sac_policy_sampled_and_uniform_is_uniform():

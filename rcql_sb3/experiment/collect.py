@@ -7,6 +7,7 @@ from __future__ import annotations
 import pickle
 import sys
 import time
+import zipfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -128,9 +129,13 @@ def load_agent(path: str | Path, env: gym.Env, algo: str | None = None, device: 
     :return: the loaded model
     """
     algo = algo or detect_algo(path)
+    try:
+        data = read_saved_data(path)
+    except (OSError, KeyError, ValueError, zipfile.BadZipFile) as e:  # with --algo, detect_algo did not look
+        raise UserError(f"{path} is not a Stable-Baselines3 model zip ({e})") from e
     # the env's spaces replace the zip's below: with other shapes, loading would fail on the networks'
     # weights in a torch traceback
-    for kind, shape in saved_space_shapes(read_saved_data(path)).items():
+    for kind, shape in saved_space_shapes(data).items():
         ours = getattr(env, f"{kind}_space").shape
         if shape is not None and shape != ours:
             env_id = env.spec.id if env.spec is not None else "the env"
