@@ -21,7 +21,6 @@ a ratio of 1.15. The float32 observation arrays of the loaded dataset are used i
 
 from __future__ import annotations
 
-import copy
 import warnings
 from collections.abc import Iterator
 from typing import Any, NamedTuple
@@ -254,7 +253,8 @@ class StaticReplayBuffer(ReplayBuffer):
         """
         check_space_match(self.observation_space, observation_space, "observation")
         check_space_match(self.action_space, action_space, "action")
-        other = copy.copy(self)
+        other = object.__new__(type(self))  # not copy.copy: its __setstate__ would build the tensors twice
+        other.__dict__.update(self.__dict__)
         other.stored_q = np.zeros_like(self.stored_q)
         other.weights = np.ones_like(self.weights)
         other.has_stored_q = False

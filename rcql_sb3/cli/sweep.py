@@ -261,23 +261,12 @@ def check_runs(runs: Sequence[Any], env_ids: dict[str, str | None] | None = None
 def dataset_env_ids(datasets: Sequence[str]) -> dict[str, str | None]:
     """
     :param datasets: the grid's dataset ids (or folders)
-    :return: the id of the env each was collected in, read from its metadata where it is on this
-        machine (the local Minari root, a folder, or a dataset the package ships; nothing is copied),
-        else None
+    :return: the id of the env each was collected in where its metadata is on this machine
+        (:func:`rcql_sb3.data.dataset_env_id`), else None
     """
-    from rcql_sb3.data.minari_io import is_local, open_minari, shipped_dataset_path
+    from rcql_sb3.data import dataset_env_id
 
-    env_ids: dict[str, str | None] = {}
-    for dataset in datasets:
-        source = dataset if is_local(dataset) or Path(dataset).is_dir() else shipped_dataset_path(dataset)
-        env_ids[dataset] = None
-        if source is not None:
-            try:
-                spec = open_minari(source).env_spec
-            except Exception:  # unreadable here: the worker says what is wrong with it
-                continue
-            env_ids[dataset] = spec.id if spec is not None else None
-    return env_ids
+    return {dataset: dataset_env_id(dataset) for dataset in datasets}
 
 
 def drop_finished_checkpoints(runs: Sequence[Any], results: Path) -> None:

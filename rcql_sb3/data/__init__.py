@@ -46,6 +46,7 @@ from rcql_sb3.data.minari_io import (
     minari_root,
     open_minari,
     recover_env,
+    shipped_dataset_path,
     write_minari_dataset,
 )
 from rcql_sb3.data.transitions import TransitionData
@@ -123,7 +124,8 @@ def load_dataset(
 def dataset_env_id(dataset: Any) -> str | None:
     """
     The id of the env a dataset was collected in, where the dataset says so without reading its
-    transitions: a Minari id or folder on this machine, a ``minari.MinariDataset``, a mapping's
+    transitions: a Minari id or folder on this machine (the local root, a folder, or a dataset the
+    package ships, read where it is: nothing is copied), a ``minari.MinariDataset``, a mapping's
     ``env_id``, a :class:`TransitionData`'s or a buffer's ``info``. For messages: never raises.
 
     :param dataset: any form :func:`load_dataset` takes, or a ``StaticReplayBuffer``
@@ -139,7 +141,9 @@ def dataset_env_id(dataset: Any) -> str | None:
             return str(dataset["env_id"]) if dataset.get("env_id") else None
         if isinstance(dataset, (str, os.PathLike)):
             if not (os.path.isdir(dataset) or is_local(str(dataset))):
-                return None  # nothing is downloaded or copied for a message
+                dataset = shipped_dataset_path(str(dataset))  # nothing is downloaded or copied
+                if dataset is None:
+                    return None
             dataset = open_minari(dataset)
         if is_minari_dataset(dataset):
             return minari_dataset_info(dataset).env_id

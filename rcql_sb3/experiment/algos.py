@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import json
 import zipfile
 from pathlib import Path
 from typing import Any
@@ -64,6 +63,18 @@ def get_algo_class(algo: str) -> type:
     raise UserError(f"unknown algorithm '{algo}': use one of {', '.join(KNOWN_ALGOS)}")
 
 
+def read_model_zip(path: str | Path) -> dict:
+    """
+    :param path: model zip
+    :return: its ``data`` entry (:func:`rcql_sb3.saved_zip.read_saved_data`), or a one-line
+        :class:`UserError` where the file is not an SB3 model zip
+    """
+    try:
+        return read_saved_data(path)
+    except (OSError, KeyError, ValueError, zipfile.BadZipFile) as e:
+        raise UserError(f"{path} is not a Stable-Baselines3 model zip ({e})") from e
+
+
 def detect_algo(path: str | Path) -> str:
     """
     Guess the algorithm of a saved model from the policy class recorded in its zip.
@@ -71,10 +82,7 @@ def detect_algo(path: str | Path) -> str:
     :param path: model zip
     :return: rl-zoo algorithm name
     """
-    try:
-        data = read_saved_data(path)
-    except (OSError, KeyError, zipfile.BadZipFile, json.JSONDecodeError) as e:
-        raise UserError(f"{path} is not a Stable-Baselines3 model zip ({e})") from e
+    data = read_model_zip(path)
     module = str(data.get("policy_class", {}).get("__module__", ""))
     parts = module.split(".")
     if parts[0] == "rcql_sb3":

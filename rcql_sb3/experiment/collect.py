@@ -7,7 +7,6 @@ from __future__ import annotations
 import pickle
 import sys
 import time
-import zipfile
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -18,9 +17,9 @@ import numpy as np
 
 from rcql_sb3.data import check_dataset_id, dataset_path, is_local, minari_root, write_minari_dataset
 from rcql_sb3.evaluation import d4rl_reference_scores, episode_returns, normalized_score
-from rcql_sb3.experiment.algos import OWN_ALGOS, detect_algo, get_algo_class
+from rcql_sb3.experiment.algos import OWN_ALGOS, detect_algo, get_algo_class, read_model_zip
 from rcql_sb3.experiment.errors import UserError
-from rcql_sb3.saved_zip import read_saved_data, saved_space_shapes
+from rcql_sb3.saved_zip import saved_space_shapes
 
 
 def default_reference_scores(
@@ -129,13 +128,9 @@ def load_agent(path: str | Path, env: gym.Env, algo: str | None = None, device: 
     :return: the loaded model
     """
     algo = algo or detect_algo(path)
-    try:
-        data = read_saved_data(path)
-    except (OSError, KeyError, ValueError, zipfile.BadZipFile) as e:  # with --algo, detect_algo did not look
-        raise UserError(f"{path} is not a Stable-Baselines3 model zip ({e})") from e
     # the env's spaces replace the zip's below: with other shapes, loading would fail on the networks'
     # weights in a torch traceback
-    for kind, shape in saved_space_shapes(data).items():
+    for kind, shape in saved_space_shapes(read_model_zip(path)).items():
         ours = getattr(env, f"{kind}_space").shape
         if shape is not None and shape != ours:
             env_id = env.spec.id if env.spec is not None else "the env"
