@@ -211,6 +211,17 @@ def build_static_buffer(
                 "the dataset itself, or a buffer from StaticReplayBuffer.from_dataset(..., "
                 f"cluster_size={cluster_size})."
             )
+        if cluster_size is not None and dataset.cluster_size != cluster_size:
+            # The clusters are the buffer's (computed when it was built); the model's own setting
+            # cannot apply without clustering again, which a buffer is given to avoid.
+            warnings.warn(
+                f"This StaticReplayBuffer's state clusters have at most {dataset.cluster_size} members and "
+                f"the model's cluster_size is {cluster_size}: the buffer's clusters are used. Pass the "
+                "dataset itself, or a buffer from StaticReplayBuffer.from_dataset(..., "
+                f"cluster_size={cluster_size}), to weight over clusters of {cluster_size}.",
+                UserWarning,
+                stacklevel=user_stacklevel(),
+            )
         return dataset.for_model(observation_space, action_space, device)
     return StaticReplayBuffer.from_dataset(
         dataset,

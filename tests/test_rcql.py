@@ -971,7 +971,10 @@ def test_a_buffer_given_as_dataset_is_checked_and_each_model_keeps_its_own_weigh
     from rcql_sb3.data import DatasetError
 
     buffer = StaticReplayBuffer.from_dataset(tiny_dataset_id, cluster_size=8, device="cpu")
-    a, b = make(env, buffer), make(env, buffer, weight_temperature=1.0)
+    a, b = make(env, buffer, cluster_size=8), make(env, buffer, cluster_size=8, weight_temperature=1.0)
+    # the clusters are the buffer's: a model asking for others is told
+    with pytest.warns(UserWarning, match=r"at most 8 members and the model's cluster_size is 50"):
+        make(env, buffer)
     b.learn(2)
     q_b, w_b = b.replay_buffer.stored_q.copy(), b.replay_buffer.weights.copy()
     a.learn(2)  # its refits write its own stored Q and weights, not b's
