@@ -542,7 +542,7 @@ def in_progress(long_dir: Path) -> list[dict]:
 
     runs = []
     for folder in sorted((long_dir / "checkpoints").glob("*__*__s*")):
-        checkpoint = latest_checkpoint(folder)
+        checkpoint = latest_checkpoint(folder, check=False)  # its meta and evaluations only
         if checkpoint is None or (long_dir / f"{folder.name}.json").is_file():
             continue
         evaluations = th.load(checkpoint.path / STATE_FILE, weights_only=False).get("eval") or {}

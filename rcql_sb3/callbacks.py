@@ -2,7 +2,31 @@
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from typing import Any
+
 from stable_baselines3.common.callbacks import BaseCallback
+
+
+def iter_callbacks(callback: Any) -> Iterator[BaseCallback]:
+    """
+    Every SB3 callback in ``callback`` as ``learn`` takes it (one, a list, a ``CallbackList``), with the
+    children of each (an ``EvalCallback``'s ``callback_on_new_best`` and ``callback_after_eval``,
+    ``EveryNTimesteps``' callback): for refusing one that cannot work before training starts.
+    """
+    stack = list(callback) if isinstance(callback, (list, tuple)) else [callback]
+    while stack:
+        current = stack.pop()
+        if not isinstance(current, BaseCallback):
+            continue  # None, or a plain function (SB3 wraps it in a ConvertCallback)
+        yield current
+        listed = getattr(current, "callbacks", None)
+        stack.extend(listed if isinstance(listed, (list, tuple)) else [])
+        # an EvalCallback keeps callback_on_new_best apart from its EventCallback.callback
+        stack.extend(
+            getattr(current, name, None)
+            for name in ("callback", "callback_after_eval", "callback_on_new_best")
+        )
 
 
 class BehaviorRefitCallback(BaseCallback):

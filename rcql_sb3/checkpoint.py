@@ -34,11 +34,13 @@ import csv
 import io
 import json
 import os
+import pickle
 import random
 import shutil
 import signal
 import threading
 import time
+import zipfile
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
@@ -143,6 +145,31 @@ def _restore_progress(logger: Logger, rows: list[list[str]]) -> None:
     fmt.keys = list(rows[0])
 
 
+class CheckpointError(ValueError):
+    """A checkpoint folder that cannot be resumed (a file missing, cut or unreadable, e.g. a partial
+    copy): the message names the folder and what to delete to go on."""
+
+
+def damaged(path: Path, problem: str) -> CheckpointError:
+    """:return: the error for the checkpoint folder ``path``, whose ``problem`` is said in a few words."""
+    return CheckpointError(
+        f"the checkpoint {path} is damaged ({problem}): delete that folder to resume from the checkpoint "
+        f"before it, if any, or the whole {path.parent} to start over"
+    )
+
+
+def _sound_zip(path: Path) -> str | None:
+    """:return: what is wrong with the zip archive ``path`` (model.zip; torch's state.pt is one), or None."""
+    if not path.is_file():
+        return f"no {path.name}"
+    try:
+        with zipfile.ZipFile(path) as archive:
+            bad = archive.testzip()  # reads every member and checks its CRC
+    except (zipfile.BadZipFile, OSError, EOFError) as e:
+        return f"{path.name} is not a readable zip archive: {e}"
+    return f"{path.name} has a corrupt member {bad!r}" if bad is not None else None
+
+
 @dataclass
 class TrainingCheckpoint:
     """
@@ -161,6 +188,16 @@ class TrainingCheckpoint:
     def model_path(self) -> Path:
         return self.path / MODEL_FILE
 
+    def check(self) -> None:
+        """
+        :raises CheckpointError: where ``model.zip`` or ``state.pt`` is missing, cut or corrupt (both are
+            zip archives, checked member by member), naming the folder and what to delete
+        """
+        for name in (MODEL_FILE, STATE_FILE):
+            problem = _sound_zip(self.path / name)
+            if problem is not None:
+                raise damaged(self.path, problem)
+
     def restore(self, model: Any, eval_callback: EvalCallback | None = None) -> None:
         """
         Put the saved training state into a model loaded from :attr:`model_path` (``Algo.load(...,
@@ -170,12 +207,24 @@ class TrainingCheckpoint:
 
         :param model: the loaded model, with its dataset and logger
         :param eval_callback: the run's evaluation callback (its env must be built like the first one's)
+        :raises ValueError: before anything is changed, where the model has no logger yet
+        :raises CheckpointError: before anything is changed, where ``state.pt`` cannot be read or is of
+            another step than ``model.zip``
         """
-        state = th.load(self.path / STATE_FILE, weights_only=False)
-        if state["num_timesteps"] != model.num_timesteps:
+        if getattr(model, "_logger", None) is None:  # SB3 sets it in learn(); the progress rows go into it
             raise ValueError(
-                f"{self.path}: model.zip is at step {model.num_timesteps}, state.pt at "
-                f"{state['num_timesteps']}; the checkpoint is damaged, delete it to start over"
+                "TrainingCheckpoint.restore puts the checkpoint's progress.csv rows into the model's logger, "
+                "and the model has none yet: call model.set_logger(stable_baselines3.common.logger."
+                "configure(folder, ['csv', ...])) first, then restore, then learn(..., "
+                "reset_num_timesteps=False)."
+            )
+        try:
+            state = th.load(self.path / STATE_FILE, weights_only=False)
+        except (OSError, EOFError, RuntimeError, pickle.UnpicklingError) as e:
+            raise damaged(self.path, f"{STATE_FILE} cannot be read: {e}") from e
+        if state["num_timesteps"] != model.num_timesteps:
+            raise damaged(
+                self.path, f"model.zip is at step {model.num_timesteps}, state.pt at {state['num_timesteps']}"
             )
         buffer = model.replay_buffer
         if state.get("stored_q") is not None:
@@ -195,10 +244,14 @@ class TrainingCheckpoint:
         set_rng_state(state["rng"])
 
 
-def latest_checkpoint(checkpoint_dir: str | Path) -> TrainingCheckpoint | None:
+def latest_checkpoint(checkpoint_dir: str | Path, check: bool = True) -> TrainingCheckpoint | None:
     """
     :param checkpoint_dir: a folder written by :class:`TrainingCheckpointCallback`
+    :param check: check the newest one's model and state (:meth:`TrainingCheckpoint.check`); False for
+        a reader of its meta alone (a progress report)
     :return: its newest complete checkpoint, or None (no folder, or nothing complete in it)
+    :raises CheckpointError: for a checkpoint whose ``meta.json`` cannot be read, or a newest one whose
+        model or state is missing or corrupt: e.g. a partial copy
     """
     root = Path(checkpoint_dir)
     if not root.is_dir():
@@ -207,9 +260,18 @@ def latest_checkpoint(checkpoint_dir: str | Path) -> TrainingCheckpoint | None:
     for path in root.glob("step-*"):
         meta_path = path / META_FILE  # written last: a folder without it is incomplete
         if path.is_dir() and meta_path.is_file():
-            meta = json.loads(meta_path.read_text())
-            found.append(TrainingCheckpoint(path, int(meta["step"]), meta))
-    return max(found, key=lambda c: c.step) if found else None
+            try:
+                meta = json.loads(meta_path.read_text())
+                step = int(meta["step"])
+            except (OSError, ValueError, KeyError, TypeError) as e:
+                raise damaged(path, f"{META_FILE} cannot be read: {type(e).__name__}: {e}") from e
+            found.append(TrainingCheckpoint(path, step, meta))
+    if not found:
+        return None
+    newest = max(found, key=lambda c: c.step)
+    if check:
+        newest.check()
+    return newest
 
 
 class CheckpointStop(KeyboardInterrupt):

@@ -30,10 +30,28 @@ from stable_baselines3.common.vec_env import VecEnv, unwrap_vec_normalize
 
 from rcql_sb3.allocator import retain_freed_memory
 from rcql_sb3.buffers import StaticReplayBuffer
+from rcql_sb3.callbacks import iter_callbacks
 from rcql_sb3.online_buffers import MixedReplayBuffer, check_offline_fraction
 from rcql_sb3.params import check_method_keywords
 
 SelfFinetune = TypeVar("SelfFinetune", bound="FinetuneMixin")
+
+
+def refuse_offline_checkpoints(callback: MaybeCallback) -> None:
+    """
+    :raises ValueError: for a :class:`~rcql_sb3.checkpoint.TrainingCheckpointCallback` in a fine-tuning's
+        callbacks: its checkpoints resume offline training and keep no online buffer, so one written
+        while fine-tuning could not resume it
+    """
+    from rcql_sb3.checkpoint import TrainingCheckpointCallback  # it imports the evaluation layer
+
+    if any(isinstance(c, TrainingCheckpointCallback) for c in iter_callbacks(callback)):
+        raise ValueError(
+            "TrainingCheckpointCallback checkpoints offline training (gradient steps, the dataset's stored "
+            "Q) and keeps no online buffer, so its checkpoints could not resume a fine-tuning: use SB3's "
+            "CheckpointCallback(save_freq, path, save_replay_buffer=True) in finetune, and go on with "
+            "load(..., dataset=...), load_replay_buffer(...) and finetune(..., reset_num_timesteps=False)."
+        )
 
 
 def train_freq_parts(train_freq: int | tuple | list | TrainFreq) -> tuple[Any, Any]:
@@ -184,6 +202,9 @@ class FinetuneMixin:
             buffer_size=buffer_size,
             log_interval=log_interval,
         )
+        if offline_fraction is None:  # the model's, e.g. set as an attribute: checked as if given
+            check_offline_fraction(self.offline_fraction)
+        refuse_offline_checkpoints(callback)
         made_here = isinstance(env, str)
         if made_here:  # an id, as the constructor takes it (SB3's own maker)
             env = maybe_make_env(env, self.verbose)

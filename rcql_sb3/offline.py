@@ -26,6 +26,7 @@ from stable_baselines3.common.type_aliases import MaybeCallback
 
 from rcql_sb3.allocator import retain_freed_memory
 from rcql_sb3.buffers import StaticReplayBuffer
+from rcql_sb3.callbacks import iter_callbacks
 from rcql_sb3.data import DatasetError, DatasetInfo
 from rcql_sb3.params import (
     check_env,
@@ -40,7 +41,7 @@ from rcql_sb3.saved_zip import saved_policy_class
 from rcql_sb3.stacklevel import user_stacklevel
 
 
-def refuse_episode_callbacks(callback: BaseCallback) -> None:
+def refuse_episode_callbacks(callback: MaybeCallback) -> None:
     """
     Fail at once for SB3's ``StopTrainingOnMaxEpisodes`` anywhere in ``callback`` (lists, an
     ``EvalCallback``'s children): it counts episodes from ``dones``, and offline training has none,
@@ -50,25 +51,14 @@ def refuse_episode_callbacks(callback: BaseCallback) -> None:
     """
     from stable_baselines3.common.callbacks import StopTrainingOnMaxEpisodes
 
-    stack = [callback]
-    while stack:
-        current = stack.pop()
-        if isinstance(current, StopTrainingOnMaxEpisodes):
-            raise ValueError(
-                "StopTrainingOnMaxEpisodes counts episodes, and offline training has none (each gradient "
-                "step is a rollout of one step, without dones): give the number of gradient steps to "
-                "learn(total_timesteps), or stop with EvalCallback(callback_after_eval="
-                "StopTrainingOnNoModelImprovement(...)); it works in model.finetune(...), which steps "
-                "the env."
-            )
-        listed = getattr(current, "callbacks", None)
-        children = [*(listed if isinstance(listed, (list, tuple)) else [])]
-        # an EvalCallback keeps callback_on_new_best apart from its EventCallback.callback
-        children += [
-            getattr(current, name, None)
-            for name in ("callback", "callback_after_eval", "callback_on_new_best")
-        ]
-        stack.extend(child for child in children if isinstance(child, BaseCallback))
+    if any(isinstance(c, StopTrainingOnMaxEpisodes) for c in iter_callbacks(callback)):
+        raise ValueError(
+            "StopTrainingOnMaxEpisodes counts episodes, and offline training has none (each gradient "
+            "step is a rollout of one step, without dones): give the number of gradient steps to "
+            "learn(total_timesteps), or stop with EvalCallback(callback_after_eval="
+            "StopTrainingOnNoModelImprovement(...)); it works in model.finetune(...), which steps "
+            "the env."
+        )
 
 
 SelfOffline = TypeVar("SelfOffline", bound="OfflineAlgorithmMixin")
@@ -528,10 +518,10 @@ class OfflineAlgorithmMixin:
                 "model.set_env(env), before learn (offline training never steps it: it gives the spaces "
                 "and the env of evaluation callbacks)."
             )
+        refuse_episode_callbacks(callback)  # before _setup_learn resets anything, and the pre-training
         total_timesteps, callback = self._setup_learn(
             total_timesteps, callback, reset_num_timesteps, tb_log_name or self.run_label, progress_bar
         )
-        refuse_episode_callbacks(callback)  # before the pre-training, which takes minutes
         retain_freed_memory()  # every step reuses the last one's pages (rcql_sb3/allocator.py)
         # Pre-training first: it shows its own progress bar, and rich shows one live bar at a time.
         internal_callbacks = self._on_offline_training_start(progress_bar)

@@ -263,6 +263,21 @@ SAC_ONLINE_ARGUMENTS = {
 }
 
 
+# Settings of ``finetune`` alone (neither the constructor's nor SAC's): where a constructor or ``load``
+# call that gives one should give it instead.
+FINETUNE_ONLY_ARGUMENTS = ("offline_fraction",)
+
+
+def finetune_argument_message(cls: type, name: str, head: str) -> str | None:
+    """:return: ``head`` and that ``name`` goes to ``finetune``, or None where it is not one of its own."""
+    if name not in FINETUNE_ONLY_ARGUMENTS or not hasattr(cls, "finetune"):
+        return None
+    return (
+        f"{head}: it is a setting of the online fine-tuning; pass it to "
+        f"model.finetune(total_timesteps, {name}=...) (it is saved with the model from there on)"
+    )
+
+
 def _keyword_names(cls: type) -> list[str]:
     """:return: the arguments ``cls.__init__`` takes by keyword."""
     return _function_keyword_names(cls.__init__)
@@ -382,6 +397,9 @@ def check_keywords(cls: type, keywords: Mapping[str, Any]) -> None:
         head = f"{cls.__name__}() got an unexpected keyword argument {name!r}"
         if name in SAC_ONLINE_ARGUMENTS:
             raise TypeError(online_argument_message(cls, name, head))
+        finetune_only = finetune_argument_message(cls, name, head)
+        if finetune_only is not None:
+            raise TypeError(finetune_only)
         hint = _closest_or_all(name, accepted, [a for a in accepted if not a.startswith("_")])
         raise TypeError(f"{head}: {hint}")
 
@@ -419,7 +437,8 @@ def check_policy_kwargs(cls: type, policy_kwargs: Any, policy_class: type | None
 def check_load_keywords(cls: type, keywords: Mapping[str, Any]) -> None:
     """
     Refuse a keyword of ``cls.load`` that is a near miss of a constructor argument (``datset``), or one
-    of SAC's online settings (``buffer_size``: it belongs to ``finetune``): SB3's ``load`` sets any name
+    of SAC's online settings or of ``finetune``'s own (``buffer_size``, ``offline_fraction``: they belong
+    to ``finetune``): SB3's ``load`` sets any name
     as an attribute, so either would pass silently, and a misspelt dataset be missing at ``learn``.
     Other names pass through, as in SB3.
 
@@ -434,6 +453,11 @@ def check_load_keywords(cls: type, keywords: Mapping[str, Any]) -> None:
             raise TypeError(
                 online_argument_message(cls, name, f"{cls.__name__}.load() got the keyword argument {name!r}")
             )
+        finetune_only = finetune_argument_message(
+            cls, name, f"{cls.__name__}.load() got the keyword argument {name!r}"
+        )
+        if finetune_only is not None:  # SB3's load would set it unchecked, for finetune to fail on later
+            raise TypeError(finetune_only)
         close = [] if name in accepted else difflib.get_close_matches(name, accepted, n=1, cutoff=0.8)
         if close:
             raise TypeError(

@@ -267,6 +267,57 @@ def test_an_incomplete_checkpoint_folder_is_ignored(tmp_path):
     assert latest_checkpoint(tmp_path / "missing") is None
 
 
+def test_a_damaged_checkpoint_is_named_in_one_line_with_what_to_delete(tiny_dataset_id, tmp_path, capsys):
+    from stable_baselines3.common.logger import configure
+
+    from rcql_sb3.checkpoint import CheckpointError, TrainingCheckpoint
+    from rcql_sb3.cli import train as train_cli
+
+    train("bc", tiny_dataset_id, tmp_path / "good")
+    good = tmp_path / "good" / "checkpoints"
+    damages = {
+        "model.zip cut": lambda d: (d / "model.zip").write_bytes((d / "model.zip").read_bytes()[:500]),
+        "state.pt cut": lambda d: (d / "state.pt").write_bytes((d / "state.pt").read_bytes()[:500]),
+        "state.pt missing": lambda d: (d / "state.pt").unlink(),
+        "meta.json empty": lambda d: (d / "meta.json").write_text(""),
+    }
+    messages = {
+        "model.zip cut": r"model\.zip is not a readable zip archive",
+        "state.pt cut": r"state\.pt is not a readable zip archive",
+        "state.pt missing": r"no state\.pt",
+        "meta.json empty": r"meta\.json cannot be read: JSONDecodeError",
+    }
+    for name, damage in damages.items():
+        copy = tmp_path / name.replace(" ", "_")
+        shutil.copytree(good, copy)
+        damage(copy / "step-30")
+        with pytest.raises(
+            CheckpointError, match=rf"checkpoint .*step-30 is damaged \({messages[name]}.*delete that folder"
+        ):
+            latest_checkpoint(copy)
+    # rcql-train says it in one line (it was a traceback), and nothing is trained
+    code = train_cli.main(
+        ["--algo", "bc", "--dataset", tiny_dataset_id, "-f", str(tmp_path / "cli"), "-n", "30",
+         "--checkpoint-dir", str(tmp_path / "meta.json_empty"), "--eval-freq", "0"]
+    )  # fmt: skip
+    err = capsys.readouterr().err
+    assert code == 2 and len(err.strip().splitlines()) == 1, err
+    assert "rcql-train: error: the checkpoint" in err and "step-30 is damaged" in err
+
+    # restore checks before it changes anything: a state.pt that torch cannot read, a model without logger
+    checkpoint = latest_checkpoint(good)
+    model = BC.load(checkpoint.model_path, dataset=tiny_dataset_id)
+    with pytest.raises(ValueError, match=r"call model\.set_logger\("):
+        checkpoint.restore(model)
+    model.set_logger(configure(str(tmp_path / "log"), ["csv"]))
+    unreadable = tmp_path / "unreadable" / "step-30"
+    shutil.copytree(checkpoint.path, unreadable)
+    with zipfile.ZipFile(unreadable / "state.pt", "w") as archive:  # a sound zip, but not torch's
+        archive.writestr("x.txt", "not a checkpoint")
+    with pytest.raises(CheckpointError, match=r"state\.pt cannot be read"):
+        TrainingCheckpoint(unreadable, 30, checkpoint.meta).restore(model)
+
+
 def test_the_next_checkpoint_removes_those_half_written_by_a_killed_run(tiny_dataset_id, tmp_path):
     half = tmp_path / "checkpoints" / ".step-45.tmp"  # killed while writing, under another --checkpoint-freq
     half.mkdir(parents=True)

@@ -741,6 +741,8 @@ def test_plot_leaves_fine_tuning_phases_out_of_a_folder_search_unless_asked(tmp_
     assert group_label(run / "finetune" / "evaluations.npz") == "rcql t-v0 fine-tuning"
     result = plot_learning_curves([run / "finetune"], tmp_path / "online.png")
     assert list(result["lines"]) == ["rcql t-v0 fine-tuning"] and (tmp_path / "online.png").is_file()
+    assert result["unit"] == "env steps"  # and the offline curve's, beside it, gradient steps
+    assert plot_learning_curves([run], tmp_path / "both.png")["unit"] == "gradient steps"
 
 
 def test_video_without_moviepy_says_which_extra_and_leaves_no_empty_folder(tmp_path, capsys):

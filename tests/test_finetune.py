@@ -300,16 +300,25 @@ def test_discrete_env_or_mismatched_spaces_get_one_clear_error(tiny_dataset_id):
     assert model.num_timesteps == 3
 
 
-def test_settings_finetune_cannot_use_are_refused_before_anything_changes(tiny_dataset_id, monkeypatch):
+def test_settings_finetune_cannot_use_are_refused_before_anything_changes(
+    tiny_dataset_id, monkeypatch, tmp_path
+):
+    from rcql_sb3.checkpoint import TrainingCheckpointCallback
+
     model = make(hopper(), tiny_dataset_id, optimality_weighting=False)  # relaxation only: no clusters
     model.learn(3)
     two_envs = DummyVecEnv([hopper, hopper])
     cases = [
         (dict(optimality_weighting=True), "dataset was loaded without them"),
         (dict(env=two_envs, train_freq=(1, "episode"), offline_fraction=0.3), "SB3 does with one env only"),
+        # its checkpoints keep no online buffer: they could not resume a fine-tuning
+        (
+            dict(callback=[CheckpointCallback(5, str(tmp_path)), TrainingCheckpointCallback(tmp_path, 5)]),
+            "TrainingCheckpointCallback checkpoints offline training",
+        ),
     ]
     model_two = make(two_envs, tiny_dataset_id, **CQL)
-    for target, (settings, message) in zip((model, model_two), cases, strict=True):
+    for target, (settings, message) in zip((model, model_two, model), cases, strict=True):
         before = (
             target.train_freq,
             target.offline_fraction,
@@ -519,6 +528,12 @@ def test_rcql_train_finetune_steps(tiny_dataset_id, tmp_path, capsys, monkeypatc
             "offline_fraction",
         ),
         (["--algo", "cql", "--finetune-steps", "5", "-params", "finetune:{'alpha': 1}"], "alpha"),
+        # a typo in the block: the name it meant, as model.finetune says it
+        (
+            ["--algo", "cql", "--finetune-steps", "5", "-params", "finetune:{'learning_start': 5}"],
+            "bad setting in the finetune block: finetune() got an unexpected keyword argument "
+            "'learning_start': did you mean 'learning_starts'?",
+        ),
     ]:
         code = train.main(["--dataset", tiny_dataset_id, "-f", str(tmp_path / "bad"), "-n", "3", *argv])
         err = capsys.readouterr().err
@@ -526,6 +541,9 @@ def test_rcql_train_finetune_steps(tiny_dataset_id, tmp_path, capsys, monkeypatc
     assert not (tmp_path / "bad").exists()
     with pytest.raises(CLIError, match="mapping"):
         resolve_finetune("cql", {"finetune": [1]}, 5)
+    # YAML's 1e3 (rl-zoo writes !!float 1e6) counts where an integer belongs, as n_timesteps does
+    steps, kwargs = resolve_finetune("cql", {"finetune": {"buffer_size": 1e3, "learning_starts": 0.0}}, 5)
+    assert kwargs == {"buffer_size": 1000, "learning_starts": 0} and isinstance(kwargs["buffer_size"], int)
 
 
 def test_a_run_stopped_while_finetuning_finetunes_again_from_its_offline_checkpoint(
@@ -561,6 +579,56 @@ def test_a_run_stopped_while_finetuning_finetunes_again_from_its_offline_checkpo
     with pytest.raises(CLIError, match="finished, its fine-tuning too"):  # the same command once more
         run()
     assert not (Path(first["run_path"]) / "FAILED").exists()  # and the finished run is left as it was
+
+
+def test_a_stopped_finetuning_keeps_its_model_and_online_buffer(tiny_dataset_id, tmp_path, monkeypatch):
+    from stable_baselines3.common.save_util import load_from_pkl
+
+    from rcql_sb3.experiment import finetune as phase
+
+    class StopAtThirdStep(BaseCallback):  # stands in for the fine-tuning's evaluation: Ctrl-C at env step 3
+        def _on_step(self) -> bool:
+            if self.num_timesteps >= 3:
+                raise KeyboardInterrupt
+            return True
+
+    monkeypatch.setattr(phase, "make_eval_callback", lambda *args, **kwargs: StopAtThirdStep())
+    with pytest.raises(KeyboardInterrupt, match=r"at env step 3 of 8: the model so far is .*finetune"):
+        train.run_training(
+            "cql",
+            tiny_dataset_id,
+            n_timesteps=4,
+            log_folder=tmp_path / "logs",
+            hyperparams=train.parse_params(TINY),
+            eval_freq=2,
+            verbose=0,
+            finetune_steps=8,
+            save_replay_buffer=True,
+        )
+    (run,) = (tmp_path / "logs" / "cql").iterdir()
+    (zip_path,) = (run / "finetune").glob("*.zip")
+    assert RCQL.load(zip_path).num_timesteps == 3  # the env steps trained so far, not thrown away
+    buffer = load_from_pkl(run / "finetune" / "replay_buffer.pkl")
+    assert isinstance(buffer, ReplayBuffer) and buffer.size() == 2  # SB3 stores a step after its callbacks
+    assert (run / "INTERRUPTED").is_file()
+
+
+def test_save_replay_buffer_needs_a_finetuning(tiny_dataset_id, tmp_path, capsys):
+    code = train.main(
+        [
+            "--algo",
+            "cql",
+            "--dataset",
+            tiny_dataset_id,
+            "-f",
+            str(tmp_path),
+            "-n",
+            "3",
+            "--save-replay-buffer",
+        ]
+    )
+    err = capsys.readouterr().err
+    assert code == 2 and "--save-replay-buffer saves the online buffer of a fine-tuning" in err, err
 
 
 def test_a_sac_replay_buffer_loads_as_online_data(tiny_dataset_id, tmp_path):

@@ -502,6 +502,23 @@ def test_sb3_users_trip_ups_fail_at_once_and_say_what_to_do(env, tiny_dataset_id
     with pytest.raises(ValueError, match="StopTrainingOnMaxEpisodes counts episodes"):
         fresh.learn(2, callback=stop)
     assert fresh.needs_pretraining  # nothing ran
+    # ... nor was anything reset: a trained model's step counter is left as it was
+    trained = RCQL.load(tmp_path / "m", env=env, dataset=tiny_dataset_id).learn(2)
+    steps = trained.num_timesteps
+    with pytest.raises(ValueError, match="StopTrainingOnMaxEpisodes counts episodes"):
+        trained.learn(2, callback=[StopTrainingOnMaxEpisodes(1)])
+    assert trained.num_timesteps == steps > 0
+    # a setting of finetune alone, given to the constructor or to load: where it goes (load would
+    # have set it unchecked, for the next finetune to fail on after resetting the step counter)
+    for call in (
+        lambda: make(env, tiny_dataset_id, offline_fraction=0.3),
+        lambda: RCQL.load(tmp_path / "m", offline_fraction=5),
+    ):
+        with pytest.raises(
+            TypeError,
+            match=r"'offline_fraction': .*model\.finetune\(total_timesteps, offline_fraction=\.\.\.\)",
+        ):
+            call()
     # a saved static buffer brings its dataset's reference scores with it
     model.save_replay_buffer(tmp_path / "buffer")
     other = make(env, tiny_dataset_id)

@@ -269,7 +269,11 @@ def test_cli_bad_input_is_one_line(collect_root, tmp_path, capsys):
     base = ["--from-replay-buffer", str(path), "--dataset-id", "mine/x/replay-v0"]
     cases = [
         ([*base, "--env", "Pendulum-v1"], "does not match"),
-        ([*base, "--env", "Hopper-v5", "--policy", "random"], "--policy"),
+        ([*base, "--env", "Hopper-v5", "--policy", "random"], "--policy does not apply"),
+        (
+            [*base, "--env", "Hopper-v5", "--policy", "random", "--deterministic"],
+            "--deterministic do not apply",
+        ),
         ([*base[:1], str(tmp_path / "nope.pkl"), *base[2:], "--env", "Hopper-v5"], "no replay buffer"),
         ([*base[:1], str(other), *base[2:], "--env", "Hopper-v5"], "holds a list, not an SB3 replay buffer"),
     ]

@@ -157,7 +157,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             if value
         ]
         if given:
-            raise CLIError(f"--from-replay-buffer converts a saved buffer: {', '.join(given)} do not apply")
+            verb = "does" if len(given) == 1 else "do"
+            raise CLIError(
+                f"--from-replay-buffer converts a saved buffer: {', '.join(given)} {verb} not apply"
+            )
         summary = convert_replay_buffer(
             args.dataset_id,
             args.from_replay_buffer,

@@ -115,10 +115,11 @@ def plot_learning_curves(
     :param output: PNG path
     :param group: one line per algorithm and task (mean ± std over runs); False: one line per run
     :param title: figure title
-    :return: ``output``, ``metric`` (``normalized_scores`` or ``results``), ``lines``: label ->
-        (steps, mean, std, number of runs), and ``skipped``: run folder -> error of the runs left out
-        because they are marked FAILED (their curves stop where they broke off), ``interrupted``: run
-        folder -> where the runs that are plotted although they were interrupted stopped
+    :return: ``output``, ``metric`` (``normalized_scores`` or ``results``), ``unit`` (the x axis:
+        ``gradient steps``, or ``env steps`` for fine-tuning phases only), ``lines``: label -> (steps,
+        mean, std, number of runs), and ``skipped``: run folder -> error of the runs left out because
+        they are marked FAILED (their curves stop where they broke off), ``interrupted``: run folder ->
+        where the runs that are plotted although they were interrupted stopped
     """
     import matplotlib
 
@@ -172,7 +173,8 @@ def plot_learning_curves(
         if n > 1:
             ax.fill_between(steps, mean - std, mean + std, color=line.get_color(), alpha=0.2)
     # the online phase of fine-tuning counts env steps
-    ax.set_xlabel("env steps" if all(is_finetune(f.resolve()) for f in files) else "gradient steps")
+    unit = "env steps" if all(is_finetune(f.resolve()) for f in files) else "gradient steps"
+    ax.set_xlabel(unit)
     ax.set_ylabel("D4RL-normalized score" if key == "normalized_scores" else "episode return")
     ax.grid(alpha=0.3)
     ax.legend(fontsize="small")
@@ -186,6 +188,7 @@ def plot_learning_curves(
     return {
         "output": str(output),
         "metric": key,
+        "unit": unit,
         "lines": lines,
         "skipped": skipped,
         "interrupted": interrupted,
@@ -221,7 +224,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         for run, where in result["interrupted"].items():
             print(f"note: {run} was {where.split(';')[0]}: its curve stops there")
         for label, (steps, mean, std, n) in result["lines"].items():
-            print(f"{label}: {n} run(s), last at {int(steps[-1])} steps: {mean[-1]:.1f} +/- {std[-1]:.1f}")
+            print(
+                f"{label}: {n} run(s), last at {int(steps[-1])} {result['unit']}: "
+                f"{mean[-1]:.1f} +/- {std[-1]:.1f}"
+            )
         print(f"learning curves: {result['output']}")
         return 0
 

@@ -117,6 +117,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="then fine-tune online for N env steps (RCQL.finetune with the config's finetune: block; "
         "default: its n_timesteps, else none); written to <run>/finetune/",
     )
+    parser.add_argument(
+        "--save-replay-buffer",
+        action="store_true",
+        help="with fine-tuning: also save its online buffer as <run>/finetune/replay_buffer.pkl, at the end "
+        "and with each --save-freq model (rl_zoo3's flag); rcql-collect --from-replay-buffer makes it a "
+        "Minari dataset",
+    )
     return parser
 
 
@@ -153,6 +160,7 @@ def main(argv: Sequence[str] | None = None) -> int:
                 checkpoint_dir=args.checkpoint_dir,
                 checkpoint_freq=args.checkpoint_freq,
                 finetune_steps=args.finetune_steps,
+                save_replay_buffer=args.save_replay_buffer,
             )
         return 0
 

@@ -292,11 +292,18 @@ def resolve_finetune(algo: str, params: dict[str, Any], steps: int | None) -> tu
         )
     if steps > 0:
         from rcql_sb3.finetune import FinetuneMixin
+        from rcql_sb3.params import check_method_keywords
 
+        # YAML's 1e3 is a float (!!float 1e3 is how rl-zoo writes 1e6): whole ones count where ints belong
+        for name in ("learning_starts", "gradient_steps", "buffer_size"):
+            value = kwargs.get(name)
+            if isinstance(value, float) and value.is_integer():
+                kwargs[name] = int(value)
         try:  # before the offline training, so a bad block costs nothing
+            check_method_keywords("finetune", FinetuneMixin.check_finetune_settings, kwargs)
             FinetuneMixin.check_finetune_settings(**kwargs)
         except (TypeError, ValueError) as e:
-            raise UserError(f"bad finetune: setting: {e}") from e
+            raise UserError(f"bad setting in the finetune block: {e}") from e
     return steps, kwargs
 
 

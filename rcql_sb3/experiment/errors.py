@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from rcql_sb3.checkpoint import CheckpointError
 from rcql_sb3.data import DatasetError
 from rcql_sb3.params import HyperparameterError, UnsupportedSpaceError
 
@@ -13,7 +14,15 @@ class UserError(Exception):
 
 # Errors of the layers below that describe a user mistake in one sentence: reported like UserError.
 # FloatingPointError is training diverging (check_finite), which names the step and what to change.
-USER_ERRORS = (UserError, DatasetError, HyperparameterError, UnsupportedSpaceError, FloatingPointError)
+# CheckpointError is a damaged checkpoint folder, which it names with what to delete.
+USER_ERRORS = (
+    UserError,
+    DatasetError,
+    HyperparameterError,
+    UnsupportedSpaceError,
+    FloatingPointError,
+    CheckpointError,
+)
 
 
 def yaml_error(path: object, error: Exception) -> UserError:

@@ -26,6 +26,7 @@ def run_finetune(
     save_freq: int = -1,
     progress: bool = False,
     verbose: int = 1,
+    save_replay_buffer: bool = False,
 ) -> dict[str, Any]:
     """
     Fine-tune an offline-trained model online for ``n_steps`` env steps and write ``path/<task>.zip``,
@@ -44,8 +45,12 @@ def run_finetune(
     :param save_freq: checkpoint every this many env steps (<= 0: never)
     :param progress: show a progress bar
     :param verbose: 0 silent, 1 info
-    :return: ``n_timesteps``, ``model_path``, ``best_model_path``, ``evaluations_path``, ``train_time_s``,
-        ``last_mean_return``, ``last_normalized_score``, ``best_mean_return``, ``best_normalized_score``
+    :param save_replay_buffer: also write the online buffer as ``path/replay_buffer.pkl`` (at the end, on
+        an interrupt, and with each ``save_freq`` checkpoint, as rl-zoo's ``--save-replay-buffer``):
+        ``load_replay_buffer`` continues from it, ``rcql-collect --from-replay-buffer`` makes it a dataset
+    :return: ``n_timesteps``, ``model_path``, ``replay_buffer_path`` (or None), ``best_model_path``,
+        ``evaluations_path``, ``train_time_s``, ``last_mean_return``, ``last_normalized_score``,
+        ``best_mean_return``, ``best_normalized_score``
     """
     from stable_baselines3.common.callbacks import CheckpointCallback
 
@@ -57,17 +62,37 @@ def run_finetune(
         eval_callback = make_eval_callback(make_eval_env, path, eval_freq, eval_episodes, seed, verbose)
         callbacks.append(eval_callback)
     if save_freq > 0:
-        callbacks.append(CheckpointCallback(save_freq, str(path), name_prefix="rl_model", verbose=verbose))
+        callbacks.append(
+            CheckpointCallback(
+                save_freq,
+                str(path),
+                name_prefix="rl_model",
+                save_replay_buffer=save_replay_buffer,
+                verbose=verbose,
+            )
+        )
     if verbose >= 1:
         print(f"fine-tuning online for {n_steps} env steps: {path}")
-    start = time.perf_counter()
-    model.finetune(n_steps, callback=callbacks, progress_bar=progress, **finetune_kwargs)
-    train_time = time.perf_counter() - start
     model_path = path / f"{task}.zip"
-    model.save(model_path)
+    buffer_path = path / "replay_buffer.pkl" if save_replay_buffer else None
+
+    def save() -> None:
+        model.save(model_path)
+        if buffer_path is not None and model.online_buffer is not None:
+            model.save_replay_buffer(buffer_path)
+
+    start = time.perf_counter()
+    try:
+        model.finetune(n_steps, callback=callbacks, progress_bar=progress, **finetune_kwargs)
+    except KeyboardInterrupt:
+        save()  # the env steps trained so far, as a stopped offline phase keeps its model
+        raise
+    train_time = time.perf_counter() - start
+    save()
     result: dict[str, Any] = {
         "n_timesteps": n_steps,
         "model_path": str(model_path),
+        "replay_buffer_path": str(buffer_path) if buffer_path is not None else None,
         "train_time_s": train_time,
     }
     result.update(evaluation_summary(eval_callback, path))

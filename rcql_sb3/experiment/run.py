@@ -408,6 +408,7 @@ def run_training(
     checkpoint_freq: int = 10_000,
     finetune_steps: int | None = None,
     callback_after_eval: Any = None,
+    save_replay_buffer: bool = False,
 ) -> dict[str, Any]:
     """
     Train one model and write an rl-zoo-style run folder; callable in-process (benchmarks, sweeps).
@@ -442,6 +443,8 @@ def run_training(
         config's ``finetune: n_timesteps``, else none); eval/save frequencies count env steps there
     :param callback_after_eval: an SB3 callback the evaluation calls after each evaluation (its
         ``parent`` is the :class:`rcql_sb3.evaluation.NormalizedEvalCallback`), e.g. a search's reporter
+    :param save_replay_buffer: write the fine-tuning's online buffer as ``<run>/finetune/replay_buffer.pkl``
+        (and with its ``save_freq`` checkpoints); needs fine-tuning (offline, the buffer is the dataset)
     :return: ``algo``, ``dataset``, ``env_id``, ``seed``, ``run_path``, ``model_path``,
         ``best_model_path`` (or None), ``evaluations_path`` (or None), ``config_path``, ``hyperparams``
         (the config entry with the overrides), ``resolved_hyperparams`` (:func:`resolved_hyperparams`),
@@ -475,6 +478,12 @@ def run_training(
             f"{env_id or 'the env'} has {train_env.action_space}"
         )
     spec = resolve_run(algo, dataset, env_id, seed, conf_file, hyperparams, n_timesteps, finetune_steps)
+    if save_replay_buffer and spec.finetune_steps <= 0:
+        raise UserError(
+            "--save-replay-buffer saves the online buffer of a fine-tuning, and this run does not fine-tune "
+            "(offline, the buffer is the dataset itself): add --finetune-steps N, or n_timesteps to the "
+            "config entry's finetune: block"
+        )
     if spec.config_key == "default" and verbose >= 1:
         print(
             f"note: {conf_file or f'zoo_configs/{algo}.yml'} has no entry for {dataset} or {env_id}: "
@@ -566,7 +575,7 @@ def run_training(
             from rcql_sb3.checkpoint import CheckpointStop, latest_checkpoint
 
             model.save(model_path)
-            last = latest_checkpoint(checkpoint_dir) if checkpoint_dir is not None else None
+            last = latest_checkpoint(checkpoint_dir, check=False) if checkpoint_dir is not None else None
             if isinstance(e, CheckpointStop):  # its checkpoint is of this very step
                 go_on = "its checkpoint is of this step: rerun the same command to resume from it"
             elif checkpoint_dir is None:
@@ -647,16 +656,19 @@ def run_training(
                     save_freq=save_freq,
                     progress=progress,
                     verbose=verbose,
+                    save_replay_buffer=save_replay_buffer,
                 )
             except KeyboardInterrupt as e:
-                # the offline model is complete; a fine-tuning keeps no checkpoints of its own
+                # the offline model is complete; a fine-tuning keeps no resumable checkpoints of its own
                 go_on = (
                     "rerunning the same command fine-tunes again from it"
                     if checkpoint_dir is not None
                     else f"fine-tune it again with RCQL.load({str(model_path)!r}, dataset=...).finetune(...)"
                 )
                 raise TrainingInterrupted(
-                    f"interrupted while fine-tuning; the offline model {model_path} is complete ({go_on})"
+                    f"interrupted while fine-tuning, at env step {model.num_timesteps} of "
+                    f"{spec.finetune_steps}: the model so far is {finetune_path / f'{spec.task}.zip'}; the "
+                    f"offline model {model_path} is complete ({go_on})"
                 ) from e
         train_env.close()
         return result
