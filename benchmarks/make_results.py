@@ -787,6 +787,48 @@ def tuning_section(db: Path) -> list[str]:
     return lines
 
 
+Q_LEVEL_KEYS = [
+    ("Q − MC", "q_minus_mc"),
+    ("Bellman residual", "bellman_residual"),
+    ("gap a'_data − a'~π", "gap_data_minus_sampled"),
+    ("−γ·gap/(1−γ)", "implied_shift"),
+    ("twin-min cost", "twin_min_cost"),
+    ("policy std", "policy_std"),
+    ("ent_coef", "ent_coef"),
+]
+
+
+def q_level_section(path: Path) -> list[str]:
+    """
+    Where the finished runs' critic levels come from (``benchmarks/q_level.py``), when it has run.
+
+    :param path: the script's ``--out`` file
+    """
+    if not path.is_file():
+        return []
+    rows = json.loads(path.read_text()).get("runs", [])
+    if not rows:
+        return []
+    heads = [h for h, _ in Q_LEVEL_KEYS]
+    lines = [
+        "",
+        "### Where the critics' level comes from (final models)",
+        "",
+        f"`benchmarks/q_level.py` ({path.name}): each final model's backup on "
+        f"{rows[0]['n_samples']:,} dataset transitions. A critic at the fixed point of its backup "
+        "(residual ≈ 0) sits where its target puts it, and a target whose sampled next action is "
+        "valued `gap` below the data's next action compounds that to −γ·gap/(1−γ) (fewer steps where "
+        "episodes terminate, as on hopper). FINDINGS §8 reads it.",
+        "",
+        "| dataset | algo | seed | " + " | ".join(heads) + " |",
+        "|---|---|---|" + "---|" * len(heads),
+    ]
+    for r in sorted(rows, key=lambda r: (r["task"], r["algo"], r["seed"])):
+        cells = [f"{r[k]:.2f}" if r.get(k) is not None else "–" for _, k in Q_LEVEL_KEYS]
+        lines.append(f"| {r['task']} | {r['algo']} | {r['seed']} | " + " | ".join(cells) + " |")
+    return lines
+
+
 def reevaluation_section(path: Path, title: str = "Final policies re-evaluated (100k)") -> list[str]:
     """
     The 100k runs' final models re-run for many episodes (``benchmarks/reevaluate.py``), when done.
@@ -956,6 +998,7 @@ def main() -> None:
     long_runs = [r for r in load(long_dir) if r.get("normalized_scores")] if long_dir.is_dir() else []
     lines += long_section(long_runs, plots, planned_long_runs())
     lines += reevaluation_section(long_dir.parent / "long_reevaluation.json")
+    lines += q_level_section(long_dir.parent / "long_q_level.json")  # python benchmarks/q_level.py
     if long_dir.is_dir():
         lines += in_progress_section(in_progress(long_dir), plots)
     heldout_dir = Path(args.heldout_results)

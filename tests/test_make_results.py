@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import json
+
 import optuna
 import pytest
 from optuna.distributions import CategoricalDistribution, FloatDistribution
@@ -285,3 +287,16 @@ def test_the_held_out_seed_reads_rcql_at_its_defaults_by_the_same_rule(make_resu
     assert lines[-1].endswith("seed 2 says **no**, seeds 0 and 1 **yes**: disagrees.") and "+5.0" in lines[-1]
     held[-1] = record("rcql-untuned", 2, [30.0, 40.0, 50.0])
     assert make_results.heldout_section(held, [], comparison, planned)[-1].endswith(": agrees.")
+
+
+def test_q_level_section_reads_the_backups_decomposition(make_results, tmp_path):
+    assert make_results.q_level_section(tmp_path / "missing.json") == []
+    run = {"algo": "cql", "task": TASK, "seed": 0, "n_samples": 20000, "q_minus_mc": -2880.2,
+           "bellman_residual": -1.22, "gap_data_minus_sampled": 30.8, "implied_shift": -3049.6,
+           "twin_min_cost": 3.25, "policy_std": 0.32, "ent_coef": 8.28}  # fmt: skip
+    path = tmp_path / "long_q_level.json"
+    path.write_text(json.dumps({"runs": [run, {**run, "algo": "rcql", "ent_coef": None}]}))
+    lines = make_results.q_level_section(path)
+    assert "20,000 dataset transitions" in "\n".join(lines)
+    assert f"| {TASK} | cql | 0 | -2880.20 | -1.22 | 30.80 | -3049.60 | 3.25 | 0.32 | 8.28 |" in lines
+    assert lines[-1].endswith("| 0.32 | – |")  # a value the model did not have
