@@ -839,3 +839,24 @@ def test_a_model_path_without_its_zip_suffix_loads_as_in_sb3(tiny_model_zips):
     assert isinstance(load_model(stem), RCQL)  # SB3's load appends .zip too
     with pytest.raises(CLIError, match="no model at"):
         load_model(stem + "-missing")
+
+
+def test_an_option_given_twice_is_noted_as_the_last_one_wins(capsys):
+    """rl-zoo's -params keeps the last list only: a wrapper's -params and the user's own would silently
+    lose the first (a probe trained 2x256 networks for 10 minutes that way)."""
+    from rcql_sb3.cli import sweep, train
+
+    args = train.build_parser().parse_args(
+        ["-params", "batch_size:32", "-n", "5", "-params", "n_action_samples:2"]
+    )
+    assert args.hyperparams == ["n_action_samples:2"] and args.n_timesteps == 5  # argparse's rule, kept
+    assert (
+        "note: -params is given more than once: the last one replaces the earlier ones"
+        in capsys.readouterr().err
+    )
+    train.build_parser().parse_args(["-n", "10", "-n", "-5"])
+    assert "note: -n is given more than once" in capsys.readouterr().err
+    train.build_parser().parse_args(["-params", "batch_size:32", "n_action_samples:2", "-n", "5"])
+    assert capsys.readouterr().err == ""
+    sweep.build_parser().parse_args(["g.yml", "--hyperparams", "a:1", "-params", "b:2"])
+    assert "note: -params is given more than once" in capsys.readouterr().err

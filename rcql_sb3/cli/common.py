@@ -23,6 +23,34 @@ class OneLineArgumentParser(argparse.ArgumentParser):
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 
+class NoteRepeated(argparse.Action):
+    """
+    argparse's ``store``, with a note on stderr when the option is given again: the last one wins (as in
+    argparse and rl_zoo3), so a second ``-params`` drops the first one's settings without a word (e.g. a
+    wrapper script's ``-params`` and the user's own).
+    """
+
+    def __init__(self, *args: object, **kwargs: object) -> None:
+        super().__init__(*args, **kwargs)  # type: ignore[arg-type]
+        self.given = False
+
+    def __call__(
+        self,
+        parser: argparse.ArgumentParser,
+        namespace: argparse.Namespace,
+        values: object,
+        option_string: str | None = None,
+    ) -> None:
+        if self.given:
+            print(
+                f"note: {option_string} is given more than once: the last one replaces the earlier ones; "
+                f"give all of it after one {option_string}",
+                file=sys.stderr,
+            )
+        self.given = True
+        setattr(namespace, self.dest, values)
+
+
 @contextlib.contextmanager
 def terminate_as_interrupt() -> Iterator[None]:
     """

@@ -36,7 +36,7 @@ from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
-from rcql_sb3.cli.common import CLIError, OneLineArgumentParser, run_cli, terminate_as_interrupt
+from rcql_sb3.cli.common import CLIError, NoteRepeated, OneLineArgumentParser, run_cli, terminate_as_interrupt
 from rcql_sb3.experiment.algos import ALGOS
 from rcql_sb3.experiment.config import parse_params, resolve_run
 from rcql_sb3.experiment.errors import USER_ERRORS, UserError
@@ -64,7 +64,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser.add_argument("-n", "--n-timesteps", type=int, default=None, help="gradient steps of every run")
     parser.add_argument("--seeds", type=int, nargs="+", default=None, help="seeds instead of the file's")
     parser.add_argument(
-        "-params", "--hyperparams", nargs="+", default=None, metavar="KEY:VALUE",
+        "-params", "--hyperparams", nargs="+", default=None, metavar="KEY:VALUE", action=NoteRepeated,
         help="overrides of every run (over the file's hyperparams), as rcql-train's -params",
     )  # fmt: skip
     parser.add_argument("--eval-freq", type=int, default=None, help="evaluate every N gradient steps")

@@ -26,7 +26,7 @@ import argparse
 import sys
 from collections.abc import Sequence
 
-from rcql_sb3.cli.common import OneLineArgumentParser, run_cli, terminate_as_interrupt
+from rcql_sb3.cli.common import NoteRepeated, OneLineArgumentParser, run_cli, terminate_as_interrupt
 from rcql_sb3.datasets import DEFAULT_DATASET_ID
 from rcql_sb3.experiment.algos import ALGOS
 from rcql_sb3.experiment.config import parse_params
@@ -48,7 +48,12 @@ def build_parser() -> argparse.ArgumentParser:
     )
     parser.add_argument("--env", default=None, help="evaluation env id (default: the dataset's env)")
     parser.add_argument(
-        "-n", "--n-timesteps", type=int, default=-1, help="gradient steps (default: from config)"
+        "-n",
+        "--n-timesteps",
+        type=int,
+        default=-1,
+        action=NoteRepeated,
+        help="gradient steps (default: from config)",
     )
     parser.add_argument(
         "--seed",
@@ -66,6 +71,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--hyperparams",
         nargs="+",
         default=None,
+        action=NoteRepeated,
         metavar="KEY:VALUE",
         help='override hyperparameters, e.g. -params cql_alpha:10 policy_kwargs:"dict(net_arch=[64, 64])"',
     )
