@@ -438,8 +438,8 @@ def check_load_keywords(cls: type, keywords: Mapping[str, Any]) -> None:
     """
     Refuse a keyword of ``cls.load`` that is a near miss of a constructor argument (``datset``), or one
     of SAC's online settings or of ``finetune``'s own (``buffer_size``, ``offline_fraction``: they belong
-    to ``finetune``): SB3's ``load`` sets any name
-    as an attribute, so either would pass silently, and a misspelt dataset be missing at ``learn``.
+    to ``finetune``): SB3's ``load`` sets any name as an attribute, so either would pass silently, and a
+    misspelt dataset be missing at ``learn``.
     Other names pass through, as in SB3.
 
     :param cls: The algorithm class loading.
