@@ -274,6 +274,7 @@ def test_cli_bad_input_is_one_line(collect_root, tmp_path, capsys):
             [*base, "--env", "Hopper-v5", "--policy", "random", "--deterministic"],
             "--deterministic do not apply",
         ),
+        ([*base, "--env", "Hopper-v5", "--seed", "3"], "--seed does not apply"),  # a conversion draws nothing
         ([*base[:1], str(tmp_path / "nope.pkl"), *base[2:], "--env", "Hopper-v5"], "no replay buffer"),
         ([*base[:1], str(other), *base[2:], "--env", "Hopper-v5"], "holds a list, not an SB3 replay buffer"),
     ]

@@ -87,7 +87,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--deterministic", action="store_true", help="deterministic actions (default: sampled)"
     )
     parser.add_argument(
-        "--seed", type=int, default=0,
+        "--seed", type=int, default=None,
         help="seed of the env and the policies (default 0: a collection is reproducible; collections to "
         "merge need different seeds, or their episodes repeat)",
     )  # fmt: skip
@@ -99,7 +99,7 @@ def build_parser() -> argparse.ArgumentParser:
         "--code-permalink", default=None, help="metadata code_permalink: the code that made it"
     )
     parser.add_argument("--description", default=None)
-    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--device", default=None, help="torch device of a zip policy (default: cpu)")
     parser.add_argument("--overwrite", action="store_true", help="replace an existing dataset with this id")
     parser.add_argument("--compress", action="store_true", help="gzip the dataset's HDF5 file")
     return parser
@@ -122,14 +122,14 @@ def main(argv: Sequence[str] | None = None) -> int:
             algos=args.algo,
             vecnorms=args.vecnorm,
             deterministic=args.deterministic,
-            seed=args.seed,
+            seed=0 if args.seed is None else args.seed,
             ref_min_score=args.ref_min_score,
             ref_max_score=args.ref_max_score,
             author=args.author,
             author_email=args.author_email,
             code_permalink=args.code_permalink,
             description=args.description,
-            device=args.device,
+            device=args.device or "cpu",
             overwrite=args.overwrite,
             compress=args.compress,
         )
@@ -153,6 +153,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 ("--algo", args.algo),
                 ("--vecnorm", args.vecnorm),
                 ("--deterministic", args.deterministic),
+                ("--seed", args.seed is not None),  # a conversion draws nothing
+                ("--device", args.device is not None),
             )
             if value
         ]
