@@ -303,6 +303,7 @@ def test_a_damaged_checkpoint_is_named_in_one_line_with_what_to_delete(tiny_data
     err = capsys.readouterr().err
     assert code == 2 and len(err.strip().splitlines()) == 1, err
     assert "rcql-train: error: the checkpoint" in err and "step-30 is damaged" in err
+    assert not list(tmp_path.joinpath("cli").rglob("*.zip"))
 
     # restore checks before it changes anything: a state.pt that torch cannot read, a model without logger
     checkpoint = latest_checkpoint(good)
