@@ -829,6 +829,45 @@ def q_level_section(path: Path) -> list[str]:
     return lines
 
 
+def density_profile_section(path: Path) -> list[str]:
+    """
+    Where each RCQL model's C sits in its dataset's π_β' density (``benchmarks/density_profile.py``).
+
+    :param path: the script's ``--out`` file
+    """
+    if not path.is_file():
+        return []
+    rows = json.loads(path.read_text()).get("runs", [])
+    if not rows:
+        return []
+    lines = [
+        "",
+        "### Where C sits in each dataset's behavior density (RCQL models)",
+        "",
+        f"`benchmarks/density_profile.py` ({path.name}): log π_β'(a|s) on {rows[0]['n_samples']:,} "
+        "dataset samples, at the data's actions and at the actor's mean action, against the model's "
+        "log C. k > 0 (the penalty acts) only where π_β' < C, so the share of data below C is what a "
+        "value of `relax_log_c` means on a dataset (the quantile `relax_c_quantile` would need). "
+        "Models not kept on the machine are late checkpoints from the git history (their step). "
+        "FINDINGS §8 reads it.",
+        "",
+        "| dataset | algo | seed | step | \\|A\\| | log ρ | log C | log π_β' at data q05 / q50 / q95 "
+        "| at π's mean, q50 | data with k > 0 | π's mean with k > 0 | k at data | k at π's mean |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in sorted(rows, key=lambda r: (r["task"], r["algo"], r["seed"])):
+        d = r["log_density_data"]
+        step = "final" if r["step"] is None else f"{r['step']:,}"
+        lines.append(
+            f"| {r['task']} | {r['algo']} | {r['seed']} | {step} "
+            f"| {r['action_dim']} | {r['log_uniform_density']:.2f} | {r['log_c']:.2f} "
+            f"| {d['q05']:.1f} / {d['q50']:.1f} / {d['q95']:.1f} | {r['log_density_policy']['q50']:.1f} "
+            f"| {r['share_data_penalised']:.1%} | {r['share_policy_penalised']:.1%} "
+            f"| {r['k_data_mean']:.3f} | {r['k_policy_mean']:.3f} |"
+        )
+    return lines
+
+
 def reevaluation_section(path: Path, title: str = "Final policies re-evaluated (100k)") -> list[str]:
     """
     The 100k runs' final models re-run for many episodes (``benchmarks/reevaluate.py``), when done.
@@ -999,6 +1038,7 @@ def main() -> None:
     lines += long_section(long_runs, plots, planned_long_runs())
     lines += reevaluation_section(long_dir.parent / "long_reevaluation.json")
     lines += q_level_section(long_dir.parent / "long_q_level.json")  # python benchmarks/q_level.py
+    lines += density_profile_section(long_dir.parent / "long_density_profile.json")
     if long_dir.is_dir():
         lines += in_progress_section(in_progress(long_dir), plots)
     heldout_dir = Path(args.heldout_results)

@@ -300,3 +300,19 @@ def test_q_level_section_reads_the_backups_decomposition(make_results, tmp_path)
     assert "20,000 dataset transitions" in "\n".join(lines)
     assert f"| {TASK} | cql | 0 | -2880.20 | -1.22 | 30.80 | -3049.60 | 3.25 | 0.32 | 8.28 |" in lines
     assert lines[-1].endswith("| 0.32 | – |")  # a value the model did not have
+
+
+def test_density_profile_section_shows_where_c_sits(make_results, tmp_path):
+    assert make_results.density_profile_section(tmp_path / "missing.json") == []
+    run = {"algo": "rcql", "task": TASK, "seed": 1, "step": 85000, "n_samples": 20000, "action_dim": 3,
+           "log_uniform_density": -2.0794, "log_c": 2.0, "share_data_penalised": 0.534,
+           "share_policy_penalised": 0.409, "k_data_mean": 0.439, "k_policy_mean": 0.291,
+           "log_density_data": {"q05": -1.42, "q50": 1.81, "q95": 8.5},
+           "log_density_policy": {"q50": 2.48}}  # fmt: skip
+    path = tmp_path / "long_density_profile.json"
+    path.write_text(json.dumps({"runs": [run, {**run, "seed": 0, "step": None}]}))
+    lines = make_results.density_profile_section(path)
+    assert "20,000 dataset samples" in "\n".join(lines)
+    row = "| 3 | -2.08 | 2.00 | -1.4 / 1.8 / 8.5 | 2.5 | 53.4% | 40.9% | 0.439 | 0.291 |"
+    assert lines[-2] == f"| {TASK} | rcql | 0 | final {row}"
+    assert lines[-1].startswith(f"| {TASK} | rcql | 1 | 85,000 |")
