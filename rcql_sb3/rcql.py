@@ -33,11 +33,45 @@ from rcql_sb3.losses import critic_loss_terms
 from rcql_sb3.offline import OfflineAlgorithmMixin, TrainStats
 from rcql_sb3.params import check_env, check_hyperparams
 from rcql_sb3.policies import (
+    ACTION_EPS,
     RCQLPolicy,
     sample_squashed_gaussian,
     squashed_gaussian_log_prob,
 )
 from rcql_sb3.stacklevel import user_stacklevel
+
+#: Above this share of action values on the bounds, k's density threshold stops meaning support (warned).
+BOUND_ACTION_SHARE = 0.10
+
+
+def warn_if_actions_on_bounds(buffer: StaticReplayBuffer) -> None:
+    """
+    Warn where many of the dataset's (scaled) action values lie on the action bounds.
+
+    Clipped actions, as a Gaussian policy such as PPO's leaves, sit exactly on ±1. π_β' is a
+    tanh-Gaussian: fitted to them, its density there is set by the clamp ``ACTION_EPS`` and the fit's
+    narrow std, orders of magnitude above its density anywhere inside the box. k = (1 − π_β'/C)_+ then
+    reads "on a bound" against "inside", not "in the data's support" against "outside it"
+    (bench/halfcheetah/medium-v0: 27% of its action values are ±1, and log π_β' at its actions has a
+    median of 17 against log C = 2).
+
+    :param buffer: the model's static buffer (actions scaled to [-1, 1])
+    """
+    actions = np.asarray(buffer._actions)
+    on_bounds = np.abs(actions) >= 1.0 - ACTION_EPS
+    share = float(on_bounds.mean()) if actions.size else 0.0
+    if share > BOUND_ACTION_SHARE:
+        warnings.warn(
+            f"{share:.0%} of the dataset's action values lie on the action bounds (clipped actions, "
+            f"{float(on_bounds.any(axis=1).mean()):.0%} of its transitions), as a Gaussian policy such as "
+            "PPO's leaves them. π_β' is a tanh-Gaussian whose density on a bound dwarfs its density inside "
+            "the box, so k is ≈ 0 on those actions and near 1 on actions inside, whatever the data's "
+            "support: the relaxation then tells the bounds from the interior. Check train/k_data and "
+            "train/k_policy, or compare with relaxation=False (CQL's penalty); README, 'Actions on the "
+            "bounds'.",
+            UserWarning,
+            stacklevel=user_stacklevel(),
+        )
 
 
 class CriticLoss(NamedTuple):
@@ -243,6 +277,11 @@ class RCQL(OfflineAlgorithmMixin, FinetuneMixin, BehaviorMixin, CompiledStepMixi
     def run_label(self) -> str:
         """``CQL`` in CQL mode (both additions off), else ``RCQL``: the default TensorBoard run name."""
         return type(self).__name__ if self.uses_behavior else "CQL"
+
+    def _attach_buffer(self, buffer: StaticReplayBuffer, standardise: bool) -> None:
+        super()._attach_buffer(buffer, standardise)
+        if self.relaxation:
+            warn_if_actions_on_bounds(buffer)
 
     def _buffer_cluster_size(self) -> int | None:
         # Only the optimality weights use state clusters: CQL mode and relaxation-only runs build none.

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import math
+import warnings
 import zipfile
 from pathlib import Path
 
@@ -732,6 +733,26 @@ def test_auto_relax_c_is_the_quantile_of_behavior_density_at_data_actions(env, t
     assert share_penalised == pytest.approx(0.25, abs=2.0 / buffer.size())
     model.save(tmp_path / "auto.zip")  # a loaded model keeps its data-derived C
     assert RCQL.load(tmp_path / "auto.zip", device="cpu").log_c == model.log_c
+
+
+def test_clipped_actions_on_the_bounds_are_warned_of_when_k_uses_them(
+    env, tiny_dataset_id, tiny_d4rl_mapping
+):
+    """Most values on ±1 (a clipped Gaussian's actions, as PPO's): k's density threshold then tells the
+    bounds from the interior, so a relaxed model warns; CQL mode, which has no k, does not."""
+    clipped = dict(tiny_d4rl_mapping, actions=np.clip(3.0 * tiny_d4rl_mapping["actions"], -1.0, 1.0))
+    share = float((np.abs(clipped["actions"]) == 1.0).mean())
+    assert share > 0.5
+    with pytest.warns(
+        UserWarning, match=rf"{share:.0%} of the dataset's action values lie on the action bounds"
+    ):
+        model = make(env, clipped)
+    with pytest.warns(UserWarning, match="on the action bounds"):  # set_dataset attaches the same way
+        model.set_dataset(clipped)
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        make(env, clipped, relaxation=False, optimality_weighting=False)
+        make(env, tiny_dataset_id)  # uniform actions: on the bounds only by chance
 
 
 def test_relax_log_c_rejects_unknown_strings(env, tiny_dataset_id):
