@@ -23,8 +23,10 @@ changes nothing):
    checkpointed every 5,000 steps, into ``benchmarks/results/long``): CQL and RCQL on hopper-medium and
    hopper-random, seeds 0 and 1 (CQL and RCQL of a seed side by side); the untuned CQL (η = 5) on
    hopper-random, seeds 0 and 1, whose tuned critic diverged; the untuned RCQL on hopper-medium;
-   CQL and RCQL on halfcheetah-medium and halfcheetah-random; the untuned CQL on halfcheetah-random,
-   whose CQL takes the same tuned value as hopper-random's; BC on all four. A CQL
+   CQL and RCQL on halfcheetah-medium; BC on hopper-medium, hopper-random and halfcheetah-medium (short
+   runs, so that those tiers' tables and plots have their reference row); CQL and RCQL on
+   halfcheetah-random, the untuned CQL there (whose CQL takes the same tuned value as
+   hopper-random's) and BC there. A CQL
    or RCQL run waits until ``zoo_configs/`` holds its algorithm's tuned values for its dataset (a
    ``# tuned:`` entry): never a 100k run on untuned values;
 4. issue 15's 100k bf16 twin of RCQL on hopper-medium, seed 0 (tuned values, as its fp32 run), left
@@ -145,14 +147,17 @@ def long_cells() -> list[Cell]:
     # too, both seeds, so that the tier's verdict can be read against the better of CQL's two settings
     cells += [Cell("long", "cql-untuned", "bench/hopper/random-v0", seed) for seed in SEEDS]
     cells += [Cell("long", "rcql-untuned", "bench/hopper/medium-v0", seed) for seed in SEEDS]
-    cells += [
-        Cell("long", algo, task, seed) for task in HALFCHEETAH for seed in SEEDS for algo in ("cql", "rcql")
-    ]
+    cheetah_medium, cheetah_random = HALFCHEETAH
+    cells += [Cell("long", algo, cheetah_medium, seed) for seed in SEEDS for algo in ("cql", "rcql")]
+    # BC (~40 minutes a run) on the tiers whose CQL and RCQL rows are done, before the ~16 core-hours
+    # of halfcheetah-random: their tables and plots get their reference row (moved here on 2026-12-24)
+    cells += [Cell("long", "bc", task, seed) for task in [*HOPPER, cheetah_medium] for seed in SEEDS]
+    cells += [Cell("long", algo, cheetah_random, seed) for seed in SEEDS for algo in ("cql", "rcql")]
     # halfcheetah-random's CQL takes hopper-random's eta = 0.54 too: judged against CQL at its default
     # as well, decided before any halfcheetah run reported, so that every tier has CQL at eta = 5 (the
     # medium tiers' tuned CQL is the default itself)
-    cells += [Cell("long", "cql-untuned", "bench/halfcheetah/random-v0", seed) for seed in SEEDS]
-    cells += [Cell("long", "bc", task, seed) for task in HOPPER + HALFCHEETAH for seed in SEEDS]
+    cells += [Cell("long", "cql-untuned", cheetah_random, seed) for seed in SEEDS]
+    cells += [Cell("long", "bc", cheetah_random, seed) for seed in SEEDS]
     return [*cells, Cell("long", "rcql-bf16", "bench/hopper/medium-v0", 0)]
 
 

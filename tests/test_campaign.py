@@ -179,13 +179,23 @@ def test_the_queue_ends_with_the_twin_and_the_finetuning_runs(campaign):
         "rcql-untuned bench/hopper/medium-v0 seed 0",
         "rcql-untuned bench/hopper/medium-v0 seed 1",
     ]
-    assert "halfcheetah" in names[check + 4]
+    assert names[check + 4 : check + 8] == [
+        f"{algo} bench/halfcheetah/medium-v0 seed {seed}" for seed in (0, 1) for algo in ("cql", "rcql")
+    ]
+    # then BC on the three tiers whose pairs are done (short runs), before halfcheetah-random's pairs
+    bc = [
+        f"bc {task} seed {seed}"
+        for task in [*campaign.HOPPER, "bench/halfcheetah/medium-v0"]
+        for seed in (0, 1)
+    ]
+    assert names[check + 8 : check + 14] == bc
+    assert names[check + 14] == "cql bench/halfcheetah/random-v0 seed 0"
     # halfcheetah-random's CQL shares hopper-random's tuned value, so it gets the same check, after
-    # the halfcheetah pairs and before BC
+    # its pairs and before its BC
     second = names.index("cql-untuned bench/halfcheetah/random-v0 seed 0")
     assert names[second - 1] == "rcql bench/halfcheetah/random-v0 seed 1"
     assert names[second + 1] == "cql-untuned bench/halfcheetah/random-v0 seed 1"
-    assert names[second + 2].startswith("bc ")
+    assert names[second + 2 : second + 4] == [f"bc bench/halfcheetah/random-v0 seed {s}" for s in (0, 1)]
     assert names[-5] == "rcql-bf16 bench/hopper/medium-v0 seed 0"
     assert all(c.kind == "finetune" for c in cells[-4:])
 
