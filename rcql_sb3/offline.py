@@ -15,7 +15,7 @@ import os
 import pathlib
 import time
 import warnings
-from collections.abc import Iterable
+from collections.abc import Iterable, Mapping
 from typing import Any, TypeVar
 
 import numpy as np
@@ -29,6 +29,9 @@ from rcql_sb3.buffers import StaticReplayBuffer
 from rcql_sb3.callbacks import iter_callbacks
 from rcql_sb3.data import DatasetError, DatasetInfo
 from rcql_sb3.params import (
+    HyperparameterError,
+    _closest_or_all,
+    _function_keyword_names,
     check_env,
     check_hyperparams,
     check_keywords,
@@ -173,6 +176,59 @@ class NoBuffer:
     """Placeholder that keeps SB3's ``_setup_model`` from allocating a 1M-transition online buffer."""
 
 
+#: ``StaticReplayBuffer.from_dataset``'s arguments that a model sets itself, and from what
+MODEL_SET_DATASET_ARGUMENTS = {
+    "observation_space": "the env's observation space",
+    "action_space": "the env's action space",
+    "device": "the model's device= argument",
+    "cluster_size": "the model's cluster_size= argument",
+}
+
+
+def check_dataset_kwargs(dataset_kwargs: Mapping[str, Any] | None) -> None:
+    """
+    Refuse ``dataset_kwargs`` that ``StaticReplayBuffer.from_dataset`` (and ``cluster_states``, for its
+    ``cluster_kwargs``) would not take, before anything is loaded: with the name a typo meant, or where
+    the model's own argument sets the value.
+
+    :param dataset_kwargs: the model's ``dataset_kwargs`` (None: none)
+    :raises HyperparameterError: for the first key that cannot be used
+    """
+    from rcql_sb3.clustering import cluster_states
+
+    if not dataset_kwargs:
+        return
+    accepted = [
+        n
+        for n in _function_keyword_names(StaticReplayBuffer.from_dataset)  # bound: no cls
+        if n not in ("dataset", *MODEL_SET_DATASET_ARGUMENTS)
+    ]
+    for name in dataset_kwargs:
+        if name in MODEL_SET_DATASET_ARGUMENTS:
+            raise HyperparameterError(
+                f"dataset_kwargs sets {name!r}, which {MODEL_SET_DATASET_ARGUMENTS[name]} sets: "
+                f"leave it out of dataset_kwargs (they take {', '.join(accepted)})"
+            )
+        if name not in accepted:
+            raise HyperparameterError(
+                f"dataset_kwargs has an unknown key {name!r}: {_closest_or_all(name, accepted)}"
+            )
+    cluster_kwargs = dataset_kwargs.get("cluster_kwargs") or {}
+    # from_dataset passes the states, cluster_size and cache_dir to cluster_states itself
+    taken = [
+        n for n in _function_keyword_names(cluster_states) if n not in ("states", "cluster_size", "cache_dir")
+    ]
+    for name in cluster_kwargs:
+        if name not in taken:
+            where = {"cluster_size": "the model's cluster_size=", "cache_dir": "dataset_kwargs' cache_dir"}
+            raise HyperparameterError(
+                f"dataset_kwargs' cluster_kwargs sets {name!r}, which {where[name]} sets: leave it out"
+                if name in where
+                else f"dataset_kwargs' cluster_kwargs has an unknown key {name!r}: "
+                f"{_closest_or_all(name, taken)}"
+            )
+
+
 def build_static_buffer(
     dataset: Any,
     observation_space: spaces.Space,
@@ -213,6 +269,7 @@ def build_static_buffer(
                 stacklevel=user_stacklevel(),
             )
         return dataset.for_model(observation_space, action_space, device)
+    check_dataset_kwargs(dataset_kwargs)
     return StaticReplayBuffer.from_dataset(
         dataset,
         observation_space=observation_space,

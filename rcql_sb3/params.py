@@ -171,8 +171,12 @@ class Hyperparameter:
                 float(value)
             except ValueError:
                 pass
-            else:  # YAML 1.1 (PyYAML) reads 1e-3 as a string: it needs a dot, 1.0e-3, or rl-zoo's !!float
-                hint = f" (YAML read {value} as text: write !!float {value}, as rl-zoo's configs do)"
+            else:
+                if re.search(r"[eE]", value):
+                    # YAML 1.1 (PyYAML) reads 1e-3 as a string: it needs a dot, 1.0e-3, or rl-zoo's !!float
+                    hint = f" (YAML read {value} as text: write !!float {value}, as rl-zoo's configs do)"
+                else:
+                    hint = f" (got the string {value!r}: write the number {value}, without quotes)"
         raise HyperparameterError(
             f"hyperparameter {self.name}={value!r} is invalid: {self.name} must be {self.allowed()}{hint}"
         )
@@ -218,7 +222,8 @@ HYPERPARAMETERS: dict[str, Hyperparameter] = {
             float,
             **_POSITIVE,
             choices=("auto",),
-            pattern=(r"auto_(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?", "'auto_<initial value>'"),
+            # the initial value must be > 0 (SB3 asserts it): a mantissa with a digit other than 0
+            pattern=(r"auto_(?=[0-9.]*[1-9])(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?", "'auto_<initial value > 0>'"),
         ),
         Hyperparameter("target_update_interval", int, low=1),
         Hyperparameter("target_entropy", float, choices=("auto",)),
@@ -500,6 +505,8 @@ def check_hyperparams(
     :raises HyperparameterError: for the first value that is not allowed.
     """
     table = hyperparameters(algo, config=config)
+    if isinstance(values.get("device"), str):
+        check_device(values["device"])
     checked = dict(values)
     for name, value in values.items():
         if name in table:
@@ -507,6 +514,26 @@ def check_hyperparams(
         elif on_unknown is not None:
             on_unknown(name)
     return checked
+
+
+def check_device(device: str) -> None:
+    """
+    Refuse a device name torch does not know, as the constructor's first check (torch would fail in
+    SB3's setup with its list of backends). A CUDA device without CUDA falls back to the CPU, as SB3's.
+
+    :param device: ``"auto"`` or a torch device name
+    :raises HyperparameterError: for a name that is not a torch device
+    """
+    if device == "auto":
+        return
+    import torch as th
+
+    try:
+        th.device(device)
+    except (RuntimeError, TypeError) as e:
+        raise HyperparameterError(
+            f"device={device!r} is not a torch device: use 'auto', 'cpu', 'cuda' or 'cuda:<index>'"
+        ) from e
 
 
 def env_spec(env: Any) -> Any:

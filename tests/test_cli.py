@@ -49,6 +49,11 @@ def test_parse_params_reads_python_literals_like_rl_zoo():
     }
     assert run_config.eval_policy_kwargs(params["policy_kwargs"]) == {"net_arch": [64, 64]}
     assert run_config.eval_policy_kwargs("dict(activation_fn=nn.Tanh)")["activation_fn"].__name__ == "Tanh"
+    # rl-zoo's configs write torch as th too (an optimizer class had no way in)
+    import torch as th
+
+    kwargs = run_config.eval_policy_kwargs("dict(activation_fn=th.nn.ELU, optimizer_class=th.optim.AdamW)")
+    assert kwargs == {"activation_fn": th.nn.ELU, "optimizer_class": th.optim.AdamW}
     with pytest.raises(CLIError):
         parse_params(["cql_alpha"])
     with pytest.raises(CLIError):
@@ -112,6 +117,15 @@ def test_bad_input_gives_one_line_errors(tmp_path, capsys, monkeypatch):
     assert exc.value.code == 2
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "unrecognized arguments: --no-such-flag" in err
+    # rl-zoo's flags without a place here say where their job is done
+    with pytest.raises(SystemExit):
+        train.main(["--dataset", "x", "-optimize", "--n-trials", "5", "--n-eval-envs=2"])
+    err = capsys.readouterr().err
+    assert (
+        err.count("\n") == 1
+        and "(-optimize, --n-trials: hyperparameter search is rcql-sweep --optimize" in err
+    )
+    assert "--n-eval-envs: evaluations run one env, --eval-episodes sets how many episodes" in err
 
     with pytest.raises(SystemExit) as exc:
         train.main(["--algo", "sac"])
@@ -818,11 +832,16 @@ def test_a_continued_run_records_the_network_it_trains(tiny_dataset_id, tiny_mod
 
 def test_policy_kwargs_text_reads_back_as_the_models_network(tiny_dataset_id):
     import gymnasium as gym
+    import torch as th
     from torch import nn
 
     from rcql_sb3.experiment.config import policy_kwargs_text
 
-    asked = {"net_arch": {"pi": [8], "qf": [8, 8]}, "activation_fn": nn.Tanh}
+    asked = {
+        "net_arch": {"pi": [8], "qf": [8, 8]},
+        "activation_fn": nn.Tanh,
+        "optimizer_class": th.optim.AdamW,
+    }
     model = RCQL("MlpPolicy", gym.make("Hopper-v5"), dataset=tiny_dataset_id, policy_kwargs=dict(asked))
     text = policy_kwargs_text(model)
     assert eval_policy_kwargs(text) == asked  # SB3's and RCQL's own entries (use_sde, behavior_lr) left out

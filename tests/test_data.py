@@ -203,7 +203,9 @@ def test_non_box_spaces_are_not_supported_yet(minari_root):
     ):
         load_dataset(_mapping(), action_space=spaces.Discrete(3))
     with pytest.raises(
-        DatasetError, match="observation space is Dict.*Dict observation spaces are not supported yet"
+        DatasetError,
+        match="observation space is Dict.*Dict observation spaces are not supported yet.*"
+        "Flatten the observations .* as a D4RL-style dict of arrays",
     ):
         load_dataset(
             _mapping(), observation_space=spaces.Dict({"x": spaces.Box(-1, 1, (3,))}), action_space=BOX2

@@ -73,8 +73,10 @@ SCHEDULE = "a schedule (a callable of the remaining progress; in a config 'lin_<
         ("relax_log_c", "big", "a number, 'auto' or None"),
         ("relax_c_quantile", 1.0, "a number in (0, 1)"),
         ("relax_c_quantile", 0, "a number in (0, 1)"),
-        ("ent_coef", "auto_x", "a number > 0, 'auto' or 'auto_<initial value>'"),
-        ("ent_coef", 0, "a number > 0, 'auto' or 'auto_<initial value>'"),
+        ("ent_coef", "auto_x", "a number > 0, 'auto' or 'auto_<initial value > 0>'"),
+        ("ent_coef", 0, "a number > 0, 'auto' or 'auto_<initial value > 0>'"),
+        ("ent_coef", "auto_0", "a number > 0, 'auto' or 'auto_<initial value > 0>'"),  # SB3 asserted
+        ("ent_coef", "auto_0.0e3", "a number > 0, 'auto' or 'auto_<initial value > 0>'"),
         ("behavior_pretrain_steps", -1, "an integer >= 0"),
         ("seed", -1, "an integer in [0, 4294967295] or None"),
         ("policy_kwargs", "dict(net_arch=[8])", "a dict or None"),
@@ -99,6 +101,8 @@ def test_bad_values_name_parameter_value_and_what_is_allowed(name, value, allowe
         ("relax_c_quantile", 0.5),
         ("ent_coef", "auto"),
         ("ent_coef", "auto_0.1"),
+        ("ent_coef", "auto_.5"),
+        ("ent_coef", "auto_1e-3"),
         ("ent_coef", 0.2),
         ("target_entropy", "auto"),
         ("target_entropy", -3.0),
@@ -294,3 +298,14 @@ def test_a_number_that_yaml_read_as_text_gets_the_float_tag_hint():
     with pytest.raises(HyperparameterError) as error:
         check_hyperparams("rcql", {"cql_alpha": "three"})
     assert "YAML" not in str(error.value)
+    # YAML reads 32 as a number: a string "32" came from Python (or quotes), and !!float would not help
+    with pytest.raises(HyperparameterError) as error:
+        check_hyperparams("rcql", {"batch_size": "32"})
+    assert str(error.value).endswith("(got the string '32': write the number 32, without quotes)")
+
+
+def test_a_device_torch_does_not_know_is_refused_in_one_sentence():
+    with pytest.raises(HyperparameterError, match=r"device='tpu' is not a torch device: use 'auto', 'cpu'"):
+        check_hyperparams("rcql", {"device": "tpu"})
+    for device in ("auto", "cpu", "cuda", "cuda:1"):  # a CUDA device without CUDA falls back, as in SB3
+        check_hyperparams("rcql", {"device": device})

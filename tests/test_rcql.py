@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import io
 import math
+import re
 import warnings
 import zipfile
 from pathlib import Path
@@ -753,6 +754,27 @@ def test_clipped_actions_on_the_bounds_are_warned_of_when_k_uses_them(
         warnings.simplefilter("error")
         make(env, clipped, relaxation=False, optimality_weighting=False)
         make(env, tiny_dataset_id)  # uniform actions: on the bounds only by chance
+
+
+def test_dataset_kwargs_are_checked_by_name_before_the_data_is_read(env, tiny_dataset_id, monkeypatch):
+    from rcql_sb3.buffers import StaticReplayBuffer
+    from rcql_sb3.params import HyperparameterError
+
+    def unreachable(*args, **kwargs):
+        raise AssertionError("the dataset was read")
+
+    monkeypatch.setattr(StaticReplayBuffer, "__init__", unreachable)  # from_dataset builds one
+    for kwargs, message in [
+        ({"dowload": True}, "dataset_kwargs has an unknown key 'dowload': did you mean 'download'?"),
+        ({"cluster_size": 3}, "dataset_kwargs sets 'cluster_size', which the model's cluster_size= argument"),
+        ({"device": "cpu"}, "dataset_kwargs sets 'device', which the model's device= argument sets"),
+        ({"cluster_kwargs": {"fitler_scale": 2.0}}, "cluster_kwargs has an unknown key 'fitler_scale': did "),
+        ({"cluster_kwargs": {"cluster_size": 3}}, "cluster_kwargs sets 'cluster_size', which the model's"),
+    ]:
+        with pytest.raises(HyperparameterError, match=re.escape(message)):
+            make(env, tiny_dataset_id, dataset_kwargs=kwargs)
+    monkeypatch.undo()
+    make(env, tiny_dataset_id, dataset_kwargs={"std_floor": 1e-2, "cluster_kwargs": {"filter_scale": 2.0}})
 
 
 def test_relax_log_c_rejects_unknown_strings(env, tiny_dataset_id):

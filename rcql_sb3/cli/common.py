@@ -9,6 +9,7 @@ import signal
 import sys
 import threading
 from collections.abc import Callable, Iterator, Sequence
+from typing import Any
 
 from rcql_sb3.experiment.errors import USER_ERRORS, UserError
 
@@ -17,9 +18,26 @@ CLIError = UserError
 
 
 class OneLineArgumentParser(argparse.ArgumentParser):
-    """``argparse.ArgumentParser`` whose errors are one line (argparse prints the whole usage first)."""
+    """
+    ``argparse.ArgumentParser`` whose errors are one line (argparse prints the whole usage first).
+
+    :param elsewhere: flags of rl-zoo's ``train.py`` that this tool does not take, with where their job
+        is done here: an unrecognized one is named with that pointer
+    """
+
+    def __init__(self, *args: Any, elsewhere: dict[str, str] | None = None, **kwargs: Any) -> None:
+        super().__init__(*args, **kwargs)
+        self.elsewhere = dict(elsewhere or {})
 
     def error(self, message: str) -> None:  # type: ignore[override]
+        if message.startswith("unrecognized arguments:"):
+            given = [token.split("=", 1)[0] for token in message.split(":", 1)[1].split()]
+            pointers: dict[str, list[str]] = {}
+            for flag in dict.fromkeys(given):
+                if flag in self.elsewhere:
+                    pointers.setdefault(self.elsewhere[flag], []).append(flag)
+            if pointers:
+                message += " (" + "; ".join(f"{', '.join(f)}: {p}" for p, f in pointers.items()) + ")"
         self.exit(2, f"{self.prog}: error: {message} (see {self.prog} --help)\n")
 
 

@@ -36,9 +36,21 @@ from rcql_sb3.experiment.run import run_training
 __all__ = ["build_parser", "main", "run_training"]  # run_training: the library function, kept importable here
 
 
+#: rl-zoo train.py flags without a place here, and where their job is done instead
+_SEARCH = "hyperparameter search is rcql-sweep --optimize (it takes --n-trials too)"
+RL_ZOO_ELSEWHERE = {
+    "-optimize": _SEARCH,
+    "--optimize-hyperparameters": _SEARCH,
+    "--n-trials": _SEARCH,
+    "--n-eval-envs": "evaluations run one env, --eval-episodes sets how many episodes",
+}
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = OneLineArgumentParser(
-        prog="rcql-train", description="Train RCQL / CQL / BC on a Minari dataset (rl-zoo style)."
+        prog="rcql-train",
+        description="Train RCQL / CQL / BC on a Minari dataset (rl-zoo style).",
+        elsewhere=RL_ZOO_ELSEWHERE,
     )
     parser.add_argument("--algo", default="rcql", choices=list(ALGOS), help="algorithm (default: rcql)")
     parser.add_argument(

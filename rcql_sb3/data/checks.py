@@ -28,9 +28,18 @@ def check_lengths(arrays: Mapping[str, np.ndarray]) -> None:
 
 def require_box(space: Any, kind: str, whose: str) -> None:
     if not isinstance(space, spaces.Box):
+        how = ""
+        if kind == "observation" and isinstance(space, (spaces.Dict, spaces.Tuple)):
+            # a flattened copy of the data is a D4RL-style mapping, which every dataset argument takes
+            how = (
+                " Flatten the observations (gymnasium.spaces.flatten for each, or "
+                "gymnasium.wrappers.FlattenObservation's space) and pass the transitions as a D4RL-style "
+                "dict of arrays (observations, actions, rewards, terminals, timeouts, env_id), with the "
+                "env wrapped in FlattenObservation."
+            )
         raise DatasetError(
             f"{whose} {kind} space is {space}: {type(space).__name__} {kind} spaces are not supported yet "
-            f"(only gymnasium.spaces.Box)."
+            f"(only gymnasium.spaces.Box).{how}"
         )
     if len(space.shape) != 1:
         raise DatasetError(

@@ -76,7 +76,8 @@ def parse_params(items: Sequence[str] | None) -> dict[str, Any]:
 def eval_policy_kwargs(value: Any) -> dict[str, Any]:
     """
     ``policy_kwargs`` from a config: a mapping, or rl-zoo's string form ``"dict(net_arch=[256, 256])"``
-    (evaluated with only ``dict`` and ``torch.nn`` in scope, as rl-zoo does with its configs).
+    (evaluated with only ``dict``, ``th`` (torch) and ``nn`` (``torch.nn``) in scope, the names rl-zoo's
+    configs use: ``activation_fn=nn.ReLU``, ``optimizer_class=th.optim.AdamW``).
 
     :param value: dict, string or None
     :return: the keyword arguments
@@ -85,10 +86,11 @@ def eval_policy_kwargs(value: Any) -> dict[str, Any]:
         return {}
     if isinstance(value, dict):
         return dict(value)
+    import torch as th
     from torch import nn
 
     try:
-        result = eval(str(value), {"__builtins__": {}}, {"dict": dict, "nn": nn})  # noqa: S307
+        result = eval(str(value), {"__builtins__": {}}, {"dict": dict, "nn": nn, "th": th})  # noqa: S307
     except Exception as e:
         raise UserError(f"cannot read policy_kwargs {value!r}: {e}") from e
     if not isinstance(result, dict):
@@ -106,19 +108,23 @@ def policy_kwargs_text(model: Any) -> str:
     A built model's ``policy_kwargs`` in rl-zoo's string form, with the network it really has: a
     model continued with ``-i`` keeps its saved network, whatever the config says, and its saved
     ``policy_kwargs`` lack ``net_arch`` where it was the default. :func:`eval_policy_kwargs` reads the
-    text back (``torch.nn`` classes are written ``nn.Name``; other classes, an optimizer's, by their
-    ``repr``, which a config cannot read: the config's namespace is ``dict`` and ``nn``, as rl-zoo's).
+    text back (``torch.nn`` classes are written ``nn.Name``, ``torch.optim`` ones ``th.optim.Name``;
+    other classes by their ``repr``, which a config cannot read: its namespace is ``dict``, ``th`` and
+    ``nn``, as rl-zoo's).
 
     :param model: an algorithm with its policy built
     :return: e.g. ``"dict(net_arch=[64, 64])"``
     """
     import inspect
 
+    import torch as th
     from torch import nn
 
     def text(value: Any) -> str:
         if inspect.isclass(value) and getattr(nn, value.__name__, None) is value:
             return f"nn.{value.__name__}"
+        if inspect.isclass(value) and getattr(th.optim, value.__name__, None) is value:
+            return f"th.optim.{value.__name__}"
         if isinstance(value, dict):
             return "{" + ", ".join(f"{k!r}: {text(v)}" for k, v in value.items()) + "}"
         if isinstance(value, (list, tuple)):
