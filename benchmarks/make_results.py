@@ -798,15 +798,18 @@ Q_LEVEL_KEYS = [
 ]
 
 
+def script_runs(path: Path) -> list[dict]:
+    """:return: the ``runs`` of a diagnostic script's ``--out`` file (``q_level.py``, ...), [] if absent."""
+    return json.loads(path.read_text()).get("runs", []) if path.is_file() else []
+
+
 def q_level_section(path: Path) -> list[str]:
     """
     Where the finished runs' critic levels come from (``benchmarks/q_level.py``), when it has run.
 
     :param path: the script's ``--out`` file
     """
-    if not path.is_file():
-        return []
-    rows = json.loads(path.read_text()).get("runs", [])
+    rows = script_runs(path)
     if not rows:
         return []
     heads = [h for h, _ in Q_LEVEL_KEYS]
@@ -835,9 +838,7 @@ def density_profile_section(path: Path) -> list[str]:
 
     :param path: the script's ``--out`` file
     """
-    if not path.is_file():
-        return []
-    rows = json.loads(path.read_text()).get("runs", [])
+    rows = script_runs(path)
     if not rows:
         return []
     lines = [
