@@ -168,6 +168,9 @@ def test_flags_that_trip_rl_zoo_users_fail_or_say_so_before_a_run_folder(
     misspelt = tiny_dataset_id.replace("hopper", "hoper")
     code, _, err = run_main(train, ["--dataset", misspelt, "-n", "2", "-f", str(logs)], capsys)
     assert_one_line_error(code, err, f"dataset {misspelt} not found in ", f"(did you mean {tiny_dataset_id}")
+    # no id at all: said so, not sent to `minari download`
+    code, _, err = run_main(train, ["--dataset", "hello world", "-n", "2", "-f", str(logs)], capsys)
+    assert_one_line_error(code, err, "dataset 'hello world' is not a Minari dataset id: ids are")
     if importlib.util.find_spec("tensorboard") is None:  # -tb without it: before the folder is made
         code, _, err = run_main(
             train, ["--dataset", tiny_dataset_id, "-n", "2", "-f", str(logs), "-tb", "tb"], capsys

@@ -135,6 +135,11 @@ def test_missing_minari_id_names_id_root_and_command(minari_root):
     assert "rcqltest/nothing/here-v0" in msg
     assert str(minari_root) in msg and "MINARI_DATASETS_PATH" in msg
     assert "minari download rcqltest/nothing/here-v0" in msg
+    # not an id at all: said so, not sent to `minari download`
+    for malformed in ("hello world", "mujoco/hopper/medium"):
+        with pytest.raises(DatasetError, match="is neither a Minari dataset id nor a dataset folder") as err:
+            load_dataset(malformed)
+        assert "minari download" not in str(err.value)
 
 
 def test_the_shipped_dataset_opens_by_id_from_python_in_an_empty_root(tmp_path, monkeypatch):

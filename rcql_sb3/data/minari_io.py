@@ -83,6 +83,24 @@ def is_local(dataset_id: str) -> bool:
     return (dataset_path(dataset_id) / "data").is_dir()
 
 
+DATASET_ID_FORM = (
+    "ids are [namespace/]name-v<version> of letters, digits, - and _ (a namespace of 2 or more), "
+    "e.g. mine/hopper/random-v0"
+)
+
+
+def is_dataset_id(dataset_id: str) -> bool:
+    """:return: whether ``dataset_id`` has Minari's id form, with a version (``[namespace/]name-v<N>``)."""
+    from minari.dataset.minari_dataset import parse_dataset_id
+
+    try:
+        _, _, version = parse_dataset_id(dataset_id)
+    except (ValueError, TypeError):  # TypeError: no version (Minari's int(None))
+        return False
+    # Minari's pattern lets "a//b-v0" through; its characters keep ".." and absolute paths out
+    return version is not None and "//" not in dataset_id
+
+
 def check_dataset_id(dataset_id: str, root: str | os.PathLike | None = None) -> str:
     """
     Check a new dataset's id before anything is collected or written: Minari's id form with a version,
@@ -93,19 +111,9 @@ def check_dataset_id(dataset_id: str, root: str | os.PathLike | None = None) -> 
     :return: the id
     :raises DatasetError: saying what is wrong and what an id looks like
     """
-    from minari.dataset.minari_dataset import parse_dataset_id
-
-    form = (
-        "ids are [namespace/]name-v<version> of letters, digits, - and _ (a namespace of 2 or more), "
-        "e.g. mine/hopper/random-v0"
-    )
-    try:
-        _, _, version = parse_dataset_id(dataset_id)
-    except (ValueError, TypeError):  # TypeError: no version (Minari's int(None))
-        version = None
-    # Minari's pattern lets "a//b-v0" through; its characters keep ".." and absolute paths out
-    if version is None or "//" in dataset_id:
-        raise DatasetError(f"{dataset_id!r} is not a Minari dataset id: {form}.")
+    if not is_dataset_id(dataset_id):
+        raise DatasetError(f"{dataset_id!r} is not a Minari dataset id: {DATASET_ID_FORM}.")
+    form = DATASET_ID_FORM
     root = Path(root) if root is not None else minari_root()
     target = root / dataset_id
     for parent in target.relative_to(root).parents:
@@ -170,6 +178,11 @@ def open_minari(dataset_id: str | os.PathLike, download: bool = False) -> minari
         raise FileNotFoundError(
             f"{dataset_id!r} is not a Minari dataset folder: give the folder that holds data/metadata.json "
             "(or that data/ folder), or a dataset id such as mujoco/hopper/medium-v0."
+        )
+    if "://" not in dataset_id and not is_dataset_id(dataset_id):  # "hf://...": a remote's, Minari's to read
+        raise DatasetError(
+            f"{dataset_id!r} is neither a Minari dataset id nor a dataset folder: {DATASET_ID_FORM} "
+            "(see `minari list local`)."
         )
     root = minari_root()
     ensure_dataset(dataset_id)

@@ -83,9 +83,11 @@ def open_dataset(dataset_id: str) -> minari.MinariDataset:
     :return: the open dataset, from which the run makes its envs and reads its transitions
     """
     from rcql_sb3.data import dataset_path, is_local, minari_root, open_minari
-    from rcql_sb3.data.minari_io import local_dataset_ids
+    from rcql_sb3.data.minari_io import DATASET_ID_FORM, is_dataset_id, local_dataset_ids
     from rcql_sb3.datasets import ensure_dataset
 
+    if not is_dataset_id(dataset_id):
+        raise UserError(f"dataset {dataset_id!r} is not a Minari dataset id: {DATASET_ID_FORM}")
     ensure_dataset(dataset_id)
     if not is_local(dataset_id):
         close = difflib.get_close_matches(dataset_id, local_dataset_ids(), n=3)
