@@ -30,15 +30,15 @@ from rcql_sb3.callbacks import iter_callbacks
 from rcql_sb3.data import DatasetError, DatasetInfo
 from rcql_sb3.params import (
     HyperparameterError,
-    _closest_or_all,
-    _function_keyword_names,
     check_env,
     check_hyperparams,
     check_keywords,
     check_load_keywords,
     check_policy,
     check_policy_kwargs,
+    closest_or_all,
     env_spec,
+    function_keyword_names,
 )
 from rcql_sb3.saved_zip import saved_policy_class
 from rcql_sb3.stacklevel import user_stacklevel
@@ -200,7 +200,7 @@ def check_dataset_kwargs(dataset_kwargs: Mapping[str, Any] | None) -> None:
         return
     accepted = [
         n
-        for n in _function_keyword_names(StaticReplayBuffer.from_dataset)  # bound: no cls
+        for n in function_keyword_names(StaticReplayBuffer.from_dataset)  # bound: no cls
         if n not in ("dataset", *MODEL_SET_DATASET_ARGUMENTS)
     ]
     for name in dataset_kwargs:
@@ -211,12 +211,12 @@ def check_dataset_kwargs(dataset_kwargs: Mapping[str, Any] | None) -> None:
             )
         if name not in accepted:
             raise HyperparameterError(
-                f"dataset_kwargs has an unknown key {name!r}: {_closest_or_all(name, accepted)}"
+                f"dataset_kwargs has an unknown key {name!r}: {closest_or_all(name, accepted)}"
             )
     cluster_kwargs = dataset_kwargs.get("cluster_kwargs") or {}
     # from_dataset passes the states, cluster_size and cache_dir to cluster_states itself
     taken = [
-        n for n in _function_keyword_names(cluster_states) if n not in ("states", "cluster_size", "cache_dir")
+        n for n in function_keyword_names(cluster_states) if n not in ("states", "cluster_size", "cache_dir")
     ]
     for name in cluster_kwargs:
         if name not in taken:
@@ -225,7 +225,7 @@ def check_dataset_kwargs(dataset_kwargs: Mapping[str, Any] | None) -> None:
                 f"dataset_kwargs' cluster_kwargs sets {name!r}, which {where[name]} sets: leave it out"
                 if name in where
                 else f"dataset_kwargs' cluster_kwargs has an unknown key {name!r}: "
-                f"{_closest_or_all(name, taken)}"
+                f"{closest_or_all(name, taken)}"
             )
 
 

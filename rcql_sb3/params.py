@@ -285,10 +285,10 @@ def finetune_argument_message(cls: type, name: str, head: str) -> str | None:
 
 def _keyword_names(cls: type) -> list[str]:
     """:return: the arguments ``cls.__init__`` takes by keyword."""
-    return _function_keyword_names(cls.__init__)
+    return function_keyword_names(cls.__init__)
 
 
-def _function_keyword_names(function: Callable[..., Any]) -> list[str]:
+def function_keyword_names(function: Callable[..., Any]) -> list[str]:
     """:return: the arguments ``function`` takes by keyword (``self`` aside)."""
     return [
         n
@@ -297,7 +297,7 @@ def _function_keyword_names(function: Callable[..., Any]) -> list[str]:
     ]
 
 
-def _closest_or_all(name: str, accepted: list[str], listed: list[str] | None = None) -> str:
+def closest_or_all(name: str, accepted: list[str], listed: list[str] | None = None) -> str:
     """
     :param name: a keyword that is not accepted
     :param accepted: the names that are
@@ -322,12 +322,12 @@ def check_method_keywords(owner: str, method: Callable[..., Any], keywords: Mapp
     :param keywords: The keyword arguments of the call.
     :raises TypeError: for the first keyword ``method`` does not take.
     """
-    accepted = _function_keyword_names(method)
+    accepted = function_keyword_names(method)
     for name in keywords:
         if name in accepted:
             continue
         raise TypeError(
-            f"{owner}() got an unexpected keyword argument {name!r}: {_closest_or_all(name, accepted)}"
+            f"{owner}() got an unexpected keyword argument {name!r}: {closest_or_all(name, accepted)}"
         )
 
 
@@ -405,7 +405,7 @@ def check_keywords(cls: type, keywords: Mapping[str, Any]) -> None:
         finetune_only = finetune_argument_message(cls, name, head)
         if finetune_only is not None:
             raise TypeError(finetune_only)
-        hint = _closest_or_all(name, accepted, [a for a in accepted if not a.startswith("_")])
+        hint = closest_or_all(name, accepted, [a for a in accepted if not a.startswith("_")])
         raise TypeError(f"{head}: {hint}")
 
 
@@ -435,7 +435,7 @@ def check_policy_kwargs(cls: type, policy_kwargs: Any, policy_class: type | None
     for name in policy_kwargs:
         if name in accepted or name == "use_sde":  # False, as SB3 itself adds it: the algorithm drops it
             continue
-        hint = _closest_or_all(str(name), accepted)
+        hint = closest_or_all(str(name), accepted)
         raise TypeError(f"policy_kwargs has {name!r}, which {policy_class.__name__} does not take: {hint}")
 
 

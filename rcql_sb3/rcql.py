@@ -57,7 +57,7 @@ def warn_if_actions_on_bounds(buffer: StaticReplayBuffer) -> None:
 
     :param buffer: the model's static buffer (actions scaled to [-1, 1])
     """
-    actions = np.asarray(buffer._actions)
+    actions = np.asarray(buffer.actions).reshape(buffer.size(), -1)  # SB3's (N, n_envs=1, A) layout
     on_bounds = np.abs(actions) >= 1.0 - ACTION_EPS
     share = float(on_bounds.mean()) if actions.size else 0.0
     if share > BOUND_ACTION_SHARE:

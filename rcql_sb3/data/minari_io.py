@@ -113,18 +113,17 @@ def check_dataset_id(dataset_id: str, root: str | os.PathLike | None = None) -> 
     """
     if not is_dataset_id(dataset_id):
         raise DatasetError(f"{dataset_id!r} is not a Minari dataset id: {DATASET_ID_FORM}.")
-    form = DATASET_ID_FORM
     root = Path(root) if root is not None else minari_root()
     target = root / dataset_id
     for parent in target.relative_to(root).parents:
         if parent != Path(".") and (root / parent / "data" / "metadata.json").is_file():
             raise DatasetError(
                 f"{dataset_id!r} would lie inside the dataset {parent.as_posix()!r} in {root}: pick an id "
-                f"that does not start with another dataset's ({form})."
+                f"that does not start with another dataset's ({DATASET_ID_FORM})."
             )
     if target.is_dir() and not (target / "data").is_dir() and any(target.iterdir()):
         raise DatasetError(
-            f"{target} is a folder of other datasets, not a dataset: pick another id ({form})."
+            f"{target} is a folder of other datasets, not a dataset: pick another id ({DATASET_ID_FORM})."
         )
     return dataset_id
 
