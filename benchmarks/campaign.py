@@ -149,8 +149,9 @@ def long_cells() -> list[Cell]:
     cells += [Cell("long", "rcql-untuned", "bench/hopper/medium-v0", seed) for seed in SEEDS]
     cheetah_medium, cheetah_random = HALFCHEETAH
     cells += [Cell("long", algo, cheetah_medium, seed) for seed in SEEDS for algo in ("cql", "rcql")]
-    # BC (~40 minutes a run) on the tiers whose CQL and RCQL rows are done, before the ~16 core-hours
-    # of halfcheetah-random: their tables and plots get their reference row (moved here on 2026-12-24)
+    # BC (10 minutes a run here, 175-220 steps/s) on the tiers whose CQL and RCQL rows are done, before
+    # the ~16 core-hours of halfcheetah-random: their tables and plots get their reference row (moved
+    # here on 2026-12-24)
     cells += [Cell("long", "bc", task, seed) for task in [*HOPPER, cheetah_medium] for seed in SEEDS]
     cells += [Cell("long", algo, cheetah_random, seed) for seed in SEEDS for algo in ("cql", "rcql")]
     # halfcheetah-random's CQL takes hopper-random's eta = 0.54 too: judged against CQL at its default
