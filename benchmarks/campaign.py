@@ -39,7 +39,10 @@ changes nothing):
    studies tuned on hopper with seeds 0 and 1, so the hopper verdicts rest on the seeds that chose the
    values; seed 2 ran no trial (halfcheetah's runs need none: no study ran on halfcheetah). RCQL, CQL
    and CQL at η = 5 on hopper-random, then CQL and RCQL on hopper-medium, then RCQL at its defaults
-   on hopper-medium (a third seed for its lead over CQL).
+   on hopper-medium (a third seed for its lead over CQL);
+8. RCQL's two additions one at a time on halfcheetah-medium, seed 0 (``rcql-relax-only``: w ≡ 1;
+   ``rcql-weight-only``: k ≡ 1), into ``benchmarks/results/long``: which of them costs RCQL its points
+   against CQL on that tier (``ablation_cells``, FINDINGS §8).
 
 A worker with nothing ready (the other worker is running the last trial of a study that the next
 runs wait for) sleeps and asks again; it exits when every job is done or held by a live worker.
@@ -111,6 +114,8 @@ TUNED_CONFIG = {
     "rcql": "rcql",
     "rcql-bf16": "rcql",
     "rcql-untuned": None,
+    "rcql-relax-only": "rcql",
+    "rcql-weight-only": "rcql",
     "cql-untuned": None,
     "bc": None,
 }
@@ -193,6 +198,20 @@ def heldout_cells() -> list[Cell]:
     return [*cells, Cell("heldout", "rcql-untuned", medium, HELDOUT_SEED)]
 
 
+def ablation_cells() -> list[Cell]:
+    """
+    RCQL's two additions one at a time on halfcheetah-medium, seed 0, last of all. Queued on 2026-12-24,
+    when both seeds of the tier had finished with RCQL below CQL (last-3 −23.1 and −1.8) and its
+    diagnostics had shown k ≈ 0 on the clipped data and ≈ 1 inside the box, so that the relaxation
+    cannot act as the thesis says (FINDINGS §8): is the cost the optimality weights or the relaxed
+    penalty with its compensation term? Seed 0, where the gap is large (seed 1's is within noise). The
+    tuned entry (hopper-medium's values) with one switch off: ``rcql-relax-only`` has w ≡ 1,
+    ``rcql-weight-only`` has k ≡ 1 (CQL's penalty and the weights). Their reading is fixed in FINDINGS §8.
+    """
+    task = HALFCHEETAH[0]
+    return [Cell("long", algo, task, 0) for algo in ("rcql-relax-only", "rcql-weight-only")]
+
+
 def is_tuned(zoo: Path, config: str, task: str) -> bool:
     """Whether ``zoo/<config>.yml``'s entry for ``task`` holds a study's values (``# tuned:``)."""
     lines = (zoo / f"{config}.yml").read_text().splitlines()
@@ -267,7 +286,7 @@ class Queue:
         # a study that filled meanwhile gets its values written; the others say how far they are
         said = write_zoo(self.storage, self.trials, self.zoo, write=not dry_run)
         self.studies = [line for line in said if "->" not in line]
-        for cell in long_cells() + finetune_cells() + defaults_cells() + heldout_cells():
+        for cell in long_cells() + finetune_cells() + defaults_cells() + heldout_cells() + ablation_cells():
             path = self.record(cell)
             if path.exists():
                 continue

@@ -123,13 +123,22 @@ def task_slug(task: str) -> str:
     return task.split("/", 1)[-1].replace("/", "-")
 
 
-def grid(seeds: list[int], tasks: list[str], algos: list[str]) -> list[tuple[str, str, int]]:
-    """Runs in the order they are worth having: seed-major, hopper first, the main algorithms first."""
+def grid(seeds: list[int], tasks: list[str], algos: list[str] | None = None) -> list[tuple[str, str, int]]:
+    """
+    Runs in the order they are worth having: seed-major, hopper first, the main algorithms first.
+
+    :param seeds: the seeds
+    :param tasks: the datasets
+    :param algos: the algorithms; None: the main ones and the RESTRICTED ones, the latter on their own
+        tasks only (an algorithm named here runs on every task given)
+    """
+    restrict = algos is None
+    algos = [*MAIN_ALGOS, *RESTRICTED] if algos is None else algos
     runs = []
     for seed in seeds:
         for task in tasks:
             for algo in algos:
-                if algo in RESTRICTED and task not in RESTRICTED[algo]:
+                if restrict and algo in RESTRICTED and task not in RESTRICTED[algo]:
                     continue
                 runs.append((algo, task, seed))
     return runs
@@ -362,7 +371,13 @@ def main() -> None:
     )
     parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
     parser.add_argument("--tasks", nargs="+", default=TASKS)
-    parser.add_argument("--algos", nargs="+", default=[*MAIN_ALGOS, *RESTRICTED])
+    parser.add_argument(
+        "--algos",
+        nargs="+",
+        default=None,
+        help=f"default: {' '.join([*MAIN_ALGOS, *RESTRICTED])}, the last {len(RESTRICTED)} on their own "
+        "tasks only; an algorithm named here runs on every --tasks dataset",
+    )
     parser.add_argument("--results", default="benchmarks/results/quality")
     parser.add_argument(
         "--zoo",

@@ -245,6 +245,38 @@ def test_the_held_out_seed_runs_last_into_its_own_folder_with_the_verdicts_setti
     assert not list(queue.long.glob("*__s2.json"))
 
 
+def test_the_halfcheetah_ablations_run_last_with_the_tuned_entry_and_one_switch_off(
+    campaign, run_quality, queue, monkeypatch
+):
+    ablations = campaign.ablation_cells()
+    assert [c.name for c in ablations] == [
+        f"{algo} bench/halfcheetah/medium-v0 seed 0" for algo in ("rcql-relax-only", "rcql-weight-only")
+    ]
+    assert run_quality.ALGOS["rcql-relax-only"] == ("rcql", {"optimality_weighting": False})
+    assert run_quality.ALGOS["rcql-weight-only"] == ("rcql", {"relaxation": False})
+    monkeypatch.setattr(campaign.hardware, "cpu_lacks_avx512", lambda: False)
+    before = campaign.long_cells() + campaign.finetune_cells() + campaign.defaults_cells()
+    for cell in before + campaign.heldout_cells():
+        queue.record(cell).write_text("{}")
+    # they wait for RCQL's tuned values on the tier, as the RCQL run there did
+    assert queue.next_cell() is None
+    assert queue.waiting == [f"{c.name}: waits for rcql's tuned values on {c.task}" for c in ablations]
+    tune(queue, "rcql", "bench/halfcheetah/medium-v0")
+    cell = queue.next_cell()
+    assert cell == ablations[0] and queue.record(cell).parent == queue.long
+    command = queue.command(cell, None)
+    assert command[command.index("--algos") + 1] == "rcql-relax-only"
+    assert command[command.index("--tasks") + 1] == "bench/halfcheetah/medium-v0"
+    # the runner's grid runs an algorithm it is given by name on any task (its default grid keeps the
+    # ablations to the hopper tiers of the 10k table)
+    assert run_quality.grid([0], ["bench/halfcheetah/medium-v0"], ["rcql-relax-only"]) == [
+        ("rcql-relax-only", "bench/halfcheetah/medium-v0", 0)
+    ]
+    default = run_quality.grid([0], ["bench/halfcheetah/medium-v0", "bench/hopper/medium-v0"])
+    assert ("rcql-relax-only", "bench/halfcheetah/medium-v0", 0) not in default
+    assert ("rcql-relax-only", "bench/hopper/medium-v0", 0) in default
+
+
 def test_a_dry_run_changes_neither_the_studies_nor_the_zoo_configs(campaign, tmp_path):
     """``--dry-run`` only reads: a dead trial stays as it is, a full study's values are not written."""
     optuna = pytest.importorskip("optuna")
