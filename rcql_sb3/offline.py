@@ -203,30 +203,42 @@ def check_dataset_kwargs(dataset_kwargs: Mapping[str, Any] | None) -> None:
         for n in function_keyword_names(StaticReplayBuffer.from_dataset)  # bound: no cls
         if n not in ("dataset", *MODEL_SET_DATASET_ARGUMENTS)
     ]
-    for name in dataset_kwargs:
-        if name in MODEL_SET_DATASET_ARGUMENTS:
+    refuse_keys("dataset_kwargs", dataset_kwargs, accepted, MODEL_SET_DATASET_ARGUMENTS)
+    # from_dataset passes the states, cluster_size and cache_dir to cluster_states itself
+    set_by_from_dataset = {
+        "cluster_size": "the model's cluster_size= argument",
+        "cache_dir": "dataset_kwargs' cache_dir",
+    }
+    taken = [
+        n for n in function_keyword_names(cluster_states) if n != "states" and n not in set_by_from_dataset
+    ]
+    refuse_keys(
+        "dataset_kwargs' cluster_kwargs",
+        dataset_kwargs.get("cluster_kwargs") or {},
+        taken,
+        set_by_from_dataset,
+    )
+
+
+def refuse_keys(
+    what: str, keys: Iterable[str], accepted: list[str], set_elsewhere: Mapping[str, str]
+) -> None:
+    """
+    :param what: the mapping, as the message names it (``"dataset_kwargs"``)
+    :param keys: its keys
+    :param accepted: the keys it may have
+    :param set_elsewhere: keys that something else sets -> what sets them
+    :raises HyperparameterError: for the first key that is set elsewhere or not accepted (with the
+        closest accepted name)
+    """
+    for name in keys:
+        if name in set_elsewhere:
             raise HyperparameterError(
-                f"dataset_kwargs sets {name!r}, which {MODEL_SET_DATASET_ARGUMENTS[name]} sets: "
-                f"leave it out of dataset_kwargs (they take {', '.join(accepted)})"
+                f"{what} sets {name!r}, which {set_elsewhere[name]} sets: leave it out of {what} "
+                f"(it takes {', '.join(accepted)})"
             )
         if name not in accepted:
-            raise HyperparameterError(
-                f"dataset_kwargs has an unknown key {name!r}: {closest_or_all(name, accepted)}"
-            )
-    cluster_kwargs = dataset_kwargs.get("cluster_kwargs") or {}
-    # from_dataset passes the states, cluster_size and cache_dir to cluster_states itself
-    taken = [
-        n for n in function_keyword_names(cluster_states) if n not in ("states", "cluster_size", "cache_dir")
-    ]
-    for name in cluster_kwargs:
-        if name not in taken:
-            where = {"cluster_size": "the model's cluster_size=", "cache_dir": "dataset_kwargs' cache_dir"}
-            raise HyperparameterError(
-                f"dataset_kwargs' cluster_kwargs sets {name!r}, which {where[name]} sets: leave it out"
-                if name in where
-                else f"dataset_kwargs' cluster_kwargs has an unknown key {name!r}: "
-                f"{closest_or_all(name, taken)}"
-            )
+            raise HyperparameterError(f"{what} has an unknown key {name!r}: {closest_or_all(name, accepted)}")
 
 
 def build_static_buffer(

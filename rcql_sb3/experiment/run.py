@@ -43,11 +43,14 @@ def check_device(device: str) -> None:
     """Fail in one line for a torch device that does not exist here (torch would fail mid-setup)."""
     import torch as th
 
+    from rcql_sb3.params import HyperparameterError
+    from rcql_sb3.params import check_device as check_device_name
+
     try:
-        parsed = th.device(device) if device != "auto" else None
-    except (RuntimeError, TypeError) as e:
+        check_device_name(device)  # the constructor's check
+    except HyperparameterError as e:
         raise UserError(f"--device {device}: not a torch device (use auto, cpu, cuda or cuda:N)") from e
-    if parsed is not None and parsed.type == "cuda" and not th.cuda.is_available():
+    if device != "auto" and th.device(device).type == "cuda" and not th.cuda.is_available():
         raise UserError(f"--device {device}: this torch has no CUDA device available (use --device cpu)")
 
 
