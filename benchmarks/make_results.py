@@ -59,6 +59,11 @@ def load(results: Path) -> list[dict]:
     return [json.loads(p.read_text()) for p in sorted(results.glob("*.json"))]
 
 
+def optional(value: float | None, spec: str) -> str:
+    """``value`` formatted by ``spec``, or "–" where an older record lacks it."""
+    return "–" if value is None else format(value, spec)
+
+
 def fmt(values: list[float]) -> str:
     if not values:
         return "–"
@@ -650,7 +655,8 @@ def heldout_section(
         "### Held-out seed (100k, seed 2)",
         "",
         "The tuning studies tuned on hopper with seeds 0 and 1, the seeds of the verdicts above; seed 2 ran",
-        "no trial. `benchmarks/campaign.py` queues it last (after the fine-tuning runs), into",
+        "no trial. `benchmarks/campaign.py` queues it after the fine-tuning runs and RCQL's defaults on",
+        "halfcheetah-medium (before the two halfcheetah-medium ablations), into",
         "`benchmarks/results/heldout`, with the comparison's protocol. Its reading was fixed before any of",
         "its runs started: seed 2 *agrees* with a dataset's verdict where its RCQL − CQL last-3 difference,",
         "against every CQL setting of the verdict, falls on the verdict's side of +10.",
@@ -853,8 +859,9 @@ def density_profile_section(path: Path) -> list[str]:
         "FINDINGS §8 reads it.",
         "",
         "| dataset | algo | seed | step | \\|A\\| | log ρ | log C | log π_β' at data q05 / q50 / q95 "
-        "| at π's mean, q50 | data with k > 0 | π's mean with k > 0 | k at data | k at π's mean |",
-        "|---|---|---|---|---|---|---|---|---|---|---|---|---|",
+        "| at π's mean, q50 | data with k > 0 | π's mean with k > 0 | k at data | k at π's mean "
+        "| k at uniform actions | \\|a_data − π's mean\\| per joint |",
+        "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|",
     ]
     for r in sorted(rows, key=lambda r: (r["task"], r["algo"], r["seed"])):
         d = r["log_density_data"]
@@ -864,8 +871,27 @@ def density_profile_section(path: Path) -> list[str]:
             f"| {r['action_dim']} | {r['log_uniform_density']:.2f} | {r['log_c']:.2f} "
             f"| {d['q05']:.1f} / {d['q50']:.1f} / {d['q95']:.1f} | {r['log_density_policy']['q50']:.1f} "
             f"| {r['share_data_penalised']:.1%} | {r['share_policy_penalised']:.1%} "
-            f"| {r['k_data_mean']:.3f} | {r['k_policy_mean']:.3f} |"
+            f"| {r['k_data_mean']:.3f} | {r['k_policy_mean']:.3f} "
+            f"| {optional(r.get('k_uniform_mean'), '.3f')} | {optional(r.get('policy_gap_per_joint'), '.3f')} |"
         )
+    bounds = json.loads(path.read_text()).get("action_bounds", [])
+    if bounds:
+        lines += [
+            "",
+            "Action values on the bounds of the box, per dataset (`density_profile.py --bounds`): clipped "
+            "actions (exactly ±1, as a Gaussian policy such as PPO's leaves them) are where a tanh-Gaussian "
+            "π_β' is densest, whatever the data's support.",
+            "",
+            "| dataset | \\|A\\| | transitions | values on ±1 | within 1e-4 of ±1 | within 1e-3 of ±1 "
+            "| transitions with a value on ±1 |",
+            "|---|---|---|---|---|---|---|",
+        ]
+        lines += [
+            f"| {b['task']} | {b['action_dim']} | {b['n_transitions']:,} | {b['share_values_on_bound']:.1%} "
+            f"| {b['share_values_within_0.0001']:.1%} | {b['share_values_within_0.001']:.1%} "
+            f"| {b['share_transitions_with_value_on_bound']:.1%} |"
+            for b in bounds
+        ]
     return lines
 
 

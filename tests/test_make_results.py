@@ -313,6 +313,17 @@ def test_density_profile_section_shows_where_c_sits(make_results, tmp_path):
     path.write_text(json.dumps({"runs": [run, {**run, "seed": 0, "step": None}]}))
     lines = make_results.density_profile_section(path)
     assert "20,000 dataset samples" in "\n".join(lines)
-    row = "| 3 | -2.08 | 2.00 | -1.4 / 1.8 / 8.5 | 2.5 | 53.4% | 40.9% | 0.439 | 0.291 |"
-    assert lines[-2] == f"| {TASK} | rcql | 0 | final {row}"
+    row = "| 3 | -2.08 | 2.00 | -1.4 / 1.8 / 8.5 | 2.5 | 53.4% | 40.9% | 0.439 | 0.291"
+    # an entry written before k at uniform actions and the actor's distance were measured shows dashes
+    assert lines[-2] == f"| {TASK} | rcql | 0 | final {row} | – | – |"
     assert lines[-1].startswith(f"| {TASK} | rcql | 1 | 85,000 |")
+
+    newer = {**run, "k_uniform_mean": 0.9934, "policy_gap_per_joint": 0.1601}
+    bounds = {"task": TASK, "n_transitions": 100000, "action_dim": 3, "share_values_on_bound": 0.268,
+              "share_values_within_0.0001": 0.2681, "share_values_within_0.001": 0.269,
+              "share_transitions_with_value_on_bound": 0.868,
+              "share_on_bound_per_joint": [0.3, 0.5, 0.0]}  # fmt: skip
+    path.write_text(json.dumps({"runs": [newer], "action_bounds": [bounds]}))
+    lines = make_results.density_profile_section(path)
+    assert f"| {TASK} | rcql | 1 | 85,000 {row} | 0.993 | 0.160 |" in lines
+    assert lines[-1] == f"| {TASK} | 3 | 100,000 | 26.8% | 26.8% | 26.9% | 86.8% |"
