@@ -67,6 +67,11 @@ interval later. A worker with no run stops at once, and any worker still there a
 database, remakes RESULTS.md and stages the results with ``git add``, the checkpoints too (git
 ignores them: ``-f``); commit them.
 The next session's workers resume them; a trial whose process died is failed and retried at once.
+
+A session that is cut off (its machine shut down) keeps only what it committed: its checkpoints since
+the last commit are gone, and the next session resumes from older ones. ``--snapshot``, every hour or so
+while the workers run, stages what ``--stage`` would (the checkpoints complete so far; one still being
+written is left out) and leaves the workers running; commit it.
 """
 
 from __future__ import annotations
@@ -497,19 +502,26 @@ RESULTS = [
 REPORT = ["benchmarks/RESULTS.md", "benchmarks/plots", "zoo_configs"]
 
 
-def stage_results(root: Path, make_results: Callable[[Path], None] | None = None) -> str:
+def stage_results(
+    root: Path, make_results: Callable[[Path], None] | None = None, live: bool = False, tries: int = 3
+) -> str:
     """
     After the workers stopped: check the studies' database, remake RESULTS.md, and ``git add`` what the
     runs changed, the checkpoints too (git ignores them: ``-f``). Nothing is committed.
 
     :param root: the checkout the workers ran on
     :param make_results: remakes the report in ``root`` (default: ``benchmarks/make_results.py``)
+    :param live: the workers may still run (``--snapshot``): stage their complete checkpoints so far, so
+        that a commit keeps them should the machine stop before ``--stop`` does (a session cut off loses
+        its uncommitted files); a checkpoint still being written is left out
+    :param tries: with ``live``, how often to ask git again when a checkpoint a run replaced meanwhile
+        vanished under it
     :return: ``git diff --cached --stat`` of what is staged
     """
     import sqlite3
 
     running = workers(root)
-    if running:
+    if running and not live:
         raise SystemExit(f"workers {running} still run on {root}: stop them first (--stop)")
     db = root / "benchmarks" / "results" / "tuning" / "studies.db"
     if db.is_file():
@@ -533,8 +545,24 @@ def stage_results(root: Path, make_results: Callable[[Path], None] | None = None
         for pattern in ("benchmarks/results/*/checkpoints", "benchmarks/results/*/*/checkpoints")
         for path in root.glob(pattern)
     )
-    if checkpoints:
-        git(root, "add", "-f", "-A", "--", *checkpoints)
+    for attempt in range(tries if live else 1):
+        try:
+            if checkpoints:
+                # the tracked ones (deletions too); then the complete new ones by name, as git cannot
+                # force-add an ignored folder less an excluded part (a ':(exclude)' pathspec adds nothing)
+                git(root, "add", "-u", "--", *checkpoints)
+                complete = sorted(
+                    str(step.relative_to(root))
+                    for folder in checkpoints
+                    for step in (root / folder).glob("*/step-*")
+                )
+                if complete:
+                    git(root, "add", "-f", "--", *complete)
+            break
+        except SystemExit:
+            if attempt + 1 >= (tries if live else 1):
+                raise
+            time.sleep(1.0)  # a run rotated its checkpoints while git read them
     return git(root, "diff", "--cached", "--stat", "--no-renames")
 
 
@@ -696,6 +724,12 @@ def main() -> int:
         help="once the workers stopped: check studies.db, remake RESULTS.md, git add the results and the "
         "checkpoints (-f); commits nothing; exit",
     )
+    parser.add_argument(
+        "--snapshot",
+        action="store_true",
+        help="while the workers run: as --stage, but with the complete checkpoints so far and the workers "
+        "left running, so that a commit keeps them should the machine stop first; commits nothing; exit",
+    )
     parser.add_argument("--workers", type=int, default=2, help="with --start: how many (one per core)")
     parser.add_argument("--max-wait", type=float, default=1500.0, help="with --stop: stop anyway after this")
     parser.add_argument("--idle-seconds", type=float, default=120.0, help="wait between asks (none ready)")
@@ -727,8 +761,8 @@ def main() -> int:
     if args.start:
         start_workers(queue.root, args.workers, minari_path)
         return 0
-    if args.stage:
-        print(stage_results(queue.root) or "nothing to stage")
+    if args.stage or args.snapshot:
+        print(stage_results(queue.root, live=args.snapshot) or "nothing to stage")
         print("then: git commit (FINDINGS.md and the README are hand-written: update them first)")
         return 0
     if not args.dry_run and not set_autogroup_nice(args.autogroup_nice):

@@ -558,6 +558,31 @@ def test_stage_adds_the_results_and_the_ignored_checkpoints_and_commits_nothing(
     log = subprocess.run([*git, "log", "--oneline"], check=True, capture_output=True, text=True).stdout
     assert len(log.splitlines()) == 1  # nothing committed
 
+    # --snapshot, workers running: a newer checkpoint is staged, the one being written is not
+    subprocess.run([*git, "commit", "-qm", "stopped"], check=True)
+    run = long / "checkpoints/cql__hopper-medium-v0__s0"
+    shutil.rmtree(run / "step-5000")
+    (run / "step-10000").mkdir()
+    (run / "step-10000/model.zip").write_bytes(b"zip2")
+    (run / ".step-15000.tmp").mkdir()
+    (run / ".step-15000.tmp/model.zip").write_bytes(b"half")
+    with pytest.MonkeyPatch.context() as patch:
+        patch.setattr(campaign, "workers", lambda r: [4242])
+        with pytest.raises(SystemExit, match="still run"):
+            campaign.stage_results(root, make_results=lambda r: None)
+        campaign.stage_results(root, make_results=lambda r: None, live=True)
+    staged = subprocess.run(
+        [*git, "diff", "--cached", "--name-status", "--no-renames"],
+        check=True,
+        capture_output=True,
+        text=True,
+    ).stdout.splitlines()
+    assert sorted(staged) == [
+        "A\tbenchmarks/results/long/checkpoints/cql__hopper-medium-v0__s0/step-10000/model.zip",
+        "D\tbenchmarks/results/long/checkpoints/cql__hopper-medium-v0__s0/step-5000/model.zip",
+    ]
+    subprocess.run([*git, "commit", "-qm", "snapshot"], check=True)
+
     with open(tuning / "studies.db", "r+b") as f:  # a damaged database stages nothing
         f.seek(100)
         f.write(b"\xff" * 4000)
