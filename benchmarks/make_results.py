@@ -17,6 +17,8 @@ from pathlib import Path
 
 import numpy as np
 
+ROOT = Path(__file__).resolve().parent.parent
+
 # Behavior data's own normalized score (../shared/BENCH.md: mean return of the dataset's episodes).
 BEHAVIOR_SCORE = {
     "bench/hopper/uniform-v0": 1.2,
@@ -376,10 +378,10 @@ def planned_long_runs() -> set[tuple[str, str]]:
 
 
 def dataset_verdict(outcomes: list[str]) -> str:
-    """One dataset's verdict from its rows' (RCQL beats it only where every row says yes)."""
+    """One dataset's verdict from its rows' (RCQL beats it only where every row says yes; no rows: not yet)."""
     if any(o == "no" for o in outcomes):
         return "no"
-    if all(o == "yes" for o in outcomes):
+    if outcomes and all(o == "yes" for o in outcomes):
         return "yes"
     return "not yet"
 
@@ -981,18 +983,38 @@ def score_table(table: dict, algos: list[str], key: str, title: str, preamble: l
     return lines
 
 
-def main() -> None:
-    parser = argparse.ArgumentParser(description=__doc__)
-    parser.add_argument("--results", default="benchmarks/results/quality")
-    parser.add_argument("--out", default="benchmarks/RESULTS.md")
-    parser.add_argument("--penalty-diagnosis", default="benchmarks/results/penalty_diagnosis.json")
-    parser.add_argument("--long-results", default="benchmarks/results/long")
-    parser.add_argument("--tuning", default="benchmarks/results/tuning/studies.db")
-    parser.add_argument("--finetune-results", default="benchmarks/results/finetune")
-    parser.add_argument("--heldout-results", default="benchmarks/results/heldout")
-    args = parser.parse_args()
-    runs = [r for r in load(Path(args.results)) if r.get("normalized_scores")]
-    out = Path(args.out)
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    # the defaults are the checkout's own, wherever the script is run from
+    results = ROOT / "benchmarks" / "results"
+    paths = {
+        "--results": (results / "quality", "the 10k-step grid's records (run_quality.py)"),
+        "--out": (ROOT / "benchmarks" / "RESULTS.md", "the report; its PNGs go to plots/ beside it"),
+        "--penalty-diagnosis": (results / "penalty_diagnosis.json", "penalty_diagnosis.py's output"),
+        "--long-results": (
+            results / "long",
+            "the 100k comparison's records and checkpoints; its re-evaluation, Q-level and density files "
+            "are read beside this folder",
+        ),
+        "--tuning": (
+            results / "tuning" / "studies.db",
+            "the tuning studies' Optuna database (run_tuning.py)",
+        ),
+        "--finetune-results": (results / "finetune", "bench_finetune.py's records"),
+        "--heldout-results": (results / "heldout", "the held-out seed's records"),
+    }
+    for flag, (default, text) in paths.items():
+        parser.add_argument(flag, type=Path, default=default, help=f"{text} (default: {default})")
+    args = parser.parse_args(argv)
+    if not (args.results.is_dir() and load(args.results)):
+        parser.error(
+            f"--results {args.results}: no result records (*.json) there; run benchmarks/run_quality.py "
+            "first, or name the folder it wrote"
+        )
+    runs = [r for r in load(args.results) if r.get("normalized_scores")]
+    out = args.out
     plots = out.parent / "plots"
     plots.mkdir(parents=True, exist_ok=True)
     table = score_tables(runs)
@@ -1054,13 +1076,13 @@ def main() -> None:
     lines += hyperparameters(runs, algos)
     lines += training_statistics(runs)
     lines += precision_comparison(table)
-    lines += penalty_diagnosis(Path(args.penalty_diagnosis))
+    lines += penalty_diagnosis(args.penalty_diagnosis)
     lines += ["", "## Learning curves", ""]
     for task, task_runs in sorted(by_task.items()):
         png = plots / f"{task.split('/', 1)[-1].replace('/', '-')}.png"
         plot_curves(task, task_runs, png)
         lines.append(f"![{task}](plots/{png.name})")
-    long_dir = Path(args.long_results)
+    long_dir = args.long_results
     long_runs = [r for r in load(long_dir) if r.get("normalized_scores")] if long_dir.is_dir() else []
     lines += long_section(long_runs, plots, planned_long_runs())
     lines += reevaluation_section(long_dir.parent / "long_reevaluation.json")
@@ -1068,7 +1090,7 @@ def main() -> None:
     lines += density_profile_section(long_dir.parent / "long_density_profile.json")
     if long_dir.is_dir():
         lines += in_progress_section(in_progress(long_dir), plots)
-    heldout_dir = Path(args.heldout_results)
+    heldout_dir = args.heldout_results
     if heldout_dir.is_dir():
         heldout_runs = [r for r in load(heldout_dir) if r.get("normalized_scores")]
         running = in_progress(heldout_dir)
@@ -1079,8 +1101,8 @@ def main() -> None:
     lines += reevaluation_section(
         heldout_dir.parent / "heldout_reevaluation.json", "Held-out seed's final policies re-evaluated"
     )
-    lines += tuning_section(Path(args.tuning))
-    lines += finetune_section(Path(args.finetune_results))
+    lines += tuning_section(args.tuning)
+    lines += finetune_section(args.finetune_results)
     out.write_text("\n".join(lines) + "\n")
     print(f"wrote {out} ({len(runs)} runs)")
 

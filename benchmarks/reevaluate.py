@@ -209,12 +209,25 @@ def main(argv: list[str] | None = None) -> int:
         kept_checkpoints = {
             (r["algo"], r["task"], r["seed"], r["step"]): r for r in previous.get("checkpoints", [])
         }
-    runs = []
-    for path in sorted(args.results.glob("*.json")):
-        record = json.loads(path.read_text())
+    paths = sorted(args.results.glob("*.json")) if args.results.is_dir() else []
+    records = [(path, json.loads(path.read_text())) for path in paths]
+    records = [(path, r) for path, r in records if r.get("algo") != "bc" and "run_path" in r]
+    if not records and not args.checkpoints:
+        parser.error(
+            f"--results {args.results}: no CQL/RCQL run records (*.json) there; name a folder "
+            "run_quality.py wrote, e.g. benchmarks/results/long or benchmarks/results/heldout"
+        )
+    # rewriting --out keeps only the runs of --results: refuse when it describes other runs altogether
+    # (the held-out folder named with the 100k comparison's default --out, say)
+    if records and kept and not set(kept) & {(r["algo"], r["task"], r["seed"]) for _, r in records}:
+        parser.error(
+            f"--out {args.out} holds the re-evaluations of {len(kept)} other runs, none of them in "
+            f"{args.results}: rewriting it would drop them; name this folder's own --out (the held-out "
+            "seed's is benchmarks/results/heldout_reevaluation.json)"
+        )
+    runs = [] if records else list(kept.values())  # checkpoints only: the final models' entries stay
+    for path, record in records:
         key = (record["algo"], record["task"], record["seed"])
-        if record["algo"] == "bc" or "run_path" not in record:
-            continue
         old = kept.get(key)
         same_run = old is not None and (old["step"], old["in_training_final"], old["in_training_last3"]) == (
             record["timesteps"][-1],

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from pathlib import Path
 
 import optuna
 import pytest
@@ -99,6 +100,8 @@ def test_a_queued_untuned_cql_holds_the_dataset_verdict_before_it_reports(
     untuned = next(line for line in lines if line.startswith(f"| {TASK}, against cql-untuned |"))
     assert untuned.endswith("| – | – | – | – | not yet (0 of 2 seeds) |")
     assert any(line.endswith(f"{TASK}: **not yet**.") for line in lines)
+    # a dataset with no rows at all (the held-out section's seeds 0 and 1 before they ran) is not a yes
+    assert make_results.dataset_verdict([]) == "not yet"
     # the campaign's own queue plans the untuned CQL on hopper-random (the sibling script, as a run
     # of make_results finds it on sys.path)
     benchmark_script("campaign")
@@ -327,3 +330,15 @@ def test_density_profile_section_shows_where_c_sits(make_results, tmp_path):
     lines = make_results.density_profile_section(path)
     assert f"| {TASK} | rcql | 1 | 85,000 {row} | 0.993 | 0.160 |" in lines
     assert lines[-1] == f"| {TASK} | 3 | 100,000 | 26.8% | 26.8% | 26.9% | 86.8% |"
+
+
+def test_an_empty_or_missing_results_folder_is_refused_and_writes_nothing(make_results, tmp_path):
+    (tmp_path / "empty").mkdir()
+    for folder in (tmp_path / "empty", tmp_path / "missing"):
+        with pytest.raises(SystemExit) as stop:
+            make_results.main(["--results", str(folder), "--out", str(tmp_path / "out" / "RESULTS.md")])
+        assert stop.value.code == 2
+    assert not (tmp_path / "out").exists()
+    assert (
+        make_results.ROOT == Path(make_results.__file__).resolve().parent.parent
+    )  # defaults: the checkout's

@@ -70,6 +70,20 @@ def test_reevaluation_scores_each_final_and_pairs_rcql_with_cql(
     assert reevaluate.main(argv) == 0
     assert {r["algo"] for r in json.loads(out.read_text())["runs"]} == {"cql", "rcql"}
 
+    # a mistyped --results, or another folder's records against this --out, stop before writing anything
+    before = out.read_text()
+    (tmp_path / "other" / "records").mkdir(parents=True)
+    for results in (tmp_path / "nope", tmp_path / "other" / "records"):
+        with pytest.raises(SystemExit) as stop:
+            reevaluate.main(["--results", str(results), "--episodes", "3", "--out", str(out)])
+        assert stop.value.code == 2
+    finished_run(tmp_path / "other", "cql", 2, tiny_dataset_id)
+    with pytest.raises(SystemExit) as stop:
+        reevaluate.main(
+            ["--results", str(tmp_path / "other" / "records"), "--episodes", "3", "--out", str(out)]
+        )
+    assert stop.value.code == 2 and out.read_text() == before
+
     # RESULTS.md's table of them (make_results imports the sibling script, as when run from benchmarks/)
     pytest.importorskip("matplotlib")
     monkeypatch.syspath_prepend(str(Path(reevaluate.__file__).parent))
@@ -101,8 +115,12 @@ def test_a_checkpoint_is_reevaluated_beside_its_steps_own_evaluation(
     assert (row["algo"], row["seed"], row["step"], row["episodes"]) == ("cql", 0, 20, 3)
     with np.load(next((tmp_path / "logs").glob("cql/*/evaluations.npz"))) as evaluations:
         assert np.isclose(row["in_training"], evaluations["normalized_scores"][-1].mean())
-    assert reevaluate.main(argv[:4]) == 0  # a later call without it keeps it
+    with pytest.raises(SystemExit):  # nothing to re-evaluate at all: an error, the file untouched
+        reevaluate.main(argv[:4])
+    finished_run(tmp_path, "cql", 0, tiny_dataset_id)
+    assert reevaluate.main([*argv[:4], "--episodes", "2"]) == 0  # a later call without it keeps it
     assert len(json.loads(out.read_text())["checkpoints"]) == 1
+    assert [r["algo"] for r in json.loads(out.read_text())["runs"]] == ["cql"]
     pytest.importorskip("matplotlib")
     monkeypatch.syspath_prepend(str(Path(reevaluate.__file__).parent))
     text = "\n".join(benchmark_script("make_results").reevaluation_section(out))
