@@ -1,4 +1,4 @@
-"""Table-1-style quality grid: BC, CQL and RCQL (plus two ablations and RCQL in bf16) on the shared datasets.
+r"""Table-1-style quality grid: BC, CQL and RCQL (plus two ablations and RCQL in bf16) on the shared datasets.
 
 One protocol for every run: the same gradient-step budget, evaluation every budget/10 steps with 10
 episodes, the same networks, hyperparameters from ``zoo_configs/``. Each (algorithm, dataset, seed)
@@ -18,11 +18,12 @@ last checkpoint, and none when it is SIGUSR1 (the run then checkpoints the step 
 The 100k-step comparison (issue 14), one runner per core:
 
     nohup python benchmarks/run_quality.py --minari-path ../shared/minari --budget 100000 \
-        --eval-freq 5000 --precision fp32 --compile --results benchmarks/results/long \
+        --eval-freq 5000 --checkpoint-freq 5000 --precision fp32 --compile --results benchmarks/results/long \
         --tasks bench/hopper/medium-v0 bench/hopper/random-v0 --algos cql rcql rcql-untuned bc &
 
-(fp32: on the Xeon of this round bf16 is emulated and 2.6x slower, FINDINGS section 7; the bf16 twin of
-issue 15 is ``--algos rcql-bf16 --tasks bench/hopper/medium-v0 --seeds 0``, which keeps its bf16.)
+(``benchmarks/campaign.py`` runs it so, one worker per core. fp32: on a CPU without AVX-512-bf16, as
+this round's, bf16 is emulated and much slower, FINDINGS section 7; the bf16 twin of issue 15 is
+``--algos rcql-bf16 --tasks bench/hopper/medium-v0 --seeds 0``, which keeps its bf16.)
 
 ``python benchmarks/make_results.py`` turns the result files into ``benchmarks/RESULTS.md``.
 """
@@ -342,6 +343,35 @@ def backfill(results: Path) -> None:
             print(f"backfilled {path.name}: {', '.join(changed)}")
 
 
+def finished_budget(path: Path) -> str:
+    """The budget of a finished run's record, as a skip line says it."""
+    try:
+        return f"{int(json.loads(path.read_text())['budget']):,}"
+    except (OSError, ValueError, KeyError, TypeError):
+        return "?"
+
+
+def check_arguments(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
+    """
+    Refuse, before the first run, what would fail later: a ``--tasks`` id that is not a local dataset
+    (a typo in the last of several ids would show hours in), and a ``--results`` folder whose records
+    are of another budget (their cells would count as done).
+    """
+    from rcql_sb3.data.minari_io import open_minari
+
+    for task in args.tasks:
+        try:
+            open_minari(task)  # the metadata only
+        except (FileNotFoundError, ValueError) as e:
+            parser.error(f"--tasks {task}: {e}")
+    budgets = {finished_budget(p) for p in Path(args.results).glob("*.json")} - {"?"}
+    if budgets and budgets != {f"{args.budget:,}"}:
+        parser.error(
+            f"--results {args.results} holds records of {', '.join(sorted(budgets))} steps, not --budget "
+            f"{args.budget:,}: its cells would count as done; give this budget a folder of its own"
+        )
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -369,16 +399,24 @@ def main() -> None:
     parser.add_argument(
         "--checkpoint-freq", type=int, default=10_000, help="gradient steps between resumable checkpoints"
     )
-    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1])
-    parser.add_argument("--tasks", nargs="+", default=TASKS)
+    parser.add_argument("--seeds", type=int, nargs="+", default=[0, 1], help="default: 0 1")
+    parser.add_argument(
+        "--tasks", nargs="+", default=TASKS, help="Minari dataset ids (default: every bench tier)"
+    )
     parser.add_argument(
         "--algos",
         nargs="+",
         default=None,
+        choices=list(ALGOS),
         help=f"default: {' '.join([*MAIN_ALGOS, *RESTRICTED])}, the last {len(RESTRICTED)} on their own "
         "tasks only; an algorithm named here runs on every --tasks dataset",
     )
-    parser.add_argument("--results", default="benchmarks/results/quality")
+    parser.add_argument(
+        "--results",
+        default="benchmarks/results/quality",
+        help="folder of the run records, one per (algorithm, dataset, seed); a cell with a record there "
+        "is done, whatever its budget: give another budget its own folder (default: %(default)s)",
+    )
     parser.add_argument(
         "--zoo",
         default=None,
@@ -410,11 +448,14 @@ def main() -> None:
         "(from their run folders), then exit",
     )
     args = parser.parse_args()
+    if args.minari_path and not Path(args.minari_path).is_dir():
+        parser.error(f"--minari-path {args.minari_path} is not a folder: name the one that holds bench/...")
     if args.minari_path:
         os.environ["MINARI_DATASETS_PATH"] = str(Path(args.minari_path).resolve())
     if args.backfill:
         backfill(Path(args.results))
         return
+    check_arguments(parser, args)
     th.set_num_threads(args.threads)
     out_dir = Path(args.results)
     out_dir.mkdir(parents=True, exist_ok=True)
@@ -459,6 +500,7 @@ def main() -> None:
     for algo, task, seed in grid(args.seeds, args.tasks, args.algos):
         path = out_dir / f"{algo}__{task_slug(task)}__s{seed}.json"
         if path.exists():
+            print(f"skipping {path.stem}: done ({finished_budget(path)} steps) in {path}", flush=True)
             continue
         if args.max_runs is not None and done >= args.max_runs:
             break

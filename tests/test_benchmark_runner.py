@@ -140,7 +140,7 @@ def test_untuned_cql_takes_the_default_entry_not_the_tuned_one(run_quality, tmp_
     assert seen["init_from_behavior"] is False  # the tuned entry's warm start is not inherited
 
 
-def test_a_failed_run_makes_the_runner_exit_non_zero(run_quality, tmp_path, monkeypatch):
+def test_a_failed_run_makes_the_runner_exit_non_zero(run_quality, tiny_dataset_id, tmp_path, monkeypatch):
     """Its caller (benchmarks/campaign.py) counts failures: a run that fails every time is left alone."""
 
     def failing_run_one(*args, **kwargs):
@@ -148,10 +148,45 @@ def test_a_failed_run_makes_the_runner_exit_non_zero(run_quality, tmp_path, monk
 
     monkeypatch.setattr(run_quality, "run_one", failing_run_one)
     results = tmp_path / "results"
-    argv = ["run_quality.py", "--tasks", "bench/hopper/medium-v0", "--algos", "bc", "--seeds", "0",
+    argv = ["run_quality.py", "--tasks", tiny_dataset_id, "--algos", "bc", "--seeds", "0",
             "--results", str(results)]  # fmt: skip
     monkeypatch.setattr(sys, "argv", argv)
     with pytest.raises(SystemExit, match="1 run"):
         run_quality.main()
-    assert "diverged" in (results / "bc__hopper-medium-v0__s0.failed.txt").read_text()
-    assert not (results / "bc__hopper-medium-v0__s0.lock").exists()
+    name = f"bc__{run_quality.task_slug(tiny_dataset_id)}__s0"
+    assert "diverged" in (results / f"{name}.failed.txt").read_text()
+    assert not (results / f"{name}.lock").exists()
+
+
+def test_bad_arguments_are_refused_before_the_first_run(
+    run_quality, tiny_dataset_id, tmp_path, monkeypatch, capsys
+):
+    """A typo in the last of several --tasks, or records of another budget, must not wait hours to show."""
+    import os
+
+    ran = []
+    monkeypatch.setattr(run_quality, "run_one", lambda *a, **k: ran.append(a))
+    monkeypatch.setenv("MINARI_DATASETS_PATH", os.environ["MINARI_DATASETS_PATH"])  # --minari-path sets it
+    results = tmp_path / "results"
+    base = ["run_quality.py", "--algos", "bc", "--seeds", "0", "--results", str(results)]
+    near_miss = tiny_dataset_id.replace("tiny", "tiyn")
+    for extra, says in [
+        (["--tasks", tiny_dataset_id, near_miss], f"Did you mean '{tiny_dataset_id}'"),
+        (["--tasks", tiny_dataset_id, "--minari-path", str(tmp_path / "nowhere")], "is not a folder"),
+        (["--tasks", tiny_dataset_id, "--algos", "rcq"], "invalid choice: 'rcq'"),
+    ]:
+        monkeypatch.setattr(sys, "argv", base + extra)
+        with pytest.raises(SystemExit) as stop:
+            run_quality.main()
+        assert stop.value.code == 2 and says in capsys.readouterr().err
+    results.mkdir()
+    name = f"bc__{run_quality.task_slug(tiny_dataset_id)}__s0"
+    (results / f"{name}.json").write_text(json.dumps({"budget": 10_000}))
+    monkeypatch.setattr(sys, "argv", [*base, "--tasks", tiny_dataset_id, "--budget", "20"])
+    with pytest.raises(SystemExit):
+        run_quality.main()
+    assert "records of 10,000 steps, not --budget 20" in capsys.readouterr().err
+    monkeypatch.setattr(sys, "argv", [*base, "--tasks", tiny_dataset_id, "--budget", "10000"])
+    run_quality.main()  # the same budget: the finished cell is skipped, and says so
+    assert f"skipping {name}: done (10,000 steps)" in capsys.readouterr().out
+    assert ran == [] and sorted(p.name for p in results.iterdir()) == [f"{name}.json"]

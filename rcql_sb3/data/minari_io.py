@@ -188,13 +188,17 @@ def open_minari(dataset_id: str | os.PathLike, download: bool = False) -> minari
     if not is_local(dataset_id):
         if not download:
             close = difflib.get_close_matches(dataset_id, local_dataset_ids(root), n=3)
-            hint = f" Did you mean {' or '.join(repr(c) for c in close)}?" if close else ""
-            raise FileNotFoundError(
-                f"Minari dataset {dataset_id!r} is not in the local dataset root {root} "
-                f"(MINARI_DATASETS_PATH, default ~/.minari/datasets).{hint} Download it with "
-                f"`minari download {dataset_id}` (or download=True; RCQL and BC take "
+            get = (
+                f"download it with `minari download {dataset_id}` (or download=True; RCQL and BC take "
                 "dataset_kwargs=dict(download=True)), or set MINARI_DATASETS_PATH to a directory that "
                 "holds it."
+            )
+            # a near-miss of a local id is most likely a typo: say so first, the download second
+            close_ids = " or ".join(repr(c) for c in close)
+            advice = f"Did you mean {close_ids}? If not, {get}" if close else get[:1].upper() + get[1:]
+            raise FileNotFoundError(
+                f"Minari dataset {dataset_id!r} is not in the local dataset root {root} "
+                f"(MINARI_DATASETS_PATH, default ~/.minari/datasets). {advice}"
             )
         try:
             return minari.load_dataset(dataset_id, download=True)
