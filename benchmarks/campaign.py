@@ -226,6 +226,11 @@ def is_tuned(zoo: Path, config: str, task: str) -> bool:
     )
 
 
+def all_cells() -> list[Cell]:
+    """The queue after the tuning studies, in its order (the module's docstring, 3.-8.)."""
+    return long_cells() + finetune_cells() + defaults_cells() + heldout_cells() + ablation_cells()
+
+
 @dataclass
 class Queue:
     """
@@ -291,31 +296,48 @@ class Queue:
         # a study that filled meanwhile gets its values written; the others say how far they are
         said = write_zoo(self.storage, self.trials, self.zoo, write=not dry_run)
         self.studies = [line for line in said if "->" not in line]
-        for cell in long_cells() + finetune_cells() + defaults_cells() + heldout_cells() + ablation_cells():
-            path = self.record(cell)
-            if path.exists():
-                continue
-            if self.failures.get(cell, 0) >= MAX_FAILURES:
-                # a failure that repeats (the run's traceback is in <record>.failed.txt) would take the
-                # core for nothing; a new worker tries it again
-                self.parked.append(f"{cell.name}: failed {self.failures[cell]} times in this worker")
-                continue
-            if lock_holder_alive(path.with_suffix(".lock")):
-                self.waiting.append(f"{cell.name}: running in another worker")
-                continue
-            if cell.algo == "rcql-bf16" and hardware.cpu_lacks_avx512():
-                # AVX2 only: bf16 matrix products take a scalar path, a 100k run would take ~3 days
-                self.held.append(
-                    f"{cell.name}: left for a CPU with AVX-512 ({hardware.cpu_model()} has AVX2 only, where "
-                    "a bf16 step is ~15x slower than fp32, FINDINGS §7)"
-                )
-                continue
-            config = cell.algo if cell.kind == "finetune" else TUNED_CONFIG[cell.algo]
-            if config is not None and not is_tuned(self.zoo, config, cell.task):
-                self.waiting.append(f"{cell.name}: waits for {config}'s tuned values on {cell.task}")
-                continue
-            return cell
+        for cell in all_cells():
+            state = self.state(cell)
+            if state is None:
+                return cell
+            kind, line = state
+            if kind != "done":
+                {"parked": self.parked, "held": self.held, "waiting": self.waiting}[kind].append(line)
         return None
+
+    def state(self, cell: Cell) -> tuple[str, str] | None:
+        """
+        :return: None for a cell that is ready to run, else (``done``, ``parked``, ``held`` or ``waiting``,
+            a line saying why)
+        """
+        path = self.record(cell)
+        if path.exists():
+            return "done", f"{cell.name}: done ({path.name})"
+        if self.failures.get(cell, 0) >= MAX_FAILURES:
+            # a failure that repeats (the run's traceback is in <record>.failed.txt) would take the
+            # core for nothing; a new worker tries it again
+            return "parked", f"{cell.name}: failed {self.failures[cell]} times in this worker"
+        if lock_holder_alive(path.with_suffix(".lock")):
+            return "waiting", f"{cell.name}: running in another worker"
+        if cell.algo == "rcql-bf16" and hardware.cpu_lacks_avx512():
+            # AVX2 only: bf16 matrix products take a scalar path, a 100k run would take ~3 days
+            return "held", (
+                f"{cell.name}: left for a CPU with AVX-512 ({hardware.cpu_model()} has AVX2 only, where "
+                "a bf16 step is ~15x slower than fp32, FINDINGS §7)"
+            )
+        config = cell.algo if cell.kind == "finetune" else TUNED_CONFIG[cell.algo]
+        if config is not None and not is_tuned(self.zoo, config, cell.task):
+            return "waiting", f"{cell.name}: waits for {config}'s tuned values on {cell.task}"
+        return None
+
+    def survey(self) -> list[str]:
+        """:return: every cell not done after the tuning, in queue order, each with its state (--dry-run)"""
+        lines = []
+        for cell in all_cells():
+            state = self.state(cell)
+            if state is None or state[0] != "done":
+                lines.append(f"{cell.name}: ready" if state is None else state[1])
+        return lines
 
     def command(self, cell: Cell, minari_path: str | None) -> list[str]:
         """:return: the child process's command line: the scripts of this checkout, the state of ``root``."""
@@ -753,6 +775,8 @@ def main() -> int:
         "run from a frozen worktree names the main checkout)",
     )
     args = parser.parse_args()
+    if args.minari_path and not Path(args.minari_path).is_dir():
+        parser.error(f"--minari-path {args.minari_path} is not a folder: name the one that holds bench/...")
     minari_path = str(Path(args.minari_path).resolve()) if args.minari_path else None
     queue = Queue(root=Path(args.root).resolve())
     if args.stop:
@@ -775,12 +799,9 @@ def main() -> int:
         cell = queue.next_cell(dry_run=args.dry_run)
         if args.dry_run:
             print(f"next: {cell.name if cell else 'nothing ready'}")
-            print(
-                "\n".join(
-                    f"  {line}"
-                    for line in [*(f"tuning: {s}" for s in queue.studies), *queue.waiting, *queue.held]
-                )
-            )
+            left = [*(f"tuning: {s}" for s in queue.studies), *queue.survey()]
+            print(f"not done, in queue order ({len(left)}):")
+            print("\n".join(f"  {line}" for line in left))
             return 0
         if cell is None:
             if not queue.waiting:

@@ -92,6 +92,17 @@ def test_tuned_runs_go_in_order_skipping_done_and_running_ones(campaign, queue, 
     cell = queue.next_cell()
     assert (cell.algo, cell.task, cell.seed) == ("cql", "bench/hopper/medium-v0", 1)
     assert "rcql bench/hopper/medium-v0 seed 0: running in another worker" in queue.waiting
+    # --dry-run's survey: every cell not done, in queue order, the ready ones beyond the next too
+    survey = queue.survey()
+    assert len(survey) == len(campaign.all_cells()) - 1  # cql seed 0 is done
+    assert survey[:3] == [
+        "rcql bench/hopper/medium-v0 seed 0: running in another worker",
+        "cql bench/hopper/medium-v0 seed 1: ready",
+        "rcql bench/hopper/medium-v0 seed 1: ready",
+    ]
+    assert (
+        "cql bench/hopper/random-v0 seed 0: waits for cql's tuned values on bench/hopper/random-v0" in survey
+    )
     command = queue.command(cell, None)
     assert command[1].endswith("benchmarks/run_quality.py")
     for flag, value in [
