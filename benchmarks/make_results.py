@@ -57,6 +57,14 @@ THESIS = {  # Table 1 of the thesis (D4RL v2, 1M steps): CQL reprod. and RCQL
 }
 
 
+def shown(path: Path) -> str:
+    """A path as the report names it: from the checkout's root when inside it (no machine's own path)."""
+    try:
+        return str(Path(path).resolve().relative_to(ROOT))
+    except ValueError:
+        return str(path)
+
+
 def load(results: Path) -> list[dict]:
     return [json.loads(p.read_text()) for p in sorted(results.glob("*.json"))]
 
@@ -948,7 +956,7 @@ def finetune_section(results: Path) -> list[str]:
         "",
         "## Offline → online fine-tuning (issue 18)",
         "",
-        f"`benchmarks/bench_finetune.py` ({results}/*.json): CQL and RCQL trained offline on the dataset, then",
+        f"`benchmarks/bench_finetune.py` ({shown(results)}/*.json): CQL and RCQL trained offline on the dataset, then",
         "fine-tuned online (one gradient step per env step, half-offline batches), against SAC from scratch",
         "for the same env steps. Columns: env steps online (0 = the offline model at the switch), D4RL",
         "normalized score, mean ± std over seeds; the change at the switch: the first online evaluation,",
