@@ -550,15 +550,16 @@ def test_stage_adds_the_results_and_the_ignored_checkpoints_and_commits_nothing(
     (long / "checkpoints/cql__hopper-medium-v0__s0/step-5000/model.zip").write_bytes(b"zip")
     (long / "bc__hopper-medium-v0__s0.json").write_text("{}")
     (long / "cql__hopper-medium-v0__s0.lock").write_text("1 host boot\n")
+
+    def staged_files() -> list[str]:
+        done = subprocess.run([*git, "diff", "--cached", "--name-status", "--no-renames"], check=True,
+                              capture_output=True, text=True)  # fmt: skip
+        return done.stdout.splitlines()
+
     made = []
     stat = campaign.stage_results(root, make_results=lambda r: made.append(r))
     assert made == [root]
-    staged = subprocess.run(
-        [*git, "diff", "--cached", "--name-status", "--no-renames"],
-        check=True,
-        capture_output=True,
-        text=True,
-    ).stdout.splitlines()
+    staged = staged_files()
     assert sorted(staged) == [
         "A\tbenchmarks/results/long/bc__hopper-medium-v0__s0.json",
         "A\tbenchmarks/results/long/checkpoints/cql__hopper-medium-v0__s0/step-5000/model.zip",
@@ -582,12 +583,7 @@ def test_stage_adds_the_results_and_the_ignored_checkpoints_and_commits_nothing(
         with pytest.raises(SystemExit, match="still run"):
             campaign.stage_results(root, make_results=lambda r: None)
         campaign.stage_results(root, make_results=lambda r: None, live=True)
-    staged = subprocess.run(
-        [*git, "diff", "--cached", "--name-status", "--no-renames"],
-        check=True,
-        capture_output=True,
-        text=True,
-    ).stdout.splitlines()
+    staged = staged_files()
     assert sorted(staged) == [
         "A\tbenchmarks/results/long/checkpoints/cql__hopper-medium-v0__s0/step-10000/model.zip",
         "D\tbenchmarks/results/long/checkpoints/cql__hopper-medium-v0__s0/step-5000/model.zip",
