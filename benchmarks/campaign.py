@@ -93,7 +93,7 @@ HERE = Path(__file__).resolve().parent
 ROOT = HERE.parent
 sys.path.insert(0, str(HERE))
 
-from run_quality import claim, lock_holder_alive, task_slug  # noqa: E402
+from run_quality import check_minari_path, claim, lock_holder_alive, task_slug  # noqa: E402
 from run_tuning import TUNED_MARK, entry_span, pick_study, write_zoo  # noqa: E402
 
 from rcql_sb3 import hardware  # noqa: E402
@@ -567,7 +567,8 @@ def stage_results(
         for pattern in ("benchmarks/results/*/checkpoints", "benchmarks/results/*/*/checkpoints")
         for path in root.glob(pattern)
     )
-    for attempt in range(tries if live else 1):
+    attempts = tries if live else 1
+    for attempt in range(attempts):
         try:
             if checkpoints:
                 # the tracked ones (deletions too); then the complete new ones by name, as git cannot
@@ -582,7 +583,7 @@ def stage_results(
                     git(root, "add", "-f", "--", *complete)
             break
         except SystemExit:
-            if attempt + 1 >= (tries if live else 1):
+            if attempt + 1 >= attempts:
                 raise
             time.sleep(1.0)  # a run rotated its checkpoints while git read them
     return git(root, "diff", "--cached", "--stat", "--no-renames")
@@ -775,8 +776,7 @@ def main() -> int:
         "run from a frozen worktree names the main checkout)",
     )
     args = parser.parse_args()
-    if args.minari_path and not Path(args.minari_path).is_dir():
-        parser.error(f"--minari-path {args.minari_path} is not a folder: name the one that holds bench/...")
+    check_minari_path(parser, args.minari_path)
     minari_path = str(Path(args.minari_path).resolve()) if args.minari_path else None
     queue = Queue(root=Path(args.root).resolve())
     if args.stop:

@@ -1016,12 +1016,13 @@ def main(argv: list[str] | None = None) -> None:
     for flag, (default, text) in paths.items():
         parser.add_argument(flag, type=Path, default=default, help=f"{text} (default: {default})")
     args = parser.parse_args(argv)
-    if not (args.results.is_dir() and load(args.results)):
+    records = load(args.results) if args.results.is_dir() else []
+    if not records:
         parser.error(
             f"--results {args.results}: no result records (*.json) there; run benchmarks/run_quality.py "
             "first, or name the folder it wrote"
         )
-    runs = [r for r in load(args.results) if r.get("normalized_scores")]
+    runs = [r for r in records if r.get("normalized_scores")]
     out = args.out
     plots = out.parent / "plots"
     plots.mkdir(parents=True, exist_ok=True)

@@ -351,6 +351,12 @@ def finished_budget(path: Path) -> str:
         return "?"
 
 
+def check_minari_path(parser: argparse.ArgumentParser, minari_path: str | None) -> None:
+    """Refuse a ``--minari-path`` that is not a folder (this script's and ``campaign.py``'s)."""
+    if minari_path and not Path(minari_path).is_dir():
+        parser.error(f"--minari-path {minari_path} is not a folder: name the one that holds bench/...")
+
+
 def check_arguments(parser: argparse.ArgumentParser, args: argparse.Namespace) -> None:
     """
     Refuse, before the first run, what would fail later: a ``--tasks`` id that is not a local dataset
@@ -448,8 +454,7 @@ def main() -> None:
         "(from their run folders), then exit",
     )
     args = parser.parse_args()
-    if args.minari_path and not Path(args.minari_path).is_dir():
-        parser.error(f"--minari-path {args.minari_path} is not a folder: name the one that holds bench/...")
+    check_minari_path(parser, args.minari_path)
     if args.minari_path:
         os.environ["MINARI_DATASETS_PATH"] = str(Path(args.minari_path).resolve())
     if args.backfill:
