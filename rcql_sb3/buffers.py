@@ -251,8 +251,9 @@ class StaticReplayBuffer(ReplayBuffer):
         :return: the model's buffer
         :raises DatasetError: where the spaces differ
         """
-        check_space_match(self.observation_space, observation_space, "observation")
-        check_space_match(self.action_space, action_space, "action")
+        env_id = self.dataset_info.env_id
+        check_space_match(self.observation_space, observation_space, "observation", env_id)
+        check_space_match(self.action_space, action_space, "action", env_id)
         other = object.__new__(type(self))  # not copy.copy: its __setstate__ would build the tensors twice
         other.__dict__.update(self.__dict__)
         other.stored_q = np.zeros_like(self.stored_q)

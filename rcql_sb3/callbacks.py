@@ -61,10 +61,10 @@ class BehaviorRefitCallback(BaseCallback):
         if model.relaxation or model.optimality_weighting:
             model.sync_behavior_target()
             if model.relaxation:
-                self.logger.record("train/relax_log_c", model.log_c)
+                model.record_train("relax_log_c", model.log_c)
         if model.optimality_weighting:
             q = model.refresh_stored_q(batch_size=self.batch_size)
-            self.logger.record("train/stored_q_mean", float(q.mean()))
+            model.record_train("stored_q_mean", float(q.mean()))
         self.n_refits += 1
 
     def _init_callback(self) -> None:

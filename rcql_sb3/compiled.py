@@ -71,7 +71,7 @@ class CompiledStepMixin:
             return stats
         if first_call:
             seconds = time.perf_counter() - start
-            self.logger.record("train/compile_time_s", seconds)
+            self.record_train("compile_time_s", seconds)
             if self.verbose >= 1:
                 name = type(self).__name__
                 print(f"{name}: compiled the gradient step in {seconds:.1f} s (first step included)")

@@ -280,8 +280,8 @@ class NormalizedEvalCallback(EvalCallback):
             warnings.warn(
                 f"NormalizedEvalCallback: no reference scores for dataset {info.dataset_id!r} "
                 f"(ref_min_score={self.ref_min_score}, ref_max_score={self.ref_max_score}), so no "
-                "eval/normalized_score: pass ref_min_score= and ref_max_score=, or add them to the "
-                "dataset's metadata.",
+                "eval/normalized_score: pass ref_min_score= and ref_max_score= (rcql-train: --ref-min-score "
+                "and --ref-max-score), or add them to the dataset's metadata.",
                 stacklevel=user_stacklevel(),
             )
 

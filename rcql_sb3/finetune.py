@@ -87,6 +87,7 @@ class RecordTrainMeans(BaseCallback):
     def _on_rollout_start(self) -> None:
         for key, value in self.model.train_stats.reduce().items():
             self.logger.record(f"train/{key}", value)
+        self.model.write_pending_train()
 
     def _on_step(self) -> bool:
         return True

@@ -23,6 +23,7 @@ import torch as th
 from gymnasium import spaces
 from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.type_aliases import MaybeCallback
+from stable_baselines3.common.utils import update_learning_rate
 
 from rcql_sb3.allocator import retain_freed_memory
 from rcql_sb3.buffers import StaticReplayBuffer
@@ -350,6 +351,9 @@ class OfflineAlgorithmMixin:
     dataset_info: DatasetInfo
     #: the ``train/`` values of the latest logger dump (means over its interval); empty before the first
     last_train_stats: dict[str, float] = {}  # replaced at every dump, never mutated
+    #: seconds the latest ``learn`` spent before its first gradient step (RCQL's behavior pre-training
+    #: and first stored Q; next to nothing without them); not saved
+    pretrain_time_s: float = 0.0
     #: the :mod:`rcql_sb3.params` table that checks this class's hyperparameters ("rcql", "bc")
     hyperparameter_table: str
 
@@ -360,6 +364,35 @@ class OfflineAlgorithmMixin:
         policy_class = check_policy(cls, args[0] if args else kwargs.get("policy"))
         check_policy_kwargs(cls, kwargs.get("policy_kwargs"), policy_class)
         return super().__new__(cls)
+
+    def record_train(self, key: str, value: Any, exclude: str | tuple[str, ...] | None = None) -> None:
+        """
+        Record ``train/<key>`` with the next write of the losses (offline: :meth:`dump_logs`; while
+        fine-tuning: each rollout), not into the logger at once: there it would land in whatever dumps
+        first, such as an ``EvalCallback``'s row, which has no losses, and the row with the losses would
+        then lack it. So every row either has all of the ``train/`` values or none.
+
+        :param key: the name under ``train/``
+        :param value: the value (the latest of an interval is written)
+        :param exclude: output formats to leave it out of, as for ``logger.record``
+        """
+        self.__dict__.setdefault("_pending_train", {})[f"train/{key}"] = (value, exclude)
+
+    def write_pending_train(self) -> None:
+        """Record into the logger what :meth:`record_train` holds (the next dump writes it)."""
+        for key, (value, exclude) in self.__dict__.pop("_pending_train", {}).items():
+            self.logger.record(key, value, exclude=exclude)
+
+    def _update_learning_rate(self, optimizers: list[th.optim.Optimizer] | th.optim.Optimizer) -> None:
+        # SB3's, with the rate logged beside the losses (record_train) instead of into the next dump
+        learning_rate = self.lr_schedule(self._current_progress_remaining)  # type: ignore[attr-defined]
+        self.record_train("learning_rate", learning_rate)
+        for optimizer in optimizers if isinstance(optimizers, list) else [optimizers]:
+            update_learning_rate(optimizer, learning_rate)
+
+    def _excluded_save_params(self) -> list[str]:
+        # what one learn() measured or has yet to log: not part of the model
+        return [*super()._excluded_save_params(), "pretrain_time_s", "_pending_train"]  # type: ignore[misc]
 
     @property
     def run_label(self) -> str:
@@ -593,7 +626,9 @@ class OfflineAlgorithmMixin:
         )
         retain_freed_memory()  # every step reuses the last one's pages (rcql_sb3/allocator.py)
         # Pre-training first: it shows its own progress bar, and rich shows one live bar at a time.
+        pretrain_start = time.perf_counter()
         internal_callbacks = self._on_offline_training_start(progress_bar)
+        self.pretrain_time_s = time.perf_counter() - pretrain_start
         # SB3's time/fps and time/time_elapsed count from here: gradient steps per second, without the
         # pre-training's minutes (its own time is pretrain/time_elapsed)
         self.start_time = time.time_ns()
@@ -632,6 +667,7 @@ class OfflineAlgorithmMixin:
         """
         for key, value in self.train_stats.reduce().items():
             self.logger.record(f"train/{key}", value)
+        self.write_pending_train()
         self.logger.record("train/n_updates", self._n_updates, exclude="tensorboard")
         self.last_train_stats = {
             key: value for key, value in self.logger.name_to_value.items() if key.startswith("train/")

@@ -348,7 +348,7 @@ class RCQL(OfflineAlgorithmMixin, FinetuneMixin, BehaviorMixin, CompiledStepMixi
             # Continuing from a saved model on a freshly built buffer: stored Q from the current critics.
             # Only that: π_β' (and an "auto" C) stay as saved, so the refit schedule goes on unchanged.
             q = self.refresh_stored_q(batch_size=self._refit_callback.batch_size)
-            self.logger.record("train/stored_q_mean", float(q.mean()))
+            self.record_train("stored_q_mean", float(q.mean()))
         return [self._refit_callback] if self.uses_behavior else []
 
     # ------------------------------------------------------------------ losses
@@ -435,8 +435,8 @@ class RCQL(OfflineAlgorithmMixin, FinetuneMixin, BehaviorMixin, CompiledStepMixi
             update_learning_rate(self.ent_coef_optimizer, actor_learning_rate)
         if self.policy.behavior is not None:
             update_learning_rate(self.policy.behavior.optimizer, self.behavior_lr_schedule(progress))
-        self.logger.record("train/learning_rate", learning_rate)  # the critics', as SAC logs it
-        self.logger.record("train/actor_learning_rate", actor_learning_rate)
+        self.record_train("learning_rate", learning_rate)  # the critics', as SAC logs it
+        self.record_train("actor_learning_rate", actor_learning_rate)
         with flush_denormals():  # subnormal gradients slowed a step up to 1.5x (rcql_sb3/denormals.py)
             for _ in range(gradient_steps):
                 self._train_step(self.replay_buffer.sample(batch_size))

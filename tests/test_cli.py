@@ -440,7 +440,13 @@ def test_bad_config_entry_and_whole_float_steps(tiny_dataset_id, tmp_path, capsy
     [
         (["--env", "CartPole-v1"], "RCQL needs a continuous (Box) action space; CartPole-v1 has Discrete(2)"),
         (["--algo", "bc", "--env", "CartPole-v1"], "BC needs a continuous (Box) action space"),
-        (["--env", "HalfCheetah-v5"], "observation space has shape (11,) but the env's has (17,)"),
+        (
+            ["--env", "HalfCheetah-v5"],
+            (
+                "observation space has shape (11,) but the env's has (17,)",
+                "use the env the dataset was collected in, Hopper-v5.",
+            ),
+        ),
         (["--eval-episodes", "0"], "--eval-episodes must be >= 1"),
         (["--device", "tpu9"], "--device tpu9: not a torch device"),
     ],
@@ -450,8 +456,74 @@ def test_unusable_env_or_flag_fails_before_anything_is_written(
 ):
     logs = tmp_path / "logs"
     code, _, err = run_main(train, ["--dataset", tiny_dataset_id, "-f", str(logs), "-n", "2", *argv], capsys)
+    assert_one_line_error(code, err, *([message] if isinstance(message, str) else message))
+    assert not logs.exists()
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["-n", "-5"], "-n -5: give a positive number of gradient steps, or leave it out (-1, as rl-zoo)"),
+        (["--ref-min-score", "1"], "--ref-min-score needs --ref-max-score too"),
+        (["--ref-max-score", "1"], "--ref-max-score needs --ref-min-score too"),
+        (
+            ["--ref-min-score", "2", "--ref-max-score", "2"],
+            "--ref-min-score and --ref-max-score are both 2.0",
+        ),
+    ],
+)
+def test_bad_step_count_or_reference_scores_fail_before_anything_is_written(
+    argv, message, tiny_dataset_id, tmp_path, capsys
+):
+    logs = tmp_path / "logs"
+    try:
+        code, _, err = run_main(train, ["--dataset", tiny_dataset_id, "-f", str(logs), *argv], capsys)
+    except SystemExit as e:  # argparse's own error
+        code, err = e.code, capsys.readouterr().err
     assert_one_line_error(code, err, message)
     assert not logs.exists()
+
+
+def test_reference_scores_given_to_train_score_its_evaluations_and_stay_with_the_model(
+    tiny_dataset_id, tmp_path
+):
+    kwargs = dict(n_timesteps=2, seed=0, log_folder=tmp_path / "logs", hyperparams=parse_params(TINY))
+    refs = dict(ref_min_score=-100.0, ref_max_score=100.0)
+    result = train.run_training(
+        "rcql", tiny_dataset_id, eval_freq=2, eval_episodes=1, verbose=0, **refs, **kwargs
+    )
+    assert (result["ref_min_score"], result["ref_max_score"]) == (
+        -100.0,
+        100.0,
+    )  # not the dataset's D4RL ones
+    evaluations = np.load(result["evaluations_path"])
+    np.testing.assert_allclose(evaluations["normalized_scores"], (evaluations["results"] + 100.0) / 2.0)
+    info = RCQL.load(result["model_path"]).dataset_info
+    assert (info.ref_min_score, info.ref_max_score) == (-100.0, 100.0)
+
+
+def test_tools_write_each_warning_as_one_line_and_restore_the_format(capsys):
+    import argparse
+    import warnings
+
+    from rcql_sb3.cli.common import run_cli
+
+    shown = []
+
+    def run(args):
+        for category in (UserWarning, RuntimeWarning):
+            shown.append(
+                warnings.formatwarning("no reference scores", category, "/venv/bin/rcql-x", 8, "main()")
+            )
+        return 0
+
+    before = warnings.formatwarning
+    assert run_cli(argparse.ArgumentParser(prog="rcql-x"), run, []) == 0
+    assert shown == [
+        "rcql-x: warning: no reference scores\n",
+        "rcql-x: RuntimeWarning: no reference scores\n",
+    ]
+    assert warnings.formatwarning is before
 
 
 @pytest.fixture
@@ -688,6 +760,29 @@ def test_failed_runs_are_marked_and_skipped(tiny_dataset_id, tmp_path, capsys):
     assert (logs / "rcql" / f"{task}_4" / "FAILED").read_text().startswith("FloatingPointError: ")
 
 
+def test_an_interrupt_in_the_behavior_pretraining_keeps_no_untrained_model(
+    tiny_dataset_id, tmp_path, monkeypatch
+):
+    from rcql_sb3.behavior import BehaviorMixin
+    from rcql_sb3.experiment.errors import TrainingInterrupted
+
+    def interrupted(self, *args, **kwargs):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(BehaviorMixin, "pretrain_behavior", interrupted)
+    logs = tmp_path / "logs"
+    kwargs = dict(
+        n_timesteps=4, seed=0, log_folder=logs, hyperparams=parse_params(TINY), verbose=0, eval_freq=-1
+    )
+    said = "interrupted during the behavior pre-training, before the first gradient step: no model was saved"
+    with pytest.raises(KeyboardInterrupt, match=said) as stopped:
+        train.run_training("rcql", tiny_dataset_id, **kwargs)
+    assert not isinstance(stopped.value, TrainingInterrupted)  # nothing to continue with -i
+    (run,) = (logs / "rcql").iterdir()
+    assert not list(run.glob("*.zip")) and not (run / "INTERRUPTED").exists()
+    assert (run / "FAILED").read_text().startswith(said)  # rcql-evaluate and rcql-plot skip it
+
+
 def test_suite_runs_outside_the_checkout():
     """MuJoCo writes MUJOCO_LOG.TXT into the working directory (conftest moves it to a temporary one)."""
     import gymnasium as gym
@@ -705,16 +800,27 @@ def test_a_killed_training_job_saves_its_model_like_an_interrupted_one(tiny_data
     import time
 
     logs = tmp_path / "logs"
-    argv = ["--dataset", tiny_dataset_id, "-f", str(logs), "-n", "100000", "--eval-freq", "-1"]
+    argv = [
+        "--dataset",
+        tiny_dataset_id,
+        "-f",
+        str(logs),
+        "-n",
+        "100000",
+        "--eval-freq",
+        "-1",
+        "--log-interval",
+        "10",
+    ]
     proc = subprocess.Popen(
         [sys.executable, "-m", "rcql_sb3.train", *argv, "--verbose", "0", "-params", *TINY],
         stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env={**os.environ, "OMP_NUM_THREADS": "1"},
     )  # fmt: skip
     run = logs / "rcql" / f"{tiny_dataset_id.replace('/', '-')}_1"
     try:
-        for _ in range(1200):  # training has started once the log has a row (a busy machine: not before)
-            log = run / "progress.csv"
-            if (log.is_file() and len(log.read_text().splitlines()) > 1) or proc.poll() is not None:
+        for _ in range(1200):  # the gradient steps have begun once the log has their losses (a busy
+            log = run / "progress.csv"  # machine: not before; a stop in the pre-training keeps no model)
+            if (log.is_file() and "train/critic_loss" in log.read_text()) or proc.poll() is not None:
                 break
             time.sleep(0.1)
         assert proc.poll() is None, proc.communicate()

@@ -79,6 +79,7 @@ def twins(request, env):
 def test_compiled_step_equals_eager_step(twins):
     precision, (eager, initial, eager_stats), (compiled, _, compiled_stats) = twins
     assert compiled._compiled_step is not None and not compiled._compile_failed
+    compiled.write_pending_train()  # logged with the next row of losses
     assert compiled.logger.name_to_value["train/compile_time_s"] > 0
     # Losses and statistics of every step; float tolerance (inductor fuses and reorders the arithmetic;
     # bf16 rounds where the eager kernels and the fused ones differ).

@@ -379,6 +379,50 @@ def test_sb3_callbacks_fire_at_gradient_step_counts(env, tiny_dataset_id, tmp_pa
     assert sorted(p.name for p in (tmp_path / "ckpt").iterdir()) == ["rcql_40_steps.zip", "rcql_80_steps.zip"]
 
 
+def test_every_logger_row_has_all_of_the_train_values_or_none(env, tiny_dataset_id, tmp_path):
+    """An evaluation's dump between logging intervals takes no train/ value (learning rates, a refit's C
+    and stored Q) from the next row with the losses: a row has them all or none."""
+    from stable_baselines3.common.logger import KVWriter, Logger
+
+    class Rows(KVWriter):
+        def __init__(self):
+            self.rows = []
+
+        def write(self, key_values, key_excluded, step=0):
+            self.rows.append((step, {k for k in key_values if k.startswith("train/")}))
+
+    model = make(env, tiny_dataset_id, behavior_refit_freq=7)
+    rows = Rows()
+    model.set_logger(Logger(None, [rows]))
+    eval_env = gym.wrappers.TimeLimit(gym.make("Hopper-v5"), max_episode_steps=5)
+    model.learn(20, callback=EvalCallback(eval_env, eval_freq=3, n_eval_episodes=1), log_interval=10)
+    full = {"train/critic_loss", "train/learning_rate", "train/actor_learning_rate", "train/relax_log_c"}
+    full |= {"train/stored_q_mean", "train/n_updates"}
+    train_rows = [(step, keys) for step, keys in rows.rows if keys]
+    assert [step for step, _ in train_rows] == [
+        10,
+        20,
+    ]  # the interval's dumps, not the evaluations' (3, 6, ...)
+    assert all(full <= keys for _, keys in train_rows)  # refits at 7 and 14: each in the next row
+    assert len(rows.rows) > len(train_rows)  # the evaluations dumped their own rows
+
+
+def test_learn_measures_its_pretraining_without_saving_it(env, tiny_dataset_id, tmp_path):
+    import json
+    import zipfile
+
+    model = make(env, tiny_dataset_id, behavior_pretrain_steps=200)
+    assert model.pretrain_time_s == 0.0
+    model.learn(1)
+    first = model.pretrain_time_s
+    model.learn(1, reset_num_timesteps=False)  # pre-trained already: nothing before its first step
+    assert first > 0 and model.pretrain_time_s < first / 10
+    model.save(tmp_path / "model.zip")
+    with zipfile.ZipFile(tmp_path / "model.zip") as archive:
+        assert "pretrain_time_s" not in json.loads(archive.read("data"))
+    assert RCQL.load(tmp_path / "model.zip").pretrain_time_s == 0.0
+
+
 def test_callbacks_find_the_losses_of_the_latest_dump_in_last_train_stats(env, tiny_dataset_id):
     class Peek(BaseCallback):
         seen = {}
@@ -1052,7 +1096,9 @@ def test_a_buffer_given_as_dataset_is_checked_and_each_model_keeps_its_own_weigh
     make(env, cql.replay_buffer, optimality_weighting=False).learn(1)  # relaxation alone needs none
     # other spaces: the dataset forms' own message, not a torch shape error at the first step
     cheetah = gym.make("HalfCheetah-v5")
-    with pytest.raises(DatasetError, match=r"observation space has shape \(11,\) but the env's has \(17,\)"):
+    # ... naming the env the dataset says it was collected in
+    shape = r"observation space has shape \(11,\) but the env's has \(17,\).*collected in, Hopper-v5\.$"
+    with pytest.raises(DatasetError, match=shape):
         make(cheetah, buffer)
 
     # a pickled buffer loaded into an untrained model is its dataset as set_dataset makes it: standardised

@@ -1,5 +1,6 @@
-"""What the command-line tools share: argparse errors in one line, and user mistakes (the experiment
-layer's :class:`~rcql_sb3.experiment.errors.UserError` and the like from below) in one line, exit 2."""
+"""What the command-line tools share: argparse errors in one line, user mistakes (the experiment
+layer's :class:`~rcql_sb3.experiment.errors.UserError` and the like from below) in one line, exit 2,
+and warnings in one line each."""
 
 from __future__ import annotations
 
@@ -8,6 +9,7 @@ import contextlib
 import signal
 import sys
 import threading
+import warnings
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
@@ -102,7 +104,8 @@ def run_cli(
     argv: Sequence[str] | None = None,
 ) -> int:
     """
-    Parse ``argv`` and call ``run``; a user mistake becomes ``prog: error: ...`` on stderr and exit code 2.
+    Parse ``argv`` and call ``run``; a user mistake becomes ``prog: error: ...`` on stderr and exit code 2,
+    and each warning shown while it runs one ``prog: warning: ...`` line.
 
     :param parser: the tool's parser
     :param run: does the work, returns the exit code
@@ -110,6 +113,12 @@ def run_cli(
     :return: the exit code
     """
     args = parser.parse_args(argv)
+    formatwarning = warnings.formatwarning
+    # Python's format names the file and repeats its source line, here the console script's
+    # "sys.exit(main())"; a tool's user needs the message (records of warnings are not changed)
+    warnings.formatwarning = lambda message, category, *_, **__: (
+        f"{parser.prog}: {'warning' if category is UserWarning else category.__name__}: {message}\n"
+    )
     try:
         return run(args)
     except USER_ERRORS as e:
@@ -120,3 +129,5 @@ def run_cli(
         said = " ".join(str(e).split())  # TrainingInterrupted says where the model so far is
         print(f"{parser.prog}: {said if said.startswith('interrupted') else 'interrupted'}", file=sys.stderr)
         return 130
+    finally:
+        warnings.formatwarning = formatwarning

@@ -65,7 +65,7 @@ def build_parser() -> argparse.ArgumentParser:
         type=int,
         default=-1,
         action=NoteRepeated,
-        help="gradient steps (default: from config)",
+        help="gradient steps (default -1: the config's n_timesteps)",
     )
     parser.add_argument(
         "--seed",
@@ -142,6 +142,19 @@ def build_parser() -> argparse.ArgumentParser:
         "and with each --save-freq model (rl_zoo3's flag); rcql-collect --from-replay-buffer makes it a "
         "Minari dataset",
     )
+    parser.add_argument(
+        "--ref-min-score",
+        type=float,
+        default=None,
+        help="return of a random policy, for the normalized score (default: the dataset's metadata; with "
+        "--ref-max-score; the saved model keeps them)",
+    )
+    parser.add_argument(
+        "--ref-max-score",
+        type=float,
+        default=None,
+        help="return of an expert policy, for the normalized score",
+    )
     return parser
 
 
@@ -150,6 +163,11 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
 
     def run(args: argparse.Namespace) -> int:
+        if args.n_timesteps < -1:  # a typo, not rl-zoo's -1 (or 0): the config's n_timesteps
+            parser.error(
+                f"-n {args.n_timesteps}: give a positive number of gradient steps, or leave it out (-1, as "
+                "rl-zoo) for the config's n_timesteps"
+            )
         hyperparams = parse_params(args.hyperparams)
         # args.yml keeps -params as the mapping they mean, as rl-zoo's does, not as the typed strings
         cli_args = {**vars(args), "hyperparams": jsonable(hyperparams)}
@@ -179,6 +197,8 @@ def main(argv: Sequence[str] | None = None) -> int:
                 checkpoint_freq=args.checkpoint_freq,
                 finetune_steps=args.finetune_steps,
                 save_replay_buffer=args.save_replay_buffer,
+                ref_min_score=args.ref_min_score,
+                ref_max_score=args.ref_max_score,
             )
         return 0
 

@@ -54,18 +54,25 @@ def require_box(space: Any, kind: str, whose: str) -> None:
         )
 
 
-def check_space_match(dataset_space: spaces.Box, env_space: spaces.Box, kind: str) -> None:
+def check_space_match(
+    dataset_space: spaces.Box, env_space: spaces.Box, kind: str, env_id: str | None = None
+) -> None:
     """
     Fail with a :class:`DatasetError` where the dataset's space differs from the env's in shape, or in
     its action bounds (which scale the actions); warn where observation bounds differ.
 
     :param kind: ``observation`` or ``action``
+    :param env_id: the env the dataset was collected in, named in the error (None: not known)
     """
+    collected_in = (
+        f"the env the dataset was collected in, {env_id}"
+        if env_id
+        else "the env the dataset was collected in (rcql_sb3.data.recover_env)"
+    )
     if dataset_space.shape != env_space.shape:
         raise DatasetError(
             f"The dataset's {kind} space has shape {dataset_space.shape} but the env's has {env_space.shape} "
-            f"({dataset_space} vs {env_space}); use the env the dataset was collected in "
-            "(rcql_sb3.data.recover_env)."
+            f"({dataset_space} vs {env_space}); use {collected_in}."
         )
     for name in ("low", "high"):
         a, b = getattr(dataset_space, name).astype(np.float64), getattr(env_space, name).astype(np.float64)
@@ -77,7 +84,7 @@ def check_space_match(dataset_space: spaces.Box, env_space: spaces.Box, kind: st
                 f"({dataset_space} vs {env_space})"
             )
             if kind == "action":  # actions are scaled by the bounds: other bounds mean other actions
-                raise DatasetError(f"{message}; use the env the dataset was collected in.")
+                raise DatasetError(f"{message}; use {collected_in}.")
             # observations are standardised with the dataset's statistics, never scaled by the bounds
             warnings.warn(
                 f"{message}: is it the env the dataset was collected in?",
@@ -118,9 +125,9 @@ def validate(
     require_box(data.observation_space, "observation", "The dataset's")
     require_box(data.action_space, "action", "The dataset's")
     if observation_space is not None:
-        check_space_match(data.observation_space, observation_space, "observation")
+        check_space_match(data.observation_space, observation_space, "observation", data.env_id)
     if action_space is not None:
-        check_space_match(data.action_space, action_space, "action")
+        check_space_match(data.action_space, action_space, "action", data.env_id)
     obs_space = observation_space if observation_space is not None else data.observation_space
     act_space = action_space if action_space is not None else data.action_space
 

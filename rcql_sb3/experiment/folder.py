@@ -62,8 +62,12 @@ def marks_failure(run_path: str | Path) -> Iterator[None]:
             (Path(run_path) / INTERRUPTED_FILE).write_text(f"{' '.join(str(e).split())}\n")
         raise
     except BaseException as e:
-        summary = "interrupted (KeyboardInterrupt)" if isinstance(e, KeyboardInterrupt) else None
-        summary = summary or f"{type(e).__name__}: {' '.join(str(e).split())}".rstrip(": ")
+        said = " ".join(str(e).split())
+        if isinstance(e, KeyboardInterrupt):  # one that says what it interrupted is kept as it says it
+            summary = said if said.startswith("interrupted") else "interrupted (KeyboardInterrupt)"
+        else:
+            summary = None
+        summary = summary or f"{type(e).__name__}: {said}".rstrip(": ")
         with contextlib.suppress(OSError):  # the original error matters more than the marker
             details = "".join(traceback.format_exception(type(e), e, e.__traceback__))
             (Path(run_path) / FAILED_FILE).write_text(f"{summary}\n\n{details}")

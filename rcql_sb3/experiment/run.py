@@ -76,6 +76,22 @@ def check_run_flags(
         )
 
 
+def check_ref_scores(ref_min_score: float | None, ref_max_score: float | None) -> None:
+    """Fail in one line for reference scores that cannot give a normalized score."""
+    if (ref_min_score is None) != (ref_max_score is None):
+        given, missing = (
+            ("--ref-min-score", "--ref-max-score")
+            if ref_max_score is None
+            else ("--ref-max-score", "--ref-min-score")
+        )
+        raise UserError(f"{given} needs {missing} too: a normalized score takes both reference returns")
+    if ref_min_score is not None and ref_min_score == ref_max_score:
+        raise UserError(
+            f"--ref-min-score and --ref-max-score are both {ref_min_score}: they must differ (the "
+            "normalized score divides by their difference)"
+        )
+
+
 def open_dataset(dataset_id: str) -> minari.MinariDataset:
     """
     Open a run's Minari dataset (its metadata; the data file is read when the model is built), with
@@ -414,6 +430,8 @@ def run_training(
     finetune_steps: int | None = None,
     callback_after_eval: Any = None,
     save_replay_buffer: bool = False,
+    ref_min_score: float | None = None,
+    ref_max_score: float | None = None,
 ) -> dict[str, Any]:
     """
     Train one model and write an rl-zoo-style run folder; callable in-process (benchmarks, sweeps).
@@ -450,10 +468,17 @@ def run_training(
         ``parent`` is the :class:`rcql_sb3.evaluation.NormalizedEvalCallback`), e.g. a search's reporter
     :param save_replay_buffer: write the fine-tuning's online buffer as ``<run>/finetune/replay_buffer.pkl``
         (and with its ``save_freq`` checkpoints); needs fine-tuning (offline, the buffer is the dataset)
+    :param ref_min_score: return of a random policy, for the normalized scores (both or neither; default:
+        the dataset's metadata). They replace the dataset's in ``model.dataset_info``, so the saved
+        model keeps them for ``rcql-evaluate``
+    :param ref_max_score: return of an expert policy, for the normalized scores
     :return: ``algo``, ``dataset``, ``env_id``, ``seed``, ``run_path``, ``model_path``,
         ``best_model_path`` (or None), ``evaluations_path`` (or None), ``config_path``, ``hyperparams``
         (the config entry with the overrides), ``resolved_hyperparams`` (:func:`resolved_hyperparams`),
-        ``n_timesteps``, ``train_time_s``, ``steps_per_second``, ``ref_min_score``, ``ref_max_score``,
+        ``n_timesteps``, ``train_time_s`` (every stretch of ``learn``: evaluations and the behavior
+        pre-training included), ``steps_per_second`` (``n_timesteps / train_time_s``), ``pretrain_time_s``
+        (the part of this call's time before its first gradient step: the behavior pre-training; about
+        0 without one, as in a resumed run), ``ref_min_score``, ``ref_max_score``,
         ``last_mean_return``, ``last_normalized_score``, ``best_mean_return``, ``best_normalized_score``
         (the evaluation values are None without evaluation or reference scores), ``resumed_from``
         (the checkpoint's step, or None), ``stretches`` (with ``checkpoint_dir``: each stretch's first
@@ -465,6 +490,7 @@ def run_training(
     from rcql_sb3.datasets import DEFAULT_DATASET_ID
 
     check_run_flags(algo, eval_freq, eval_episodes, device, trained_agent)
+    check_ref_scores(ref_min_score, ref_max_score)
     check_tensorboard(tensorboard_log)
     if num_threads > 0:
         import torch as th
@@ -514,6 +540,10 @@ def run_training(
     if resume is not None:
         check_resume_matches(resume, spec)
     model = build_model(spec, train_env, data, device, trained_agent, resume)
+    if ref_min_score is not None:
+        model.dataset_info = dataclasses.replace(
+            model.dataset_info, ref_min_score=ref_min_score, ref_max_score=ref_max_score
+        )
     # config.yml says which network the run trains: a run continued with -i keeps the zip's, also when
     # resumed (without -i; its checkpoints say which zip). The checkpoints keep the config's spec,
     # which a resumed run is checked against
@@ -579,6 +609,13 @@ def run_training(
             # as rl_zoo3: Ctrl-C keeps the model trained so far (the run folder says it was interrupted)
             from rcql_sb3.checkpoint import CheckpointStop, latest_checkpoint
 
+            if getattr(model, "needs_pretraining", False):
+                # stopped inside the behavior pre-training, before any gradient step: a new run's actor and
+                # critics are untrained and -i would pre-train again, so nothing is worth keeping (FAILED)
+                raise KeyboardInterrupt(
+                    "interrupted during the behavior pre-training, before the first gradient step: no "
+                    "model was saved; rerun the same command to start the run again"
+                ) from e
             model.save(model_path)
             last = latest_checkpoint(checkpoint_dir, check=False) if checkpoint_dir is not None else None
             if isinstance(e, CheckpointStop):  # its checkpoint is of this very step
@@ -597,6 +634,7 @@ def run_training(
             ) from e
         # a resumed run counts the time of its earlier stretches too (up to their last checkpoint)
         train_time = time.perf_counter() - start + (resume.meta.get("train_time_s", 0.0) if resume else 0.0)
+        pretrain_time = float(getattr(model, "pretrain_time_s", 0.0))  # this call's, inside train_time
         model.save(model_path)
 
         result: dict[str, Any] = {
@@ -612,6 +650,7 @@ def run_training(
             "n_timesteps": spec.n_timesteps,
             "train_time_s": train_time,
             "steps_per_second": spec.n_timesteps / train_time if train_time > 0 else float("nan"),
+            "pretrain_time_s": pretrain_time,
             "resumed_from": resume.step if resume is not None else None,
             "stretches": run_stretches,
             "ref_min_score": model.dataset_info.ref_min_score,
@@ -625,9 +664,15 @@ def run_training(
                 if resume is None
                 else f"; {steps_left} of them now, from the checkpoint at step {resume.step}"
             )
+            # the pre-training's minutes are named: on a short run they are much of the time
+            included = "evaluations" + (
+                f" and {pretrain_time:.0f} s of pre-training before the first step"
+                if pretrain_time >= 0.5
+                else ""
+            )
             print(
                 f"Trained {spec.n_timesteps} gradient steps in {train_time:.0f} s "
-                f"({result['steps_per_second']:.1f} steps/s, evaluations included{this_call}). "
+                f"({result['steps_per_second']:.1f} steps/s, {included} included{this_call}). "
                 f"Saved model to {model_path}"
             )
             if result["evaluations_path"]:
