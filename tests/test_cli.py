@@ -492,10 +492,8 @@ def test_reference_scores_given_to_train_score_its_evaluations_and_stay_with_the
     result = train.run_training(
         "rcql", tiny_dataset_id, eval_freq=2, eval_episodes=1, verbose=0, **refs, **kwargs
     )
-    assert (result["ref_min_score"], result["ref_max_score"]) == (
-        -100.0,
-        100.0,
-    )  # not the dataset's D4RL ones
+    # not the dataset's D4RL ones
+    assert (result["ref_min_score"], result["ref_max_score"]) == (-100.0, 100.0)
     evaluations = np.load(result["evaluations_path"])
     np.testing.assert_allclose(evaluations["normalized_scores"], (evaluations["results"] + 100.0) / 2.0)
     info = RCQL.load(result["model_path"]).dataset_info

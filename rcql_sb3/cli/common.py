@@ -13,7 +13,7 @@ import warnings
 from collections.abc import Callable, Iterator, Sequence
 from typing import Any
 
-from rcql_sb3.experiment.errors import USER_ERRORS, UserError
+from rcql_sb3.experiment.errors import USER_ERRORS, UserError, interruption_summary
 
 # The tools' name for a user mistake (the experiment layer raises it, the tools print it in one line).
 CLIError = UserError
@@ -126,8 +126,8 @@ def run_cli(
         print(f"{parser.prog}: error: {message}", file=sys.stderr)
         return 2
     except KeyboardInterrupt as e:
-        said = " ".join(str(e).split())  # TrainingInterrupted says where the model so far is
-        print(f"{parser.prog}: {said if said.startswith('interrupted') else 'interrupted'}", file=sys.stderr)
+        # TrainingInterrupted says where the model so far is
+        print(f"{parser.prog}: {interruption_summary(e, 'interrupted')}", file=sys.stderr)
         return 130
     finally:
         warnings.formatwarning = formatwarning

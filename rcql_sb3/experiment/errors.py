@@ -47,3 +47,13 @@ class TrainingInterrupted(KeyboardInterrupt):
     """Ctrl-C (or SIGTERM) during a run once its folder exists: the model trained so far is saved, as
     rl_zoo3 saves it, and the message says where it is and how to go on. A ``KeyboardInterrupt``, so
     that whatever stops on Ctrl-C still stops."""
+
+
+def interruption_summary(error: KeyboardInterrupt, default: str) -> str:
+    """
+    :return: the one line an interruption says of itself where it names what it interrupted (a
+        :class:`TrainingInterrupted`, a stop inside the behavior pre-training), else ``default`` (a bare
+        Ctrl-C, a signal's "signal 15")
+    """
+    said = " ".join(str(error).split())
+    return said if said.startswith("interrupted") else default

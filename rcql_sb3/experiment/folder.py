@@ -13,7 +13,7 @@ from typing import Any
 import yaml
 
 from rcql_sb3.experiment.config import RunSpec, task_name
-from rcql_sb3.experiment.errors import TrainingInterrupted, UserError
+from rcql_sb3.experiment.errors import TrainingInterrupted, UserError, interruption_summary
 
 # Written into a run folder when its training raised or was interrupted: the error's first line, then
 # the traceback. rcql-evaluate, rcql-plot and the benchmark runner skip such runs.
@@ -62,12 +62,10 @@ def marks_failure(run_path: str | Path) -> Iterator[None]:
             (Path(run_path) / INTERRUPTED_FILE).write_text(f"{' '.join(str(e).split())}\n")
         raise
     except BaseException as e:
-        said = " ".join(str(e).split())
-        if isinstance(e, KeyboardInterrupt):  # one that says what it interrupted is kept as it says it
-            summary = said if said.startswith("interrupted") else "interrupted (KeyboardInterrupt)"
+        if isinstance(e, KeyboardInterrupt):
+            summary = interruption_summary(e, "interrupted (KeyboardInterrupt)")
         else:
-            summary = None
-        summary = summary or f"{type(e).__name__}: {said}".rstrip(": ")
+            summary = f"{type(e).__name__}: {' '.join(str(e).split())}".rstrip(": ")
         with contextlib.suppress(OSError):  # the original error matters more than the marker
             details = "".join(traceback.format_exception(type(e), e, e.__traceback__))
             (Path(run_path) / FAILED_FILE).write_text(f"{summary}\n\n{details}")

@@ -634,7 +634,7 @@ def run_training(
             ) from e
         # a resumed run counts the time of its earlier stretches too (up to their last checkpoint)
         train_time = time.perf_counter() - start + (resume.meta.get("train_time_s", 0.0) if resume else 0.0)
-        pretrain_time = float(getattr(model, "pretrain_time_s", 0.0))  # this call's, inside train_time
+        pretrain_time = model.pretrain_time_s  # this call's, inside train_time
         model.save(model_path)
 
         result: dict[str, Any] = {
