@@ -79,7 +79,9 @@ def run_offline_online(algo: str, args: argparse.Namespace, seed: int) -> dict:
         "mean_returns": [offline_returns[-1], *online_returns],
         "offline_train_time_s": result["train_time_s"],
         "online_train_time_s": result["finetune"]["train_time_s"],
+        # steps over the whole offline phase, pre-training included (seconds of it: offline_pretrain_time_s)
         "offline_steps_per_second": result["steps_per_second"],
+        "offline_pretrain_time_s": result["pretrain_time_s"],
         "online_steps_per_second": args.online_steps / result["finetune"]["train_time_s"],
         "resumed_from": result["resumed_from"],
         "stretches": result["stretches"],

@@ -13,6 +13,7 @@ import io
 import json
 import os
 import pathlib
+import sys
 import time
 import warnings
 from collections.abc import Iterable, Mapping
@@ -354,6 +355,8 @@ class OfflineAlgorithmMixin:
     #: seconds the latest ``learn`` spent before its first gradient step (RCQL's behavior pre-training
     #: and first stored Q; next to nothing without them); not saved
     pretrain_time_s: float = 0.0
+    #: True while ``learn`` runs its gradient steps (not while fine-tuning online, :meth:`dump_logs`)
+    _learning_offline: bool = False
     #: the :mod:`rcql_sb3.params` table that checks this class's hyperparameters ("rcql", "bc")
     hyperparameter_table: str
 
@@ -391,8 +394,8 @@ class OfflineAlgorithmMixin:
             update_learning_rate(optimizer, learning_rate)
 
     def _excluded_save_params(self) -> list[str]:
-        # what one learn() measured or has yet to log: not part of the model
-        return [*super()._excluded_save_params(), "pretrain_time_s", "_pending_train"]  # type: ignore[misc]
+        # what one learn() measured, has yet to log or is doing: not part of the model
+        return [*super()._excluded_save_params(), "pretrain_time_s", "_pending_train", "_learning_offline"]  # type: ignore[misc]
 
     @property
     def run_label(self) -> str:
@@ -633,29 +636,33 @@ class OfflineAlgorithmMixin:
         # pre-training's minutes (its own time is pretrain/time_elapsed)
         self.start_time = time.time_ns()
         callback.on_training_start(locals(), globals())
-        self.policy.set_training_mode(True)
-        while self.num_timesteps < total_timesteps:
-            # Each gradient step is one "rollout" of one step, as online with SAC's train_freq=1.
-            callback.on_rollout_start()
-            self._update_current_progress_remaining(self.num_timesteps, total_timesteps)
-            self.train(gradient_steps=1, batch_size=self.batch_size)
-            self.num_timesteps += 1
-            if self.num_timesteps % FINITE_CHECK_INTERVAL == 0:
-                # Before the callbacks use the networks (refit, evaluation): stop on a NaN/inf loss here.
-                self.train_stats.check()
-            for internal in internal_callbacks:
-                internal.on_step()
-            # Statistics are written before the user's callbacks run, so that a checkpoint or an
-            # evaluation at this step sees the log complete up to it.
-            if log_interval is not None and log_interval > 0 and self.num_timesteps % log_interval == 0:
+        self._learning_offline = True
+        try:
+            self.policy.set_training_mode(True)
+            while self.num_timesteps < total_timesteps:
+                # Each gradient step is one "rollout" of one step, as online with SAC's train_freq=1.
+                callback.on_rollout_start()
+                self._update_current_progress_remaining(self.num_timesteps, total_timesteps)
+                self.train(gradient_steps=1, batch_size=self.batch_size)
+                self.num_timesteps += 1
+                if self.num_timesteps % FINITE_CHECK_INTERVAL == 0:
+                    # Before the callbacks use the networks (refit, evaluation): stop on a NaN/inf loss here.
+                    self.train_stats.check()
+                for internal in internal_callbacks:
+                    internal.on_step()
+                # Statistics are written before the user's callbacks run, so that a checkpoint or an
+                # evaluation at this step sees the log complete up to it.
+                if log_interval is not None and log_interval > 0 and self.num_timesteps % log_interval == 0:
+                    self.dump_logs()
+                callback.update_locals(locals())
+                if not callback.on_step():
+                    break  # without on_rollout_end, as SAC's collect_rollouts stops
+                callback.on_rollout_end()
+            self.train_stats.check()
+            if log_interval is not None and log_interval > 0 and self.num_timesteps % log_interval != 0:
                 self.dump_logs()
-            callback.update_locals(locals())
-            if not callback.on_step():
-                break  # without on_rollout_end, as SAC's collect_rollouts stops
-            callback.on_rollout_end()
-        self.train_stats.check()
-        if log_interval is not None and log_interval > 0 and self.num_timesteps % log_interval != 0:
-            self.dump_logs()
+        finally:
+            self._learning_offline = False
         callback.on_training_end()
         return self
 
@@ -672,4 +679,13 @@ class OfflineAlgorithmMixin:
         self.last_train_stats = {
             key: value for key, value in self.logger.name_to_value.items() if key.startswith("train/")
         }
-        super().dump_logs()  # type: ignore[misc]
+        if not self._learning_offline:
+            super().dump_logs()  # type: ignore[misc]
+            return
+        # SB3's dump_logs without its episode keys: offline there are no episodes, and its
+        # "time/episodes 0" in every row reads as a run that never stepped its env
+        elapsed = max((time.time_ns() - self.start_time) / 1e9, sys.float_info.epsilon)
+        self.logger.record("time/fps", int((self.num_timesteps - self._num_timesteps_at_start) / elapsed))
+        self.logger.record("time/time_elapsed", int(elapsed), exclude="tensorboard")
+        self.logger.record("time/total_timesteps", self.num_timesteps, exclude="tensorboard")
+        self.logger.dump(step=self.num_timesteps)

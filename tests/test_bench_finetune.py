@@ -75,4 +75,5 @@ def test_a_stopped_offline_phase_resumes_and_its_checkpoint_goes_with_the_record
     done = json.loads((results / "cql__s0.json").read_text())
     assert done["resumed_from"] == 4 and done["env_steps"] == [0, 2, 4]
     assert done["resolved_hyperparams"]["batch_size"] == 16 and done["online_steps_per_second"] > 0
+    assert 0 <= done["offline_pretrain_time_s"] < done["offline_train_time_s"]
     assert not folder.exists()

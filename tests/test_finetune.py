@@ -416,6 +416,32 @@ def test_every_dump_while_finetuning_carries_the_latest_losses_as_in_sac(tiny_da
             assert {"train/critic_loss", "train/actor_loss", "train/learning_rate"} <= set(values)
 
 
+def test_offline_dumps_have_no_episode_keys_and_finetuning_dumps_do(tiny_dataset_id):
+    """Offline there are no episodes: SB3's "time/episodes 0" would read as a run that never stepped."""
+
+    class Dumps(KVWriter):
+        def __init__(self):
+            self.dumps = []
+
+        def write(self, key_values, key_excluded, step=0):
+            self.dumps.append((step, dict(key_values)))
+
+    model = make(hopper(10), tiny_dataset_id, **CQL)
+    writer = Dumps()
+    model.set_logger(Logger(None, [writer]))
+    model.learn(20, log_interval=10)
+    assert [step for step, _ in writer.dumps] == [10, 20]
+    for _, values in writer.dumps:
+        assert "time/episodes" not in values
+        assert {"time/fps", "time/time_elapsed", "time/total_timesteps", "train/critic_loss"} <= set(values)
+    assert writer.dumps[-1][1]["time/total_timesteps"] == 20
+    writer.dumps.clear()
+    model.finetune(30, log_interval=1, learning_starts=3)
+    assert writer.dumps and all("time/episodes" in values for _, values in writer.dumps)
+    assert writer.dumps[-1][1]["time/episodes"] >= 2
+    assert not model._learning_offline
+
+
 def test_finetune_of_an_untrained_model_pretrains_the_behavior_first(tiny_dataset_id, monkeypatch):
     """BC-initialised start: init_from_behavior copies π_ψ into the actor before the first env step."""
     model = make(hopper(), tiny_dataset_id, init_from_behavior=True)
