@@ -25,22 +25,24 @@ changes nothing):
    hopper-random, seeds 0 and 1, whose tuned critic diverged; the untuned RCQL on hopper-medium;
    CQL and RCQL on halfcheetah-medium; BC on hopper-medium, hopper-random and halfcheetah-medium (short
    runs, so that those tiers' tables and plots have their reference row); CQL and RCQL on
-   halfcheetah-random, the untuned CQL there (whose CQL takes the same tuned value as
-   hopper-random's) and BC there. A CQL
+   halfcheetah-random and BC there. A CQL
    or RCQL run waits until ``zoo_configs/`` holds its algorithm's tuned values for its dataset (a
    ``# tuned:`` entry): never a 100k run on untuned values;
 4. issue 15's 100k bf16 twin of RCQL on hopper-medium, seed 0 (tuned values, as its fp32 run), left
    to a machine with AVX-512 (with AVX2 only a bf16 step is ~15x slower than fp32, FINDINGS §7);
 5. issue 18's offline → online benchmark (``bench_finetune.py``, CQL and RCQL, seeds 0–1; its offline
    phase resumes from checkpoints, its online phase starts again when stopped);
-6. RCQL at its defaults on halfcheetah-medium, seeds 0 and 1 (into ``benchmarks/results/long``): does
+6. the untuned CQL (η = 5) on halfcheetah-random, seeds 0 and 1, whose tuned CQL takes hopper-random's
+   η (after the fine-tuning runs: its tuned pair's seed 0 settled that tier's verdict,
+   ``cheetah_untuned_cells``);
+7. RCQL at its defaults on halfcheetah-medium, seeds 0 and 1 (into ``benchmarks/results/long``): does
    the defaults' lead over CQL on hopper-medium hold on another medium tier?
-7. a held-out seed (2) of the hopper verdicts' runs, into ``benchmarks/results/heldout``: the tuning
+8. a held-out seed (2) of the hopper verdicts' runs, into ``benchmarks/results/heldout``: the tuning
    studies tuned on hopper with seeds 0 and 1, so the hopper verdicts rest on the seeds that chose the
    values; seed 2 ran no trial (halfcheetah's runs need none: no study ran on halfcheetah). RCQL, CQL
    and CQL at η = 5 on hopper-random, then CQL and RCQL on hopper-medium, then RCQL at its defaults
    on hopper-medium (a third seed for its lead over CQL);
-8. RCQL's two additions one at a time on halfcheetah-medium, seed 0 (``rcql-relax-only``: w ≡ 1;
+9. RCQL's two additions one at a time on halfcheetah-medium, seed 0 (``rcql-relax-only``: w ≡ 1;
    ``rcql-weight-only``: k ≡ 1), into ``benchmarks/results/long``: which of them costs RCQL its points
    against CQL on that tier (``ablation_cells``, FINDINGS §8).
 
@@ -164,10 +166,6 @@ def long_cells() -> list[Cell]:
     # here on 2026-12-24)
     cells += [Cell("long", "bc", task, seed) for task in [*HOPPER, cheetah_medium] for seed in SEEDS]
     cells += [Cell("long", algo, cheetah_random, seed) for seed in SEEDS for algo in ("cql", "rcql")]
-    # halfcheetah-random's CQL takes hopper-random's eta = 0.54 too: judged against CQL at its default
-    # as well, decided before any halfcheetah run reported, so that every tier has CQL at eta = 5 (the
-    # medium tiers' tuned CQL is the default itself)
-    cells += [Cell("long", "cql-untuned", cheetah_random, seed) for seed in SEEDS]
     cells += [Cell("long", "bc", cheetah_random, seed) for seed in SEEDS]
     return [*cells, Cell("long", "rcql-bf16", "bench/hopper/medium-v0", 0)]
 
@@ -175,6 +173,18 @@ def long_cells() -> list[Cell]:
 def finetune_cells() -> list[Cell]:
     task = "bench/hopper/medium-v0"
     return [Cell("finetune", algo, task, seed) for seed in SEEDS for algo in ("cql", "rcql")]
+
+
+def cheetah_untuned_cells() -> list[Cell]:
+    """
+    CQL at its default eta = 5 on halfcheetah-random, seeds 0 and 1, after the fine-tuning runs.
+    Halfcheetah-random's CQL takes hopper-random's eta = 0.54, so the tier was to be judged against CQL
+    at its default as well (decided before any halfcheetah run reported, FINDINGS §8). Moved here from
+    the comparison's cells on 2026-12-24, when seed 0 of the tuned pair had settled the tier's verdict
+    (RCQL − CQL last-3 −16.0, below +10 in one seed, so "no" whatever the other runs say): these runs
+    can no longer change it, and issue 18's runs, which nothing else gives, go first.
+    """
+    return [Cell("long", "cql-untuned", HALFCHEETAH[1], seed) for seed in SEEDS]
 
 
 def defaults_cells() -> list[Cell]:
@@ -227,8 +237,15 @@ def is_tuned(zoo: Path, config: str, task: str) -> bool:
 
 
 def all_cells() -> list[Cell]:
-    """The queue after the tuning studies, in its order (the module's docstring, 3.-8.)."""
-    return long_cells() + finetune_cells() + defaults_cells() + heldout_cells() + ablation_cells()
+    """The queue after the tuning studies, in its order (the module's docstring, 3.-9.)."""
+    return (
+        long_cells()
+        + finetune_cells()
+        + cheetah_untuned_cells()
+        + defaults_cells()
+        + heldout_cells()
+        + ablation_cells()
+    )
 
 
 @dataclass

@@ -380,9 +380,9 @@ def gait_table(runs: list[dict]) -> list[str]:
 
 def planned_long_runs() -> set[tuple[str, str]]:
     """(algo, dataset) of every 100k run ``benchmarks/campaign.py`` queues, run or not."""
-    from campaign import defaults_cells, long_cells  # a sibling script: benchmarks/ is on sys.path
+    from campaign import cheetah_untuned_cells, defaults_cells, long_cells  # a sibling script
 
-    return {(cell.algo, cell.task) for cell in long_cells() + defaults_cells()}
+    return {(cell.algo, cell.task) for cell in long_cells() + cheetah_untuned_cells() + defaults_cells()}
 
 
 def dataset_verdict(outcomes: list[str]) -> str:

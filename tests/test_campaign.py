@@ -181,7 +181,7 @@ def test_the_queue_ends_with_the_twin_and_the_finetuning_runs(campaign):
     assert names[:4] == [
         f"{algo} bench/hopper/medium-v0 seed {seed}" for seed in (0, 1) for algo in ("cql", "rcql")
     ]
-    assert len(cells) == len(set(names)) == 2 * (4 * 2 + 1 + 1 + 1 + 4) + 1 + 4
+    assert len(cells) == len(set(names)) == 2 * (4 * 2 + 1 + 1 + 4) + 1 + 4
     # the untuned CQL check of hopper-random (both seeds) follows the hopper pairs, then untuned RCQL
     check = names.index("cql-untuned bench/hopper/random-v0 seed 0")
     assert names[check - 1] == "rcql bench/hopper/random-v0 seed 1"
@@ -201,14 +201,16 @@ def test_the_queue_ends_with_the_twin_and_the_finetuning_runs(campaign):
     ]
     assert names[check + 8 : check + 14] == bc
     assert names[check + 14] == "cql bench/halfcheetah/random-v0 seed 0"
-    # halfcheetah-random's CQL shares hopper-random's tuned value, so it gets the same check, after
-    # its pairs and before its BC
-    second = names.index("cql-untuned bench/halfcheetah/random-v0 seed 0")
-    assert names[second - 1] == "rcql bench/halfcheetah/random-v0 seed 1"
-    assert names[second + 1] == "cql-untuned bench/halfcheetah/random-v0 seed 1"
-    assert names[second + 2 : second + 4] == [f"bc bench/halfcheetah/random-v0 seed {s}" for s in (0, 1)]
+    # then halfcheetah-random's BC
+    assert names[check + 18 : check + 20] == [f"bc bench/halfcheetah/random-v0 seed {s}" for s in (0, 1)]
     assert names[-5] == "rcql-bf16 bench/hopper/medium-v0 seed 0"
     assert all(c.kind == "finetune" for c in cells[-4:])
+    # halfcheetah-random's CQL shares hopper-random's tuned value, so it gets the same check at η = 5,
+    # right after the fine-tuning runs (its tuned pair's seed 0 settled the tier's verdict)
+    later = campaign.cheetah_untuned_cells()
+    assert [c.name for c in later] == [f"cql-untuned bench/halfcheetah/random-v0 seed {s}" for s in (0, 1)]
+    assert [c.name for c in campaign.all_cells()][len(cells) : len(cells) + 2] == [c.name for c in later]
+    assert all(c.kind == "long" for c in later)
 
 
 def test_the_held_out_seed_runs_last_into_its_own_folder_with_the_verdicts_settings(campaign, queue):
@@ -235,7 +237,7 @@ def test_the_held_out_seed_runs_last_into_its_own_folder_with_the_verdicts_setti
         f"rcql-untuned bench/halfcheetah/medium-v0 seed {s}" for s in (0, 1)
     ]
     assert all(queue.record(c).parent == queue.long for c in defaults)
-    done = campaign.long_cells() + campaign.finetune_cells() + defaults
+    done = campaign.long_cells() + campaign.finetune_cells() + campaign.cheetah_untuned_cells() + defaults
     for cell in done[:-1]:
         queue.record(cell).write_text("{}")
     assert queue.next_cell() == done[-1]  # the issues' cells first, then the defaults' halfcheetah runs
@@ -266,7 +268,12 @@ def test_the_halfcheetah_ablations_run_last_with_the_tuned_entry_and_one_switch_
     assert run_quality.ALGOS["rcql-relax-only"] == ("rcql", {"optimality_weighting": False})
     assert run_quality.ALGOS["rcql-weight-only"] == ("rcql", {"relaxation": False})
     monkeypatch.setattr(campaign.hardware, "cpu_lacks_avx512", lambda: False)
-    before = campaign.long_cells() + campaign.finetune_cells() + campaign.defaults_cells()
+    before = (
+        campaign.long_cells()
+        + campaign.finetune_cells()
+        + campaign.cheetah_untuned_cells()
+        + campaign.defaults_cells()
+    )
     for cell in before + campaign.heldout_cells():
         queue.record(cell).write_text("{}")
     # they wait for RCQL's tuned values on the tier, as the RCQL run there did

@@ -106,6 +106,8 @@ def test_a_queued_untuned_cql_holds_the_dataset_verdict_before_it_reports(
     # of make_results finds it on sys.path)
     benchmark_script("campaign")
     assert ("cql-untuned", "bench/hopper/random-v0") in make_results.planned_long_runs()
+    # and on halfcheetah-random, queued after the fine-tuning runs
+    assert ("cql-untuned", "bench/halfcheetah/random-v0") in make_results.planned_long_runs()
 
 
 def test_verdict_refuses_runs_that_are_not_comparable(make_results, tmp_path):
