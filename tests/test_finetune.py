@@ -394,16 +394,18 @@ def test_eval_callback_and_progress_bar_count_env_steps(tiny_dataset_id, tmp_pat
     assert list(np.load(tmp_path / "evaluations.npz")["timesteps"]) == [15, 30]
 
 
+class Dumps(KVWriter):
+    """A logger output that keeps every dump as (step, values)."""
+
+    def __init__(self):
+        self.dumps = []
+
+    def write(self, key_values, key_excluded, step=0):
+        self.dumps.append((step, dict(key_values)))
+
+
 def test_every_dump_while_finetuning_carries_the_latest_losses_as_in_sac(tiny_dataset_id):
     """SAC's train() records its values, so an EvalCallback's dump has them too; so must finetune's."""
-
-    class Dumps(KVWriter):
-        def __init__(self):
-            self.dumps = []
-
-        def write(self, key_values, key_excluded, step=0):
-            self.dumps.append((step, dict(key_values)))
-
     for settings in (CQL, {}):  # without and with the algorithm's own callbacks (refits)
         model = make(hopper(10), tiny_dataset_id, **settings)
         writer = Dumps()
@@ -418,14 +420,6 @@ def test_every_dump_while_finetuning_carries_the_latest_losses_as_in_sac(tiny_da
 
 def test_offline_dumps_have_no_episode_keys_and_finetuning_dumps_do(tiny_dataset_id):
     """Offline there are no episodes: SB3's "time/episodes 0" would read as a run that never stepped."""
-
-    class Dumps(KVWriter):
-        def __init__(self):
-            self.dumps = []
-
-        def write(self, key_values, key_excluded, step=0):
-            self.dumps.append((step, dict(key_values)))
-
     model = make(hopper(10), tiny_dataset_id, **CQL)
     writer = Dumps()
     model.set_logger(Logger(None, [writer]))
