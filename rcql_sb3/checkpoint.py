@@ -51,6 +51,7 @@ import torch as th
 from stable_baselines3.common.callbacks import BaseCallback, EvalCallback
 from stable_baselines3.common.logger import CSVOutputFormat, Logger
 
+from rcql_sb3.checkpoint_errors import CheckpointError
 from rcql_sb3.evaluation import save_evaluations
 
 MODEL_FILE = "model.zip"
@@ -143,11 +144,6 @@ def _restore_progress(logger: Logger, rows: list[list[str]]) -> None:
     fmt.file.flush()
     # SB3's writer rewrites the header (and pads old rows) when new keys appear: start from these keys
     fmt.keys = list(rows[0])
-
-
-class CheckpointError(ValueError):
-    """A checkpoint folder that cannot be resumed (a file missing, cut or unreadable, e.g. a partial
-    copy): the message names the folder and what to delete to go on."""
 
 
 def damaged(path: Path, problem: str) -> CheckpointError:

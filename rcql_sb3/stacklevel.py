@@ -8,16 +8,22 @@ Python 3.12's ``warnings.warn(skip_file_prefixes=...)`` does this; 3.11 has no s
 
 from __future__ import annotations
 
+import importlib.util
 import os
 import sys
 
-import stable_baselines3
+
+def _package_dir(name: str) -> str | None:
+    # find_spec, not import: SB3 imports torch, and the command-line tools import this module for --help
+    spec = importlib.util.find_spec(name)
+    if spec is None or spec.origin is None:
+        return None
+    return os.path.dirname(os.path.abspath(spec.origin)) + os.sep
+
 
 #: files whose frames a warning skips: this package's and SB3's (its base classes call ours)
 _INTERNAL = tuple(
-    os.path.dirname(os.path.abspath(module.__file__)) + os.sep
-    for module in (sys.modules[__name__.rsplit(".", 1)[0]], stable_baselines3)
-    if module.__file__ is not None
+    d for d in (_package_dir(__name__.rsplit(".", 1)[0]), _package_dir("stable_baselines3")) if d
 )
 
 

@@ -19,6 +19,7 @@ from rcql_sb3.cli import evaluate, plot, train
 from rcql_sb3.cli.common import CLIError
 from rcql_sb3.datasets import DEFAULT_DATASET_ID
 from rcql_sb3.experiment import config as run_config
+from rcql_sb3.experiment import run as experiment_run
 from rcql_sb3.experiment.config import NON_ALGO_KEYS, eval_policy_kwargs, parse_params, resolve_hyperparams
 from rcql_sb3.params import HyperparameterError
 
@@ -180,7 +181,7 @@ def test_flags_that_trip_rl_zoo_users_fail_or_say_so_before_a_run_folder(
 
     # rl_zoo3's --log-interval -1 is the default, not "never"; a task without an entry says it uses 'default'
     seen = {}
-    monkeypatch.setattr(train, "run_training", lambda **kwargs: seen.update(kwargs))
+    monkeypatch.setattr(experiment_run, "run_training", lambda **kwargs: seen.update(kwargs))
     assert (
         train.main(["--dataset", tiny_dataset_id, "--log-interval", "-1"]) == 0
         and seen["log_interval"] == 1000
@@ -364,6 +365,30 @@ def test_module_shims_run():
     for name in ("evaluate", "plot", "collect"):
         shim = importlib.import_module(f"rcql_sb3.{name}")
         assert shim.main is importlib.import_module(f"rcql_sb3.cli.{name}").main
+
+
+def test_help_imports_no_torch():
+    # torch and SB3 take seconds to import (12-16 s beside two training runs): --help must not wait on them
+    code = (
+        "import sys, contextlib, io, importlib\n"
+        "for tool in ('train', 'evaluate', 'plot', 'collect', 'sweep'):\n"
+        "    with contextlib.redirect_stdout(io.StringIO()) as out, contextlib.suppress(SystemExit):\n"
+        "        importlib.import_module(f'rcql_sb3.cli.{tool}').main(['--help'])\n"
+        "    assert f'usage: rcql-{tool}' in out.getvalue(), (tool, out.getvalue())\n"
+        "heavy = ('torch', 'stable_baselines3', 'sb3_contrib', 'minari')\n"
+        "print(sorted(m for m in heavy if m in sys.modules))\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == "[]", proc.stdout
+    # the lazy exports still give the classes, and an unknown name is an AttributeError
+    import rcql_sb3
+    import rcql_sb3.experiment
+
+    assert rcql_sb3.RCQL is RCQL and rcql_sb3.experiment.run_training is train.run_training
+    assert set(rcql_sb3.__all__) <= set(dir(rcql_sb3))
+    with pytest.raises(AttributeError, match="no attribute 'RQCL'"):
+        rcql_sb3.RQCL  # noqa: B018
 
 
 # ------------------------------------------------ user errors: one line, exit 2, nothing written

@@ -84,6 +84,8 @@ LAYERS = [
         "saved_zip",
         "denormals",
         "stacklevel",
+        "checkpoint_errors",
+        "lazy",
     ),
     ("policies", "callbacks", "evaluation", "offline", "finetune", "checkpoint", "behavior", "compiled"),
     ("rcql", "bc"),

@@ -31,8 +31,6 @@ import sys
 from collections.abc import Sequence
 
 from rcql_sb3.cli.common import CLIError, OneLineArgumentParser, run_cli, terminate_as_interrupt
-from rcql_sb3.experiment.collect import collect_dataset
-from rcql_sb3.experiment.replay_to_minari import convert_replay_buffer
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -114,6 +112,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             return run_conversion(args)
         if args.max_episode_steps is not None:
             raise CLIError("--max-episode-steps applies to --from-replay-buffer only")
+        from rcql_sb3.experiment.collect import collect_dataset  # torch and SB3: not for --help
+
         summary = collect_dataset(
             args.dataset_id,
             args.env,
@@ -163,6 +163,8 @@ def main(argv: Sequence[str] | None = None) -> int:
             raise CLIError(
                 f"--from-replay-buffer converts a saved buffer: {', '.join(given)} {verb} not apply"
             )
+        from rcql_sb3.experiment.replay_to_minari import convert_replay_buffer  # imports SB3
+
         summary = convert_replay_buffer(
             args.dataset_id,
             args.from_replay_buffer,

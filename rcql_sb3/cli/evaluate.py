@@ -28,7 +28,6 @@ import numpy as np
 
 from rcql_sb3.cli.common import CLIError, OneLineArgumentParser, run_cli
 from rcql_sb3.datasets import DEFAULT_DATASET_ID
-from rcql_sb3.evaluation import model_dataset_info
 from rcql_sb3.experiment.algos import ALGOS, detect_algo, get_algo_class
 from rcql_sb3.experiment.folder import find_model
 
@@ -66,6 +65,8 @@ def check_spaces(model: Any, env: Any, model_path: str | Path, env_id: str) -> N
     for kind in ("observation", "action"):
         ours, theirs = getattr(model, f"{kind}_space"), getattr(env, f"{kind}_space")
         if ours != theirs:
+            from rcql_sb3.evaluation import model_dataset_info
+
             trained = model_dataset_info(model).env_id
             hint = f"--env {trained}" if trained else "the env it was trained in"
             raise CLIError(
@@ -229,6 +230,8 @@ def run_evaluation(args: argparse.Namespace) -> dict[str, Any]:
             args.load_checkpoint,
             args.load_last_checkpoint,
         )
+    from rcql_sb3.evaluation import model_dataset_info  # torch and SB3: imported past the flag checks
+
     model = load_model(model_path, args.algo, args.device)
     info = model_dataset_info(model)
     dataset_id = args.dataset or info.dataset_id

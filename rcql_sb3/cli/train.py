@@ -25,15 +25,21 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
 from rcql_sb3.cli.common import NoteRepeated, OneLineArgumentParser, run_cli, terminate_as_interrupt
 from rcql_sb3.datasets import DEFAULT_DATASET_ID
 from rcql_sb3.experiment.algos import ALGOS
 from rcql_sb3.experiment.config import parse_params
 from rcql_sb3.experiment.records import jsonable
-from rcql_sb3.experiment.run import run_training
+from rcql_sb3.lazy import lazy_exports
 
-__all__ = ["build_parser", "main", "run_training"]  # run_training: the library function, kept importable here
+__all__ = ["build_parser", "main", "run_training"]
+# run_training, the library function, stays importable from here; it loads on first use (it imports torch)
+__getattr__, __dir__ = lazy_exports(__name__, {"run_training": "rcql_sb3.experiment.run"})
+
+if TYPE_CHECKING:
+    from rcql_sb3.experiment.run import run_training
 
 
 #: rl-zoo train.py flags without a place here, and where their job is done instead
@@ -172,8 +178,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         # args.yml keeps -params as the mapping they mean, as rl-zoo's does, not as the typed strings
         cli_args = {**vars(args), "hyperparams": jsonable(hyperparams)}
         # a killed job saves its model so far, as Ctrl-C does
+        from rcql_sb3.experiment import run as experiment_run  # torch and SB3: not for --help
+
         with terminate_as_interrupt():
-            run_training(
+            experiment_run.run_training(
                 algo=args.algo,
                 dataset=args.dataset,
                 n_timesteps=args.n_timesteps,

@@ -14,18 +14,11 @@
 User mistakes raise :class:`~rcql_sb3.experiment.errors.UserError` (the tools print it in one line).
 """
 
-from rcql_sb3.experiment.algos import ALGOS, detect_algo, get_algo_class
-from rcql_sb3.experiment.config import RunSpec, parse_params, resolve_hyperparams, resolve_run, task_name
-from rcql_sb3.experiment.errors import USER_ERRORS, UserError
-from rcql_sb3.experiment.folder import (
-    FAILED_FILE,
-    INTERRUPTED_FILE,
-    find_model,
-    marks_failure,
-    run_failure,
-    run_interruption,
-)
-from rcql_sb3.experiment.run import run_training
+from __future__ import annotations
+
+from typing import TYPE_CHECKING
+
+from rcql_sb3.lazy import lazy_exports
 
 __all__ = [
     "ALGOS",
@@ -46,3 +39,35 @@ __all__ = [
     "run_training",
     "task_name",
 ]
+
+_MODULES = {
+    "algos": ("ALGOS", "detect_algo", "get_algo_class"),
+    "config": ("RunSpec", "parse_params", "resolve_hyperparams", "resolve_run", "task_name"),
+    "errors": ("USER_ERRORS", "UserError"),
+    "folder": (
+        "FAILED_FILE",
+        "INTERRUPTED_FILE",
+        "find_model",
+        "marks_failure",
+        "run_failure",
+        "run_interruption",
+    ),
+    "run": ("run_training",),
+}
+__getattr__, __dir__ = lazy_exports(
+    __name__, {name: f"{__name__}.{module}" for module, names in _MODULES.items() for name in names}
+)
+
+if TYPE_CHECKING:
+    from rcql_sb3.experiment.algos import ALGOS, detect_algo, get_algo_class
+    from rcql_sb3.experiment.config import RunSpec, parse_params, resolve_hyperparams, resolve_run, task_name
+    from rcql_sb3.experiment.errors import USER_ERRORS, UserError
+    from rcql_sb3.experiment.folder import (
+        FAILED_FILE,
+        INTERRUPTED_FILE,
+        find_model,
+        marks_failure,
+        run_failure,
+        run_interruption,
+    )
+    from rcql_sb3.experiment.run import run_training

@@ -13,7 +13,6 @@ from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import yaml
-from stable_baselines3.common.utils import LinearSchedule
 
 from rcql_sb3.experiment.algos import ALGOS
 from rcql_sb3.experiment.errors import UserError, yaml_error
@@ -272,6 +271,8 @@ def parse_schedule(name: str, value: Any) -> Any:
             f"hyperparameter {name}={value!r} is invalid: "
             "a schedule is 'lin_<initial value>', e.g. 'lin_3e-4'"
         ) from None
+    from stable_baselines3.common.utils import LinearSchedule  # SB3 imports torch: not for --help
+
     return LinearSchedule(initial, 0.0, 1.0)
 
 

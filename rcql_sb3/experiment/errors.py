@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from rcql_sb3.checkpoint import CheckpointError
+from rcql_sb3.checkpoint_errors import CheckpointError
 from rcql_sb3.data import DatasetError
 from rcql_sb3.params import HyperparameterError, UnsupportedSpaceError
 

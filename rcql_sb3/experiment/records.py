@@ -33,18 +33,20 @@ def machine_info() -> dict[str, Any]:
     }
 
 
-def git_commit() -> str | None:
+def git_commit(package: str | Path | None = None) -> str | None:
     """
     The commit of the code that runs: the git checkout holding this ``rcql_sb3`` package, not the
     working directory's (a long run started from one checkout with the package of a frozen worktree on
     ``PYTHONPATH`` records the worktree's commit). ``-dirty`` is appended when the package's tracked
     files differ from that commit.
 
+    :param package: the ``rcql_sb3`` folder to ask about (default: this one), e.g. the one a child
+        process imported
     :return: the short commit, or None when the package is not in a git checkout (a pip install).
     """
     import subprocess
 
-    package = Path(__file__).resolve().parents[1]
+    package = Path(__file__).resolve().parents[1] if package is None else Path(package).resolve()
     git = ["git", "-C", str(package.parent)]
     try:
         out = subprocess.run([*git, "rev-parse", "--short", "HEAD"], capture_output=True, text=True)
