@@ -295,7 +295,7 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    from rcql_sb3.checkpoint import run_stoppable
+    from rcql_sb3.stop_signal import run_stoppable
 
     # SIGUSR1 (campaign.py --stop): the offline phase checkpoints its next step and stops; the online
     # phase keeps no checkpoints and stops at once

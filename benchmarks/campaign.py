@@ -57,7 +57,7 @@ started beside them gets about a quarter of a core while both cores are busy.
 
 Stopping at a session's end: ``python benchmarks/campaign.py --stop`` sends SIGUSR1 to each worker
 started by ``--start`` (they run with ``--checkpoint-stop``) and to its run: the run writes a checkpoint
-of its next gradient step (``rcql_sb3.checkpoint.stop_signal_checkpoints``; after that step's
+of its next gradient step (``rcql_sb3.stop_signal.stop_signal_checkpoints``; after that step's
 evaluation, if it has one) and exits, and the worker with it, so a stop takes seconds and loses no
 step (but for two phases without checkpoints, which start again: a run's behavior pre-training, and
 the online phase of a fine-tuning cell). A worker started otherwise (by an older ``--start``) has
@@ -99,7 +99,7 @@ from run_quality import check_minari_path, claim, lock_holder_alive, task_slug  
 from run_tuning import TUNED_MARK, entry_span, pick_study, write_zoo  # noqa: E402
 
 from rcql_sb3 import hardware  # noqa: E402
-from rcql_sb3.checkpoint import STOP_SIGNAL  # noqa: E402
+from rcql_sb3.stop_signal import STOP_SIGNAL  # noqa: E402
 
 HOPPER = ["bench/hopper/medium-v0", "bench/hopper/random-v0"]
 HALFCHEETAH = ["bench/halfcheetah/medium-v0", "bench/halfcheetah/random-v0"]

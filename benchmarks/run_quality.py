@@ -562,7 +562,7 @@ if __name__ == "__main__":
     # --compile: inductor builds its kernels in a pool of one process per core by default, which would
     # take the other run's core for the length of the compile
     os.environ.setdefault("TORCHINDUCTOR_COMPILE_THREADS", "1")
-    from rcql_sb3.checkpoint import run_stoppable
+    from rcql_sb3.stop_signal import run_stoppable
 
     # SIGUSR1 (campaign.py --stop): the run checkpoints its next step and stops, losing none
     run_stoppable(main)

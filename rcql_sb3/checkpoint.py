@@ -19,8 +19,9 @@ newest; :func:`latest_checkpoint` finds it; ``rcql-train --checkpoint-dir`` and 
 resume from it.
 
 A stop between two checkpoints loses the steps since the last one. To lose none, send
-:data:`STOP_SIGNAL` (``SIGUSR1``; batch schedulers send it ahead of a stop, e.g. SLURM's
-``--signal=USR1@60``) to a process inside :func:`stop_signal_checkpoints` (``rcql-train`` and the
+:data:`~rcql_sb3.stop_signal.STOP_SIGNAL` (``SIGUSR1``; batch schedulers send it ahead of a stop, e.g.
+SLURM's ``--signal=USR1@60``) to a process inside
+:func:`~rcql_sb3.stop_signal.stop_signal_checkpoints` (``rcql-train`` and the
 benchmark runners are): a checkpointed training then writes a checkpoint at its next gradient step
 (after that step's evaluation, if it has one) and stops with :class:`CheckpointStop`, a
 ``KeyboardInterrupt``; outside such a training (pre-training, setting up, after the last step) the
@@ -29,7 +30,6 @@ signal interrupts at once, as Ctrl-C does.
 
 from __future__ import annotations
 
-import contextlib
 import csv
 import io
 import json
@@ -37,14 +37,11 @@ import os
 import pickle
 import random
 import shutil
-import signal
-import threading
 import time
 import zipfile
-from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, ClassVar
+from typing import Any
 
 import numpy as np
 import torch as th
@@ -53,13 +50,12 @@ from stable_baselines3.common.logger import CSVOutputFormat, Logger
 
 from rcql_sb3.checkpoint_errors import CheckpointError
 from rcql_sb3.evaluation import save_evaluations
+from rcql_sb3.stop_signal import StopRequests
 
 MODEL_FILE = "model.zip"
 STATE_FILE = "state.pt"
 META_FILE = "meta.json"
 BEST_MODEL_FILE = "best_model.zip"
-# "checkpoint now and stop" (POSIX; None where the platform has no SIGUSR1)
-STOP_SIGNAL: int | None = getattr(signal, "SIGUSR1", None)
 
 # EvalCallback (and NormalizedEvalCallback) attributes that make up its history
 _EVAL_ATTRS = (
@@ -283,49 +279,6 @@ class CheckpointStop(KeyboardInterrupt):
         self.checkpoint = checkpoint
 
 
-def _stop_at_next_step(signum: int, frame: object) -> None:
-    if TrainingCheckpointCallback.stopping:  # the checkpoint is written: let the stop finish
-        return
-    training = TrainingCheckpointCallback.training
-    if training is None:  # nothing checkpointed going on: as Ctrl-C
-        raise KeyboardInterrupt(f"signal {signum}")
-    training.stop_requested = True  # a step stopped half-way could not be resumed exactly
-
-
-@contextlib.contextmanager
-def stop_signal_checkpoints() -> Iterator[None]:
-    """
-    Inside the block, :data:`STOP_SIGNAL` stops a training with a :class:`TrainingCheckpointCallback` at
-    its next gradient step, with a checkpoint of that step (:class:`CheckpointStop`), and interrupts
-    anything else at once (``KeyboardInterrupt``). Without the block the signal's default ends the
-    process. Only the main thread takes signals: elsewhere, or without SIGUSR1, it does nothing.
-    """
-    if STOP_SIGNAL is None or threading.current_thread() is not threading.main_thread():
-        yield
-        return
-    previous = signal.signal(STOP_SIGNAL, _stop_at_next_step)
-    try:
-        yield
-    finally:
-        signal.signal(STOP_SIGNAL, previous)
-        TrainingCheckpointCallback.end_training()
-        TrainingCheckpointCallback.stopping = False
-
-
-def run_stoppable(main: Callable[[], Any]) -> Any:
-    """
-    Call a runner's ``main`` inside :func:`stop_signal_checkpoints`; a stop (the signal, Ctrl-C) ends the
-    process with ``stopped: <why>`` on stderr and exit code 1 instead of a traceback.
-
-    :return: what ``main`` returns
-    """
-    with stop_signal_checkpoints():
-        try:
-            return main()
-        except KeyboardInterrupt as e:
-            raise SystemExit(f"stopped: {e}") from None
-
-
 class TrainingCheckpointCallback(BaseCallback):
     """
     Every ``save_freq`` gradient steps, write a :class:`TrainingCheckpoint` and delete the older ones.
@@ -343,21 +296,6 @@ class TrainingCheckpointCallback(BaseCallback):
         each checkpoint records the total as ``train_time_s``
     :param verbose: 1: print a line per checkpoint
     """
-
-    # The callback whose training takes the stop signal: from the first gradient step (a stop during the
-    # behavior pre-training interrupts it at once instead of waiting minutes for step 1) to the last.
-    training: ClassVar[TrainingCheckpointCallback | None] = None
-    # Set once a stop's checkpoint is written: a second signal then leaves the stop to finish (saving
-    # the model, marking the run) instead of interrupting it.
-    stopping: ClassVar[bool] = False
-
-    @classmethod
-    def end_training(cls) -> None:
-        """
-        No training takes the stop signal any more (learn() ended, normally or by an exception: SB3
-        calls ``on_training_end`` only when it ends normally, so callers of ``learn`` clear it too).
-        """
-        cls.training = None
 
     def __init__(
         self,
@@ -384,22 +322,22 @@ class TrainingCheckpointCallback(BaseCallback):
         # here, so that a stretch's train_time_s counts that pre-training as run_training's does
         self._start = time.perf_counter()
         # a new learn(): nothing of one that raised, or of a stop, is left
-        TrainingCheckpointCallback.end_training()
-        TrainingCheckpointCallback.stopping = False
+        StopRequests.end_training()
+        StopRequests.stopping = False
 
     def _on_training_start(self) -> None:
         self.stop_requested = False
-        TrainingCheckpointCallback.training = self
+        StopRequests.training = self
 
     def _on_training_end(self) -> None:
-        if TrainingCheckpointCallback.training is self:
-            TrainingCheckpointCallback.end_training()
+        if StopRequests.training is self:
+            StopRequests.end_training()
 
     def _on_step(self) -> bool:
         if self.model.num_timesteps % self.save_freq == 0 or self.stop_requested:
             checkpoint = self.save()
             if self.stop_requested:
-                TrainingCheckpointCallback.stopping = True
+                StopRequests.stopping = True
                 self._on_training_end()
                 raise CheckpointStop(checkpoint)
         return True

@@ -13,15 +13,10 @@ import torch as th
 from stopping import Kill, Signal
 
 from rcql_sb3 import BC, RCQL
-from rcql_sb3.checkpoint import (
-    STOP_SIGNAL,
-    CheckpointStop,
-    TrainingCheckpointCallback,
-    latest_checkpoint,
-    stop_signal_checkpoints,
-)
+from rcql_sb3.checkpoint import CheckpointStop, latest_checkpoint
 from rcql_sb3.cli.common import CLIError
 from rcql_sb3.experiment import run_training
+from rcql_sb3.stop_signal import STOP_SIGNAL, StopRequests, stop_signal_checkpoints
 
 TINY = {
     "policy_kwargs": "dict(net_arch=[16, 16])",
@@ -168,16 +163,16 @@ def test_the_stop_signal_interrupts_at_once_outside_a_checkpointed_training(tiny
     with pytest.raises(KeyboardInterrupt) as killed:
         train("rcql", tiny_dataset_id, tmp_path / "killed", callbacks=[Kill(15)])
     assert "resume from its last checkpoint, at step 10" in str(killed.value)
-    assert TrainingCheckpointCallback.training is None
+    assert StopRequests.training is None
     with stop_signal_checkpoints(), pytest.raises(KeyboardInterrupt):
         os.kill(os.getpid(), STOP_SIGNAL)
         time.sleep(5)
     # once a stop's checkpoint is written, a second signal lets the stop finish
     with stop_signal_checkpoints():
-        TrainingCheckpointCallback.stopping = True
+        StopRequests.stopping = True
         os.kill(os.getpid(), STOP_SIGNAL)
         time.sleep(0.1)
-    assert not TrainingCheckpointCallback.stopping  # and the block's end forgets it
+    assert not StopRequests.stopping  # and the block's end forgets it
     # a run without checkpoints: the signal is Ctrl-C there, the model so far saved
     algo, params = VARIANTS["rcql"]
     with stop_signal_checkpoints(), pytest.raises(KeyboardInterrupt) as stopped:

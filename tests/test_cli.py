@@ -367,20 +367,27 @@ def test_module_shims_run():
         assert shim.main is importlib.import_module(f"rcql_sb3.cli.{name}").main
 
 
-def test_help_imports_no_torch():
-    # torch and SB3 take seconds to import (12-16 s beside two training runs): --help must not wait on them
+def test_help_and_flag_mistakes_import_no_torch(tmp_path):
+    # torch and SB3 take seconds to import (12-17 s beside two training runs): --help and the commonest
+    # mistakes (a mistyped dataset id, a model path that is not there) must not wait on them
     code = (
         "import sys, contextlib, io, importlib\n"
+        "heavy = ('torch', 'stable_baselines3', 'sb3_contrib')\n"
         "for tool in ('train', 'evaluate', 'plot', 'collect', 'sweep'):\n"
         "    with contextlib.redirect_stdout(io.StringIO()) as out, contextlib.suppress(SystemExit):\n"
         "        importlib.import_module(f'rcql_sb3.cli.{tool}').main(['--help'])\n"
         "    assert f'usage: rcql-{tool}' in out.getvalue(), (tool, out.getvalue())\n"
-        "heavy = ('torch', 'stable_baselines3', 'sb3_contrib', 'minari')\n"
+        "print(sorted(m for m in (*heavy, 'minari') if m in sys.modules))\n"
+        "from rcql_sb3.cli import evaluate, train\n"
+        f"assert train.main(['--dataset', 'nope/hopper/typo-v0', '-n', '2', '-f', {str(tmp_path)!r}]) == 2\n"
+        f"assert evaluate.main(['--model', {str(tmp_path / 'none.zip')!r}]) == 2\n"
         "print(sorted(m for m in heavy if m in sys.modules))\n"
     )
     proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
     assert proc.returncode == 0, proc.stderr
-    assert proc.stdout.strip() == "[]", proc.stdout
+    assert proc.stdout.split() == ["[]", "[]"], proc.stdout
+    assert "nope/hopper/typo-v0 not found" in proc.stderr and "no model at" in proc.stderr, proc.stderr
+    assert not any(tmp_path.iterdir())  # nothing written
     # the lazy exports still give the classes, and an unknown name is an AttributeError
     import rcql_sb3
     import rcql_sb3.experiment

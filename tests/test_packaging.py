@@ -85,6 +85,7 @@ LAYERS = [
         "denormals",
         "stacklevel",
         "checkpoint_errors",
+        "stop_signal",
         "lazy",
     ),
     ("policies", "callbacks", "evaluation", "offline", "finetune", "checkpoint", "behavior", "compiled"),

@@ -79,7 +79,7 @@ def terminate_as_interrupt() -> Iterator[None]:
     for a finished run) and its checkpoints stay resumable. Python's default for SIGTERM is to
     end at once, with no marker. SIGUSR1 stops a checkpointed run at its next gradient step with a
     checkpoint of that step, so that resuming loses nothing
-    (:func:`rcql_sb3.checkpoint.stop_signal_checkpoints`); elsewhere it interrupts as SIGTERM does.
+    (:func:`rcql_sb3.stop_signal.stop_signal_checkpoints`); elsewhere it interrupts as SIGTERM does.
     """
     if threading.current_thread() is not threading.main_thread():  # only the main thread takes signals
         yield
@@ -88,7 +88,7 @@ def terminate_as_interrupt() -> Iterator[None]:
     def interrupt(signum: int, frame: object) -> None:
         raise KeyboardInterrupt(f"signal {signum}")
 
-    from rcql_sb3.checkpoint import stop_signal_checkpoints
+    from rcql_sb3.stop_signal import stop_signal_checkpoints
 
     previous = signal.signal(signal.SIGTERM, interrupt)
     try:

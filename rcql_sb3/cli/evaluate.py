@@ -207,10 +207,6 @@ def run_evaluation(args: argparse.Namespace) -> dict[str, Any]:
     :param args: parsed ``rcql-evaluate`` arguments
     :return: ``evaluate_model``'s dict plus ``behavior_returns`` (None when the dataset is unavailable)
     """
-    import gymnasium as gym
-
-    from rcql_sb3.evaluation import evaluate_model, normalized_score
-
     if args.n_episodes <= 0:
         raise CLIError("-n/--n-episodes must be positive")
     if args.ref_min_score is not None and args.ref_min_score == args.ref_max_score:
@@ -230,9 +226,12 @@ def run_evaluation(args: argparse.Namespace) -> dict[str, Any]:
             args.load_checkpoint,
             args.load_last_checkpoint,
         )
-    from rcql_sb3.evaluation import model_dataset_info  # torch and SB3: imported past the flag checks
-
     model = load_model(model_path, args.algo, args.device)
+    import gymnasium as gym
+
+    # torch and SB3, seconds of imports: past the checks of the flags and the model's path
+    from rcql_sb3.evaluation import evaluate_model, model_dataset_info, normalized_score
+
     info = model_dataset_info(model)
     dataset_id = args.dataset or info.dataset_id
     env_id = args.env or info.env_id

@@ -41,8 +41,6 @@ if TYPE_CHECKING:
 
 def check_device(device: str) -> None:
     """Fail in one line for a torch device that does not exist here (torch would fail mid-setup)."""
-    import torch as th
-
     from rcql_sb3.params import HyperparameterError
     from rcql_sb3.params import check_device as check_device_name
 
@@ -50,7 +48,11 @@ def check_device(device: str) -> None:
         check_device_name(device)  # the constructor's check
     except HyperparameterError as e:
         raise UserError(f"--device {device}: not a torch device (use auto, cpu, cuda or cuda:N)") from e
-    if device != "auto" and th.device(device).type == "cuda" and not th.cuda.is_available():
+    if device == "auto":
+        return  # torch is imported once the run is set up, past the checks of every other flag
+    import torch as th
+
+    if th.device(device).type == "cuda" and not th.cuda.is_available():
         raise UserError(f"--device {device}: this torch has no CUDA device available (use --device cpu)")
 
 
@@ -485,8 +487,6 @@ def run_training(
         step and commit, see :func:`stretches`; else None), and ``finetune``: None, or the
         fine-tuning phase's results (:func:`rcql_sb3.experiment.finetune.run_finetune`)
     """
-    from stable_baselines3.common.monitor import Monitor
-
     from rcql_sb3.datasets import DEFAULT_DATASET_ID
 
     check_run_flags(algo, eval_freq, eval_episodes, device, trained_agent)
@@ -571,6 +571,8 @@ def run_training(
         model.set_logger(make_logger(run_path, tensorboard_log, tb_name, verbose))
 
         def make_eval_env() -> gym.Env:
+            from stable_baselines3.common.monitor import Monitor
+
             return Monitor(make_env(data, env))
 
         # each stretch's commit: asked of git once per run (the checkpoints' meta and the result)
@@ -602,9 +604,9 @@ def run_training(
                 )
             finally:  # SB3 ends its callbacks only when learn ends normally: the stop signal is free again
                 if checkpoint_dir is not None:
-                    from rcql_sb3.checkpoint import TrainingCheckpointCallback
+                    from rcql_sb3.stop_signal import StopRequests
 
-                    TrainingCheckpointCallback.end_training()
+                    StopRequests.end_training()
         except KeyboardInterrupt as e:
             # as rl_zoo3: Ctrl-C keeps the model trained so far (the run folder says it was interrupted)
             from rcql_sb3.checkpoint import CheckpointStop, latest_checkpoint
