@@ -32,10 +32,11 @@ HEAVY = ("torch", "stable_baselines3", "sb3_contrib", "minari", "gymnasium")
 
 # the child prints which heavy modules it imported and where its rcql_sb3 is, on stderr's last line
 # (stdout holds the help text): run from another checkout, the tools are that checkout's (-c puts the
-# working directory first on the path)
+# working directory first on the path). find_spec, not import: the reference run must not import the
+# package, whose import was torch's and SB3's before the lazy exports
 _REPORT = (
-    f"import sys, os, rcql_sb3; print(repr([sorted(m for m in {HEAVY!r} if m in sys.modules), "
-    "os.path.dirname(rcql_sb3.__file__)]), file=sys.stderr)"
+    f"import sys, os, importlib.util; print(repr([sorted(m for m in {HEAVY!r} if m in sys.modules), "
+    "os.path.dirname(importlib.util.find_spec('rcql_sb3').origin)]), file=sys.stderr)"
 )
 _HELP = (
     "import contextlib, importlib\n"
