@@ -425,7 +425,7 @@ class StaticReplayBuffer(ReplayBuffer):
 
         :param q: (N,) stored Q values, numpy or torch (any device)
         :param temperature: tau > 0
-        :param clip: maximum weight (> 0), or None for no clipping
+        :param clip: maximum weight (>= 1, since w averages 1 over a cluster), or None for no clipping
         """
         if isinstance(q, th.Tensor):
             q = q.detach().to("cpu", th.float64).numpy()
@@ -441,8 +441,11 @@ class StaticReplayBuffer(ReplayBuffer):
             )
         if not (np.isfinite(temperature) and temperature > 0):
             raise ValueError(f"temperature must be a positive number, got {temperature!r}.")
-        if clip is not None and not clip > 0:
-            raise ValueError(f"clip must be a positive number or None, got {clip!r}.")
+        if clip is not None and not clip >= 1:
+            # w averages 1 over a cluster: a clip below 1 would cut the cluster's average sample too
+            raise ValueError(
+                f"clip must be a number >= 1 or None (w averages 1 over a cluster), got {clip!r}."
+            )
         z = q / temperature
         cluster_max = np.full(self.num_clusters, -np.inf)
         np.maximum.at(cluster_max, self.cluster_ids, z)

@@ -238,7 +238,9 @@ HYPERPARAMETERS: dict[str, Hyperparameter] = {
         Hyperparameter("penalty_form", str, choices=PENALTY_FORMS),
         Hyperparameter("optimality_weighting", bool),
         Hyperparameter("weight_temperature", float, **_POSITIVE),
-        Hyperparameter("weight_clip", float, **_POSITIVE, nullable=True),
+        # >= 1: w averages 1 over a cluster, so a clip below 1 would cut the cluster's average sample too
+        # and shrink the whole critic loss rather than bound the outliers
+        Hyperparameter("weight_clip", float, low=1.0, nullable=True),
         Hyperparameter("cluster_size", int, low=1),
         Hyperparameter("behavior_refit_freq", int, low=1),
         Hyperparameter("behavior_pretrain_steps", int, low=0),

@@ -138,7 +138,7 @@ class RCQL(OfflineAlgorithmMixin, FinetuneMixin, BehaviorMixin, CompiledStepMixi
         grow, see :func:`rcql_sb3.losses.critic_loss_terms`). Both are exactly CQL(H) when k ≡ 1.
     :param optimality_weighting: Weight critic and behavior updates by w; False ⇒ w ≡ 1.
     :param weight_temperature: τ of w_i = exp(q_i/τ) / mean_{j∈C(i)} exp(q_j/τ), in units of Q.
-    :param weight_clip: Upper clip of w (None: no clip).
+    :param weight_clip: Upper clip of w, >= 1 since w averages 1 over a cluster (None: no clip).
     :param cluster_size: Maximum members of a state cluster C(i).
     :param behavior_refit_freq: Gradient steps between π_β' ← π_ψ and stored-Q refreshes (1000).
     :param behavior_pretrain_steps: Steps of plain BC of π_ψ (and SARSA fit of Q^{π_β}) before training.

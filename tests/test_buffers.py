@@ -203,8 +203,11 @@ def test_weights_clip_and_argument_checks(tiny_dataset_id):
         tiny_buffer.set_stored_q(np.full(tiny_buffer.size(), np.nan), 1.0, None)
     with pytest.raises(ValueError, match="temperature"):
         tiny_buffer.set_stored_q(q, 0.0, None)
-    with pytest.raises(ValueError, match="clip"):
-        tiny_buffer.set_stored_q(q, 1.0, 0.0)
+    for clip in (0.0, 0.5):  # below 1, the average sample of a cluster would be cut too
+        with pytest.raises(ValueError, match="clip must be a number >= 1"):
+            tiny_buffer.set_stored_q(q, 1.0, clip)
+    tiny_buffer.set_stored_q(q, 1.0, 1.0)  # the smallest clip: only down-weighting
+    assert tiny_buffer.weights.max() == 1.0 and tiny_buffer.weights.min() < 1.0
 
 
 def test_no_clustering_keeps_weights_at_one():
