@@ -369,7 +369,9 @@ def test_module_shims_run():
 
 def test_help_and_flag_mistakes_import_no_torch(tmp_path):
     # torch and SB3 take seconds to import (12-17 s beside two training runs): --help and the commonest
-    # mistakes (a mistyped dataset id, a model path that is not there) must not wait on them
+    # mistakes (a mistyped dataset id, a model path that is not there, a bad -params value) must not
+    # wait on them
+    logs = tmp_path / "logs"
     code = (
         "import sys, contextlib, io, importlib\n"
         "heavy = ('torch', 'stable_baselines3', 'sb3_contrib')\n"
@@ -379,15 +381,19 @@ def test_help_and_flag_mistakes_import_no_torch(tmp_path):
         "    assert f'usage: rcql-{tool}' in out.getvalue(), (tool, out.getvalue())\n"
         "print(sorted(m for m in (*heavy, 'minari') if m in sys.modules))\n"
         "from rcql_sb3.cli import evaluate, train\n"
-        f"assert train.main(['--dataset', 'nope/hopper/typo-v0', '-n', '2', '-f', {str(tmp_path)!r}]) == 2\n"
+        f"assert train.main(['--dataset', 'nope/hopper/typo-v0', '-n', '2', '-f', {str(logs)!r}]) == 2\n"
         f"assert evaluate.main(['--model', {str(tmp_path / 'none.zip')!r}]) == 2\n"
+        # a bad -params value beside the config's policy_kwargs string, on the shipped dataset
+        f"assert train.main(['-n', '2', '-f', {str(logs)!r}, '-params', 'cql_alpha:-1']) == 2\n"
         "print(sorted(m for m in heavy if m in sys.modules))\n"
     )
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    env = {**os.environ, "MINARI_DATASETS_PATH": str(tmp_path / "minari")}
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env)
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.split() == ["[]", "[]"], proc.stdout
     assert "nope/hopper/typo-v0 not found" in proc.stderr and "no model at" in proc.stderr, proc.stderr
-    assert not any(tmp_path.iterdir())  # nothing written
+    assert "cql_alpha=-1 is invalid" in proc.stderr, proc.stderr
+    assert not logs.exists()  # nothing written
     # the lazy exports still give the classes, and an unknown name is an AttributeError
     import rcql_sb3
     import rcql_sb3.experiment

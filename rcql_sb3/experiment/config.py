@@ -72,6 +72,23 @@ def parse_params(items: Sequence[str] | None) -> dict[str, Any]:
     return params
 
 
+class _PolicyKwargsNames(dict):
+    """The names a ``policy_kwargs`` string may use. ``th`` and ``nn`` import torch when first looked
+    up: the common ``"dict(net_arch=[256, 256])"`` needs neither, so a bad hyperparameter beside it is
+    reported without waiting seconds for torch."""
+
+    def __init__(self) -> None:
+        super().__init__(dict=dict)
+
+    def __missing__(self, name: str) -> Any:
+        if name not in ("th", "nn"):
+            raise NameError(f"name {name!r} is not defined (the names are dict, th and nn)")
+        import torch
+
+        self.update(th=torch, nn=torch.nn)
+        return self[name]
+
+
 def eval_policy_kwargs(value: Any) -> dict[str, Any]:
     """
     ``policy_kwargs`` from a config: a mapping, or rl-zoo's string form ``"dict(net_arch=[256, 256])"``
@@ -85,11 +102,8 @@ def eval_policy_kwargs(value: Any) -> dict[str, Any]:
         return {}
     if isinstance(value, dict):
         return dict(value)
-    import torch as th
-    from torch import nn
-
     try:
-        result = eval(str(value), {"__builtins__": {}}, {"dict": dict, "nn": nn, "th": th})  # noqa: S307
+        result = eval(str(value), {"__builtins__": {}}, _PolicyKwargsNames())  # noqa: S307
     except Exception as e:
         raise UserError(f"cannot read policy_kwargs {value!r}: {e}") from e
     if not isinstance(result, dict):
