@@ -430,7 +430,8 @@ class OfflineAlgorithmMixin:
         :return: the model.
         """
         check_load_keywords(cls, kwargs)
-        check_hyperparams(cls.hyperparameter_table, kwargs)
+        # the device too: torch would refuse an unknown name mid-load with its list of backends
+        check_hyperparams(cls.hyperparameter_table, {**kwargs, "device": device})
         saved = saved_policy_class(path)
         expected = cls.policy_aliases["MlpPolicy"].__name__  # type: ignore[attr-defined]
         if saved is not None and saved[1] in _POLICY_OWNERS and saved[1] != expected:

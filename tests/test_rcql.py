@@ -536,6 +536,9 @@ def test_sb3_users_trip_ups_fail_at_once_and_say_what_to_do(env, tiny_dataset_id
     # a typo of load's one keyword offline users must get right: refused, not set as an attribute
     with pytest.raises(TypeError, match="'datset'.*did you mean 'dataset'"):
         RCQL.load(tmp_path / "m", datset=tiny_dataset_id)
+    # a device torch does not know: the constructor's sentence, not torch's list of backends mid-load
+    with pytest.raises(ValueError, match=r"device='tpu' is not a torch device: use 'auto', 'cpu'"):
+        RCQL.load(tmp_path / "m", device="tpu")
     # a dataset but no env: SB3's _setup_learn asserted "You must set the environment"
     loaded = RCQL.load(tmp_path / "m", dataset=tiny_dataset_id)
     with pytest.raises(
