@@ -20,7 +20,15 @@ from stable_baselines3.common.evaluation import evaluate_policy
 from stable_baselines3.common.monitor import Monitor
 from stable_baselines3.common.vec_env import VecEnv
 
-from rcql_sb3.data import DatasetInfo, normalized_score
+# the scores and returns that need neither torch nor SB3 live in the data layer; re-exported here
+from rcql_sb3.data.info import (
+    D4RL_REF_SCORES,
+    DatasetInfo,
+    d4rl_reference_scores,
+    dataset_episode_returns,
+    episode_returns,
+    normalized_score,
+)
 from rcql_sb3.stacklevel import user_stacklevel
 
 __all__ = [
@@ -35,29 +43,6 @@ __all__ = [
     "save_evaluations",
 ]
 
-# D4RL's random / expert returns (d4rl/infos.py REF_MIN_SCORE / REF_MAX_SCORE), by lower-case env name.
-# Used when a dataset is collected here and the user gives no reference scores, so that scores stay on
-# D4RL's scale across v2 (D4RL) and v5 (Minari) versions of the same task.
-D4RL_REF_SCORES: dict[str, tuple[float, float]] = {
-    "hopper": (-20.272305, 3234.3),
-    "halfcheetah": (-280.178953, 12135.0),
-    "walker2d": (1.629008, 4592.3),
-    "ant": (-325.6, 3879.7),
-}
-
-
-def d4rl_reference_scores(env_id: str | None) -> tuple[float, float] | None:
-    """
-    D4RL's (random, expert) reference returns for a MuJoCo env id such as ``"Hopper-v5"``.
-
-    :param env_id: a gymnasium env id, or None
-    :return: ``(ref_min_score, ref_max_score)``, or None when D4RL has no reference for this env
-    """
-    if env_id is None:
-        return None
-    name = env_id.split("/")[-1].split("-v")[0].lower()
-    return D4RL_REF_SCORES.get(name)
-
 
 def model_dataset_info(model: Any) -> DatasetInfo:
     """
@@ -66,36 +51,6 @@ def model_dataset_info(model: Any) -> DatasetInfo:
     """
     info = getattr(model, "dataset_info", None)
     return info if isinstance(info, DatasetInfo) else DatasetInfo()
-
-
-def episode_returns(rewards: np.ndarray, episode_ends: np.ndarray) -> np.ndarray:
-    """
-    Undiscounted return of every episode in a flat transition array.
-
-    :param rewards: (N,) rewards in dataset order
-    :param episode_ends: (N,) bool, True at the last transition of an episode (terminated or
-        truncated); a final episode without an end marker counts as one episode too
-    :return: (n_episodes,) returns
-    """
-    rewards = np.asarray(rewards, dtype=np.float64).reshape(-1)
-    ends = np.flatnonzero(np.asarray(episode_ends, dtype=bool).reshape(-1))
-    if len(ends) == 0 or ends[-1] != len(rewards) - 1:
-        ends = np.append(ends, len(rewards) - 1)
-    cumulative = np.concatenate([[0.0], np.cumsum(rewards)])
-    starts = np.concatenate([[0], ends[:-1] + 1])
-    return cumulative[ends + 1] - cumulative[starts]
-
-
-def dataset_episode_returns(data: Any) -> np.ndarray:
-    """
-    Returns of the behavior policy's episodes in a dataset (``TransitionData``-like: ``rewards``,
-    ``terminations``, ``truncations``), i.e. what the data itself scores.
-
-    :param data: a ``rcql_sb3.data.TransitionData``
-    :return: (n_episodes,) returns
-    """
-    ends = np.asarray(data.terminations, dtype=bool) | np.asarray(data.truncations, dtype=bool)
-    return episode_returns(data.rewards, ends)
 
 
 def evaluate_model(

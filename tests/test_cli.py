@@ -369,8 +369,8 @@ def test_module_shims_run():
 
 def test_help_and_flag_mistakes_import_no_torch(tmp_path):
     # torch and SB3 take seconds to import (12-17 s beside two training runs): --help and the commonest
-    # mistakes (a mistyped dataset id, a model path that is not there, a bad -params value) must not
-    # wait on them
+    # mistakes (a mistyped dataset id, a model or buffer path that is not there, a bad -params value)
+    # must not wait on them
     logs = tmp_path / "logs"
     code = (
         "import sys, contextlib, io, importlib\n"
@@ -385,6 +385,10 @@ def test_help_and_flag_mistakes_import_no_torch(tmp_path):
         f"assert evaluate.main(['--model', {str(tmp_path / 'none.zip')!r}]) == 2\n"
         # a bad -params value beside the config's policy_kwargs string, on the shipped dataset
         f"assert train.main(['-n', '2', '-f', {str(logs)!r}, '-params', 'cql_alpha:-1']) == 2\n"
+        "from rcql_sb3.cli import collect\n"
+        "new = ['--env', 'Hopper-v5', '--dataset-id', 'mine/hopper/x-v0']\n"
+        f"assert collect.main([*new, '--policy', {str(tmp_path / 'agent.zip')!r}, '-n', '10']) == 2\n"
+        f"assert collect.main([*new, '--from-replay-buffer', {str(tmp_path / 'buffer.pkl')!r}]) == 2\n"
         "print(sorted(m for m in heavy if m in sys.modules))\n"
     )
     env = {**os.environ, "MINARI_DATASETS_PATH": str(tmp_path / "minari")}
@@ -393,6 +397,7 @@ def test_help_and_flag_mistakes_import_no_torch(tmp_path):
     assert proc.stdout.split() == ["[]", "[]"], proc.stdout
     assert "nope/hopper/typo-v0 not found" in proc.stderr and "no model at" in proc.stderr, proc.stderr
     assert "cql_alpha=-1 is invalid" in proc.stderr, proc.stderr
+    assert f"no model at {tmp_path / 'agent.zip'}" in proc.stderr and "no replay buffer at" in proc.stderr
     assert not logs.exists()  # nothing written
     # the lazy exports still give the classes, and an unknown name is an AttributeError
     import rcql_sb3

@@ -16,7 +16,7 @@ import gymnasium as gym
 import numpy as np
 
 from rcql_sb3.data import check_dataset_id, dataset_path, is_local, minari_root, write_minari_dataset
-from rcql_sb3.evaluation import d4rl_reference_scores, episode_returns, normalized_score
+from rcql_sb3.data.info import d4rl_reference_scores, episode_returns, normalized_score
 from rcql_sb3.experiment.algos import OWN_ALGOS, detect_algo, get_algo_class, read_model_zip
 from rcql_sb3.experiment.errors import UserError
 from rcql_sb3.saved_zip import saved_space_shapes
@@ -208,6 +208,11 @@ class BehaviorPolicy:
     algo: str = "random"
 
 
+def no_model_message(spec: str) -> str:
+    """:return: the error for a behavior policy that is neither a model zip nor a named policy."""
+    return f"no model at {spec}: give a saved SB3/sb3-contrib model zip, 'random' or 'uniform'"
+
+
 def make_behavior_policy(
     spec: str,
     n_steps: int,
@@ -244,7 +249,7 @@ def make_behavior_policy(
         )
     path = Path(spec)
     if not path.is_file():
-        raise UserError(f"no model at {spec}: give a saved SB3/sb3-contrib model zip, 'random' or 'uniform'")
+        raise UserError(no_model_message(spec))
     model = load_agent(path, env, algo=algo, device=device)
     algo = algo or detect_algo(path)
     vecnorm_path = None if vecnorm == "none" else (Path(vecnorm) if vecnorm else find_vecnormalize(path))
@@ -387,10 +392,9 @@ def collect_dataset(
 
     ref_min_score, ref_max_score = default_reference_scores(env_id, ref_min_score, ref_max_score, verbose)
     exists = check_new_dataset(dataset_id, overwrite)
-
-    from stable_baselines3.common.utils import set_random_seed
-
-    set_random_seed(seed)  # stochastic policies sample with torch's global generator
+    for spec in policies:  # here too, so that a mistyped path fails before torch is imported
+        if spec not in ("random", "uniform") and not Path(spec).is_file():
+            raise UserError(no_model_message(spec))
     try:
         env = gym.make(env_id, **(env_kwargs or {}))
     except gym.error.Error as e:
@@ -401,6 +405,9 @@ def collect_dataset(
             f"RCQL needs a continuous (Box) action space, so rcql-collect writes only those; "
             f"{env_id} has {env.action_space}"
         )
+    from stable_baselines3.common.utils import set_random_seed  # imports torch
+
+    set_random_seed(seed)  # stochastic policies sample with torch's global generator
     behavior = [
         make_behavior_policy(
             p, n, env, algo=a, vecnorm=v, deterministic=deterministic, seed=seed, device=device

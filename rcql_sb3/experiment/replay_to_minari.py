@@ -59,11 +59,6 @@ def convert_replay_buffer(
         ``normalized_score``, ``ref_min_score``, ``ref_max_score``, ``n_dropped``, ``n_placeholder_obs``,
         ``n_inferred_truncations``, ``n_cut`` (episodes cut where the env was reset without an end)
     """
-    from stable_baselines3.common.buffers import BaseBuffer
-    from stable_baselines3.common.save_util import load_from_pkl
-
-    from rcql_sb3.online_buffers import replay_buffer_episodes
-
     path = Path(buffer_path)
     if not path.is_file():
         raise UserError(
@@ -73,6 +68,12 @@ def convert_replay_buffer(
         env = gym.make(env_id)
     except gym.error.Error as e:
         raise UserError(f"cannot make env {env_id}: {e}") from e
+    # SB3 imports torch (seconds): after the checks above, which are the commonest mistakes
+    from stable_baselines3.common.buffers import BaseBuffer
+    from stable_baselines3.common.save_util import load_from_pkl
+
+    from rcql_sb3.online_buffers import replay_buffer_episodes
+
     try:
         check_env_storable(env, env_id)
         try:
