@@ -372,6 +372,7 @@ def test_help_and_flag_mistakes_import_no_torch(tmp_path):
     # mistakes (a mistyped dataset id, a model or buffer path that is not there, a bad -params value)
     # must not wait on them
     logs = tmp_path / "logs"
+    saved = Path(__file__).parent / "data" / "rcql_885e598.zip"
     code = (
         "import sys, contextlib, io, importlib\n"
         "heavy = ('torch', 'stable_baselines3', 'sb3_contrib')\n"
@@ -383,6 +384,7 @@ def test_help_and_flag_mistakes_import_no_torch(tmp_path):
         "from rcql_sb3.cli import evaluate, train\n"
         f"assert train.main(['--dataset', 'nope/hopper/typo-v0', '-n', '2', '-f', {str(logs)!r}]) == 2\n"
         f"assert evaluate.main(['--model', {str(tmp_path / 'none.zip')!r}]) == 2\n"
+        f"assert evaluate.main(['--model', {str(saved)!r}, '--env', 'Hoper-v5']) == 2\n"
         # a bad -params value beside the config's policy_kwargs string, on the shipped dataset
         f"assert train.main(['-n', '2', '-f', {str(logs)!r}, '-params', 'cql_alpha:-1']) == 2\n"
         "from rcql_sb3.cli import collect\n"
@@ -396,7 +398,7 @@ def test_help_and_flag_mistakes_import_no_torch(tmp_path):
     assert proc.returncode == 0, proc.stderr
     assert proc.stdout.split() == ["[]", "[]"], proc.stdout
     assert "nope/hopper/typo-v0 not found" in proc.stderr and "no model at" in proc.stderr, proc.stderr
-    assert "cql_alpha=-1 is invalid" in proc.stderr, proc.stderr
+    assert "cql_alpha=-1 is invalid" in proc.stderr and "unknown env 'Hoper-v5'" in proc.stderr, proc.stderr
     assert f"no model at {tmp_path / 'agent.zip'}" in proc.stderr and "no replay buffer at" in proc.stderr
     assert not logs.exists()  # nothing written
     # the lazy exports still give the classes, and an unknown name is an AttributeError

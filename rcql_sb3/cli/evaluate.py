@@ -226,9 +226,14 @@ def run_evaluation(args: argparse.Namespace) -> dict[str, Any]:
             args.load_checkpoint,
             args.load_last_checkpoint,
         )
-    model = load_model(model_path, args.algo, args.device)
     import gymnasium as gym
 
+    if args.env is not None:  # a mistyped --env fails before the model (and torch) is loaded
+        try:
+            gym.spec(args.env)
+        except gym.error.Error as e:
+            raise CLIError(f"unknown env '{args.env}': {e}") from e
+    model = load_model(model_path, args.algo, args.device)
     # torch and SB3, seconds of imports: past the checks of the flags and the model's path
     from rcql_sb3.evaluation import evaluate_model, model_dataset_info, normalized_score
 
