@@ -180,6 +180,26 @@ def test_a_grid_that_every_worker_would_reject_is_refused_before_ray_starts(tmp_
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "dataset nobody/nothing/here-v0 is not in the local Minari root" in err
     assert not (tmp_path / "res").exists()
+    # a search too: refused before the study is made (in --storage) or Ray starts and writes its folders
+    storage = tmp_path / "study.db"
+    search = [
+        "-optimize",
+        "--algo",
+        "rcql",
+        "--dataset",
+        "nobody/nothing/here-v0",
+        "-n",
+        "5",
+        "--n-trials",
+        "2",
+    ]
+    logs = ["-f", str(tmp_path / "logs"), "--storage", f"sqlite:///{storage}"]
+    assert sweep.main([*search, *logs]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "dataset nobody/nothing/here-v0 is not in the local Minari root" in err
+    assert not (tmp_path / "logs").exists() and not storage.exists()
+    assert sweep.main([*search, *logs, "--dry-run"]) == 0  # the dry run: a note, as for a grid
+    assert "note: dataset nobody/nothing/here-v0 is not in the local Minari root" in capsys.readouterr().out
 
 
 def test_module_shim():

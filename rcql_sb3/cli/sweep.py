@@ -300,6 +300,8 @@ def check_local_datasets(datasets: Sequence[str], refuse: bool = True) -> None:
 def _run_optimize(args: argparse.Namespace, grid: Grid) -> int:
     if not args.dry_run:
         import_optuna()
+    if args.ray_address is None:  # trials start on this machine: before a study is made or Ray starts
+        check_local_datasets(grid.datasets, refuse=not args.dry_run)
     settings = study_settings(
         grid,
         study_name=args.study_name,
