@@ -180,25 +180,24 @@ def test_a_grid_that_every_worker_would_reject_is_refused_before_ray_starts(tmp_
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and "dataset nobody/nothing/here-v0 is not in the local Minari root" in err
     assert not (tmp_path / "res").exists()
-    # a search too: refused before the study is made (in --storage) or Ray starts and writes its folders
+    # a search too: refused before the study is made (in --storage) or Ray starts and writes its folders,
+    # for a dataset that is not here and for what every trial would reject (a fixed value, a flag)
     storage = tmp_path / "study.db"
-    search = [
-        "-optimize",
-        "--algo",
-        "rcql",
-        "--dataset",
-        "nobody/nothing/here-v0",
-        "-n",
-        "5",
-        "--n-trials",
-        "2",
-    ]
     logs = ["-f", str(tmp_path / "logs"), "--storage", f"sqlite:///{storage}"]
-    assert sweep.main([*search, *logs]) == 2
-    err = capsys.readouterr().err
-    assert err.count("\n") == 1 and "dataset nobody/nothing/here-v0 is not in the local Minari root" in err
-    assert not (tmp_path / "logs").exists() and not storage.exists()
-    assert sweep.main([*search, *logs, "--dry-run"]) == 0  # the dry run: a note, as for a grid
+    for dataset, extra, message in (
+        ("nobody/nothing/here-v0", [], "dataset nobody/nothing/here-v0 is not in the local Minari root"),
+        ("rcql/hopper/medium-v0", ["-params", "cql_alpha:-1"], "cql_alpha must be a number >= 0"),
+        ("rcql/hopper/medium-v0", ["-params", "cql_alhpa:1"], "did you mean 'cql_alpha'?"),
+        ("rcql/hopper/medium-v0", ["--device", "cdua"], "--device cdua: not a torch device"),
+    ):
+        search = ["-optimize", "--algo", "rcql", "--dataset", dataset, "-n", "5", "--n-trials", "2", *extra]
+        assert sweep.main([*search, *logs]) == 2, extra
+        err = capsys.readouterr().err
+        assert err.count("\n") == 1 and message in err, (extra, err)
+        assert not (tmp_path / "logs").exists() and not storage.exists()
+    # the dry run of a search: a note for a dataset that is not here (a cluster may have it), as for a grid
+    search = ["-optimize", "--algo", "rcql", "--dataset", "nobody/nothing/here-v0", "-n", "5", "--dry-run"]
+    assert sweep.main([*search, *logs]) == 0
     assert "note: dataset nobody/nothing/here-v0 is not in the local Minari root" in capsys.readouterr().out
 
 

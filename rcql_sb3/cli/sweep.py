@@ -258,6 +258,29 @@ def check_runs(runs: Sequence[Any], env_ids: dict[str, str | None] | None = None
             raise UserError(f"run {run.name}: {e}") from e
 
 
+def check_study(settings: Any) -> None:
+    """
+    Refuse, before a study is made or Ray starts, what every trial would reject: the flags, and the fixed
+    hyperparameters (``-params``, the grid file's) as a trial resolves them under the config entry. The
+    sampled ones were checked against the hyperparameter table with the search space.
+
+    :param settings: the study's :class:`~rcql_sb3.experiment.study.StudySettings`
+    """
+    try:
+        check_run_flags(settings.algo, settings.eval_freq, settings.eval_episodes, settings.device, None)
+        resolve_run(
+            settings.algo,
+            settings.dataset,
+            settings.env or dataset_env_ids([settings.dataset])[settings.dataset],
+            settings.seed,
+            settings.conf_file,
+            dict(settings.fixed),
+            settings.n_timesteps,
+        )
+    except USER_ERRORS as e:
+        raise UserError(f"study {settings.study_name}: {e}") from e
+
+
 def dataset_env_ids(datasets: Sequence[str]) -> dict[str, str | None]:
     """
     :param datasets: the grid's dataset ids (or folders)
@@ -313,6 +336,7 @@ def _run_optimize(args: argparse.Namespace, grid: Grid) -> int:
         score=args.score,
         verbose=max(0, args.verbose - 1),
     )
+    check_study(settings)
     if settings.seeds and settings.records_dir is None:
         print(
             "note: no --results: the trials' runs keep no records or checkpoints (a stopped trial restarts)"
