@@ -453,10 +453,19 @@ def test_multi_seed_study_tops_up_to_max_trials_with_the_defaults_first(tiny_dat
     assert entry["finetune"]["offline_fraction"] == 0.5 and "n_timesteps" not in entry["finetune"]
 
 
-def test_a_user_mistake_stops_a_multi_seed_study_at_its_first_trial(tiny_dataset_id, tmp_path, capsys):
+def test_a_user_mistake_stops_a_multi_seed_study_at_its_first_trial(
+    tiny_dataset_id, tmp_path, capsys, monkeypatch
+):
     optuna = pytest.importorskip("optuna")
     argv = _multi_seed_argv(tiny_dataset_id, tmp_path, "--n-trials", "5")
     argv.insert(argv.index("-params") + 1, "cql_alpah:3")
+    # a fixed value is refused before the study is made
+    assert sweep.main(argv) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "study multi: unknown hyperparameter 'cql_alpah'" in err, err
+    assert not (tmp_path / "study.db").exists()
+    # a mistake only a trial meets (one the checks before the study cannot see): the first trial stops it
+    monkeypatch.setattr(sweep, "check_study", lambda settings: None)
     assert sweep.main(argv) == 2
     err = capsys.readouterr().err
     assert "unknown hyperparameter 'cql_alpah'" in err.strip().splitlines()[-1]
@@ -579,6 +588,8 @@ def test_run_tuning_runs_the_study_rcql_sweep_runs(tmp_path, monkeypatch, benchm
         study_module, "optimize_grid", lambda settings, *a, **k: seen.append((settings, a, k))
     )
     monkeypatch.setattr(sweep, "optimize_grid", lambda settings, *a, **k: seen.append((settings, a, k)))
+    # the benchmark's dataset need not be here: nothing is trained, and the settings are what is compared
+    monkeypatch.setattr(sweep, "check_local_datasets", lambda *a, **k: None)
     run_tuning = benchmark_script("run_tuning")
     results, logs = tmp_path / "results", tmp_path / "logs"
     argv = ["run_tuning.py", "--results", str(results), "--logs", str(logs), "--max-trials-here", "1"]
