@@ -243,19 +243,57 @@ def check_runs(runs: Sequence[Any], env_ids: dict[str, str | None] | None = None
     env_ids = env_ids or {}
     for run in runs:
         k = run.kwargs
-        try:
-            check_run_flags(k["algo"], k["eval_freq"], k["eval_episodes"], k.get("device", "cpu"), None)
-            resolve_run(
-                k["algo"],
-                k["dataset"],
-                env_ids.get(k["dataset"]),
-                k["seed"],
-                k.get("conf_file"),
-                dict(k["hyperparams"]),
-                k["n_timesteps"],
-            )
-        except USER_ERRORS as e:
-            raise UserError(f"run {run.name}: {e}") from e
+        check_resolves(
+            f"run {run.name}",
+            k["algo"],
+            k["dataset"],
+            env_ids.get(k["dataset"]),
+            k["seed"],
+            k.get("conf_file"),
+            k["hyperparams"],
+            k["n_timesteps"],
+            k["eval_freq"],
+            k["eval_episodes"],
+            k.get("device", "cpu"),
+        )
+
+
+def check_resolves(
+    label: str,
+    algo: str,
+    dataset: str,
+    env_id: str | None,
+    seed: int | None,
+    conf_file: str | None,
+    hyperparams: dict[str, Any],
+    n_timesteps: int,
+    eval_freq: int,
+    eval_episodes: int,
+    device: str,
+) -> None:
+    """
+    Refuse one run's flags and hyperparameters as its worker resolves them (the config entry under
+    ``hyperparams``), before Ray starts: what :func:`check_runs` does for each run of a grid and
+    :func:`check_study` for every trial of a study.
+
+    :param label: what the error names first (``run <name>``, ``study <name>``)
+    :param algo: ``rcql``, ``cql`` or ``bc``
+    :param dataset: the dataset's id
+    :param env_id: its env's id where known here (the config's second lookup key), else None
+    :param seed: the run's seed
+    :param conf_file: the config file (None: ``zoo_configs/<algo>.yml``)
+    :param hyperparams: the values set over the config entry
+    :param n_timesteps: gradient steps
+    :param eval_freq: gradient steps between evaluations
+    :param eval_episodes: episodes per evaluation
+    :param device: torch device
+    :raises UserError: ``<label>: <what is wrong>``
+    """
+    try:
+        check_run_flags(algo, eval_freq, eval_episodes, device, None)
+        resolve_run(algo, dataset, env_id, seed, conf_file, dict(hyperparams), n_timesteps)
+    except USER_ERRORS as e:
+        raise UserError(f"{label}: {e}") from e
 
 
 def check_study(settings: Any) -> None:
@@ -266,19 +304,19 @@ def check_study(settings: Any) -> None:
 
     :param settings: the study's :class:`~rcql_sb3.experiment.study.StudySettings`
     """
-    try:
-        check_run_flags(settings.algo, settings.eval_freq, settings.eval_episodes, settings.device, None)
-        resolve_run(
-            settings.algo,
-            settings.dataset,
-            settings.env or dataset_env_ids([settings.dataset])[settings.dataset],
-            settings.seed,
-            settings.conf_file,
-            dict(settings.fixed),
-            settings.n_timesteps,
-        )
-    except USER_ERRORS as e:
-        raise UserError(f"study {settings.study_name}: {e}") from e
+    check_resolves(
+        f"study {settings.study_name}",
+        settings.algo,
+        settings.dataset,
+        settings.env or dataset_env_ids([settings.dataset])[settings.dataset],
+        settings.seed,
+        settings.conf_file,
+        settings.fixed,
+        settings.n_timesteps,
+        settings.eval_freq,
+        settings.eval_episodes,
+        settings.device,
+    )
 
 
 def dataset_env_ids(datasets: Sequence[str]) -> dict[str, str | None]:
