@@ -28,7 +28,8 @@ class BC(OfflineAlgorithmMixin, OffPolicyAlgorithm):
 
     :param policy: The policy model (``"MlpPolicy"`` = :class:`rcql_sb3.policies.BCPolicy`).
     :param env: The environment of the dataset (spaces and evaluation only; never stepped).
-    :param dataset: The offline dataset (same forms as RCQL's ``dataset``), or None to only predict.
+    :param dataset: The offline dataset (same forms as RCQL's ``dataset``; a D4RL-style mapping needs no
+        ``rewards``), or None to only predict.
     :param learning_rate: Learning rate (may be a schedule). CORL's BC default, 3e-4: at 1e-4 BC was
         far from converged within the benchmark's 10k steps (halfcheetah-expert 34 vs 84 at 3e-4).
     :param batch_size: Minibatch size.
@@ -45,6 +46,7 @@ class BC(OfflineAlgorithmMixin, OffPolicyAlgorithm):
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": BCPolicy}
     policy: BCPolicy
     hyperparameter_table = "bc"  # rcql_sb3/params.py
+    learns_from_rewards = False  # a D4RL-style mapping may leave out 'rewards'
 
     def __init__(
         self,

@@ -97,6 +97,8 @@ class StaticReplayBuffer(ReplayBuffer):
     :param download: download a Minari dataset that is not available locally
     :param std_floor: lower bound of ``obs_std``, so constant state dimensions do not blow up
     :param cluster_kwargs: further keyword arguments for :func:`rcql_sb3.clustering.cluster_states`
+    :param rewards_required: refuse a dataset without rewards; False lets a mapping leave them out
+        (zeros stand in and ``has_rewards`` is False: BC's buffer, which offline RL models refuse)
     """
 
     observations: np.ndarray
@@ -122,6 +124,7 @@ class StaticReplayBuffer(ReplayBuffer):
         download: bool = False,
         std_floor: float = 1e-3,
         cluster_kwargs: dict[str, Any] | None = None,
+        rewards_required: bool = True,
     ):
         if dataset is None:
             raise TypeError(
@@ -141,7 +144,11 @@ class StaticReplayBuffer(ReplayBuffer):
             raise ValueError(f"std_floor must be positive, got {std_floor}.")
         # Validation happens here, before anything is allocated (nothing half-built on bad input).
         data = load_dataset(
-            dataset, download=download, observation_space=observation_space, action_space=action_space
+            dataset,
+            download=download,
+            observation_space=observation_space,
+            action_space=action_space,
+            rewards_required=rewards_required,
         )
         n = len(data)
         # BaseBuffer, not ReplayBuffer.__init__: the latter would allocate a second full-size copy.
@@ -165,6 +172,7 @@ class StaticReplayBuffer(ReplayBuffer):
         self._next_obs = next_obs
         self._actions = scaled.astype(np.float32, copy=False)
         self.rewards = data.rewards.reshape(n, 1)
+        self.has_rewards = data.has_rewards
         self.dones = data.terminations.astype(np.float32).reshape(n, 1)
         self.timeouts = data.truncations.reshape(n, 1)
         self.next_indices = np.asarray(data.next_indices, dtype=np.int64)
@@ -206,6 +214,7 @@ class StaticReplayBuffer(ReplayBuffer):
         download: bool = False,
         std_floor: float = 1e-3,
         cluster_kwargs: dict[str, Any] | None = None,
+        rewards_required: bool = True,
     ) -> StaticReplayBuffer:
         """
         Build the buffer from a dataset in one vectorised pass.
@@ -221,6 +230,7 @@ class StaticReplayBuffer(ReplayBuffer):
         :param download: download a Minari dataset that is not available locally
         :param std_floor: lower bound of ``obs_std``
         :param cluster_kwargs: further keyword arguments for :func:`rcql_sb3.clustering.cluster_states`
+        :param rewards_required: refuse a dataset without rewards (False: BC's data, see the class)
         :return: the buffer
         """
         return cls(
@@ -234,6 +244,7 @@ class StaticReplayBuffer(ReplayBuffer):
             download=download,
             std_floor=std_floor,
             cluster_kwargs=cluster_kwargs,
+            rewards_required=rewards_required,
         )
 
     def for_model(
@@ -328,6 +339,7 @@ class StaticReplayBuffer(ReplayBuffer):
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         device = state.pop("_device")
+        state.setdefault("has_rewards", True)  # pickled before buffers could be built without rewards
         self.__dict__.update(state)
         try:
             self._device = get_device(device)

@@ -184,6 +184,7 @@ MODEL_SET_DATASET_ARGUMENTS = {
     "action_space": "the env's action space",
     "device": "the model's device= argument",
     "cluster_size": "the model's cluster_size= argument",
+    "rewards_required": "the algorithm (BC trains without rewards, RCQL does not)",
 }
 
 
@@ -250,6 +251,7 @@ def build_static_buffer(
     device: th.device,
     cluster_size: int | None,
     dataset_kwargs: dict[str, Any] | None,
+    rewards_required: bool = True,
 ) -> StaticReplayBuffer:
     """
     A :class:`StaticReplayBuffer` from any accepted dataset form, on ``device``.
@@ -260,10 +262,17 @@ def build_static_buffer(
     :param device: Torch device of the sampled tensors.
     :param cluster_size: Maximum members per state cluster (None: no clusters, the weights stay 1).
     :param dataset_kwargs: Extra arguments of ``StaticReplayBuffer.from_dataset`` (``download``, ...).
+    :param rewards_required: Refuse a dataset (or buffer) without rewards; False for BC.
     :return: a new buffer; from a buffer, :meth:`StaticReplayBuffer.for_model` (its transitions and
         clusters, its own stored Q and weights)
     """
     if isinstance(dataset, StaticReplayBuffer):
+        if rewards_required and not dataset.has_rewards:
+            raise DatasetError(
+                "This StaticReplayBuffer was built from a dataset without rewards (zeros stand in for them: "
+                "has_rewards=False, as a BC model builds one), and offline RL learns from rewards: pass a "
+                "dataset that has them."
+            )
         if cluster_size is not None and dataset.cluster_size is None:  # its weights would all be 1
             raise DatasetError(
                 "This StaticReplayBuffer was built without state clusters (cluster_size=None, as BC and "
@@ -290,6 +299,7 @@ def build_static_buffer(
         action_space=action_space,
         device=device,
         cluster_size=cluster_size,
+        rewards_required=rewards_required,
         **(dataset_kwargs or {}),
     )
 
@@ -359,6 +369,8 @@ class OfflineAlgorithmMixin:
     _learning_offline: bool = False
     #: the :mod:`rcql_sb3.params` table that checks this class's hyperparameters ("rcql", "bc")
     hyperparameter_table: str
+    #: whether the algorithm learns from rewards (BC does not: its dataset may leave them out)
+    learns_from_rewards: bool = True
 
     def __new__(cls, *args: Any, **kwargs: Any) -> Any:
         # Runs before __init__ binds its arguments: an unknown keyword gets a message that says where it
@@ -485,6 +497,7 @@ class OfflineAlgorithmMixin:
             self.device,
             self._buffer_cluster_size(),
             self.dataset_kwargs,
+            rewards_required=self.learns_from_rewards,
         )
 
     def set_env(self, env: Any, force_reset: bool = True) -> None:

@@ -25,6 +25,8 @@ from torch import nn
 
 import rcql_sb3
 from rcql_sb3 import BC, RCQL
+from rcql_sb3.data import DatasetError, load_dataset
+from rcql_sb3.evaluation import dataset_episode_returns
 from rcql_sb3.losses import critic_loss_terms
 from rcql_sb3.offline import TrainStats
 from rcql_sb3.policies import EnsembleCritic, squashed_gaussian_log_prob
@@ -716,6 +718,30 @@ def test_bc_learns_saves_and_predicts(env, tiny_dataset_id, tmp_path):
     model.save(tmp_path / "bc.zip")
     loaded = BC.load(tmp_path / "bc.zip", env=env, device="cpu")
     np.testing.assert_allclose(actions, loaded.predict(obs, deterministic=True)[0], atol=1e-6)
+
+
+def test_bc_trains_on_a_mapping_without_rewards_and_offline_rl_refuses_it(env, tiny_d4rl_mapping):
+    from rcql_sb3.params import HyperparameterError
+
+    without = {k: v for k, v in tiny_d4rl_mapping.items() if k != "rewards"}
+    # each built and trained in turn: the seed sets the global generators that learn draws from
+    models = [
+        BC("MlpPolicy", env, dataset=data, batch_size=32, seed=0, device="cpu").learn(20)
+        for data in (tiny_d4rl_mapping, without)
+    ]
+    # BC never reads the rewards: with the same seed it trains the same network without them
+    for a, b in zip(models[0].policy.parameters(), models[1].policy.parameters(), strict=True):
+        th.testing.assert_close(a, b, rtol=0, atol=0)
+    buffer = models[1].replay_buffer
+    assert models[0].replay_buffer.has_rewards and not buffer.has_rewards
+    with pytest.raises(DatasetError, match="no 'rewards' array, which offline RL learns from"):
+        RCQL("MlpPolicy", env, dataset=without, device="cpu")
+    with pytest.raises(DatasetError, match="built from a dataset without rewards"):
+        RCQL("MlpPolicy", env, dataset=buffer, device="cpu")
+    with pytest.raises(DatasetError, match="has no rewards"):
+        dataset_episode_returns(load_dataset(without, rewards_required=False))
+    with pytest.raises(HyperparameterError, match="'rewards_required', which the algorithm"):
+        RCQL("MlpPolicy", env, dataset=without, dataset_kwargs=dict(rewards_required=False))
 
 
 def test_bc_builds_no_state_clusters(env, tiny_dataset_id, monkeypatch):

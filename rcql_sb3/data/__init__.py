@@ -75,6 +75,7 @@ def load_dataset(
     download: bool = False,
     observation_space: spaces.Space | None = None,
     action_space: spaces.Space | None = None,
+    rewards_required: bool = True,
 ) -> TransitionData:
     """
     Load and validate an offline dataset (checks and the action-clipping policy in the module
@@ -99,6 +100,8 @@ def load_dataset(
     :param download: download a Minari dataset that is not in the local root
     :param observation_space: the env's observation space; the dataset must match it
     :param action_space: the env's action space; the dataset must match it
+    :param rewards_required: refuse a dataset without rewards. With False a mapping may leave out
+        ``rewards``: zeros stand in and the result's ``has_rewards`` is False (BC's data).
     :return: the validated dataset (float32 arrays, the given spaces when passed)
     """
     if observation_space is not None:
@@ -110,13 +113,18 @@ def load_dataset(
     elif isinstance(dataset, (str, os.PathLike)):
         data = from_minari(open_minari(dataset, download))
     elif isinstance(dataset, Mapping):
-        data = from_mapping(dataset, observation_space, action_space)
+        data = from_mapping(dataset, observation_space, action_space, rewards_required)
     elif is_minari_dataset(dataset):
         data = from_minari(dataset)
     else:
         raise TypeError(
             f"Cannot load a dataset from {type(dataset).__name__}: pass a Minari id, a minari.MinariDataset, "
             "a D4RL-style mapping of arrays or a TransitionData."
+        )
+    if rewards_required and not data.has_rewards:
+        raise DatasetError(
+            "This TransitionData has no rewards (zeros stand in for them: has_rewards=False), which "
+            "offline RL learns from; only BC trains without them."
         )
     return validate(data, observation_space, action_space)
 

@@ -187,7 +187,9 @@ def validate(
             truncs[-1] = True
         next_indices = None
     arrays = (obs, actions, rewards, next_obs, terms, truncs)
-    return TransitionData.from_arrays(arrays, obs_space, act_space, data.info, next_indices)
+    return TransitionData.from_arrays(
+        arrays, obs_space, act_space, data.info, next_indices, has_rewards=data.has_rewards
+    )
 
 
 def _clip_actions(actions: np.ndarray, action_space: spaces.Box) -> np.ndarray:

@@ -98,7 +98,10 @@ def dataset_episode_returns(data: Any) -> np.ndarray:
 
     :param data: a ``rcql_sb3.data.TransitionData``
     :return: (n_episodes,) returns
+    :raises DatasetError: for data without rewards (``has_rewards=False``)
     """
+    if not getattr(data, "has_rewards", True):
+        raise DatasetError("The dataset has no rewards (has_rewards=False), so its episodes have no returns.")
     ends = np.asarray(data.terminations, dtype=bool) | np.asarray(data.truncations, dtype=bool)
     return episode_returns(data.rewards, ends)
 

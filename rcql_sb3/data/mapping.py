@@ -33,11 +33,23 @@ def _pick(mapping: Mapping, names: Sequence[str], required: bool = True) -> np.n
 
 
 def from_mapping(
-    mapping: Mapping, observation_space: spaces.Space | None, action_space: spaces.Space | None
+    mapping: Mapping,
+    observation_space: spaces.Space | None,
+    action_space: spaces.Space | None,
+    rewards_required: bool = True,
 ) -> TransitionData:
     obs = _pick(mapping, ["observations"])
     actions = _pick(mapping, ["actions"])
-    rewards = _pick(mapping, ["rewards"])
+    rewards = _pick(mapping, ["rewards"], required=False)
+    has_rewards = rewards is not None
+    if not has_rewards:
+        if rewards_required:
+            raise DatasetError(
+                "The dataset mapping has no 'rewards' array, which offline RL learns from (keys present: "
+                f"{sorted(map(str, mapping))}); only BC trains without them."
+            )
+        # zeros in their place, marked as such (TransitionData.has_rewards): BC never reads them
+        rewards = np.zeros(len(obs), dtype=np.float32)
     terms = _pick(mapping, ["terminals", "terminations"])
     next_obs = _pick(mapping, ["next_observations"], required=False)
     truncs = _pick(mapping, ["timeouts", "truncations"], required=False)
@@ -123,7 +135,7 @@ def from_mapping(
         ref_max_score=optional_float(mapping.get("ref_max_score"), "ref_max_score", "The dataset mapping"),
     )
     return TransitionData.from_arrays(
-        (obs, actions, rewards, next_obs, terms, truncs), obs_space, act_space, info
+        (obs, actions, rewards, next_obs, terms, truncs), obs_space, act_space, info, has_rewards=has_rewards
     )
 
 

@@ -34,6 +34,8 @@ class TransitionData:
     :param next_indices: (N,) int64 index of the next transition of the same episode, -1 at episode
         ends. ``None`` derives it from ``terminations | truncations`` (episodes stored contiguously).
     :param env_spec: the env's ``EnvSpec`` as JSON (Minari's ``env_spec`` metadata), when known
+    :param has_rewards: False where the dataset had no rewards and ``rewards`` holds zeros in their
+        place (a mapping loaded with ``rewards_required=False``, as BC loads its data)
     """
 
     observations: np.ndarray
@@ -50,6 +52,7 @@ class TransitionData:
     ref_max_score: float | None = None
     next_indices: np.ndarray | None = None
     env_spec: str | None = None
+    has_rewards: bool = True
 
     def __post_init__(self) -> None:
         if self.next_indices is None and len(self.terminations) == len(self.truncations):
@@ -63,6 +66,7 @@ class TransitionData:
         action_space: spaces.Box,
         info: DatasetInfo,
         next_indices: np.ndarray | None = None,
+        has_rewards: bool = True,
     ) -> TransitionData:
         """
         :param arrays: ``(observations, actions, rewards, next_observations, terminations, truncations)``
@@ -70,6 +74,7 @@ class TransitionData:
         :param action_space: the action space
         :param info: the dataset's ids, env and reference scores (its sizes are the arrays')
         :param next_indices: successor indices (None: derived from the episode ends)
+        :param has_rewards: False where zeros stand in for rewards the dataset did not have
         :return: the transitions
         """
         return cls(
@@ -82,6 +87,7 @@ class TransitionData:
             ref_max_score=info.ref_max_score,
             next_indices=next_indices,
             env_spec=info.env_spec,
+            has_rewards=has_rewards,
         )
 
     def __len__(self) -> int:
