@@ -509,6 +509,8 @@ def check_hyperparams(
     table = hyperparameters(algo, config=config)
     if isinstance(values.get("device"), str):
         check_device(values["device"])
+    if not config and values.get("tensorboard_log") is not None:
+        check_tensorboard_installed(values["tensorboard_log"])
     checked = dict(values)
     for name, value in values.items():
         if name in table:
@@ -516,6 +518,28 @@ def check_hyperparams(
         elif on_unknown is not None:
             on_unknown(name)
     return checked
+
+
+def tensorboard_installed() -> bool:
+    """:return: whether SB3 can write TensorBoard event files here (the ``tensorboard`` package)."""
+    import importlib.util
+
+    return importlib.util.find_spec("tensorboard") is not None
+
+
+def check_tensorboard_installed(tensorboard_log: Any) -> None:
+    """
+    Refuse ``tensorboard_log`` without tensorboard before the dataset is loaded and clustered: SB3
+    would raise only when ``learn`` sets up its logger.
+
+    :param tensorboard_log: the constructor's (or ``load``'s) ``tensorboard_log``, not None
+    :raises ImportError: where tensorboard is not installed (the class SB3 raises)
+    """
+    if not tensorboard_installed():
+        raise ImportError(
+            f"tensorboard_log={os.fspath(tensorboard_log)!r} needs tensorboard, which is not installed: "
+            "pip install tensorboard, or leave tensorboard_log=None."
+        )
 
 
 def check_device(device: str) -> None:

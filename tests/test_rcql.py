@@ -528,6 +528,25 @@ def test_load_checks_the_hyperparameters_it_replaces(env, tiny_dataset_id, tmp_p
         BC.load(tmp_path / "m", batch_size=0)
 
 
+def test_tensorboard_log_without_tensorboard_fails_before_the_dataset_is_read(env, tmp_path, monkeypatch):
+    from rcql_sb3 import params
+
+    monkeypatch.setattr(params, "tensorboard_installed", lambda: False)
+    missing = "nobody/nothing-v0"  # reading it would raise FileNotFoundError: the check comes first
+    for cls in (RCQL, BC):
+        with pytest.raises(
+            ImportError, match=r"tensorboard_log='tb' needs tensorboard.*pip install tensorboard"
+        ):
+            cls("MlpPolicy", env, dataset=missing, tensorboard_log="tb")
+    BC("MlpPolicy", env, device="cpu").save(tmp_path / "bc")
+    with pytest.raises(ImportError, match="needs tensorboard"):
+        BC.load(tmp_path / "bc", tensorboard_log=tmp_path / "tb")
+    monkeypatch.setattr(params, "tensorboard_installed", lambda: True)
+    assert BC.load(tmp_path / "bc", tensorboard_log="tb").tensorboard_log == "tb"
+    with pytest.raises(FileNotFoundError, match=missing):
+        RCQL("MlpPolicy", env, dataset=missing, tensorboard_log="tb")
+
+
 def test_sb3_users_trip_ups_fail_at_once_and_say_what_to_do(env, tiny_dataset_id, tmp_path):
     """Found by an SB3-API probe: each of these used to fail late (after the behavior pre-training) or
     with SB3's bare assertion, or pass silently."""

@@ -9,16 +9,13 @@ from typing import Any
 import numpy as np
 
 from rcql_sb3.experiment.errors import UserError
+from rcql_sb3.params import tensorboard_installed
 
 
 def check_tensorboard(tensorboard_log: str | None) -> None:
     """Fail in one line, before a run folder is made, when TensorBoard logging is asked for without it."""
-    if tensorboard_log is None:
-        return
-    try:
-        import tensorboard  # noqa: F401
-    except ImportError as e:
-        raise UserError("--tensorboard-log needs tensorboard: pip install tensorboard") from e
+    if tensorboard_log is not None and not tensorboard_installed():
+        raise UserError("--tensorboard-log needs tensorboard: pip install tensorboard")
 
 
 def make_logger(run_path: Path, tensorboard_log: str | None, tb_name: str, verbose: int) -> Any:
