@@ -489,3 +489,35 @@ def test_shared_benchmark_dataset_loads(monkeypatch):
     # Episodes end by termination or by the 1000-step limit; both kinds occur in this tier.
     assert data.terminations.any() and data.truncations.any()
     assert data.num_episodes == minari.load_dataset("bench/hopper/medium-v0").total_episodes
+
+
+def test_the_readme_reads_a_d4rl_hdf5_file(tmp_path, monkeypatch):
+    import re
+
+    import h5py
+
+    # a file in D4RL's layout: the top-level arrays, and the infos/ and metadata/ groups beside them
+    n, rng = 300, np.random.default_rng(0)
+    states = rng.normal(size=(n + 3, 11)).astype(np.float32)
+    ends = np.arange(n) % 100 == 99
+    with h5py.File(tmp_path / "hopper_medium-v2.hdf5", "w") as f:
+        f["observations"] = states[:n]
+        f["next_observations"] = states[1 : n + 1]
+        f["actions"] = rng.uniform(-1, 1, size=(n, 3)).astype(np.float32)
+        f["rewards"] = np.ones(n, dtype=np.float32)
+        f["terminals"] = np.zeros(n, dtype=bool)
+        f["timeouts"] = ends
+        f["infos/qpos"] = np.zeros((n, 6))
+        f["metadata/algorithm"] = "SAC"
+    readme = (REPO_ROOT / "README.md").read_text()
+    snippet = re.search(r"### D4RL's own files.*?```python\n(.*?)```", readme, re.S).group(1)
+    monkeypatch.chdir(tmp_path)
+    scope: dict = {}
+    with warnings.catch_warnings():
+        warnings.simplefilter("error", UserWarning)  # no unflagged episode ends, nothing clipped
+        exec(compile(snippet, "README.md", "exec"), scope)
+    model = scope["model"]
+    assert model.dataset_info.dataset_id == "d4rl/hopper-medium-v2"
+    assert (model.dataset_info.ref_min_score, model.dataset_info.ref_max_score) == (-20.272305, 3234.3)
+    assert model.replay_buffer.size() == n and model.dataset_info.n_episodes == 3
+    np.testing.assert_array_equal(model.replay_buffer.timeouts[:, 0], ends)
