@@ -12,7 +12,15 @@ import numpy as np
 import pytest
 from gymnasium import spaces
 
-from rcql_sb3.data import DatasetError, DatasetInfo, load_dataset, recover_env, write_minari_dataset
+from rcql_sb3.data import (
+    DatasetError,
+    DatasetInfo,
+    dataset_env_id,
+    dataset_path,
+    load_dataset,
+    recover_env,
+    write_minari_dataset,
+)
 
 REPO_ROOT = Path(__file__).resolve().parents[1]
 
@@ -329,6 +337,14 @@ def test_a_path_or_a_typo_gets_its_own_message(tiny_dataset_id, minari_root, tmp
     for path in (tmp_path, tmp_path / "main_data.hdf5"):
         with pytest.raises(FileNotFoundError, match="is not a Minari dataset folder: give the folder"):
             load_dataset(str(path))
+    # an HDF5 file of its own (D4RL's) is pointed to the D4RL-style dict, a Minari data file opens
+    d4rl_file = tmp_path / "hopper_medium-v2.hdf5"
+    d4rl_file.write_bytes(b"")
+    with pytest.raises(DatasetError, match="is an HDF5 file, not a Minari dataset folder. A D4RL file"):
+        load_dataset(str(d4rl_file))
+    data_file = dataset_path(tiny_dataset_id) / "data" / "main_data.hdf5"
+    assert len(load_dataset(data_file)) == len(load_dataset(tiny_dataset_id))
+    assert dataset_env_id(data_file) == "Hopper-v5"  # so RCQL(policy, None, dataset=data_file) has its env
     typo = tiny_dataset_id[:-4] + "X" + tiny_dataset_id[-3:]  # one letter off
     with pytest.raises(FileNotFoundError, match=f"Did you mean '{tiny_dataset_id}'"):
         load_dataset(typo)

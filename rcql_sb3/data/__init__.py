@@ -85,7 +85,7 @@ def load_dataset(
 
         - a Minari dataset id (``"bench/hopper/medium-v0"``), looked up in the local root
           (:func:`minari_root`) and downloaded only when ``download=True``; a path to a Minari
-          dataset directory also works;
+          dataset directory (or to its ``data/main_data.hdf5``) also works;
         - a ``minari.MinariDataset``;
         - a D4RL-style mapping of arrays: ``observations``, ``actions``, ``rewards``,
           ``terminals`` (or ``terminations``), ``timeouts`` (or ``truncations``) and optionally
@@ -148,7 +148,7 @@ def dataset_env_id(dataset: Any) -> str | None:
         if isinstance(dataset, Mapping):
             return str(dataset["env_id"]) if dataset.get("env_id") else None
         if isinstance(dataset, (str, os.PathLike)):
-            if not (os.path.isdir(dataset) or is_local(str(dataset))):
+            if not (os.path.exists(dataset) or is_local(str(dataset))):  # a folder, or its data file
                 dataset = shipped_dataset_path(str(dataset))  # nothing is downloaded or copied
                 if dataset is None:
                     return None

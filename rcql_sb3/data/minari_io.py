@@ -160,7 +160,8 @@ def open_minari(dataset_id: str | os.PathLike, download: bool = False) -> minari
     Open a Minari dataset (its metadata; the data file is read by :func:`from_minari`).
 
     :param dataset_id: a Minari id, looked up in :func:`minari_root` (a dataset the package ships is
-        copied there first, :func:`ensure_dataset`), or the path of a dataset folder
+        copied there first, :func:`ensure_dataset`), or the path of a dataset folder (or of its
+        data file, ``data/main_data.hdf5``)
     :param download: download a dataset that is not in the local root
     :return: the dataset
     """
@@ -173,6 +174,14 @@ def open_minari(dataset_id: str | os.PathLike, download: bool = False) -> minari
         return minari.MinariDataset(as_path)
     if as_path.is_dir() and (as_path / "data" / "metadata.json").exists():
         return minari.MinariDataset(as_path / "data")
+    if as_path.is_file() and (as_path.parent / "metadata.json").exists():
+        return minari.MinariDataset(as_path.parent)  # a Minari dataset's own data file, main_data.hdf5
+    if as_path.is_file() and as_path.suffix in (".hdf5", ".h5"):
+        raise DatasetError(
+            f"{dataset_id!r} is an HDF5 file, not a Minari dataset folder. A D4RL file "
+            "(hopper_medium-v2.hdf5): read its arrays with h5py into a D4RL-style dict and pass that "
+            '(README, "D4RL\'s own files"); a Minari dataset: give the folder that holds data/metadata.json.'
+        )
     if as_path.is_absolute() or as_path.exists() or dataset_id.startswith(".") or as_path.suffix:
         raise FileNotFoundError(
             f"{dataset_id!r} is not a Minari dataset folder: give the folder that holds data/metadata.json "
