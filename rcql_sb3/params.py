@@ -505,18 +505,20 @@ def check_hyperparams(
     :param on_unknown: Called with each name the table does not hold (e.g. to reject it).
     :return: the values, coerced where asked.
     :raises HyperparameterError: for the first value that is not allowed.
+    :raises ImportError: for a ``tensorboard_log`` without tensorboard installed (not with ``config``).
     """
     table = hyperparameters(algo, config=config)
     if isinstance(values.get("device"), str):
         check_device(values["device"])
-    if not config and values.get("tensorboard_log") is not None:
-        check_tensorboard_installed(values["tensorboard_log"])
     checked = dict(values)
     for name, value in values.items():
         if name in table:
             checked[name] = table[name].check(value, coerce=coerce)
         elif on_unknown is not None:
             on_unknown(name)
+    # after its type check: a constructor's (or load's) value, not a config's (-tb sets it there)
+    if not config and checked.get("tensorboard_log") is not None:
+        check_tensorboard_installed(checked["tensorboard_log"])
     return checked
 
 

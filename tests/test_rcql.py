@@ -530,6 +530,7 @@ def test_load_checks_the_hyperparameters_it_replaces(env, tiny_dataset_id, tmp_p
 
 def test_tensorboard_log_without_tensorboard_fails_before_the_dataset_is_read(env, tmp_path, monkeypatch):
     from rcql_sb3 import params
+    from rcql_sb3.params import HyperparameterError
 
     monkeypatch.setattr(params, "tensorboard_installed", lambda: False)
     missing = "nobody/nothing-v0"  # reading it would raise FileNotFoundError: the check comes first
@@ -538,6 +539,8 @@ def test_tensorboard_log_without_tensorboard_fails_before_the_dataset_is_read(en
             ImportError, match=r"tensorboard_log='tb' needs tensorboard.*pip install tensorboard"
         ):
             cls("MlpPolicy", env, dataset=missing, tensorboard_log="tb")
+    with pytest.raises(HyperparameterError, match="tensorboard_log=5 is invalid"):  # the type first
+        RCQL("MlpPolicy", env, dataset=missing, tensorboard_log=5)
     BC("MlpPolicy", env, device="cpu").save(tmp_path / "bc")
     with pytest.raises(ImportError, match="needs tensorboard"):
         BC.load(tmp_path / "bc", tensorboard_log=tmp_path / "tb")
