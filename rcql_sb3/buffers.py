@@ -97,8 +97,10 @@ class StaticReplayBuffer(ReplayBuffer):
     :param download: download a Minari dataset that is not available locally
     :param std_floor: lower bound of ``obs_std``, so constant state dimensions do not blow up
     :param cluster_kwargs: further keyword arguments for :func:`rcql_sb3.clustering.cluster_states`
-    :param rewards_required: refuse a dataset without rewards; False lets a mapping leave them out
-        (zeros stand in and ``has_rewards`` is False: BC's buffer, which offline RL models refuse)
+    :param rewards_required: refuse a dataset that offline RL cannot learn from; False (BC's data) lets
+        a mapping leave out the rewards (zeros stand in and ``has_rewards`` is False) and the episode
+        ends (``terminals``, or both ``timeouts`` and ``next_observations``: ``has_episodes`` is False,
+        see :class:`~rcql_sb3.data.TransitionData`). Offline RL models refuse such a buffer.
     """
 
     observations: np.ndarray
@@ -173,6 +175,7 @@ class StaticReplayBuffer(ReplayBuffer):
         self._actions = scaled.astype(np.float32, copy=False)
         self.rewards = data.rewards.reshape(n, 1)
         self.has_rewards = data.has_rewards
+        self.has_episodes = data.has_episodes
         self.dones = data.terminations.astype(np.float32).reshape(n, 1)
         self.timeouts = data.truncations.reshape(n, 1)
         self.next_indices = np.asarray(data.next_indices, dtype=np.int64)
@@ -230,7 +233,8 @@ class StaticReplayBuffer(ReplayBuffer):
         :param download: download a Minari dataset that is not available locally
         :param std_floor: lower bound of ``obs_std``
         :param cluster_kwargs: further keyword arguments for :func:`rcql_sb3.clustering.cluster_states`
-        :param rewards_required: refuse a dataset without rewards (False: BC's data, see the class)
+        :param rewards_required: refuse a dataset that offline RL cannot learn from (False: BC's data,
+            see the class)
         :return: the buffer
         """
         return cls(
@@ -339,7 +343,9 @@ class StaticReplayBuffer(ReplayBuffer):
 
     def __setstate__(self, state: dict[str, Any]) -> None:
         device = state.pop("_device")
-        state.setdefault("has_rewards", True)  # pickled before buffers could be built without rewards
+        # pickled before buffers could be built without rewards or episode ends
+        state.setdefault("has_rewards", True)
+        state.setdefault("has_episodes", True)
         self.__dict__.update(state)
         try:
             self._device = get_device(device)

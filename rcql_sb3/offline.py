@@ -184,7 +184,7 @@ MODEL_SET_DATASET_ARGUMENTS = {
     "action_space": "the env's action space",
     "device": "the model's device= argument",
     "cluster_size": "the model's cluster_size= argument",
-    "rewards_required": "the algorithm (BC trains without rewards, RCQL does not)",
+    "rewards_required": "the algorithm (BC trains without rewards or episode ends, RCQL does not)",
 }
 
 
@@ -262,7 +262,7 @@ def build_static_buffer(
     :param device: Torch device of the sampled tensors.
     :param cluster_size: Maximum members per state cluster (None: no clusters, the weights stay 1).
     :param dataset_kwargs: Extra arguments of ``StaticReplayBuffer.from_dataset`` (``download``, ...).
-    :param rewards_required: Refuse a dataset (or buffer) without rewards; False for BC.
+    :param rewards_required: Refuse a dataset (or buffer) without rewards or episode ends; False for BC.
     :return: a new buffer; from a buffer, :meth:`StaticReplayBuffer.for_model` (its transitions and
         clusters, its own stored Q and weights)
     """
@@ -272,6 +272,13 @@ def build_static_buffer(
                 "This StaticReplayBuffer was built from a dataset without rewards (zeros stand in for them: "
                 "has_rewards=False, as a BC model builds one), and offline RL learns from rewards: pass a "
                 "dataset that has them."
+            )
+        if rewards_required and not dataset.has_episodes:
+            raise DatasetError(
+                "This StaticReplayBuffer was built from a dataset that does not say where its episodes end "
+                "(has_episodes=False, as a BC model builds one from observations and actions alone), and "
+                "offline RL bootstraps through them: pass a dataset with 'terminals' and 'timeouts' (or "
+                "'next_observations')."
             )
         if cluster_size is not None and dataset.cluster_size is None:  # its weights would all be 1
             raise DatasetError(

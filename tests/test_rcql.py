@@ -742,24 +742,61 @@ def test_bc_learns_saves_and_predicts(env, tiny_dataset_id, tmp_path):
     np.testing.assert_allclose(actions, loaded.predict(obs, deterministic=True)[0], atol=1e-6)
 
 
-def test_bc_trains_on_a_mapping_without_rewards_and_offline_rl_refuses_it(env, tiny_d4rl_mapping):
+def test_bc_trains_on_observations_and_actions_alone_and_offline_rl_refuses_them(env, tiny_d4rl_mapping):
     from rcql_sb3.params import HyperparameterError
 
-    without = {k: v for k, v in tiny_d4rl_mapping.items() if k != "rewards"}
+    def leave_out(*names):
+        return {k: v for k, v in tiny_d4rl_mapping.items() if k not in names}
+
+    without = leave_out("rewards")
+    bare = leave_out("rewards", "terminals", "timeouts", "next_observations")  # (s, a) pairs, as demos
+    variants = {
+        "full": tiny_d4rl_mapping,
+        "no rewards": without,
+        "no terminals": leave_out("terminals"),
+        "terminals alone": leave_out("rewards", "timeouts", "next_observations"),
+        "bare": bare,
+    }
     # each built and trained in turn: the seed sets the global generators that learn draws from
-    models = [
-        BC("MlpPolicy", env, dataset=data, batch_size=32, seed=0, device="cpu").learn(20)
-        for data in (tiny_d4rl_mapping, without)
-    ]
-    # BC never reads the rewards: with the same seed it trains the same network without them
-    for a, b in zip(models[0].policy.parameters(), models[1].policy.parameters(), strict=True):
-        th.testing.assert_close(a, b, rtol=0, atol=0)
-    buffer = models[1].replay_buffer
-    assert models[0].replay_buffer.has_rewards and not buffer.has_rewards
+    models = {
+        name: BC("MlpPolicy", env, dataset=data, batch_size=32, seed=0, device="cpu").learn(20)
+        for name, data in variants.items()
+    }
+    # BC reads only observations and actions: with the same seed it trains the same network on each
+    # form, none of them losing a row
+    n = len(tiny_d4rl_mapping["actions"])
+    for name, model in models.items():
+        assert model.replay_buffer.size() == n, name
+        for a, b in zip(models["full"].policy.parameters(), model.policy.parameters(), strict=True):
+            th.testing.assert_close(a, b, rtol=0, atol=0, msg=name)
+    flags = {name: (m.replay_buffer.has_rewards, m.replay_buffer.has_episodes) for name, m in models.items()}
+    assert flags == {
+        "full": (True, True),
+        "no rewards": (False, True),
+        "no terminals": (True, False),
+        "terminals alone": (False, False),
+        "bare": (False, False),
+    }
+    # nothing in the bare form is taken for a successor: every transition is its own cut episode
+    bare_data = load_dataset(bare, rewards_required=False)
+    assert bare_data.truncations.all() and not bare_data.terminations.any()
+    np.testing.assert_array_equal(bare_data.next_observations, bare_data.observations)
+
     with pytest.raises(DatasetError, match="no 'rewards' array, which offline RL learns from"):
         RCQL("MlpPolicy", env, dataset=without, device="cpu")
+    with pytest.raises(DatasetError, match="no 'terminals' / 'terminations' array"):
+        RCQL("MlpPolicy", env, dataset=leave_out("terminals"), device="cpu")
     with pytest.raises(DatasetError, match="built from a dataset without rewards"):
-        RCQL("MlpPolicy", env, dataset=buffer, device="cpu")
+        RCQL("MlpPolicy", env, dataset=models["no rewards"].replay_buffer, device="cpu")
+    with pytest.raises(DatasetError, match="does not say where its episodes end"):
+        RCQL("MlpPolicy", env, dataset=models["no terminals"].replay_buffer, device="cpu")
+    with pytest.raises(DatasetError, match="does not say where its episodes end"):
+        RCQL(
+            "MlpPolicy",
+            env,
+            dataset=load_dataset(leave_out("terminals"), rewards_required=False),
+            device="cpu",
+        )
     with pytest.raises(DatasetError, match="has no rewards"):
         dataset_episode_returns(load_dataset(without, rewards_required=False))
     with pytest.raises(HyperparameterError, match="'rewards_required', which the algorithm"):

@@ -100,8 +100,10 @@ def load_dataset(
     :param download: download a Minari dataset that is not in the local root
     :param observation_space: the env's observation space; the dataset must match it
     :param action_space: the env's action space; the dataset must match it
-    :param rewards_required: refuse a dataset without rewards. With False a mapping may leave out
-        ``rewards``: zeros stand in and the result's ``has_rewards`` is False (BC's data).
+    :param rewards_required: refuse a dataset that offline RL cannot learn from. With False (BC's
+        data) a mapping needs only ``observations`` and ``actions``: without ``rewards`` zeros stand in
+        and the result's ``has_rewards`` is False; without ``terminals``, or without both ``timeouts``
+        and ``next_observations``, its ``has_episodes`` is False (see :class:`TransitionData`).
     :return: the validated dataset (float32 arrays, the given spaces when passed)
     """
     if observation_space is not None:
@@ -125,6 +127,12 @@ def load_dataset(
         raise DatasetError(
             "This TransitionData has no rewards (zeros stand in for them: has_rewards=False), which "
             "offline RL learns from; only BC trains without them."
+        )
+    if rewards_required and not data.has_episodes:
+        raise DatasetError(
+            "This TransitionData does not say where its episodes end (has_episodes=False: it was loaded "
+            "for BC from a mapping without 'terminals', or without both 'timeouts' and "
+            "'next_observations'), and offline RL bootstraps through them; only BC trains on it."
         )
     return validate(data, observation_space, action_space)
 

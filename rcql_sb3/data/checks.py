@@ -188,7 +188,13 @@ def validate(
         next_indices = None
     arrays = (obs, actions, rewards, next_obs, terms, truncs)
     return TransitionData.from_arrays(
-        arrays, obs_space, act_space, data.info, next_indices, has_rewards=data.has_rewards
+        arrays,
+        obs_space,
+        act_space,
+        data.info,
+        next_indices,
+        has_rewards=data.has_rewards,
+        has_episodes=data.has_episodes,
     )
 
 

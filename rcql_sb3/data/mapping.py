@@ -50,16 +50,25 @@ def from_mapping(
             )
         # zeros in their place, marked as such (TransitionData.has_rewards): BC never reads them
         rewards = np.zeros(len(obs), dtype=np.float32)
-    terms = _pick(mapping, ["terminals", "terminations"])
+    # BC's data (rewards_required=False) needs observations and actions alone: what it lacks of the
+    # episodes is filled in and marked (has_episodes=False), so that offline RL refuses it
+    terms = _pick(mapping, ["terminals", "terminations"], required=rewards_required)
     next_obs = _pick(mapping, ["next_observations"], required=False)
     truncs = _pick(mapping, ["timeouts", "truncations"], required=False)
+    has_episodes = terms is not None and (truncs is not None or next_obs is not None)
+    if terms is None:
+        terms = np.zeros(len(obs), dtype=bool)
     if truncs is None and next_obs is None:
-        raise DatasetError(
-            "The dataset mapping has neither 'timeouts' (True where an episode was cut by its time limit; "
-            "'truncations' also works) nor 'next_observations', so its episode ends cannot be told: add "
-            f"one of them (keys present: {sorted(map(str, mapping))})."
-        )
-    if truncs is None:
+        if rewards_required:
+            raise DatasetError(
+                "The dataset mapping has neither 'timeouts' (True where an episode was cut by its time "
+                "limit; 'truncations' also works) nor 'next_observations', so its episode ends cannot be "
+                f"told: add one of them (keys present: {sorted(map(str, mapping))})."
+            )
+        # every transition cut where it stands: no row is taken for another's successor, none dropped
+        next_obs = obs
+        truncs = np.ones(len(terms), dtype=bool)
+    elif truncs is None:
         # d4rl.qlearning_dataset's form: the next observations are the bootstrap targets, and the ends
         # it does not flag are found below (_mark_unflagged_ends)
         truncs = np.zeros(len(terms), dtype=bool)
@@ -126,7 +135,7 @@ def from_mapping(
         obs, actions, rewards, next_obs, terms, truncs = _derive_next_observations(
             obs, actions, rewards, terms, truncs
         )
-    else:
+    elif has_episodes:
         truncs = _mark_unflagged_ends(obs, next_obs, terms, truncs)
     info = DatasetInfo(
         dataset_id=mapping.get("dataset_id"),
@@ -135,7 +144,12 @@ def from_mapping(
         ref_max_score=optional_float(mapping.get("ref_max_score"), "ref_max_score", "The dataset mapping"),
     )
     return TransitionData.from_arrays(
-        (obs, actions, rewards, next_obs, terms, truncs), obs_space, act_space, info, has_rewards=has_rewards
+        (obs, actions, rewards, next_obs, terms, truncs),
+        obs_space,
+        act_space,
+        info,
+        has_rewards=has_rewards,
+        has_episodes=has_episodes,
     )
 
 

@@ -36,6 +36,12 @@ class TransitionData:
     :param env_spec: the env's ``EnvSpec`` as JSON (Minari's ``env_spec`` metadata), when known
     :param has_rewards: False where the dataset had no rewards and ``rewards`` holds zeros in their
         place (a mapping loaded with ``rewards_required=False``, as BC loads its data)
+    :param has_episodes: False where the dataset did not say how its episodes go on (a mapping loaded
+        with ``rewards_required=False`` without ``terminals``, or without both ``timeouts`` and
+        ``next_observations``): ``terminations`` are then zeros where the mapping had none, and without
+        either way to find the next observations ``next_observations`` repeats ``observations`` and
+        every transition is cut (a truncation). BC reads only observations and actions; offline RL
+        refuses such data.
     """
 
     observations: np.ndarray
@@ -53,6 +59,7 @@ class TransitionData:
     next_indices: np.ndarray | None = None
     env_spec: str | None = None
     has_rewards: bool = True
+    has_episodes: bool = True
 
     def __post_init__(self) -> None:
         if self.next_indices is None and len(self.terminations) == len(self.truncations):
@@ -67,6 +74,7 @@ class TransitionData:
         info: DatasetInfo,
         next_indices: np.ndarray | None = None,
         has_rewards: bool = True,
+        has_episodes: bool = True,
     ) -> TransitionData:
         """
         :param arrays: ``(observations, actions, rewards, next_observations, terminations, truncations)``
@@ -75,6 +83,7 @@ class TransitionData:
         :param info: the dataset's ids, env and reference scores (its sizes are the arrays')
         :param next_indices: successor indices (None: derived from the episode ends)
         :param has_rewards: False where zeros stand in for rewards the dataset did not have
+        :param has_episodes: False where the dataset did not say where its episodes end (see the class)
         :return: the transitions
         """
         return cls(
@@ -88,6 +97,7 @@ class TransitionData:
             next_indices=next_indices,
             env_spec=info.env_spec,
             has_rewards=has_rewards,
+            has_episodes=has_episodes,
         )
 
     def __len__(self) -> int:
