@@ -14,9 +14,10 @@ the table of all result files is printed at the end (``--table-only`` prints it 
 
     python benchmarks/bench_finetune.py --minari-path ../shared/minari
 
-The offline phase checkpoints every ``--eval-freq`` gradient steps into ``<results>/checkpoints/`` and a
-rerun resumes it; the online phase keeps no checkpoints, so a run stopped there fine-tunes again from
-its offline model (at most one online phase lost).
+The offline phase checkpoints every ``--eval-freq`` gradient steps into ``<results>/checkpoints/``, the
+online phase every ``--eval-freq`` env steps (into its ``finetune/``, with the online buffer and the
+env's state), and a rerun resumes the run where it stopped: a stop loses at most the steps since the
+last checkpoint.
 
 The change at the switch, per run: the first online evaluation minus the offline model's at the switch
 (env step 0), and the lowest online score minus it (the deepest dip, biased low: the minimum of several
@@ -84,6 +85,7 @@ def run_offline_online(algo: str, args: argparse.Namespace, seed: int) -> dict:
         "offline_pretrain_time_s": result["pretrain_time_s"],
         "online_steps_per_second": args.online_steps / result["finetune"]["train_time_s"],
         "resumed_from": result["resumed_from"],
+        "online_resumed_from": result["finetune"]["resumed_from"],
         "stretches": result["stretches"],
         "hyperparams": json_values(result["hyperparams"]),
         "resolved_hyperparams": result["resolved_hyperparams"],
@@ -297,6 +299,5 @@ def main() -> None:
 if __name__ == "__main__":
     from rcql_sb3.stop_signal import run_stoppable
 
-    # SIGUSR1 (campaign.py --stop): the offline phase checkpoints its next step and stops; the online
-    # phase keeps no checkpoints and stops at once
+    # SIGUSR1 (campaign.py --stop): either phase checkpoints its next step and stops
     run_stoppable(main)

@@ -31,7 +31,7 @@ changes nothing):
 4. issue 15's 100k bf16 twin of RCQL on hopper-medium, seed 0 (tuned values, as its fp32 run), left
    to a machine with AVX-512 (with AVX2 only a bf16 step is ~15x slower than fp32, FINDINGS §7);
 5. issue 18's offline → online benchmark (``bench_finetune.py``, CQL and RCQL, seeds 0–1; its offline
-   phase resumes from checkpoints, its online phase starts again when stopped);
+   phase and its online phase resume from their checkpoints);
 6. the untuned CQL (η = 5) on halfcheetah-random, seeds 0 and 1, whose tuned CQL takes hopper-random's
    η (after the fine-tuning runs: its tuned pair's seed 0 settled that tier's verdict,
    ``cheetah_untuned_cells``);
@@ -58,16 +58,16 @@ started beside them gets about a quarter of a core while both cores are busy.
 Stopping at a session's end: ``python benchmarks/campaign.py --stop`` sends SIGUSR1 to each worker
 started by ``--start`` (they run with ``--checkpoint-stop``) and to its run: the run writes a checkpoint
 of its next gradient step (``rcql_sb3.stop_signal.stop_signal_checkpoints``; after that step's
-evaluation, if it has one) and exits, and the worker with it, so a stop takes seconds and loses no
-step (but for two phases without checkpoints, which start again: a run's behavior pre-training, and
-the online phase of a fine-tuning cell). A worker started otherwise (by an older ``--start``) has
-its process group (the worker and its run; workers start their own with ``setsid``) killed right
-after its run wrote its next scheduled checkpoint (``benchmarks/results/**/checkpoints/*/step-N``,
-complete once ``meta.json`` is there; the meta names the writing process), up to one checkpoint
-interval later. A worker with no run stops at once, and any worker still there after
-``--max-wait`` seconds is killed (Linux: it reads ``/proc``). Then ``--stage`` checks the studies'
-database, remakes RESULTS.md and stages the results with ``git add``, the checkpoints too (git
-ignores them: ``-f``); commit them.
+evaluation, if it has one) and exits, and the worker with it, so a stop takes seconds and loses no step
+(but for the one phase without checkpoints, which starts again: a run's behavior pre-training; a
+fine-tuning cell's online phase checkpoints like its offline one). A worker started otherwise (by an
+older ``--start``) has its process group (the worker and its run; workers start their own with
+``setsid``) killed right after its run wrote its next scheduled checkpoint
+(``benchmarks/results/**/checkpoints/*/step-N``, complete once ``meta.json`` is there; the meta names
+the writing process), up to one checkpoint interval later. A worker with no run stops at once, and any
+worker still there after ``--max-wait`` seconds is killed (Linux: it reads ``/proc``). Then ``--stage``
+checks the studies' database, remakes RESULTS.md and stages the results with ``git add``, the
+checkpoints too (git ignores them: ``-f``); commit them.
 The next session's workers resume them; a trial whose process died is failed and retried at once.
 
 A session that is cut off (its machine shut down) keeps only what it committed: its checkpoints since
@@ -594,7 +594,8 @@ def stage_results(
                 complete = sorted(
                     str(step.relative_to(root))
                     for folder in checkpoints
-                    for step in (root / folder).glob("*/step-*")
+                    for pattern in ("*/step-*", "*/finetune/step-*")  # a fine-tuning's online phase's too
+                    for step in (root / folder).glob(pattern)
                 )
                 if complete:
                     git(root, "add", "-f", "--", *complete)
@@ -609,7 +610,11 @@ def stage_results(
 def checkpoint_writers(results: Path, since: float) -> set[int]:
     """:return: the pids that wrote a complete checkpoint under ``results`` after ``since`` (epoch s)."""
     pids = set()
-    for meta in results.glob("**/checkpoints/*/step-*/meta.json"):
+    metas = [
+        *results.glob("**/checkpoints/*/step-*/meta.json"),
+        *results.glob("**/checkpoints/*/finetune/step-*/meta.json"),
+    ]
+    for meta in metas:
         try:
             if meta.stat().st_mtime > since:
                 pids.add(int(json.loads(meta.read_text()).get("pid", -1)))

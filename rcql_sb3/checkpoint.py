@@ -18,6 +18,15 @@ checkout). :class:`TrainingCheckpointCallback` writes one every ``save_freq`` gr
 newest; :func:`latest_checkpoint` finds it; ``rcql-train --checkpoint-dir`` and the benchmark runners
 resume from it.
 
+A fine-tuning's checkpoint (:class:`FinetuneCheckpointCallback`, every ``save_freq`` env steps; the
+runs of ``rcql-train --finetune-steps`` write theirs into ``<checkpoint_dir>/finetune/``) holds the
+online part too: the filled rows of the online buffer (``online_buffer.npz``), SB3's rollout state (the
+last observation, the episode counters and statistics), the action space's random state and each
+training env's state (its MuJoCo integration state, time-limit count, ``Monitor`` record and random
+state), so that a resumed fine-tuning goes on inside the episode it was stopped in. An env whose state
+cannot be read (not MuJoCo, or not in a ``DummyVecEnv``) starts a new episode at the resume instead,
+with a warning.
+
 A stop between two checkpoints loses the steps since the last one. To lose none, send
 :data:`~rcql_sb3.stop_signal.STOP_SIGNAL` (``SIGUSR1``; batch schedulers send it ahead of a stop, e.g.
 SLURM's ``--signal=USR1@60``) to a process inside
@@ -30,6 +39,7 @@ signal interrupts at once, as Ctrl-C does.
 
 from __future__ import annotations
 
+import copy
 import csv
 import io
 import json
@@ -38,6 +48,7 @@ import pickle
 import random
 import shutil
 import time
+import warnings
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
@@ -56,6 +67,26 @@ MODEL_FILE = "model.zip"
 STATE_FILE = "state.pt"
 META_FILE = "meta.json"
 BEST_MODEL_FILE = "best_model.zip"
+ONLINE_BUFFER_FILE = "online_buffer.npz"
+
+# SB3's OffPolicyAlgorithm attributes that say where collect_rollouts is: its load() resets the first
+_ROLLOUT_ATTRS = (
+    "_last_obs",
+    "_last_original_obs",
+    "_last_episode_starts",
+    "_episode_num",
+    "ep_info_buffer",
+    "ep_success_buffer",
+)
+# Monitor's record of the episode under way and of the finished ones (its clock, t_start, is not kept)
+_MONITOR_ATTRS = (
+    "rewards",
+    "needs_reset",
+    "episode_returns",
+    "episode_lengths",
+    "episode_times",
+    "total_steps",
+)
 
 # EvalCallback (and NormalizedEvalCallback) attributes that make up its history
 _EVAL_ATTRS = (
@@ -111,6 +142,123 @@ def _set_env_states(eval_env: Any, state: dict[str, Any]) -> None:
         env.unwrapped.np_random.bit_generator.state = bit_state
     if hasattr(eval_env, "_seeds"):
         eval_env._seeds = list(state["seeds"])
+
+
+def training_env_state(vec_env: Any) -> list[dict[str, Any]] | None:
+    """
+    What a fine-tuning's env needs to go on inside its current episode, per sub-env: the MuJoCo
+    integration state (positions, velocities, warm start, time), the env's random state, the
+    ``TimeLimit`` step count and ``Monitor``'s episode record.
+
+    :param vec_env: the model's training env
+    :return: one mapping per sub-env, or None where some state cannot be read: an env that is not a
+        MuJoCo one, or a VecEnv whose sub-envs live in other processes
+    """
+    import gymnasium as gym
+    from stable_baselines3.common.monitor import Monitor
+
+    envs = getattr(vec_env, "envs", None)
+    if not envs:
+        return None
+    states = []
+    for env in envs:
+        physics = _mujoco_state(env.unwrapped)
+        if physics is None:
+            return None
+        state: dict[str, Any] = {"physics": physics, "np_random": env.unwrapped.np_random.bit_generator.state}
+        layer = env
+        while isinstance(layer, gym.Wrapper):
+            if isinstance(layer, gym.wrappers.TimeLimit):
+                state["elapsed_steps"] = layer._elapsed_steps
+            elif isinstance(layer, Monitor):
+                state["monitor"] = {key: copy.deepcopy(getattr(layer, key)) for key in _MONITOR_ATTRS}
+            layer = layer.env
+        states.append(state)
+    return states
+
+
+def _mujoco_state(env: Any) -> np.ndarray | None:
+    model, data = getattr(env, "model", None), getattr(env, "data", None)
+    try:
+        import mujoco
+    except ImportError:
+        return None
+    if not (isinstance(model, mujoco.MjModel) and isinstance(data, mujoco.MjData)):
+        return None
+    spec = mujoco.mjtState.mjSTATE_INTEGRATION
+    state = np.empty(mujoco.mj_stateSize(model, spec))
+    mujoco.mj_getState(model, data, state, spec)
+    return state
+
+
+# the arrays of an SB3 ReplayBuffer (without optimize_memory_usage) that hold its transitions
+_BUFFER_ARRAYS = ("observations", "next_observations", "actions", "rewards", "dones", "timeouts")
+
+
+def save_online_buffer(buffer: Any, path: Path) -> None:
+    """
+    Write the filled rows of an SB3 ``ReplayBuffer`` and its write position: a pickle of the buffer
+    would hold all of its capacity (1M rows, ~110 MB for Hopper, after any number of env steps).
+    """
+    n = buffer.buffer_size if buffer.full else buffer.pos
+    arrays = {name: getattr(buffer, name)[:n] for name in _BUFFER_ARRAYS}
+    with open(path, "wb") as f:
+        np.savez(f, pos=buffer.pos, full=buffer.full, buffer_size=buffer.buffer_size, **arrays)
+
+
+def load_online_buffer(path: Path, model: Any) -> Any:
+    """:return: the SB3 ``ReplayBuffer`` that :func:`save_online_buffer` wrote, on ``model``'s device."""
+    from stable_baselines3.common.buffers import ReplayBuffer
+
+    with np.load(path) as saved:
+        buffer = ReplayBuffer(
+            int(saved["buffer_size"]),
+            model.observation_space,
+            model.action_space,
+            device=model.device,
+            n_envs=model.n_envs,
+            optimize_memory_usage=False,
+            handle_timeout_termination=True,
+        )
+        for name in _BUFFER_ARRAYS:
+            rows = saved[name]
+            getattr(buffer, name)[: len(rows)] = rows
+        buffer.pos, buffer.full = int(saved["pos"]), bool(saved["full"])
+    return buffer
+
+
+def set_training_env_state(vec_env: Any, states: list[dict[str, Any]]) -> None:
+    """
+    Put what :func:`training_env_state` read into a training env built like the saved one's (reset
+    here first: the wrappers then allow a step, and a reset seed still pending is used up).
+    """
+    import gymnasium as gym
+    import mujoco
+    from stable_baselines3.common.monitor import Monitor
+
+    envs = getattr(vec_env, "envs", None) or []
+    if len(envs) != len(states):
+        raise ValueError(f"the checkpoint has {len(states)} training envs, this run {len(envs)}")
+    vec_env.reset()
+    for env, state in zip(envs, states, strict=True):
+        inner = env.unwrapped
+        mujoco.mj_setState(inner.model, inner.data, state["physics"], mujoco.mjtState.mjSTATE_INTEGRATION)
+        inner.np_random.bit_generator.state = state["np_random"]
+        layer = env
+        while isinstance(layer, gym.Wrapper):
+            if isinstance(layer, gym.wrappers.TimeLimit) and "elapsed_steps" in state:
+                layer._elapsed_steps = state["elapsed_steps"]
+            elif isinstance(layer, Monitor) and "monitor" in state:
+                for key, value in state["monitor"].items():
+                    setattr(layer, key, copy.deepcopy(value))
+            layer = layer.env
+
+
+def _dataset_buffer(model: Any) -> Any:
+    """The model's offline dataset, whose stored Q a checkpoint keeps: while fine-tuning, replay_buffer is
+    the mixed buffer around it."""
+    offline = getattr(model, "offline_buffer", None)
+    return offline if offline is not None else model.replay_buffer
 
 
 def _csv_format(logger: Logger) -> CSVOutputFormat | None:
@@ -180,12 +328,18 @@ class TrainingCheckpoint:
     def model_path(self) -> Path:
         return self.path / MODEL_FILE
 
+    @property
+    def is_finetune(self) -> bool:
+        """Whether a fine-tuning wrote it (:class:`FinetuneCheckpointCallback`; its steps are env steps)."""
+        return self.meta.get("phase") == "finetune"
+
     def check(self) -> None:
         """
         :raises CheckpointError: where ``model.zip`` or ``state.pt`` is missing, cut or corrupt (both are
             zip archives, checked member by member), naming the folder and what to delete
         """
-        for name in (MODEL_FILE, STATE_FILE):
+        names = (MODEL_FILE, STATE_FILE, ONLINE_BUFFER_FILE) if self.is_finetune else (MODEL_FILE, STATE_FILE)
+        for name in names:  # an .npz is a zip archive too
             problem = _sound_zip(self.path / name)
             if problem is not None:
                 raise damaged(self.path, problem)
@@ -218,7 +372,7 @@ class TrainingCheckpoint:
             raise damaged(
                 self.path, f"model.zip is at step {model.num_timesteps}, state.pt at {state['num_timesteps']}"
             )
-        buffer = model.replay_buffer
+        buffer = _dataset_buffer(model)
         if state.get("stored_q") is not None:
             buffer.set_stored_q(
                 state["stored_q"], temperature=state["weight_temperature"], clip=state["weight_clip"]
@@ -233,7 +387,29 @@ class TrainingCheckpoint:
             if best.is_file() and eval_callback.best_model_save_path is not None:
                 os.makedirs(eval_callback.best_model_save_path, exist_ok=True)
                 shutil.copyfile(best, Path(eval_callback.best_model_save_path) / BEST_MODEL_FILE)
+        if state.get("online") is not None:
+            self._restore_online(model, state["online"])
         set_rng_state(state["rng"])
+
+    def _restore_online(self, model: Any, online: dict[str, Any]) -> None:
+        """The online buffer, the action space's random state, and the env inside its episode if it can be."""
+        model.online_buffer = load_online_buffer(self.path / ONLINE_BUFFER_FILE, model)
+        model.action_space.np_random.bit_generator.state = online["action_space"]
+        rollout = dict(online["rollout"])
+        if online["env"] is not None and model.env is not None:
+            set_training_env_state(model.env, online["env"])
+        else:  # SB3 resets the env when the fine-tuning goes on: a new episode, from the run's seed
+            warnings.warn(
+                f"The checkpoint {self.path} holds no state of the fine-tuning's env (it is not a MuJoCo env "
+                "in a DummyVecEnv): the resumed fine-tuning starts a new episode where the stopped one was "
+                "inside one, so it does not repeat the uninterrupted run exactly.",
+                UserWarning,
+                stacklevel=2,
+            )
+            for key in ("_last_obs", "_last_original_obs", "_last_episode_starts"):
+                rollout.pop(key)
+        for key, value in rollout.items():
+            setattr(model, key, value)
 
 
 def latest_checkpoint(checkpoint_dir: str | Path, check: bool = True) -> TrainingCheckpoint | None:
@@ -351,7 +527,7 @@ class TrainingCheckpointCallback(BaseCallback):
         shutil.rmtree(tmp, ignore_errors=True)
         tmp.mkdir(parents=True)
         model.save(tmp / MODEL_FILE)
-        buffer = model.replay_buffer
+        buffer = _dataset_buffer(model)
         state: dict[str, Any] = {
             "num_timesteps": step,
             "rng": rng_state(),
@@ -368,10 +544,11 @@ class TrainingCheckpointCallback(BaseCallback):
             best = Path(callback.best_model_save_path or "") / BEST_MODEL_FILE
             if callback.best_model_save_path is not None and best.is_file():
                 shutil.copyfile(best, tmp / BEST_MODEL_FILE)
+        state.update(self._extra_state(tmp))
         th.save(state, tmp / STATE_FILE)
         train_time = self.prior_train_time + time.perf_counter() - self._start
         # the writer's pid: what a stop waits for (benchmarks/campaign.py --stop) before killing it
-        meta = {**self.meta, "step": step, "train_time_s": train_time, "pid": os.getpid()}
+        meta = {**self.meta, **self.phase, "step": step, "train_time_s": train_time, "pid": os.getpid()}
         (tmp / META_FILE).write_text(json.dumps(meta, indent=2))
         shutil.rmtree(final, ignore_errors=True)
         os.replace(tmp, final)
@@ -380,5 +557,59 @@ class TrainingCheckpointCallback(BaseCallback):
             if old != final:
                 shutil.rmtree(old, ignore_errors=True)
         if self.verbose >= 1:
-            print(f"Saved a resumable checkpoint at step {step} to {final}")
+            print(f"Saved a resumable checkpoint at {self.step_unit} {step} to {final}")
         return TrainingCheckpoint(final, step, meta)
+
+    #: what the checkpoints' meta says of the phase (none: offline training), and what a step is
+    phase: dict[str, str] = {}
+    step_unit = "step"
+
+    def _extra_state(self, folder: Path) -> dict[str, Any]:
+        """More of the state to keep, written into (or beside, in) the checkpoint's ``folder``."""
+        return {}
+
+
+class FinetuneCheckpointCallback(TrainingCheckpointCallback):
+    """
+    :class:`TrainingCheckpointCallback` for a fine-tuning (``finetune``): every ``save_freq`` env steps
+    (``num_timesteps`` counts them), a checkpoint that holds the online part as well (the module's
+    docstring says what), taken at the start of the rollout after that step, once SB3 has stored the
+    step and trained on it; the stop signal stops there too. Resume it with
+    :meth:`TrainingCheckpoint.restore` on the model loaded from it, with its env, then
+    ``finetune(steps left, reset_num_timesteps=False)``.
+    """
+
+    phase = {"phase": "finetune"}
+    step_unit = "env step"
+
+    def _on_training_start(self) -> None:
+        super()._on_training_start()
+        self._saved_block = self.model.num_timesteps // self.save_freq
+
+    def _on_step(self) -> bool:
+        # After an env step SB3 calls the callbacks before it stores that step and trains on it: the state
+        # is whole only at the next rollout's start, where the checkpoint (and a stop) is taken.
+        return True
+
+    def _on_rollout_start(self) -> None:
+        # a multiple of save_freq passed, not only hit: with n envs num_timesteps moves n at a time
+        block = self.model.num_timesteps // self.save_freq
+        if block > self._saved_block or self.stop_requested:
+            self._saved_block = block
+            checkpoint = self.save()
+            if self.stop_requested:
+                StopRequests.stopping = True
+                self._on_training_end()
+                raise CheckpointStop(checkpoint)
+
+    def _extra_state(self, folder: Path) -> dict[str, Any]:
+        model = self.model
+        save_online_buffer(model.online_buffer, folder / ONLINE_BUFFER_FILE)
+        env_state = training_env_state(model.env)
+        return {
+            "online": {
+                "env": env_state,
+                "rollout": {key: copy.deepcopy(getattr(model, key, None)) for key in _ROLLOUT_ATTRS},
+                "action_space": model.action_space.np_random.bit_generator.state,
+            }
+        }

@@ -41,16 +41,23 @@ def refuse_offline_checkpoints(callback: MaybeCallback) -> None:
     """
     :raises ValueError: for a :class:`~rcql_sb3.checkpoint.TrainingCheckpointCallback` in a fine-tuning's
         callbacks: its checkpoints resume offline training and keep no online buffer, so one written
-        while fine-tuning could not resume it
+        while fine-tuning could not resume it (its subclass ``FinetuneCheckpointCallback`` can)
     """
-    from rcql_sb3.checkpoint import TrainingCheckpointCallback  # it imports the evaluation layer
+    from rcql_sb3.checkpoint import FinetuneCheckpointCallback, TrainingCheckpointCallback
 
-    if any(isinstance(c, TrainingCheckpointCallback) for c in iter_callbacks(callback)):
+    offline = [
+        c
+        for c in iter_callbacks(callback)
+        if isinstance(c, TrainingCheckpointCallback) and not isinstance(c, FinetuneCheckpointCallback)
+    ]
+    if offline:
         raise ValueError(
             "TrainingCheckpointCallback checkpoints offline training (gradient steps, the dataset's stored "
-            "Q) and keeps no online buffer, so its checkpoints could not resume a fine-tuning: use SB3's "
-            "CheckpointCallback(save_freq, path, save_replay_buffer=True) in finetune, and go on with "
-            "load(..., dataset=...), load_replay_buffer(...) and finetune(..., reset_num_timesteps=False)."
+            "Q) and keeps no online buffer, so its checkpoints could not resume a fine-tuning: use "
+            "rcql_sb3.checkpoint.FinetuneCheckpointCallback (the same, with the online buffer and the "
+            "env's state), or SB3's CheckpointCallback(save_freq, path, save_replay_buffer=True) and go "
+            "on with load(..., dataset=...), load_replay_buffer(...) and finetune(..., "
+            "reset_num_timesteps=False)."
         )
 
 

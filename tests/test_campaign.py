@@ -557,6 +557,12 @@ def test_stage_adds_the_results_and_the_ignored_checkpoints_and_commits_nothing(
     (long / "checkpoints/cql__hopper-medium-v0__s0/step-5000/model.zip").write_bytes(b"zip")
     (long / "bc__hopper-medium-v0__s0.json").write_text("{}")
     (long / "cql__hopper-medium-v0__s0.lock").write_text("1 host boot\n")
+    # a fine-tuning cell's online phase checkpoints inside its run's folder, one still being written
+    online = root / "benchmarks/results/finetune/checkpoints/cql__s0/finetune"
+    (online / "step-4000").mkdir(parents=True)
+    (online / "step-4000/online_buffer.npz").write_bytes(b"npz")
+    (online / ".step-6000.tmp").mkdir()
+    (online / ".step-6000.tmp/online_buffer.npz").write_bytes(b"half")
 
     def staged_files() -> list[str]:
         done = subprocess.run([*git, "diff", "--cached", "--name-status", "--no-renames"], check=True,
@@ -568,12 +574,13 @@ def test_stage_adds_the_results_and_the_ignored_checkpoints_and_commits_nothing(
     assert made == [root]
     staged = staged_files()
     assert sorted(staged) == [
+        "A\tbenchmarks/results/finetune/checkpoints/cql__s0/finetune/step-4000/online_buffer.npz",
         "A\tbenchmarks/results/long/bc__hopper-medium-v0__s0.json",
         "A\tbenchmarks/results/long/checkpoints/cql__hopper-medium-v0__s0/step-5000/model.zip",
         "A\tbenchmarks/results/tuning/rcql-x/checkpoints/trial_002_s0/step-4000/meta.json",
         "D\tbenchmarks/results/tuning/rcql-x/checkpoints/trial_001_s0/step-2000/meta.json",
-    ]  # no lock
-    assert "4 files changed" in stat
+    ]  # no lock, nothing half-written
+    assert "5 files changed" in stat
     log = subprocess.run([*git, "log", "--oneline"], check=True, capture_output=True, text=True).stdout
     assert len(log.splitlines()) == 1  # nothing committed
 

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import csv
 import inspect
+import shutil
 from pathlib import Path
 
 import gymnasium as gym
@@ -585,8 +586,10 @@ def test_a_run_stopped_while_finetuning_finetunes_again_from_its_offline_checkpo
 
     first = run()
     uninterrupted = RCQL.load(first["finetune"]["model_path"]).policy.state_dict()
-    # stopped during its fine-tuning: the offline checkpoint at step 6 is the run's last
+    # stopped during its fine-tuning, before the fine-tuning's first checkpoint (at env step 3): the
+    # offline checkpoint at step 6 is the run's last
     Path(first["finetune"]["model_path"]).unlink()
+    shutil.rmtree(tmp_path / "checkpoints" / "finetune")
     again = run()
     assert again["resumed_from"] == 6 and again["run_path"] == first["run_path"]
     assert Path(again["finetune"]["model_path"]).is_file()
@@ -599,6 +602,126 @@ def test_a_run_stopped_while_finetuning_finetunes_again_from_its_offline_checkpo
     with pytest.raises(CLIError, match="finished, its fine-tuning too"):  # the same command once more
         run()
     assert not (Path(first["run_path"]) / "FAILED").exists()  # and the finished run is left as it was
+
+
+def killing_eval_callback(make_eval_callback, env_step: int):
+    """A factory of the fine-tuning's evaluation callbacks that stop it at ``env_step`` as a kill does."""
+
+    def make(*args, **kwargs):
+        callback = make_eval_callback(*args, **kwargs)
+        on_step = callback._on_step
+
+        def step() -> bool:
+            if callback.num_timesteps == env_step:
+                raise KeyboardInterrupt  # no checkpoint, no saving at the stop
+            return on_step()
+
+        callback._on_step = step
+        return callback
+
+    return make
+
+
+@pytest.mark.parametrize("algo", ["cql", "rcql"])
+def test_a_finetuning_stopped_and_resumed_from_its_checkpoint_equals_one_never_stopped(
+    algo, tiny_dataset_id, tmp_path, monkeypatch
+):
+    import zipfile
+
+    from stable_baselines3.common.save_util import load_from_pkl
+
+    from rcql_sb3.experiment import finetune as phase
+
+    th.set_num_threads(1)  # one thread: CPU kernels are then deterministic, so equality is exact
+
+    def run(root: Path) -> dict:
+        return train.run_training(
+            algo,
+            tiny_dataset_id,
+            n_timesteps=8,
+            seed=3,
+            log_folder=root / "logs",
+            hyperparams=train.parse_params(TINY),
+            eval_freq=8,
+            eval_episodes=2,
+            verbose=0,
+            checkpoint_dir=root / "checkpoints",
+            checkpoint_freq=8,
+            finetune_steps=24,
+            save_replay_buffer=True,
+        )
+
+    whole = run(tmp_path / "whole")
+    with monkeypatch.context() as patch:
+        patch.setattr(phase, "make_eval_callback", killing_eval_callback(phase.make_eval_callback, 20))
+        with pytest.raises(KeyboardInterrupt, match="resumes the fine-tuning from env step 16"):
+            run(tmp_path / "stopped")
+    online = tmp_path / "stopped" / "checkpoints" / "finetune"
+    assert [p.name for p in online.iterdir()] == ["step-16"]  # env steps 17-20 are lost
+    state = th.load(online / "step-16" / "state.pt", weights_only=False)["online"]
+    assert state["env"][0]["elapsed_steps"] > 0  # stopped inside an episode, which the resume goes on with
+    resumed = run(tmp_path / "stopped")
+    assert resumed["finetune"]["resumed_from"] == 16 and whole["finetune"]["resumed_from"] is None
+
+    a, b = (RCQL.load(r["finetune"]["model_path"], device="cpu") for r in (whole, resumed))
+    assert a.num_timesteps == b.num_timesteps == 24
+    for (key, x), y in zip(a.policy.state_dict().items(), b.policy.state_dict().values(), strict=True):
+        assert th.equal(x, y), key
+    assert th.equal(a.log_ent_coef, b.log_ent_coef)
+    with (
+        zipfile.ZipFile(whole["finetune"]["model_path"]) as za,
+        zipfile.ZipFile(resumed["finetune"]["model_path"]) as zb,
+    ):
+        opt_a, opt_b = (th.load(z.open("critic.optimizer.pth")) for z in (za, zb))
+    for sa, sb in zip(opt_a["state"].values(), opt_b["state"].values(), strict=True):
+        assert all(th.equal(sa[k], sb[k]) for k in sa)
+    # the same online transitions, the same evaluations (those before the stop kept)
+    buffers = [load_from_pkl(r["finetune"]["replay_buffer_path"]) for r in (whole, resumed)]
+    assert buffers[0].pos == buffers[1].pos == 24
+    for name in ("observations", "next_observations", "actions", "rewards", "dones", "timeouts"):
+        np.testing.assert_array_equal(getattr(buffers[0], name), getattr(buffers[1], name), err_msg=name)
+    with (
+        np.load(whole["finetune"]["evaluations_path"]) as ea,
+        np.load(resumed["finetune"]["evaluations_path"]) as eb,
+    ):
+        assert ea["timesteps"].tolist() == [8, 16, 24]
+        for key in ea.files:
+            np.testing.assert_array_equal(ea[key], eb[key])
+    # the finished run is finished: the same command again has nothing left to do
+    with pytest.raises(CLIError, match="finished, its fine-tuning too"):
+        run(tmp_path / "stopped")
+
+
+def test_a_finetuning_env_without_a_readable_state_resumes_in_a_new_episode(
+    tiny_dataset_id, tmp_path, monkeypatch
+):
+    from rcql_sb3 import checkpoint
+    from rcql_sb3.experiment import finetune as phase
+
+    def run() -> dict:
+        return train.run_training(
+            "cql",
+            tiny_dataset_id,
+            n_timesteps=4,
+            log_folder=tmp_path / "logs",
+            hyperparams=train.parse_params(TINY),
+            eval_freq=4,
+            eval_episodes=1,
+            verbose=0,
+            checkpoint_dir=tmp_path / "checkpoints",
+            checkpoint_freq=4,
+            finetune_steps=8,
+        )
+
+    monkeypatch.setattr(checkpoint, "training_env_state", lambda env: None)  # as for a non-MuJoCo env
+    with monkeypatch.context() as patch:
+        patch.setattr(phase, "make_eval_callback", killing_eval_callback(phase.make_eval_callback, 6))
+        with pytest.raises(KeyboardInterrupt):
+            run()
+    with pytest.warns(UserWarning, match="holds no state of the fine-tuning's env"):
+        resumed = run()
+    assert resumed["finetune"]["resumed_from"] == 4
+    assert RCQL.load(resumed["finetune"]["model_path"]).num_timesteps == 8
 
 
 def test_a_stopped_finetuning_keeps_its_model_and_online_buffer(tiny_dataset_id, tmp_path, monkeypatch):

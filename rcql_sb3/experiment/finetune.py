@@ -27,6 +27,10 @@ def run_finetune(
     progress: bool = False,
     verbose: int = 1,
     save_replay_buffer: bool = False,
+    checkpoint_dir: Path | None = None,
+    checkpoint_freq: int = 10_000,
+    resume: Any = None,
+    meta: dict[str, Any] | None = None,
 ) -> dict[str, Any]:
     """
     Fine-tune an offline-trained model online for ``n_steps`` env steps and write ``path/<task>.zip``,
@@ -48,13 +52,23 @@ def run_finetune(
     :param save_replay_buffer: also write the online buffer as ``path/replay_buffer.pkl`` (at the end, on
         an interrupt, and with each ``save_freq`` checkpoint, as rl-zoo's ``--save-replay-buffer``):
         ``load_replay_buffer`` continues from it, ``rcql-collect --from-replay-buffer`` makes it a dataset
+    :param checkpoint_dir: write a resumable checkpoint of the fine-tuning here every ``checkpoint_freq``
+        env steps (:class:`~rcql_sb3.checkpoint.FinetuneCheckpointCallback`; None: none)
+    :param checkpoint_freq: env steps between resumable checkpoints
+    :param resume: a fine-tuning checkpoint (:class:`~rcql_sb3.checkpoint.TrainingCheckpoint`) to go on
+        from; ``model`` must be the one loaded from it, with the run's env. ``path`` is then the stopped
+        fine-tuning's folder (made again if it is gone)
+    :param meta: facts to keep in each checkpoint's ``meta.json`` (the run's, as its offline ones keep)
     :return: ``n_timesteps``, ``model_path``, ``replay_buffer_path`` (or None), ``best_model_path``,
-        ``evaluations_path``, ``train_time_s``, ``last_mean_return``, ``last_normalized_score``,
-        ``best_mean_return``, ``best_normalized_score``
+        ``evaluations_path``, ``train_time_s`` (a resumed fine-tuning's includes its earlier stretches,
+        up to the checkpoint), ``resumed_from`` (the checkpoint's env step, or None),
+        ``last_mean_return``, ``last_normalized_score``, ``best_mean_return``, ``best_normalized_score``
     """
     from stable_baselines3.common.callbacks import CheckpointCallback
 
-    path.mkdir(parents=True, exist_ok=False)
+    from rcql_sb3.checkpoint import FinetuneCheckpointCallback
+
+    path.mkdir(parents=True, exist_ok=resume is not None)
     model.set_logger(make_logger(path))
     callbacks: list[Any] = []
     eval_callback = None
@@ -62,17 +76,29 @@ def run_finetune(
         eval_callback = make_eval_callback(make_eval_env, path, eval_freq, eval_episodes, seed, verbose)
         callbacks.append(eval_callback)
     if save_freq > 0:
+        saves = CheckpointCallback(
+            save_freq,
+            str(path),
+            name_prefix="rl_model",
+            save_replay_buffer=save_replay_buffer,
+            verbose=verbose,
+        )
+        saves.n_calls = resume.step if resume is not None else 0  # one call per env step: keep the grid
+        callbacks.append(saves)
+    prior_time = resume.meta.get("train_time_s", 0.0) if resume is not None else 0.0
+    if checkpoint_dir is not None:  # after the evaluation: a checkpoint holds its step's evaluation
         callbacks.append(
-            CheckpointCallback(
-                save_freq,
-                str(path),
-                name_prefix="rl_model",
-                save_replay_buffer=save_replay_buffer,
-                verbose=verbose,
+            FinetuneCheckpointCallback(
+                checkpoint_dir, checkpoint_freq, eval_callback, meta, prior_time, verbose
             )
         )
+    done = 0
+    if resume is not None:
+        resume.restore(model, eval_callback)  # last before finetune: it restores the random states
+        done = resume.step
     if verbose >= 1:
-        print(f"fine-tuning online for {n_steps} env steps: {path}")
+        again = f", from the checkpoint at env step {done}" if resume is not None else ""
+        print(f"fine-tuning online for {n_steps} env steps{again}: {path}")
     model_path = path / f"{task}.zip"
     buffer_path = path / "replay_buffer.pkl" if save_replay_buffer else None
 
@@ -83,17 +109,30 @@ def run_finetune(
 
     start = time.perf_counter()
     try:
-        model.finetune(n_steps, callback=callbacks, progress_bar=progress, **finetune_kwargs)
+        try:
+            model.finetune(
+                n_steps - done,
+                callback=callbacks,
+                progress_bar=progress,
+                reset_num_timesteps=resume is None,
+                **finetune_kwargs,
+            )
+        finally:  # SB3 ends its callbacks only when learn ends normally: the stop signal is free again
+            if checkpoint_dir is not None:
+                from rcql_sb3.stop_signal import StopRequests
+
+                StopRequests.end_training()
     except KeyboardInterrupt:
         save()  # the env steps trained so far, as a stopped offline phase keeps its model
         raise
-    train_time = time.perf_counter() - start
+    train_time = time.perf_counter() - start + prior_time
     save()
     result: dict[str, Any] = {
         "n_timesteps": n_steps,
         "model_path": str(model_path),
         "replay_buffer_path": str(buffer_path) if buffer_path is not None else None,
         "train_time_s": train_time,
+        "resumed_from": resume.step if resume is not None else None,
     }
     result.update(evaluation_summary(eval_callback, path))
     if verbose >= 1:

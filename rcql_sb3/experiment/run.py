@@ -30,7 +30,13 @@ from rcql_sb3.experiment.callbacks import (
 from rcql_sb3.experiment.config import RunSpec, eval_policy_kwargs, policy_kwargs_text, resolve_run
 from rcql_sb3.experiment.errors import TrainingInterrupted, UserError
 from rcql_sb3.experiment.finetune import run_finetune
-from rcql_sb3.experiment.folder import make_run_folder, marks_failure, write_run_config
+from rcql_sb3.experiment.folder import (
+    FAILED_FILE,
+    INTERRUPTED_FILE,
+    make_run_folder,
+    marks_failure,
+    write_run_config,
+)
 from rcql_sb3.experiment.records import git_commit, json_values
 
 if TYPE_CHECKING:
@@ -388,15 +394,7 @@ def make_callbacks(
         saves.n_calls = resume.step if resume is not None else 0
         callback_list.append(saves)
     if checkpoint_dir is not None:
-        meta = {
-            "run_name": run_path.name,
-            "algo": spec.algo,
-            "dataset": spec.dataset,
-            "seed": spec.seed,
-            "n_timesteps": spec.n_timesteps,
-            "hyperparams": json_values(spec.hyperparams),
-            "stretches": stretches(resume) if run_stretches is None else run_stretches,
-        }
+        meta = checkpoint_meta(spec, run_path, stretches(resume) if run_stretches is None else run_stretches)
         if trained_agent is not None:
             meta["trained_agent"] = str(trained_agent)
         prior = resume.meta.get("train_time_s", 0.0) if resume is not None else 0.0
@@ -404,6 +402,19 @@ def make_callbacks(
             TrainingCheckpointCallback(checkpoint_dir, checkpoint_freq, eval_callback, meta, prior, verbose)
         )
     return callback_list, eval_callback
+
+
+def checkpoint_meta(spec: RunSpec, run_path: Path, run_stretches: list[dict[str, Any]]) -> dict[str, Any]:
+    """What each resumable checkpoint of a run keeps in its ``meta.json``, offline and fine-tuning alike."""
+    return {
+        "run_name": run_path.name,
+        "algo": spec.algo,
+        "dataset": spec.dataset,
+        "seed": spec.seed,
+        "n_timesteps": spec.n_timesteps,
+        "hyperparams": json_values(spec.hyperparams),
+        "stretches": run_stretches,
+    }
 
 
 def run_training(
@@ -550,9 +561,16 @@ def run_training(
     continued = trained_agent if resume is None else resume.meta.get("trained_agent")
     quiet = 0 if resume is not None else verbose  # said when the run began
     recorded = spec if continued is None else keep_loaded_network(spec, model, continued, quiet)
-    run_path = make_run_folder(log_folder, spec, resume.meta["run_name"] if resume is not None else None)
+    resumed_name = resume.meta["run_name"] if resume is not None else None
+    # a fine-tuning stopped by Ctrl-C or the stop signal saved its model too: its run folder says it
+    # stopped (read before make_run_folder clears the marks of a resumed run)
+    stopped = resumed_name is not None and any(
+        (Path(log_folder) / spec.algo / resumed_name / mark).exists()
+        for mark in (INTERRUPTED_FILE, FAILED_FILE)
+    )
+    run_path = make_run_folder(log_folder, spec, resumed_name)
     finished = run_path / "finetune" / f"{spec.task}.zip"
-    if resume is not None and spec.finetune_steps > 0 and finished.is_file():
+    if resume is not None and spec.finetune_steps > 0 and finished.is_file() and not stopped:
         raise UserError(
             f"{run_path} is finished, its fine-tuning too ({finished}): nothing to resume (delete "
             f"{checkpoint_dir} to train again)"
@@ -681,10 +699,27 @@ def run_training(
                 print(f"Evaluations: {result['evaluations_path']}, best model: {result['best_model_path']}")
         result["finetune"] = None
         if spec.finetune_steps > 0:
+            from rcql_sb3.checkpoint import CheckpointStop, latest_checkpoint
+
             finetune_path = run_path / "finetune"
-            if resume is not None and finetune_path.exists():
-                # the fine-tuning of a stopped run starts again from the offline model (it keeps no
-                # checkpoints of its own); what the stopped one wrote is kept beside it
+            online_dir = Path(checkpoint_dir) / "finetune" if checkpoint_dir is not None else None
+            online = latest_checkpoint(online_dir) if online_dir is not None and resume is not None else None
+            if online is not None and online.step > spec.finetune_steps:
+                raise UserError(
+                    f"the fine-tuning checkpoint {online.path} is at env step {online.step}, past this run's "
+                    f"{spec.finetune_steps}: ask for at least {online.step} (--finetune-steps), or delete "
+                    f"{online_dir} to fine-tune again from the offline model"
+                )
+            if online is not None:
+                # the stopped fine-tuning goes on from its checkpoint, in its own folder
+                offline_model = model
+                model = build_model(spec, train_env, offline_model.offline_buffer, device, None, online)
+                model.dataset_info = offline_model.dataset_info  # with the run's reference scores
+                if verbose >= 1:
+                    print(f"Resuming the fine-tuning from env step {online.step}: {online.path}")
+            elif resume is not None and finetune_path.exists():
+                # a fine-tuning stopped before its first checkpoint (or run without them) starts again
+                # from the offline model; what the stopped one wrote is kept beside it
                 n = 1
                 while finetune_path.with_name(f"finetune.stopped-{n}").exists():
                     n += 1
@@ -709,14 +744,33 @@ def run_training(
                     progress=progress,
                     verbose=verbose,
                     save_replay_buffer=save_replay_buffer,
+                    checkpoint_dir=online_dir,
+                    checkpoint_freq=checkpoint_freq,
+                    resume=online,
+                    meta=(
+                        {
+                            **checkpoint_meta(spec, run_path, run_stretches),
+                            "finetune_steps": spec.finetune_steps,
+                        }
+                        if online_dir is not None
+                        else None
+                    ),
                 )
             except KeyboardInterrupt as e:
-                # the offline model is complete; a fine-tuning keeps no resumable checkpoints of its own
-                go_on = (
-                    "rerunning the same command fine-tunes again from it"
-                    if checkpoint_dir is not None
-                    else f"fine-tune it again with RCQL.load({str(model_path)!r}, dataset=...).finetune(...)"
-                )
+                # the offline model is complete, and so is each checkpoint of the fine-tuning
+                last = latest_checkpoint(online_dir, check=False) if online_dir is not None else None
+                if isinstance(e, CheckpointStop):
+                    go_on = "its checkpoint is of this env step: rerunning the same command resumes from it"
+                elif last is not None:
+                    go_on = f"rerunning the same command resumes the fine-tuning from env step {last.step}"
+                elif checkpoint_dir is not None:
+                    go_on = (
+                        "no fine-tuning checkpoint yet: rerunning the same command fine-tunes again from it"
+                    )
+                else:
+                    go_on = (
+                        f"fine-tune it again with RCQL.load({str(model_path)!r}, dataset=...).finetune(...)"
+                    )
                 raise TrainingInterrupted(
                     f"interrupted while fine-tuning, at env step {model.num_timesteps} of "
                     f"{spec.finetune_steps}: the model so far is {finetune_path / f'{spec.task}.zip'}; the "
