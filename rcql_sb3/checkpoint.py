@@ -208,18 +208,8 @@ def save_online_buffer(buffer: Any, path: Path) -> None:
 
 def load_online_buffer(path: Path, model: Any) -> Any:
     """:return: the SB3 ``ReplayBuffer`` that :func:`save_online_buffer` wrote, on ``model``'s device."""
-    from stable_baselines3.common.buffers import ReplayBuffer
-
     with np.load(path) as saved:
-        buffer = ReplayBuffer(
-            int(saved["buffer_size"]),
-            model.observation_space,
-            model.action_space,
-            device=model.device,
-            n_envs=model.n_envs,
-            optimize_memory_usage=False,
-            handle_timeout_termination=True,
-        )
+        buffer = model.new_online_buffer(int(saved["buffer_size"]))
         for name in _BUFFER_ARRAYS:
             rows = saved[name]
             getattr(buffer, name)[: len(rows)] = rows

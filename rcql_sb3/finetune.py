@@ -243,15 +243,7 @@ class FinetuneMixin:
         if optimality_weighting is not None:
             self.optimality_weighting = bool(optimality_weighting)
         if self.online_buffer is None:
-            self.online_buffer = ReplayBuffer(
-                buffer_size,
-                self.observation_space,
-                self.action_space,
-                device=self.device,
-                n_envs=self.n_envs,
-                optimize_memory_usage=False,
-                handle_timeout_termination=True,
-            )
+            self.online_buffer = self.new_online_buffer(buffer_size)
 
         retain_freed_memory()  # see rcql_sb3/allocator.py
         self._online_phase = True
@@ -277,6 +269,22 @@ class FinetuneMixin:
             if isinstance(self.replay_buffer, MixedReplayBuffer):
                 self.replay_buffer = self.replay_buffer.offline
         return self
+
+    def new_online_buffer(self, buffer_size: int) -> ReplayBuffer:
+        """
+        :param buffer_size: its capacity
+        :return: an empty online buffer for this model: SB3's ``ReplayBuffer`` with next observations,
+            truncations kept apart from terminations
+        """
+        return ReplayBuffer(
+            buffer_size,
+            self.observation_space,  # type: ignore[attr-defined]
+            self.action_space,  # type: ignore[attr-defined]
+            device=self.device,  # type: ignore[attr-defined]
+            n_envs=self.n_envs,  # type: ignore[attr-defined]
+            optimize_memory_usage=False,
+            handle_timeout_termination=True,
+        )
 
     def _check_finetune_model(
         self,
