@@ -501,12 +501,16 @@ class TrainingCheckpointCallback(BaseCallback):
 
     def _on_step(self) -> bool:
         if self.model.num_timesteps % self.save_freq == 0 or self.stop_requested:
-            checkpoint = self.save()
-            if self.stop_requested:
-                StopRequests.stopping = True
-                self._on_training_end()
-                raise CheckpointStop(checkpoint)
+            self._save_and_maybe_stop()
         return True
+
+    def _save_and_maybe_stop(self) -> None:
+        """Write a checkpoint; after a stop request, end the training at it with :class:`CheckpointStop`."""
+        checkpoint = self.save()
+        if self.stop_requested:
+            StopRequests.stopping = True
+            self._on_training_end()
+            raise CheckpointStop(checkpoint)
 
     def save(self) -> TrainingCheckpoint:
         """Write a checkpoint of the current state now; :return: it."""
@@ -586,11 +590,7 @@ class FinetuneCheckpointCallback(TrainingCheckpointCallback):
         block = self.model.num_timesteps // self.save_freq
         if block > self._saved_block or self.stop_requested:
             self._saved_block = block
-            checkpoint = self.save()
-            if self.stop_requested:
-                StopRequests.stopping = True
-                self._on_training_end()
-                raise CheckpointStop(checkpoint)
+            self._save_and_maybe_stop()
 
     def _extra_state(self, folder: Path) -> dict[str, Any]:
         model = self.model

@@ -567,21 +567,25 @@ def test_rcql_train_finetune_steps(tiny_dataset_id, tmp_path, capsys, monkeypatc
     assert kwargs == {"buffer_size": 1000, "learning_starts": 0} and isinstance(kwargs["buffer_size"], int)
 
 
+def checkpointed_run(algo: str, dataset: str, root: Path, **kwargs) -> dict:
+    """rcql-train's run with TINY's networks, resumable checkpoints in ``root``, and a fine-tuning phase."""
+    return train.run_training(
+        algo,
+        dataset,
+        log_folder=root / "logs",
+        hyperparams=train.parse_params(TINY),
+        verbose=0,
+        checkpoint_dir=root / "checkpoints",
+        **kwargs,
+    )
+
+
 def test_a_run_stopped_while_finetuning_finetunes_again_from_its_offline_checkpoint(
     tiny_dataset_id, tmp_path
 ):
     def run() -> dict:
-        return train.run_training(
-            "cql",
-            tiny_dataset_id,
-            n_timesteps=6,
-            log_folder=tmp_path / "logs",
-            hyperparams=train.parse_params(TINY),
-            eval_freq=0,
-            verbose=0,
-            checkpoint_dir=tmp_path / "checkpoints",
-            checkpoint_freq=3,
-            finetune_steps=4,
+        return checkpointed_run(
+            "cql", tiny_dataset_id, tmp_path, n_timesteps=6, eval_freq=0, checkpoint_freq=3, finetune_steps=4
         )
 
     first = run()
@@ -635,17 +639,14 @@ def test_a_finetuning_stopped_and_resumed_from_its_checkpoint_equals_one_never_s
     th.set_num_threads(1)  # one thread: CPU kernels are then deterministic, so equality is exact
 
     def run(root: Path) -> dict:
-        return train.run_training(
+        return checkpointed_run(
             algo,
             tiny_dataset_id,
+            root,
             n_timesteps=8,
             seed=3,
-            log_folder=root / "logs",
-            hyperparams=train.parse_params(TINY),
             eval_freq=8,
             eval_episodes=2,
-            verbose=0,
-            checkpoint_dir=root / "checkpoints",
             checkpoint_freq=8,
             finetune_steps=24,
             save_replay_buffer=True,
@@ -699,16 +700,13 @@ def test_a_finetuning_env_without_a_readable_state_resumes_in_a_new_episode(
     from rcql_sb3.experiment import finetune as phase
 
     def run() -> dict:
-        return train.run_training(
+        return checkpointed_run(
             "cql",
             tiny_dataset_id,
+            tmp_path,
             n_timesteps=4,
-            log_folder=tmp_path / "logs",
-            hyperparams=train.parse_params(TINY),
             eval_freq=4,
             eval_episodes=1,
-            verbose=0,
-            checkpoint_dir=tmp_path / "checkpoints",
             checkpoint_freq=4,
             finetune_steps=8,
         )

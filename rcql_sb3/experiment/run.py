@@ -31,10 +31,10 @@ from rcql_sb3.experiment.config import RunSpec, eval_policy_kwargs, policy_kwarg
 from rcql_sb3.experiment.errors import TrainingInterrupted, UserError
 from rcql_sb3.experiment.finetune import run_finetune
 from rcql_sb3.experiment.folder import (
-    FAILED_FILE,
-    INTERRUPTED_FILE,
     make_run_folder,
     marks_failure,
+    run_failure,
+    run_interruption,
     write_run_config,
 )
 from rcql_sb3.experiment.records import git_commit, json_values
@@ -564,9 +564,9 @@ def run_training(
     resumed_name = resume.meta["run_name"] if resume is not None else None
     # a fine-tuning stopped by Ctrl-C or the stop signal saved its model too: its run folder says it
     # stopped (read before make_run_folder clears the marks of a resumed run)
-    stopped = resumed_name is not None and any(
-        (Path(log_folder) / spec.algo / resumed_name / mark).exists()
-        for mark in (INTERRUPTED_FILE, FAILED_FILE)
+    resumed_path = Path(log_folder) / spec.algo / resumed_name if resumed_name is not None else None
+    stopped = resumed_path is not None and (
+        run_interruption(resumed_path) is not None or run_failure(resumed_path) is not None
     )
     run_path = make_run_folder(log_folder, spec, resumed_name)
     finished = run_path / "finetune" / f"{spec.task}.zip"
