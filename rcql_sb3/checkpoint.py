@@ -78,7 +78,8 @@ _ROLLOUT_ATTRS = (
     "ep_info_buffer",
     "ep_success_buffer",
 )
-# Monitor's record of the episode under way and of the finished ones (its clock, t_start, is not kept)
+# Monitor's record of the episode under way and of the finished ones; its clock (t_start) is kept as the
+# time it has run, so that an episode's "t" counts the stretches' time, not the stop's
 _MONITOR_ATTRS = (
     "rewards",
     "needs_reset",
@@ -148,7 +149,7 @@ def training_env_state(vec_env: Any) -> list[dict[str, Any]] | None:
     """
     What a fine-tuning's env needs to go on inside its current episode, per sub-env: the MuJoCo
     integration state (positions, velocities, warm start, time), the env's random state, the
-    ``TimeLimit`` step count and ``Monitor``'s episode record.
+    ``TimeLimit`` step count and ``Monitor``'s episode record and clock.
 
     :param vec_env: the model's training env
     :return: one mapping per sub-env, or None where some state cannot be read: an env that is not a
@@ -172,6 +173,7 @@ def training_env_state(vec_env: Any) -> list[dict[str, Any]] | None:
                 state["elapsed_steps"] = layer._elapsed_steps
             elif isinstance(layer, Monitor):
                 state["monitor"] = {key: copy.deepcopy(getattr(layer, key)) for key in _MONITOR_ATTRS}
+                state["monitor_elapsed"] = time.time() - layer.t_start
             layer = layer.env
         states.append(state)
     return states
@@ -241,6 +243,8 @@ def set_training_env_state(vec_env: Any, states: list[dict[str, Any]]) -> None:
             elif isinstance(layer, Monitor) and "monitor" in state:
                 for key, value in state["monitor"].items():
                     setattr(layer, key, copy.deepcopy(value))
+                if "monitor_elapsed" in state:  # not in the checkpoints written before it was kept
+                    layer.t_start = time.time() - state["monitor_elapsed"]
             layer = layer.env
 
 

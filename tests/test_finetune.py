@@ -722,6 +722,34 @@ def test_a_finetuning_env_without_a_readable_state_resumes_in_a_new_episode(
     assert RCQL.load(resumed["finetune"]["model_path"]).num_timesteps == 8
 
 
+def test_the_training_env_state_goes_on_inside_its_episode_with_its_monitor_clock():
+    import time
+
+    from rcql_sb3.checkpoint import set_training_env_state, training_env_state
+
+    def vec_env() -> DummyVecEnv:
+        return DummyVecEnv([lambda: Monitor(hopper(50))])
+
+    before = vec_env()
+    before.seed(4)
+    before.reset()
+    for _ in range(7):
+        before.step(np.zeros((1, 3), dtype=np.float32))
+    monitor = before.envs[0]
+    monitor.t_start -= 100.0  # as if the stretch before the stop had run 100 s
+    state = training_env_state(before)
+    after = vec_env()
+    after.seed(9)  # another episode start, which the restored state replaces
+    set_training_env_state(after, state)
+    restored = after.envs[0]
+    assert restored.env._elapsed_steps == 7 and len(restored.rewards) == 7
+    # an episode's "t" counts the 100 s run before the stop, not a clock started at the resume
+    assert 100.0 <= time.time() - restored.t_start < 130.0
+    # and the physics goes on from the same state: the next steps are the same
+    action = np.full((1, 3), 0.3, dtype=np.float32)
+    np.testing.assert_array_equal(before.step(action)[0], after.step(action)[0])
+
+
 def test_a_stopped_finetuning_keeps_its_model_and_online_buffer(tiny_dataset_id, tmp_path, monkeypatch):
     from stable_baselines3.common.save_util import load_from_pkl
 

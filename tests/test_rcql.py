@@ -742,7 +742,9 @@ def test_bc_learns_saves_and_predicts(env, tiny_dataset_id, tmp_path):
     np.testing.assert_allclose(actions, loaded.predict(obs, deterministic=True)[0], atol=1e-6)
 
 
-def test_bc_trains_on_observations_and_actions_alone_and_offline_rl_refuses_them(env, tiny_d4rl_mapping):
+def test_bc_trains_on_observations_and_actions_alone_and_offline_rl_refuses_them(
+    env, tiny_d4rl_mapping, tmp_path
+):
     from rcql_sb3.params import HyperparameterError
 
     def leave_out(*names):
@@ -777,6 +779,14 @@ def test_bc_trains_on_observations_and_actions_alone_and_offline_rl_refuses_them
         "terminals alone": (False, False),
         "bare": (False, False),
     }
+    # the model says it too, saved and loaded: what a BC policy was trained from is in its zip
+    assert {
+        name: (m.dataset_info.has_rewards, m.dataset_info.has_episodes) for name, m in models.items()
+    } == flags
+    for name in ("full", "bare"):
+        models[name].save(tmp_path / name)
+        loaded = BC.load(tmp_path / f"{name}.zip", device="cpu")
+        assert (loaded.dataset_info.has_rewards, loaded.dataset_info.has_episodes) == flags[name], name
     # nothing in the bare form is taken for a successor: every transition is its own cut episode
     bare_data = load_dataset(bare, rewards_required=False)
     assert bare_data.truncations.all() and not bare_data.terminations.any()

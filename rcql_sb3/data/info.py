@@ -118,6 +118,11 @@ class DatasetInfo:
     :param ref_max_score: return of an expert policy (normalized score 100)
     :param n_transitions: number of transitions
     :param n_episodes: number of episodes
+    :param has_rewards: False where the dataset had no rewards (zeros stood in for them: a mapping loaded
+        with ``rewards_required=False``, as BC loads its data), so that a saved model says what it was
+        trained from
+    :param has_episodes: False where the dataset did not say where its episodes end (see
+        :class:`~rcql_sb3.data.TransitionData`)
     """
 
     dataset_id: str | None = None
@@ -127,6 +132,8 @@ class DatasetInfo:
     ref_max_score: float | None = None
     n_transitions: int | None = None
     n_episodes: int | None = None
+    has_rewards: bool = True
+    has_episodes: bool = True
 
     def __post_init__(self) -> None:
         # caught where a dataset is read, not after training at the first evaluation
@@ -163,7 +170,8 @@ class DatasetInfo:
         """
         :param values: :meth:`to_dict`'s mapping, or the four-key dict that models saved before
             :class:`DatasetInfo` existed hold (``dataset_id``, ``env_id``, ``ref_min_score``,
-            ``ref_max_score``); unknown keys are ignored
+            ``ref_max_score``); unknown keys are ignored, missing ones take their defaults (a model
+            saved before ``has_rewards`` / ``has_episodes`` existed reads as having both)
         :return: the description
         """
         names = {f.name for f in dataclasses.fields(cls)}

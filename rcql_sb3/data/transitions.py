@@ -11,7 +11,15 @@ from gymnasium import spaces
 from rcql_sb3.data.info import DatasetInfo
 
 # the fields of a TransitionData that its DatasetInfo repeats
-_DESCRIPTION = ("dataset_id", "env_id", "env_spec", "ref_min_score", "ref_max_score")
+_DESCRIPTION = (
+    "dataset_id",
+    "env_id",
+    "env_spec",
+    "ref_min_score",
+    "ref_max_score",
+    "has_rewards",
+    "has_episodes",
+)
 
 
 @dataclass(eq=False)  # array fields: element-wise == would make dataclass equality ambiguous
