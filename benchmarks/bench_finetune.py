@@ -177,8 +177,9 @@ def summarise(record: dict) -> dict:
 
 def finetune_table(results: Path) -> list[str]:
     """
-    Markdown table: mean ± std over seeds of every algorithm's curve, the change at the switch (to the
-    first online evaluation, and to the lowest), the mean online score and the final one.
+    Markdown table: mean ± std over seeds (one seed: its value) of every algorithm's curve, the change
+    at the switch (to the first online evaluation, and to the lowest), the mean online score and the
+    final one.
     """
     records = [json.loads(p.read_text()) for p in sorted(results.glob("*__s*.json"))]
     if not records:
@@ -193,6 +194,8 @@ def finetune_table(results: Path) -> list[str]:
     def cell(values: list[float | None]) -> str:
         if any(v is None for v in values):
             return "–"
+        if len(values) == 1:  # one seed has no spread: a "± 0.0" would claim one
+            return f"{values[0]:.1f}"
         return f"{np.mean(values):.1f} ± {np.std(values):.1f}"
 
     for algo in ALGOS:

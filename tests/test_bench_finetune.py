@@ -31,7 +31,7 @@ def test_the_switch_is_read_against_the_offline_model_and_sac_has_none(bench, tm
         (tmp_path / f"{run['algo']}__s{run['seed']}.json").write_text(json.dumps(run))
     rows = {line.split(" | ")[0].lstrip("| "): line for line in bench.finetune_table(tmp_path)[2:]}
     assert rows["cql"].endswith("| -20.0 ± 10.0 | -30.0 ± 0.0 | 35.0 ± 5.0 | 55.0 ± 5.0 |")
-    assert rows["sac"].endswith("| – | – | 7.0 ± 0.0 | 7.0 ± 0.0 |")
+    assert rows["sac"].endswith("| sac | 1 | 1.0 | 5.0 | 9.0 | 7.0 | – | – | 7.0 | 7.0 |")  # one seed: no ±
     other = {**record("rcql", 0, [1.0, 2.0]), "env_steps": [0, 5000]}
     (tmp_path / "rcql__s0.json").write_text(json.dumps(other))
     assert bench.finetune_table(tmp_path)[-1] == "Not in this table (evaluated at other env steps): rcql__s0."
