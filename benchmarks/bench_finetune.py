@@ -93,7 +93,7 @@ def run_offline_online(algo: str, args: argparse.Namespace, seed: int) -> dict:
 
 
 def checkpoint_dir(args: argparse.Namespace, algo: str, seed: int) -> Path:
-    """Where a run checkpoints, its online phase in ``finetune/`` below it (deleted once its record is written)."""
+    """Where a run checkpoints, its online phase in ``finetune/`` (deleted once its record is written)."""
     return Path(args.results) / "checkpoints" / f"{algo}__s{seed}"
 
 
