@@ -17,7 +17,9 @@ the table of all result files is printed at the end (``--table-only`` prints it 
 The offline phase checkpoints every ``--eval-freq`` gradient steps into ``<results>/checkpoints/``, the
 online phase every ``--eval-freq`` env steps (into its ``finetune/``, with the online buffer and the
 env's state), and a rerun resumes the run where it stopped: a stop loses at most the steps since the
-last checkpoint.
+last checkpoint. The model of every evaluation stays in the run folder under ``--logs``
+(``rl_model_<N>_steps.zip``, the online ones in ``finetune/``), so that the curve's points can be
+evaluated again with more episodes than the protocol's 5.
 
 The change at the switch, per run: the first online evaluation minus the offline model's at the switch
 (env step 0), and the lowest online score minus it (the deepest dip, biased low: the minimum of several
@@ -69,6 +71,10 @@ def run_offline_online(algo: str, args: argparse.Namespace, seed: int) -> dict:
         verbose=0,
         checkpoint_dir=checkpoint_dir(args, algo, seed),
         checkpoint_freq=args.eval_freq,
+        # the model of every evaluation, kept in the run folder (rl_model_<N>_steps.zip; online in
+        # finetune/): a 5-episode evaluation swings by ±25 points on Hopper, so the curve's points can be
+        # evaluated again with more episodes afterwards
+        save_freq=args.eval_freq,
         finetune_steps=args.online_steps,
     )
     offline_t, offline_scores, offline_returns = scores_of(Path(result["evaluations_path"]))

@@ -77,3 +77,10 @@ def test_a_stopped_offline_phase_resumes_and_its_checkpoint_goes_with_the_record
     assert done["resolved_hyperparams"]["batch_size"] == 16 and done["online_steps_per_second"] > 0
     assert 0 <= done["offline_pretrain_time_s"] < done["offline_train_time_s"]
     assert not folder.exists()
+    # each evaluation's model is kept, offline and online, for evaluating the curve again
+    (run,) = (tmp_path / "logs" / "cql__s0" / "cql").iterdir()
+    assert {p.name for p in (run / "finetune").glob("rl_model_*.zip")} == {
+        "rl_model_2_steps.zip",
+        "rl_model_4_steps.zip",
+    }
+    assert (run / "rl_model_6_steps.zip").is_file()
