@@ -95,6 +95,7 @@ def run_offline_online(algo: str, args: argparse.Namespace, seed: int) -> dict:
         "stretches": result["stretches"],
         "hyperparams": json_values(result["hyperparams"]),
         "resolved_hyperparams": result["resolved_hyperparams"],
+        "run_path": result["run_path"],
     }
 
 
@@ -181,6 +182,76 @@ def summarise(record: dict) -> dict:
     }
 
 
+def find_run_folder(logs: Path, record: dict) -> Path | None:
+    """
+    The run folder of a CQL/RCQL record (its ``run_path``, or for records written before it was kept
+    the one run folder under ``<logs>/<algo>__s<seed>/<algo>/``); None when it is not on this machine.
+    """
+    if record.get("run_path"):
+        folder = Path(record["run_path"])
+        return folder if folder.is_dir() else None
+    found = sorted((logs / f"{record['algo']}__s{record['seed']}" / record["algo"]).glob("*/finetune"))
+    return found[0].parent if len(found) == 1 else None
+
+
+def curve_models(folder: Path, record: dict) -> list[tuple[int, Path]]:
+    """
+    (env step online, model zip) of a run's curve that are on disk: the offline model at the switch
+    (0), each evaluation's ``finetune/rl_model_<N>_steps.zip`` (kept since ``save_freq``), the final one.
+    """
+    from rcql_sb3.experiment.folder import task_name
+
+    task = task_name(record["dataset"])
+    models = [(0, folder / f"{task}.zip")]
+    models += [(n, folder / "finetune" / f"rl_model_{n}_steps.zip") for n in record["env_steps"][1:-1]]
+    models.append((record["env_steps"][-1], folder / "finetune" / f"{task}.zip"))
+    return [(n, path) for n, path in models if path.is_file()]
+
+
+def reevaluate_record(record: dict, folder: Path, episodes: int) -> dict:
+    """
+    The curve's models evaluated again with ``episodes`` deterministic episodes each, from fresh seeded
+    starts (``reevaluate.py``'s): per env step the mean normalized score and its standard error.
+    """
+    from reevaluate import evaluate_model_zip  # a sibling script: benchmarks/ is on sys.path
+
+    steps, means, sems = [], [], []
+    for n, path in curve_models(folder, record):
+        print(f"{record['algo']}__s{record['seed']}: {episodes} episodes of {path}", flush=True)
+        row = evaluate_model_zip(path, episodes)
+        steps.append(n)
+        means.append(row["mean"])
+        sems.append(row["sem"])
+    return {"episodes": episodes, "env_steps": steps, "means": means, "sems": sems}
+
+
+def reevaluation_table(results: Path) -> list[str]:
+    """
+    Markdown table of the records' re-evaluations (:func:`reevaluate_record`), one row per run: the
+    mean ± standard error at each env step evaluated again, and the final one minus the switch's.
+    """
+    records = [json.loads(p.read_text()) for p in sorted(results.glob("*__s*.json"))]
+    records = [r for r in records if r.get("reevaluation")]
+    if not records:
+        return []
+    steps = sorted({n for r in records for n in r["reevaluation"]["env_steps"]})
+    header = ["run", "episodes", *(f"{s // 1000}k" if s >= 1000 else str(s) for s in steps)]
+    header.append("final − switch")
+    lines = ["| " + " | ".join(header) + " |", "|" + "---|" * len(header)]
+    for r in records:
+        again = r["reevaluation"]
+        at = {n: (m, e) for n, m, e in zip(again["env_steps"], again["means"], again["sems"], strict=True)}
+        cells = [f"{at[n][0]:.1f} ± {at[n][1]:.1f}" if n in at else "–" for n in steps]
+        last, first = at.get(r["env_steps"][-1]), at.get(0)
+        change = "–"
+        if last is not None and first is not None:
+            change = f"{last[0] - first[0]:+.1f} ± {np.hypot(last[1], first[1]):.1f}"
+        lines.append(
+            f"| {r['algo']} seed {r['seed']} | {again['episodes']} | " + " | ".join(cells) + f" | {change} |"
+        )
+    return lines
+
+
 def finetune_table(results: Path) -> list[str]:
     """
     Markdown table: mean ± std over seeds (one seed: its value) of every algorithm's curve, the change
@@ -227,6 +298,31 @@ def print_table(results: Path) -> None:
     print("\n".join(lines) if lines else f"no results in {results}")
 
 
+def reevaluate_all(results: Path, logs: Path, episodes: int, threads: int) -> None:
+    """``--reevaluate``: each finished CQL/RCQL record whose run folder is here, evaluated again."""
+    if episodes < 2:
+        raise SystemExit("--reevaluate needs at least 2 episodes (a standard error needs two)")
+    th.set_num_threads(threads)
+    for path in sorted(results.glob("*__s*.json")):
+        record = json.loads(path.read_text())
+        if record["algo"] == "sac":
+            continue  # no models kept: SAC from scratch saved none
+        old = record.get("reevaluation") or {}
+        folder = find_run_folder(logs, record)
+        if folder is None:
+            print(f"{path.name}: no run folder under {logs} (kept: {bool(old)})")
+            continue
+        found = [n for n, _ in curve_models(folder, record)]
+        if old.get("episodes") == episodes and old.get("env_steps") == found:
+            continue  # done before
+        record["reevaluation"] = reevaluate_record(record, folder, episodes)
+        tmp = path.with_suffix(".tmp")
+        tmp.write_text(json.dumps(record, indent=2))
+        tmp.replace(path)
+    lines = reevaluation_table(results)
+    print("\n".join(lines) if lines else f"no re-evaluated runs in {results}")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -259,12 +355,23 @@ def main() -> None:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--threads", type=int, default=1, help="torch threads (one run per core)")
     parser.add_argument("--table-only", action="store_true", help="print the table of the result files")
+    parser.add_argument(
+        "--reevaluate",
+        type=int,
+        default=None,
+        metavar="EPISODES",
+        help="instead of running: evaluate the finished CQL/RCQL runs' curve models again (those in "
+        "--logs), EPISODES each, into their records",
+    )
     args = parser.parse_args()
     if args.minari_path:
         os.environ["MINARI_DATASETS_PATH"] = str(Path(args.minari_path).resolve())
     results = Path(args.results)
     if args.table_only:
         print_table(results)
+        return
+    if args.reevaluate is not None:
+        reevaluate_all(results, Path(args.logs), args.reevaluate, args.threads)
         return
     th.set_num_threads(args.threads)
     results.mkdir(parents=True, exist_ok=True)

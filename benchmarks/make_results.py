@@ -947,11 +947,23 @@ def reevaluation_section(path: Path, title: str = "Final policies re-evaluated (
 
 def finetune_section(results: Path) -> list[str]:
     """Offline → online fine-tuning (``benchmarks/bench_finetune.py``): curves, dip at the switch, final."""
-    from bench_finetune import finetune_table  # a sibling script: benchmarks/ is on sys.path
+    from bench_finetune import finetune_table, reevaluation_table  # sibling script: benchmarks/ on sys.path
 
     table = finetune_table(results) if results.is_dir() else []
     if not table:
         return []
+    again = reevaluation_table(results)
+    if again:
+        again = [
+            "",
+            "### The fine-tuning's models evaluated again (`bench_finetune.py --reevaluate`)",
+            "",
+            "Each kept model of a run's curve (the switch's offline model at 0, each evaluation's, the final",
+            "one), evaluated again for the episodes given, deterministic, from fresh seeded starts; mean ±",
+            "standard error. Runs before the models were kept (`save_freq`) have only the switch and the end.",
+            "",
+            *again,
+        ]
     return [
         "",
         "## Offline → online fine-tuning (issue 18)",
@@ -966,6 +978,7 @@ def finetune_section(results: Path) -> list[str]:
         "the backup).",
         "",
         *table,
+        *again,
     ]
 
 

@@ -38,7 +38,7 @@ def test_the_switch_is_read_against_the_offline_model_and_sac_has_none(bench, tm
 
 
 def test_a_stopped_offline_phase_resumes_and_its_checkpoint_goes_with_the_record(
-    bench, tiny_dataset_id, tmp_path, monkeypatch
+    bench, benchmark_script, tiny_dataset_id, tmp_path, monkeypatch
 ):
     results = tmp_path / "results"
     folder = results / "checkpoints" / "cql__s0"
@@ -84,3 +84,14 @@ def test_a_stopped_offline_phase_resumes_and_its_checkpoint_goes_with_the_record
         "rl_model_4_steps.zip",
     }
     assert (run / "rl_model_6_steps.zip").is_file()
+    assert done["run_path"] == str(run)
+    # --reevaluate: the switch's model, each evaluation's and the final one, evaluated again
+    benchmark_script("reevaluate")  # its sibling, imported as the script imports it
+    monkeypatch.setattr(sys, "argv", [*argv, "--reevaluate", "2"])
+    bench.main()
+    again = json.loads((results / "cql__s0.json").read_text())["reevaluation"]
+    assert again["episodes"] == 2 and again["env_steps"] == [0, 2, 4] and len(again["sems"]) == 3
+    del done["run_path"]  # a record written before run_path was kept: its folder is found under --logs
+    assert bench.find_run_folder(tmp_path / "logs", done) == run
+    (row,) = bench.reevaluation_table(results)[2:]
+    assert row.startswith("| cql seed 0 | 2 | ") and row.count("±") == 4
