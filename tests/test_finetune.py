@@ -650,6 +650,7 @@ def test_a_finetuning_stopped_and_resumed_from_its_checkpoint_equals_one_never_s
             checkpoint_freq=8,
             finetune_steps=24,
             save_replay_buffer=True,
+            save_freq=8,  # as bench_finetune keeps each evaluation's model
         )
 
     whole = run(tmp_path / "whole")
@@ -688,6 +689,10 @@ def test_a_finetuning_stopped_and_resumed_from_its_checkpoint_equals_one_never_s
         assert ea["timesteps"].tolist() == [8, 16, 24]
         for key in ea.files:
             np.testing.assert_array_equal(ea[key], eb[key])
+    # the models saved every save_freq env steps: at its multiples, before the stop and after it
+    for r in (whole, resumed):
+        saved = sorted(p.name for p in (Path(r["run_path"]) / "finetune").glob("rl_model_*_steps.zip"))
+        assert saved == ["rl_model_16_steps.zip", "rl_model_24_steps.zip", "rl_model_8_steps.zip"]
     # the finished run is finished: the same command again has nothing left to do
     with pytest.raises(CLIError, match="finished, its fine-tuning too"):
         run(tmp_path / "stopped")
