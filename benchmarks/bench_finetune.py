@@ -184,12 +184,12 @@ def summarise(record: dict) -> dict:
 
 def find_run_folder(logs: Path, record: dict) -> Path | None:
     """
-    The run folder of a CQL/RCQL record (its ``run_path``, or for records written before it was kept
-    the one run folder under ``<logs>/<algo>__s<seed>/<algo>/``); None when it is not on this machine.
+    The run folder of a CQL/RCQL record: its ``run_path``, or where that is not here (a record written
+    before it was kept, or on another machine) the one run folder under ``<logs>/<algo>__s<seed>/<algo>/``;
+    None when neither is.
     """
-    if record.get("run_path"):
-        folder = Path(record["run_path"])
-        return folder if folder.is_dir() else None
+    if record.get("run_path") and Path(record["run_path"]).is_dir():
+        return Path(record["run_path"])
     found = sorted((logs / f"{record['algo']}__s{record['seed']}" / record["algo"]).glob("*/finetune"))
     return found[0].parent if len(found) == 1 else None
 
@@ -215,14 +215,18 @@ def reevaluate_record(record: dict, folder: Path, episodes: int) -> dict:
     """
     from reevaluate import evaluate_model_zip  # a sibling script: benchmarks/ is on sys.path
 
-    steps, means, sems = [], [], []
+    rows = []
     for n, path in curve_models(folder, record):
         print(f"{record['algo']}__s{record['seed']}: {episodes} episodes of {path}", flush=True)
-        row = evaluate_model_zip(path, episodes)
-        steps.append(n)
-        means.append(row["mean"])
-        sems.append(row["sem"])
-    return {"episodes": episodes, "env_steps": steps, "means": means, "sems": sems}
+        rows.append((n, evaluate_model_zip(path, episodes)))
+    return {
+        "episodes": episodes,
+        "env_steps": [n for n, _ in rows],
+        "means": [row["mean"] for _, row in rows],
+        "sems": [row["sem"] for _, row in rows],
+        # the share of episodes that hop to the time limit: on Hopper a score is mostly how many do
+        "time_limit_shares": [row["time_limit_share"] for _, row in rows],
+    }
 
 
 def reevaluation_table(results: Path) -> list[str]:
@@ -300,8 +304,6 @@ def print_table(results: Path) -> None:
 
 def reevaluate_all(results: Path, logs: Path, episodes: int, threads: int) -> None:
     """``--reevaluate``: each finished CQL/RCQL record whose run folder is here, evaluated again."""
-    if episodes < 2:
-        raise SystemExit("--reevaluate needs at least 2 episodes (a standard error needs two)")
     th.set_num_threads(threads)
     for path in sorted(results.glob("*__s*.json")):
         record = json.loads(path.read_text())
@@ -364,6 +366,8 @@ def main() -> None:
         "--logs), EPISODES each, into their records",
     )
     args = parser.parse_args()
+    if args.reevaluate is not None and args.reevaluate < 2:
+        parser.error(f"--reevaluate {args.reevaluate}: at least 2 episodes (a standard error needs two)")
     if args.minari_path:
         os.environ["MINARI_DATASETS_PATH"] = str(Path(args.minari_path).resolve())
     results = Path(args.results)
