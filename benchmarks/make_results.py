@@ -960,7 +960,9 @@ def finetune_section(results: Path) -> list[str]:
             "",
             "Each kept model of a run's curve (the switch's offline model at 0, each evaluation's, the final",
             "one), evaluated again for the episodes given, deterministic, from fresh seeded starts; mean ±",
-            "standard error. Runs before the models were kept (`save_freq`) have only the switch and the end.",
+            "standard error. Runs before the models were kept (`save_freq`) have only the switch and the end;",
+            "RCQL seed 1 lacks 2k–12k, whose models were lost with an earlier session's `logs/` (its run",
+            "resumed from the committed checkpoint at env step 13,291; the 5-episode curve above is whole).",
             "",
             *again,
         ]
