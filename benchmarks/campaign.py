@@ -46,6 +46,10 @@ changes nothing):
    ``rcql-weight-only``: k ≡ 1), into ``benchmarks/results/long``: which of them costs RCQL its points
    against CQL on that tier (``ablation_cells``, FINDINGS §8).
 
+Right after a 100k or fine-tuning run writes its record, its worker evaluates the run's models again
+for 100 episodes (``reevaluate.py`` into ``results/<folder>_reevaluation.json``; ``bench_finetune.py
+--reevaluate`` into the record), while they are still in ``logs/``, which the commits leave out.
+
 A worker with nothing ready (the other worker is running the last trial of a study that the next
 runs wait for) sleeps and asks again; it exits when every job is done or held by a live worker.
 
@@ -115,6 +119,8 @@ MAX_FAILURES = 2
 STOP_FLAG = "--checkpoint-stop"
 # one thread per run: two runs of two threads each on two cores made a step 10x slower here
 THREADS = {"OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "TORCHINDUCTOR_COMPILE_THREADS": "1"}
+#: episodes per model of the re-evaluation each finished run gets (``reevaluate_cell``)
+REEVALUATE_EPISODES = 100
 # the config of each run_quality algorithm whose tuned entry a run waits for (None: waits for nothing)
 TUNED_CONFIG = {
     "cql": "cql",
@@ -381,7 +387,10 @@ class Queue:
 
 
 def run_cell(queue: Queue, cell: Cell, minari_path: str | None) -> int:
-    """Run one cell as a child process (the finetune runner has no locks of its own: one is taken here)."""
+    """
+    Run one cell as a child process (the finetune runner has no locks of its own: one is taken here),
+    then, once its record is written, re-evaluate its models (:func:`reevaluate_cell`).
+    """
     lock = queue.record(cell).with_suffix(".lock") if cell.kind == "finetune" else None
     if lock is not None:
         lock.parent.mkdir(parents=True, exist_ok=True)
@@ -389,10 +398,61 @@ def run_cell(queue: Queue, cell: Cell, minari_path: str | None) -> int:
             return 0
     try:
         env = dict(os.environ, **THREADS)
-        return subprocess.run(queue.command(cell, minari_path), cwd=ROOT, env=env, check=False).returncode
+        code = subprocess.run(queue.command(cell, minari_path), cwd=ROOT, env=env, check=False).returncode
     finally:
         if lock is not None:
             lock.unlink(missing_ok=True)
+    if code == 0 and cell.kind != "tuning" and queue.record(cell).is_file():
+        reevaluate_cell(queue, cell, minari_path)
+    return code
+
+
+def reevaluate_cell(queue: Queue, cell: Cell, minari_path: str | None, poll: float = 10.0) -> int:
+    """
+    Evaluate a finished cell's models again for :data:`REEVALUATE_EPISODES` episodes, right away: they
+    live in ``logs/``, which the results' commits leave out, so a later session may no longer have them
+    (the session of 2026-12-25, 09:13 found an earlier one's ``logs/`` gone). A 100k run's final model
+    goes into ``results/<folder>_reevaluation.json`` (``reevaluate.py``), a fine-tuning run's curve into
+    its record (``bench_finetune.py --reevaluate``); each script skips what it has done before.
+
+    The two workers share those files, so one re-evaluation runs at a time (a lock beside them, waited
+    for). The child ignores the stop signal: ``--stop`` lets it finish (its ``--max-wait`` still bounds
+    it), as the evaluated models may not outlive the session.
+
+    :return: the child's exit code (a failure is printed; the cell stays done)
+    """
+    minari = ["--minari-path", minari_path] if minari_path else []
+    if cell.kind == "finetune":
+        results = queue.finetune
+        argv = [
+            sys.executable, str(HERE / "bench_finetune.py"), *minari,
+            "--reevaluate", str(REEVALUATE_EPISODES), "--results", str(results),
+            "--logs", str(queue.logs / "bench_finetune"), "--threads", "1",
+        ]  # fmt: skip
+    else:
+        results = queue.record(cell).parent
+        argv = [
+            sys.executable, str(HERE / "reevaluate.py"), "--results", str(results),
+            "--out", str(results.parent / f"{results.name}_reevaluation.json"),
+            "--episodes", str(REEVALUATE_EPISODES), "--threads", "1",
+        ]  # fmt: skip
+    lock = results / "reevaluation.lock"
+    while not claim(lock):
+        time.sleep(poll)
+
+    def ignore_stop() -> None:
+        if STOP_SIGNAL is not None:
+            signal.signal(STOP_SIGNAL, signal.SIG_IGN)
+
+    try:
+        print(f"[{time.strftime('%H:%M:%S')}] {cell.name}: re-evaluating", flush=True)
+        env = dict(os.environ, **THREADS)
+        code = subprocess.run(argv, cwd=ROOT, env=env, check=False, preexec_fn=ignore_stop).returncode
+    finally:
+        lock.unlink(missing_ok=True)
+    if code:
+        print(f"[{time.strftime('%H:%M:%S')}] {cell.name}: re-evaluation exit code {code}", flush=True)
+    return code
 
 
 def process_table() -> dict[int, tuple[int, int]]:

@@ -136,6 +136,64 @@ def test_the_bf16_twin_is_left_for_a_cpu_with_avx512(campaign, queue, monkeypatc
     assert queue.next_cell() == twin and not queue.held
 
 
+def test_a_finished_run_is_re_evaluated_at_once_and_a_stopped_or_failed_one_is_not(
+    campaign, queue, monkeypatch, capfd
+):
+    import subprocess
+    import sys
+    import threading
+
+    real_run = subprocess.run
+    calls = []
+
+    def fake_run(argv, **kwargs):
+        calls.append(argv)
+        script = Path(argv[1]).name
+        if script in ("run_quality.py", "bench_finetune.py") and "--reevaluate" not in argv:
+            if finish:  # the cell's run: a finished one writes its record
+                queue.record(cell).write_text("{}")
+            return subprocess.CompletedProcess(argv, 0 if finish else 3)
+        # the re-evaluation: a real child with the worker's preexec_fn says how it takes the stop signal
+        probe = (
+            "import signal; print('stop signal ignored:', signal.getsignal(signal.SIGUSR1) == signal.SIG_IGN)"
+        )
+        return real_run([sys.executable, "-c", probe], preexec_fn=kwargs["preexec_fn"], check=False)
+
+    monkeypatch.setattr(campaign.subprocess, "run", fake_run)
+    long_cell = campaign.Cell("long", "rcql", "bench/hopper/medium-v0", 0)
+    finetune_cell = campaign.Cell("finetune", "cql", "bench/hopper/medium-v0", 1)
+    heldout_cell = next(c for c in campaign.heldout_cells())
+    for cell, script, out in [
+        (long_cell, "reevaluate.py", queue.long.parent / "long_reevaluation.json"),
+        (heldout_cell, "reevaluate.py", queue.heldout.parent / "heldout_reevaluation.json"),
+        (finetune_cell, "bench_finetune.py", None),
+    ]:
+        calls.clear()
+        finish = False  # stopped at a checkpoint, or failed: no record, nothing to re-evaluate
+        assert campaign.run_cell(queue, cell, "/data/minari") == 3 and len(calls) == 1
+        finish = True
+        assert campaign.run_cell(queue, cell, "/data/minari") == 0 and len(calls) == 3
+        again = calls[2]
+        assert Path(again[1]).name == script and again[again.index("--threads") + 1] == "1"
+        if out is None:
+            assert again[again.index("--reevaluate") + 1] == str(campaign.REEVALUATE_EPISODES)
+            assert again[again.index("--logs") + 1] == str(queue.logs / "bench_finetune")
+        else:
+            assert again[again.index("--out") + 1] == str(out)
+            assert again[again.index("--results") + 1] == str(queue.record(cell).parent)
+        assert not list(queue.record(cell).parent.glob("reevaluation.lock"))  # released
+    if hasattr(signal, "SIGUSR1"):
+        assert capfd.readouterr().out.count("stop signal ignored: True") == 3
+
+    # the other worker's re-evaluation of the same folder goes first: this one waits for its lock
+    lock = queue.long / "reevaluation.lock"
+    assert campaign.claim(lock)  # held by a live process (this one)
+    threading.Timer(0.3, lock.unlink).start()
+    calls.clear()
+    assert campaign.reevaluate_cell(queue, long_cell, None, poll=0.05) == 0
+    assert len(calls) == 1 and "--minari-path" not in calls[0]
+
+
 def test_a_lock_of_another_boot_or_a_dead_process_is_stale(run_quality, tmp_path):
     lock = tmp_path / "run.lock"
     alive = run_quality.lock_holder_alive
