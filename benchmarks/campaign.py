@@ -402,7 +402,8 @@ def run_cell(queue: Queue, cell: Cell, minari_path: str | None) -> int:
     finally:
         if lock is not None:
             lock.unlink(missing_ok=True)
-    if code == 0 and cell.kind != "tuning" and queue.record(cell).is_file():
+    # reevaluate.py takes CQL/RCQL runs only (it leaves BC's records out); a tuning trial has no record
+    if code == 0 and cell.kind != "tuning" and cell.algo != "bc" and queue.record(cell).is_file():
         reevaluate_cell(queue, cell, minari_path)
     return code
 

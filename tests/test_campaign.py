@@ -184,6 +184,9 @@ def test_a_finished_run_is_re_evaluated_at_once_and_a_stopped_or_failed_one_is_n
         assert not list(queue.record(cell).parent.glob("reevaluation.lock"))  # released
     if hasattr(signal, "SIGUSR1"):
         assert capfd.readouterr().out.count("stop signal ignored: True") == 3
+    cell = campaign.Cell("long", "bc", "bench/hopper/medium-v0", 0)  # reevaluate.py takes no BC run
+    calls.clear()
+    assert campaign.run_cell(queue, cell, None) == 0 and len(calls) == 1
 
     # the other worker's re-evaluation of the same folder goes first: this one waits for its lock
     lock = queue.long / "reevaluation.lock"
