@@ -423,15 +423,14 @@ def reevaluate_cell(queue: Queue, cell: Cell, minari_path: str | None, poll: flo
     :return: the child's exit code (a failure is printed; the cell stays done)
     """
     minari = ["--minari-path", minari_path] if minari_path else []
+    results = queue.record(cell).parent  # results/finetune, results/long or results/heldout
     if cell.kind == "finetune":
-        results = queue.finetune
         argv = [
             sys.executable, str(HERE / "bench_finetune.py"), *minari,
             "--reevaluate", str(REEVALUATE_EPISODES), "--results", str(results),
             "--logs", str(queue.logs / "bench_finetune"), "--threads", "1",
         ]  # fmt: skip
     else:
-        results = queue.record(cell).parent
         argv = [
             sys.executable, str(HERE / "reevaluate.py"), "--results", str(results),
             "--out", str(results.parent / f"{results.name}_reevaluation.json"),
